@@ -1,0 +1,70 @@
+"""The `mvlad` command line: one subcommand per job, each implemented in the module that owns the concept.
+
+Each command module exposes ``add_arguments(parser)`` and ``main(args) -> int``; it is imported only when its command
+runs, so `mvlad --help` is fast. Bad input raises ``MvladError`` and becomes one line on stderr with exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from mvlad_jax.errors import MvladError
+
+# command -> (module, one-line help). Modules may define nested subcommands in add_arguments.
+COMMANDS = {
+    "convert": ("mvlad_jax.convert.cli", "convert checkpoints: hf-to-jax, jax-to-hf"),
+    "codebook": ("mvlad_jax.actions.cli", "action codebook: build, report, embed"),
+    "data": ("mvlad_jax.data.cli", "datasets: prepare (nuScenes + Nu-X + QA), synth (synthetic nuScenes world)"),
+    "train": ("mvlad_jax.train.cli", "train MVLAD (stage 1 or 2), resuming from the workdir"),
+    "plan-memory": ("mvlad_jax.train.memory_plan", "compile the train step ahead of time and print per-device memory"),
+    "evaluate": ("mvlad_jax.evaluate.cli", "decode a split and compute planning, caption and QA metrics"),
+    "score": ("mvlad_jax.evaluate.score_cli", "score any planner's predictions against ground truth (L2)"),
+    "plan": ("mvlad_jax.evaluate.plan_cli", "plan one sample: print trajectory + explanation, save pictures"),
+    "demo": ("mvlad_jax.demo", "the whole pipeline on a synthetic world, on the CPU"),
+}
+
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+  parser = argparse.ArgumentParser(prog="mvlad", description="MVLAD-AD masked VLA diffusion planner in JAX.")
+  subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+  chosen = next((a for a in argv if not a.startswith("-")), None)
+  for name, (module_name, help_text) in COMMANDS.items():
+    sub = subparsers.add_parser(name, help=help_text, description=help_text)
+    if name == chosen:
+      module = importlib.import_module(module_name)
+      module.add_arguments(sub)
+      sub.set_defaults(_main=module.main)
+  return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+  argv = sys.argv[1:] if argv is None else list(argv)
+  parser = build_parser(argv)
+  args, unknown = parser.parse_known_args(argv)
+  if args.command is None:
+    parser.print_help()
+    return 2
+  # Dotted config overrides (--config.model.num_layers=2) are collected here for every command.
+  overrides, rest = [], []
+  for item in unknown:
+    if item.startswith("--config.") and "=" in item:
+      overrides.append(item[len("--config."):])
+    else:
+      rest.append(item)
+  if rest:
+    parser.error(f"unrecognized arguments: {' '.join(rest)}")
+  args.config_overrides = overrides
+  try:
+    return int(args._main(args) or 0)
+  except MvladError as e:
+    print(f"mvlad {args.command}: error: {e}", file=sys.stderr)
+    return 2
+  except KeyboardInterrupt:
+    print(f"mvlad {args.command}: interrupted", file=sys.stderr)
+    return 130
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,402 @@
+"""Typed, frozen configuration for every part of mvlad_jax.
+
+A config file (configs/*.py) is Python that defines ``get_config() -> Config``. The CLI loads it with
+``load_config(path, overrides)`` where overrides are dotted ``key=value`` strings
+(``model.num_layers=2``). Unknown keys and values of the wrong type are errors that name the key.
+
+Sections follow the data path: data -> vision/model/lora/action -> train -> decode -> eval.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import types
+import typing
+from pathlib import Path
+from typing import Any, Optional
+
+from mvlad_jax.errors import ConfigError
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Model sections
+
+
+@dataclasses.dataclass(frozen=True)
+class LLaDAConfig:
+  """The LLaDA bidirectional transformer (defaults: LLaDA-8B, ../shared/reference/llada.md)."""
+
+  vocab_size: int = 126464  # text vocabulary (embedding_size in HF config)
+  d_model: int = 4096
+  num_layers: int = 32
+  num_heads: int = 32
+  num_kv_heads: int = 32
+  mlp_hidden_size: int = 12288
+  rope_theta: float = 500000.0
+  rms_norm_eps: float = 1e-5
+  max_sequence_length: int = 4096
+  # Rows appended after the text vocabulary in the embedding and output head (the action tokens).
+  extra_vocab_size: int = 0
+  mask_token_id: int = 126336
+  eos_token_id: int = 126081
+  bos_token_id: int = 126080
+  param_dtype: str = "bfloat16"  # storage dtype of base weights
+  compute_dtype: str = "bfloat16"  # matmul dtype; norms, softmax and logits are always float32
+  scan_layers: bool = True
+  remat: str = "full"  # none | full | dots_saveable | dots_with_no_batch_dims_saveable
+  attention: str = "xla"  # xla (einsum softmax) | cudnn (jax.nn.dot_product_attention, GPU)
+
+  @property
+  def head_dim(self) -> int:
+    return self.d_model // self.num_heads
+
+
+@dataclasses.dataclass(frozen=True)
+class LoRAConfig:
+  """Low-rank adapters on the backbone's projections (paper: r = 256)."""
+
+  enabled: bool = False
+  rank: int = 256
+  alpha: float = 256.0
+  targets: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out")
+  dtype: str = "float32"  # LoRA weights are trained in fp32
+
+
+@dataclasses.dataclass(frozen=True)
+class VisionConfig:
+  """SigLIP vision tower + mlp2x_gelu projector (defaults: siglip2-so400m-patch14-384 as LLaDA-V uses it)."""
+
+  enabled: bool = True
+  image_size: int = 384
+  patch_size: int = 14
+  num_channels: int = 3
+  hidden_size: int = 1152
+  intermediate_size: int = 4304
+  num_layers: int = 27
+  num_heads: int = 16
+  layer_norm_eps: float = 1e-6
+  # Which features feed the projector: -1 = last layer after post-layernorm; k >= 1 = output of layer k before the
+  # post-layernorm (LLaDA-V uses layer 26 of 27).
+  feature_layer: int = 26
+  pool: int = 2  # average-pool window over the patch grid (1 = none); 27x27 -> 14x14 (ceil) at 384 px
+  cameras: tuple[str, ...] = (
+      "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+  projector_hidden_size: int = 4096  # mlp2x_gelu: Linear(hidden -> proj_hidden), GELU, Linear(-> d_model)
+  param_dtype: str = "bfloat16"
+  compute_dtype: str = "bfloat16"
+  remat: str = "full"
+
+
+@dataclasses.dataclass(frozen=True)
+class ActionConfig:
+  """Discrete action tokens: a K-Means codebook of ego-frame waypoints (paper N = 256)."""
+
+  num_codes: int = 256
+  num_waypoints: int = 6  # N_a, 0.5 s apart (3 s horizon)
+  mode: str = "waypoint"  # waypoint | displacement (the paper's ablation)
+  codebook_path: str = ""  # CODEBOOK.npz from `mvlad codebook build`
+  embedding_path: str = ""  # E.npz from `mvlad codebook embed`; "" = random init of the action rows
+  # Geometry-aware embedding pre-training.
+  embed_dim: int = 0  # 0 = d_model
+  embed_steps: int = 2000
+  embed_batch_size: int = 512
+  embed_lr: float = 3e-3
+  soft_topk_start: int = 16
+  soft_topk_end: int = 1
+  soft_tau: float = 0.5  # metres
+  contrastive_tau: float = 0.1
+  loss_weights: tuple[float, float, float] = (1.0, 1.0, 0.1)  # recon, geom, contra
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Data
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+  """Prepared nuScenes (+ Nu-X, nuScenes-QA) data and the fixed sequence shapes."""
+
+  prepared_dir: str = ""  # output of `mvlad data prepare`
+  nuscenes_root: str = ""
+  version: str = "v1.0-trainval"
+  train_split: str = "train"
+  eval_split: str = "val"
+  tokenizer_dir: str = ""  # a local Hugging Face tokenizer folder (LLaDA's, or one trained by the tests/demo)
+  nux_dir: str = ""  # folder with Nu_X_{train,val}.json
+  qa_dir: str = ""  # folder with NuScenes_{train,val}_questions.json
+  past_steps: int = 4  # 2 s of history
+  future_steps: int = 6  # 3 s of future
+  max_instruction_tokens: int = 96
+  max_reasoning_tokens: int = 64
+  use_images: bool = True
+  image_size: int = 384  # images resized to image_size x image_size
+  num_workers: int = 0
+  prefetch: int = 2
+  shuffle_seed: int = 0
+  # Synthetic world used when prepared_dir is missing (tiny configs, demo, tests).
+  synth_if_missing: bool = False
+  synth_scenes: int = 40
+  synth_seed: int = 0
+  synth_cache_dir: str = ""  # "" = $MVLAD_CACHE or ~/.cache/mvlad_jax
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Training, sharding, decoding
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshConfig:
+  """Device mesh and the logical-to-mesh axis rules (the model only ever names logical axes)."""
+
+  # Sizes of the (data, fsdp, tensor) axes; -1 = all remaining devices.
+  shape: tuple[int, ...] = (-1, 1, 1)
+  axis_names: tuple[str, ...] = ("data", "fsdp", "tensor")
+  logical_axis_rules: tuple[tuple[str, Optional[str]], ...] = (
+      ("batch", "data"),
+      ("activation_length", None),
+      ("vocab", "tensor"),
+      ("embed", "fsdp"),
+      ("mlp", "tensor"),
+      ("heads", "tensor"),
+      ("kv", None),
+      ("layers", None),
+      ("lora", None),
+      ("vision_embed", "fsdp"),
+      ("vision_mlp", "tensor"),
+      ("vision_heads", "tensor"),
+      ("cameras", None),
+  )
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  stage: int = 1  # 1: action-centric warm-up (no reasoning); 2: joint VLA
+  steps: int = 1000
+  epochs: int = 0  # > 0 overrides steps with epochs * (dataset size // global batch)
+  global_batch_size: int = 32
+  grad_accum_steps: int = 1
+  learning_rate: float = 2e-4
+  warmup_steps: int = 50
+  end_learning_rate_ratio: float = 0.1
+  weight_decay: float = 0.0
+  grad_clip_norm: float = 1.0
+  adam_b1: float = 0.9
+  adam_b2: float = 0.999
+  mask_eps: float = 1e-3  # p_mask = (1 - eps) t + eps
+  # What trains besides LoRA: any of action_rows, projector, vision, backbone, camera_embed.
+  trainable: tuple[str, ...] = ("action_rows", "projector", "camera_embed")
+  init_checkpoint: str = ""  # converted backbone/vision checkpoint to start from ("" = random init)
+  checkpoint_every: int = 500
+  keep_checkpoints: int = 3
+  log_every: int = 10
+  seed: int = 0
+  tensorboard: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodeConfig:
+  policy: str = "action_priority"  # action_priority | global_confidence | semi_ar
+  steps: int = 16  # denoising steps over all target positions
+  action_steps: int = 0  # steps reserved for the actions under action_priority (0 = proportional share)
+  block_length: int = 32  # semi_ar only
+  schedule: str = "fixed"  # fixed (tokens per step from LLaDA's schedule) | threshold (Fast-dLLM)
+  threshold: float = 0.9
+  temperature: float = 0.0  # 0 = greedy; > 0 = Gumbel-max with this temperature
+  plan_only: bool = False  # stop when the actions are complete
+  prefix_cache: bool = False  # reuse the condition's keys/values across steps (approximate)
+  batch_size: int = 8
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The whole
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+  name: str = "mvlad"
+  model: LLaDAConfig = LLaDAConfig()
+  lora: LoRAConfig = LoRAConfig()
+  vision: VisionConfig = VisionConfig()
+  action: ActionConfig = ActionConfig()
+  data: DataConfig = DataConfig()
+  mesh: MeshConfig = MeshConfig()
+  train: TrainConfig = TrainConfig()
+  decode: DecodeConfig = DecodeConfig()
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Loading, overriding, serialising
+
+
+def load_config(path: str | Path, overrides: typing.Sequence[str] = ()) -> Config:
+  """Loads ``get_config()`` from a Python config file and applies dotted ``key=value`` overrides."""
+  path = Path(path)
+  if not path.is_file():
+    raise ConfigError(f"config file not found: {path}")
+  spec = importlib.util.spec_from_file_location(f"_mvlad_config_{path.stem}", path)
+  module = importlib.util.module_from_spec(spec)
+  try:
+    spec.loader.exec_module(module)
+  except Exception as e:  # a config file is user code: report where it failed
+    raise ConfigError(f"{path}: {type(e).__name__}: {e}") from e
+  if not hasattr(module, "get_config"):
+    raise ConfigError(f"{path}: defines no get_config()")
+  config = module.get_config()
+  if not isinstance(config, Config):
+    raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, not mvlad_jax.config.Config")
+  return apply_overrides(config, overrides)
+
+
+def apply_overrides(config: Config, overrides: typing.Sequence[str]) -> Config:
+  for item in overrides:
+    if "=" not in item:
+      raise ConfigError(f"override {item!r} is not key=value")
+    key, raw = item.split("=", 1)
+    config = replace_path(config, key.strip(), raw)
+  return config
+
+
+def replace_path(obj: Any, dotted: str, raw: Any, _prefix: str = "") -> Any:
+  """Returns ``obj`` with the field at ``dotted`` set to ``raw`` (a string is parsed by the field's type)."""
+  head, _, rest = dotted.partition(".")
+  full = _prefix + head
+  fields = {f.name for f in dataclasses.fields(obj)}
+  if head not in fields:
+    raise ConfigError(f"unknown config key {_prefix + dotted!r} (known in {type(obj).__name__}: {', '.join(sorted(fields))})")
+  current = getattr(obj, head)
+  if rest:
+    if not dataclasses.is_dataclass(current):
+      raise ConfigError(f"config key {full!r} is a value, not a section; cannot set {_prefix + dotted!r}")
+    value = replace_path(current, rest, raw, full + ".")
+  else:
+    if dataclasses.is_dataclass(current):
+      raise ConfigError(f"config key {full!r} is a section; set one of its fields")
+    value = _coerce(raw, typing.get_type_hints(type(obj))[head], full)
+  return dataclasses.replace(obj, **{head: value})
+
+
+def _coerce(raw: Any, hint: Any, key: str) -> Any:
+  if not isinstance(raw, str):
+    if _matches(raw, hint):
+      return raw
+    raise ConfigError(f"config key {key!r} expects {_type_name(hint)}, got {type(raw).__name__} {raw!r}")
+  text = raw.strip()
+  origin = typing.get_origin(hint)
+  if origin in (typing.Union, types.UnionType):
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if text.lower() in ("none", "null"):
+      return None
+    return _coerce(text, args[0], key)
+  if hint is bool:
+    if text.lower() in ("true", "1", "yes"):
+      return True
+    if text.lower() in ("false", "0", "no"):
+      return False
+    raise ConfigError(f"config key {key!r} expects a bool, got {raw!r}")
+  if hint is int:
+    try:
+      return int(text)
+    except ValueError:
+      raise ConfigError(f"config key {key!r} expects an int, got {raw!r}") from None
+  if hint is float:
+    try:
+      return float(text)
+    except ValueError:
+      raise ConfigError(f"config key {key!r} expects a float, got {raw!r}") from None
+  if hint is str:
+    return text
+  if origin is tuple:
+    if text.startswith("["):
+      try:
+        return _from_json_value(json.loads(text), hint, key)
+      except json.JSONDecodeError as e:
+        raise ConfigError(f"config key {key!r}: malformed JSON list {raw!r} ({e})") from None
+    items = [v.strip() for v in text.strip("()").split(",") if v.strip()]
+    args = typing.get_args(hint)
+    if len(args) == 2 and args[1] is Ellipsis:
+      return tuple(_coerce(v, args[0], key) for v in items)
+    if len(items) != len(args):
+      raise ConfigError(f"config key {key!r} expects {len(args)} comma-separated values, got {len(items)}")
+    return tuple(_coerce(v, a, key) for v, a in zip(items, args))
+  raise ConfigError(f"config key {key!r} has type {_type_name(hint)}, which cannot be set from the command line")
+
+
+def _matches(value: Any, hint: Any) -> bool:
+  origin = typing.get_origin(hint)
+  if origin in (typing.Union, types.UnionType):
+    return any(_matches(value, a) for a in typing.get_args(hint))
+  if hint is type(None):
+    return value is None
+  if hint is float:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+  if hint is int:
+    return isinstance(value, int) and not isinstance(value, bool)
+  if origin is tuple:
+    return isinstance(value, tuple)
+  return isinstance(value, hint)
+
+
+def _type_name(hint: Any) -> str:
+  return getattr(hint, "__name__", str(hint))
+
+
+def to_dict(config: Any) -> dict:
+  """A JSON-serialisable dict of a config (tuples become lists)."""
+  return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def from_dict(cls: type, data: dict, where: str = "config") -> Any:
+  """Builds a config dataclass from ``to_dict`` output; unknown keys and wrong types are errors."""
+  if not isinstance(data, dict):
+    raise ConfigError(f"{where}: expected an object, got {type(data).__name__}")
+  fields = {f.name: f for f in dataclasses.fields(cls)}
+  hints = typing.get_type_hints(cls)
+  kwargs = {}
+  for key, value in data.items():
+    if key not in fields:
+      raise ConfigError(f"{where}: unknown config key {key!r} in {cls.__name__}")
+    hint = hints[key]
+    if dataclasses.is_dataclass(hint):
+      kwargs[key] = from_dict(hint, value, f"{where}.{key}")
+    else:
+      kwargs[key] = _from_json_value(value, hint, f"{where}.{key}")
+  return cls(**kwargs)
+
+
+def _from_json_value(value: Any, hint: Any, key: str) -> Any:
+  origin = typing.get_origin(hint)
+  if origin is tuple and isinstance(value, list):
+    args = typing.get_args(hint)
+    if len(args) == 2 and args[1] is Ellipsis:
+      return tuple(_from_json_value(v, args[0], key) for v in value)
+    if len(value) != len(args):
+      raise ConfigError(f"{key}: expects {len(args)} values, got {len(value)}")
+    return tuple(_from_json_value(v, a, key) for v, a in zip(value, args))
+  if origin in (typing.Union, types.UnionType):
+    if value is None:
+      return None
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    return _from_json_value(value, args[0], key)
+  if hint is float and isinstance(value, int) and not isinstance(value, bool):
+    return float(value)
+  if not _matches(value, hint):
+    raise ConfigError(f"{key}: expects {_type_name(hint)}, got {value!r}")
+  return value
+
+
+def save_config(config: Config, path: str | Path) -> None:
+  from mvlad_jax.fileio import atomic_write_text
+  atomic_write_text(path, json.dumps(to_dict(config), indent=2) + "\n")
+
+
+def read_config_json(path: str | Path) -> Config:
+  path = Path(path)
+  try:
+    data = json.loads(path.read_text())
+  except FileNotFoundError:
+    raise ConfigError(f"config not found: {path}") from None
+  except json.JSONDecodeError as e:
+    raise ConfigError(f"{path}: malformed JSON ({e})") from None
+  return from_dict(Config, data, str(path))

@@ -1,0 +1,82 @@
+"""Device meshes and logical-axis sharding. Model code names logical axes only; MeshConfig maps them to mesh axes."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Iterator, Sequence
+
+import jax
+import numpy as np
+from flax import nnx
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
+
+from mvlad_jax.config import MeshConfig
+from mvlad_jax.errors import ConfigError
+
+
+def mesh_shape(config: MeshConfig, num_devices: int) -> tuple[int, ...]:
+  """Resolves a -1 entry of ``config.shape`` to the devices left over; checks the product."""
+  shape = list(config.shape)
+  if len(shape) != len(config.axis_names):
+    raise ConfigError(f"mesh.shape {tuple(shape)} and mesh.axis_names {config.axis_names} differ in length")
+  if shape.count(-1) > 1:
+    raise ConfigError(f"mesh.shape {tuple(shape)} has more than one -1")
+  known = math.prod(s for s in shape if s != -1)
+  if -1 in shape:
+    if num_devices % known:
+      raise ConfigError(f"mesh.shape {tuple(shape)} does not divide {num_devices} devices")
+    shape[shape.index(-1)] = num_devices // known
+  if math.prod(shape) != num_devices:
+    raise ConfigError(f"mesh.shape {tuple(shape)} needs {math.prod(shape)} devices, have {num_devices}")
+  return tuple(shape)
+
+
+def make_mesh(config: MeshConfig, devices: Sequence[jax.Device] | None = None) -> Mesh:
+  """A mesh over ``devices`` (default: all) with Auto axis types, as jit with NamedSharding expects."""
+  devices = list(jax.devices() if devices is None else devices)
+  shape = mesh_shape(config, len(devices))
+  try:
+    grid = jax.experimental.mesh_utils.create_device_mesh(shape, devices)
+  except Exception:  # non-physical device sets (virtual CPU, AOT topologies with odd shapes)
+    grid = np.asarray(devices).reshape(shape)
+  return Mesh(grid, config.axis_names, axis_types=(AxisType.Auto,) * len(shape))
+
+
+def logical_to_spec(logical_axes: Sequence[str | None], rules: Sequence[tuple[str, str | None]]) -> PartitionSpec:
+  """Maps logical axis names to a PartitionSpec by ``rules``; an unknown name is replicated; a mesh axis is used once."""
+  table = dict(rules)
+  used: set[str] = set()
+  spec = []
+  for name in logical_axes:
+    axis = table.get(name) if name is not None else None
+    if axis is not None and axis in used:
+      axis = None
+    if axis is not None:
+      used.add(axis)
+    spec.append(axis)
+  return PartitionSpec(*spec)
+
+
+def named_sharding(mesh: Mesh, logical_axes: Sequence[str | None], rules) -> NamedSharding:
+  return NamedSharding(mesh, logical_to_spec(logical_axes, rules))
+
+
+def state_shardings(state: nnx.State, mesh: Mesh, rules) -> nnx.State:
+  """NamedShardings for an nnx State from each Variable's ``sharding_names`` metadata (replicated if none)."""
+
+  def one(variable):
+    names = getattr(variable, "sharding_names", None) or getattr(variable, "sharding", None)
+    value = variable.get_value() if hasattr(variable, "get_value") else variable.value
+    if not names or len(names) != np.ndim(value):
+      return NamedSharding(mesh, PartitionSpec())
+    return NamedSharding(mesh, logical_to_spec(names, rules))
+
+  return jax.tree.map(one, state, is_leaf=lambda x: isinstance(x, nnx.Variable))
+
+
+@contextlib.contextmanager
+def activate(mesh: Mesh, rules) -> Iterator[None]:
+  """The context in which sharded modules are built and run: the mesh and the logical axis rules."""
+  with jax.set_mesh(mesh), nnx.logical_axis_rules(tuple(rules)):
+    yield
