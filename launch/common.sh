@@ -1,0 +1,6 @@
+# Shared helpers for the launch scripts (sourced, not run).
+die() { echo "$(basename "$0"): error: $*" >&2; exit 2; }
+need_var() { for v in "$@"; do [ -n "${!v:-}" ] || die "set $v (see launch/README.md)"; done; }
+need_cmd() { for c in "$@"; do command -v "$c" >/dev/null 2>&1 || die "'$c' is not on PATH"; done; }
+need_config() { [ -f "$REPO_DIR/$1" ] || die "config $1 not found under $REPO_DIR (CONFIG is relative to the repository)"; }
+REPO_DIR=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
