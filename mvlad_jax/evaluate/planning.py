@@ -1,0 +1,157 @@
+"""Open-loop planning metrics on nuScenes: L2 at 1/2/3 s in both conventions, and the planning failure rate.
+
+Conventions (../shared/reference/eval-conventions.md):
+- ``l2_at_{t}s`` (UniAD "uniad"): the L2 error of the waypoint at exactly t seconds (step 2t, 0.5 s apart).
+- ``l2_cumulative_{t}s`` (ST-P3 / VAD / UniAD "stp3"): the mean L2 error over the waypoints up to t seconds.
+- ``*_avg``: the mean of the 1, 2 and 3 s values (BEV-Planner / the paper's "Avg.").
+Only ground-truth samples with all future steps valid count (VAD practice, ``fut_valid_flag``).
+
+Failures: a counted sample whose prediction is missing, ``null`` or not finite is a planning failure (the paper's FR,
+LightEMMA's unparsable frame). Failures are excluded from the L2 means and reported as ``num_failures`` and
+``failure_rate`` = failures / counted samples. Predictions for tokens the ground truth does not count are ignored and
+reported as ``num_ignored_predictions``. With no scored sample the L2 values are ``None`` (JSON null).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Mapping, Optional
+
+import numpy as np
+
+from mvlad_jax.errors import DataError
+
+HORIZONS_S = (1, 2, 3)
+STEPS_PER_SECOND = 2
+NUM_FUTURE_STEPS = 6
+
+METRIC_KEYS = (
+    "l2_at_1s", "l2_at_2s", "l2_at_3s", "l2_at_avg",
+    "l2_cumulative_1s", "l2_cumulative_2s", "l2_cumulative_3s", "l2_cumulative_avg",
+)
+
+
+def l2_errors(predicted: np.ndarray, target: np.ndarray) -> np.ndarray:
+  """Per-step Euclidean distances: float [n, T, 2] x2 -> float64 [n, T]."""
+  predicted = np.asarray(predicted, np.float64)
+  target = np.asarray(target, np.float64)
+  if predicted.shape != target.shape or predicted.ndim != 3 or predicted.shape[-1] != 2:
+    raise ValueError(f"l2_errors wants two [n, T, 2] arrays of one shape, got {predicted.shape} and {target.shape}")
+  return np.sqrt(np.sum((predicted - target) ** 2, axis=-1))
+
+
+def l2_metrics(errors: np.ndarray) -> dict[str, Optional[float]]:
+  """The eight L2 figures from per-sample, per-step errors float [n, T] (T >= 6, 0.5 s steps)."""
+  errors = np.asarray(errors, np.float64)
+  if errors.ndim != 2 or errors.shape[1] < STEPS_PER_SECOND * max(HORIZONS_S):
+    raise ValueError(f"l2_metrics wants errors [n, >=6], got {errors.shape}")
+  out: dict[str, Optional[float]] = {}
+  if errors.shape[0] == 0:
+    return {key: None for key in METRIC_KEYS}
+  at, cumulative = [], []
+  for seconds in HORIZONS_S:
+    steps = seconds * STEPS_PER_SECOND
+    at.append(float(errors[:, steps - 1].mean()))
+    cumulative.append(float(errors[:, :steps].mean()))
+    out[f"l2_at_{seconds}s"] = at[-1]
+  out["l2_at_avg"] = float(np.mean(at))
+  for seconds, value in zip(HORIZONS_S, cumulative):
+    out[f"l2_cumulative_{seconds}s"] = value
+  out["l2_cumulative_avg"] = float(np.mean(cumulative))
+  return out
+
+
+def score(predictions: Mapping[str, Optional[np.ndarray]],
+          ground_truth: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+  """Scores predicted trajectories against the ground truth.
+
+  Args:
+    predictions: sample_token -> float [6, 2] waypoints (same frame as the ground truth), or None for a sample the
+      planner failed on.
+    ground_truth: sample_token -> {"waypoints": float [6, 2], "valid": int [6]}.
+  Returns:
+    {"num_samples", "num_scored", "num_failures", "failure_rate", "num_ignored_predictions", l2 keys...}.
+  """
+  counted = sorted(token for token, gt in ground_truth.items() if bool(np.all(np.asarray(gt["valid"]) != 0)))
+  predicted_rows, target_rows, failures = [], [], 0
+  for token in counted:
+    prediction = predictions.get(token)
+    if prediction is None or not np.all(np.isfinite(prediction)):
+      failures += 1
+      continue
+    predicted_rows.append(np.asarray(prediction, np.float64))
+    target_rows.append(np.asarray(ground_truth[token]["waypoints"], np.float64))
+  shape = (0, NUM_FUTURE_STEPS, 2)
+  predicted = np.stack(predicted_rows) if predicted_rows else np.zeros(shape)
+  target = np.stack(target_rows) if target_rows else np.zeros(shape)
+  counted_set = set(counted)
+  result: dict[str, Any] = {
+      "num_samples": len(counted),
+      "num_scored": len(predicted_rows),
+      "num_failures": failures,
+      "failure_rate": failures / len(counted) if counted else None,
+      "num_ignored_predictions": sum(1 for token in predictions if token not in counted_set),
+  }
+  result.update(l2_metrics(l2_errors(predicted, target)))
+  return result
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The JSON formats of `mvlad score`
+
+
+def _waypoints(value: Any, where: str) -> np.ndarray:
+  try:
+    array = np.asarray(value, dtype=np.float64)
+  except (TypeError, ValueError):
+    raise DataError(f"{where}: waypoints must be a list of {NUM_FUTURE_STEPS} [x, y] numbers") from None
+  if array.shape != (NUM_FUTURE_STEPS, 2):
+    raise DataError(f"{where}: waypoints must have shape [{NUM_FUTURE_STEPS}, 2], got {list(array.shape)}")
+  return array
+
+
+def parse_predictions(obj: Any, source: str) -> dict[str, Optional[np.ndarray]]:
+  """P.json: {sample_token: [[x, y] x 6] | null} -> token -> float64 [6, 2] or None (a planning failure)."""
+  if not isinstance(obj, dict):
+    raise DataError(f"{source}: expected an object mapping sample_token -> [[x, y] x 6], got {type(obj).__name__}")
+  parsed: dict[str, Optional[np.ndarray]] = {}
+  for token, value in obj.items():
+    parsed[token] = None if value is None else _waypoints(value, f"{source}: sample_token {token}")
+  return parsed
+
+
+def parse_ground_truth(obj: Any, source: str) -> dict[str, dict[str, np.ndarray]]:
+  """G.json: {sample_token: {"waypoints": [[x, y] x 6], "valid": [6 ints]}}."""
+  if not isinstance(obj, dict):
+    raise DataError(f"{source}: expected an object mapping sample_token -> {{waypoints, valid}}, got "
+                    f"{type(obj).__name__}")
+  parsed: dict[str, dict[str, np.ndarray]] = {}
+  for token, entry in obj.items():
+    where = f"{source}: sample_token {token}"
+    if not isinstance(entry, dict) or "waypoints" not in entry or "valid" not in entry:
+      raise DataError(f"{where}: expected an object with keys 'waypoints' and 'valid'")
+    waypoints = _waypoints(entry["waypoints"], where)
+    valid = entry["valid"]
+    if (not isinstance(valid, list) or len(valid) != NUM_FUTURE_STEPS
+        or not all(isinstance(v, (int, bool)) for v in valid)):
+      raise DataError(f"{where}: 'valid' must be a list of {NUM_FUTURE_STEPS} ints")
+    parsed[token] = {"waypoints": waypoints, "valid": np.asarray(valid, np.int32)}
+  return parsed
+
+
+def read_json(path: str | Path) -> Any:
+  """Reads a JSON file; a missing or malformed file is a one-line DataError naming it."""
+  path = Path(path)
+  try:
+    return json.loads(path.read_text())
+  except FileNotFoundError:
+    raise DataError(f"file not found: {path}") from None
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    raise DataError(f"{path}: malformed JSON ({e})") from None
+
+
+def json_safe(metrics: Mapping[str, Any]) -> dict[str, Any]:
+  """Replaces NaN/inf floats by None so the metrics file is strict JSON."""
+  return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in metrics.items()}
