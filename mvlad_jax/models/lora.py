@@ -1,0 +1,133 @@
+"""Projections with optional low-rank adapters (LoRA), the LoRA parameter type, merging, and the trainable filter.
+
+A ``Projection`` is ``y = x @ kernel + (alpha / rank) * (x @ lora_a) @ lora_b`` with a kernel of shape
+``[*in_shape, *out_shape]`` (e.g. q_proj ``[embed, heads, head_dim]``), contracted over the ``in_shape`` dims of x.
+``lora_b`` starts at zero, so a fresh adapter leaves the output unchanged. LoRA factors are ``LoRAParam`` (an
+``nnx.Param`` subclass), so optimiser masks and checkpoints can select them by type. Inside the layer-stacked backbone
+every variable has an extra leading "layers" axis; ``merge`` handles any number of leading stack axes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from mvlad_jax.config import LoRAConfig
+from mvlad_jax.errors import ConfigError
+
+# Names a LoRAConfig.targets entry may take (the backbone's projections, LLaDA's own names).
+LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out")
+
+# What TrainConfig.trainable may name, besides LoRA (always trainable when enabled).
+TRAINABLE_GROUPS = ("action_rows", "backbone", "vision", "projector", "camera_embed")
+
+
+class LoRAParam(nnx.Param):
+  """A LoRA factor (``lora_a`` or ``lora_b``): trainable, stored in LoRAConfig.dtype."""
+
+
+def check_lora_config(lora: LoRAConfig) -> None:
+  unknown = [t for t in lora.targets if t not in LORA_TARGETS]
+  if unknown:
+    raise ConfigError(f"lora.targets: unknown target(s) {unknown} (known: {', '.join(LORA_TARGETS)})")
+  if lora.enabled and lora.rank <= 0:
+    raise ConfigError(f"lora.rank must be positive, got {lora.rank}")
+
+
+class Projection(nnx.Module):
+  """A bias-free linear map over several input/output dims, with an optional LoRA adapter.
+
+  Args:
+    in_shape / out_shape: the contracted input dims and the produced output dims.
+    in_names / out_names: their logical axis names (sharding metadata).
+    lora_rank: 0 for no adapter.
+  """
+
+  def __init__(self, in_shape: Sequence[int], out_shape: Sequence[int], in_names: Sequence[str],
+               out_names: Sequence[str], *, param_dtype, compute_dtype, lora_rank: int = 0,
+               lora_alpha: float = 1.0, lora_dtype=jnp.float32, init_std: float = 0.02, rngs: nnx.Rngs):
+    self.in_shape = tuple(in_shape)
+    self.out_shape = tuple(out_shape)
+    self.compute_dtype = compute_dtype
+    init = nnx.with_partitioning(nnx.initializers.normal(init_std), tuple(in_names) + tuple(out_names))
+    self.kernel = nnx.Param(init(rngs.params(), self.in_shape + self.out_shape, param_dtype))
+    self.lora_scale = float(lora_alpha) / lora_rank if lora_rank else 0.0
+    if lora_rank:
+      fan_in = math.prod(self.in_shape)
+      bound = 1.0 / math.sqrt(fan_in)  # peft's kaiming-uniform bound for A
+
+      def a_uniform(key, shape, dtype):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+      a_init = nnx.with_partitioning(a_uniform, tuple(in_names) + ("lora",))
+      b_init = nnx.with_partitioning(nnx.initializers.zeros, ("lora",) + tuple(out_names))
+      self.lora_a = LoRAParam(a_init(rngs.params(), self.in_shape + (lora_rank,), lora_dtype))
+      self.lora_b = LoRAParam(b_init(rngs.params(), (lora_rank,) + self.out_shape, lora_dtype))
+    else:
+      self.lora_a = None
+      self.lora_b = None
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    """x [..., *in_shape] -> [..., *out_shape] in the compute dtype."""
+    n_in = len(self.in_shape)
+    x = x.astype(self.compute_dtype)
+    y = jnp.tensordot(x, self.kernel[...].astype(self.compute_dtype), axes=n_in)
+    if self.lora_a is not None:
+      low = jnp.tensordot(x, self.lora_a[...].astype(self.compute_dtype), axes=n_in)  # [..., rank]
+      delta = jnp.tensordot(low, self.lora_b[...].astype(self.compute_dtype), axes=1)
+      y = y + (self.lora_scale * delta).astype(y.dtype)
+    return y
+
+  def merge(self) -> None:
+    """Folds the adapter into the kernel (computed in fp32) and removes it; a no-op without an adapter."""
+    if self.lora_a is None:
+      return
+    kernel = self.kernel[...]
+    lead = kernel.shape[:kernel.ndim - len(self.in_shape) - len(self.out_shape)]  # stacked layer axes
+    a = self.lora_a[...].astype(jnp.float32).reshape(lead + (math.prod(self.in_shape), -1))
+    b = self.lora_b[...].astype(jnp.float32).reshape(lead + (a.shape[-1], math.prod(self.out_shape)))
+    delta = jnp.matmul(a, b).reshape(kernel.shape)
+    self.kernel[...] = (kernel.astype(jnp.float32) + self.lora_scale * delta).astype(kernel.dtype)
+    self.lora_a = None
+    self.lora_b = None
+
+
+def merge_lora(model: nnx.Module) -> nnx.Module:
+  """Merges every adapter under ``model`` into plain weights, in place; returns ``model``."""
+  for _, node in list(nnx.iter_graph(model)):
+    if isinstance(node, Projection):
+      node.merge()
+  return model
+
+
+def trainable_filter(trainable: Sequence[str], lora: LoRAConfig | None = None) -> nnx.filterlib.Filter:
+  """The nnx filter of the parameters the optimiser updates.
+
+  LoRA factors train whenever ``lora.enabled``. ``trainable`` (TrainConfig.trainable) adds groups:
+    action_rows   the extra vocabulary rows (``extra_embed``, ``extra_head``);
+    backbone      every parameter outside the ``vision`` subtree (the whole LLaDA, extra rows included);
+    vision        the vision subtree except its projector and camera embedding;
+    projector     anything under a ``projector`` path; camera_embed: the ``camera_embed`` parameter.
+  """
+  unknown = [g for g in trainable if g not in TRAINABLE_GROUPS]
+  if unknown:
+    raise ConfigError(f"train.trainable: unknown group(s) {unknown} (known: {', '.join(TRAINABLE_GROUPS)})")
+  vision = nnx.PathContains("vision")
+  head_parts = nnx.Any(nnx.PathContains("projector"), nnx.PathContains("camera_embed"))
+  groups = {
+      "action_rows": nnx.Any(nnx.PathContains("extra_embed"), nnx.PathContains("extra_head")),
+      "backbone": nnx.Not(vision),
+      "vision": nnx.All(vision, nnx.Not(head_parts)),
+      "projector": nnx.PathContains("projector"),
+      "camera_embed": nnx.PathContains("camera_embed"),
+  }
+  selected = [groups[g] for g in trainable]
+  if lora is None or lora.enabled:
+    selected.append(nnx.OfType(LoRAParam))
+  if not selected:
+    return nnx.Nothing
+  return nnx.All(nnx.Param, nnx.Any(*selected))
