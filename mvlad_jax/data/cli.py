@@ -1,0 +1,64 @@
+"""`mvlad data prepare` (nuScenes + Nu-X + nuScenes-QA -> prepared split) and `mvlad data synth` (synthetic world)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+from mvlad_jax.errors import ConfigError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+  subparsers = parser.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
+  prepare = subparsers.add_parser("prepare", help="extract keyframes of one split into DIR/SPLIT.{jsonl,store}")
+  prepare.add_argument("--nuscenes-root", required=True, help="folder holding VERSION/ (the 13 tables) and samples/")
+  prepare.add_argument("--version", required=True, help="e.g. v1.0-trainval, v1.0-mini, v1.0-synth")
+  prepare.add_argument("--split", required=True, help="official split name, or one from VERSION/splits.json")
+  prepare.add_argument("--out", required=True, help="output folder")
+  prepare.add_argument("--nux-dir", default="", help="folder with Nu_X_{train,val}.json (optional)")
+  prepare.add_argument("--qa-dir", default="", help="folder with NuScenes_{train,val}_questions.json (optional)")
+  prepare.add_argument("--config", default="", help="config file whose data/vision sections set steps, cameras, boxes")
+  prepare.add_argument("--no-image-check", action="store_true", help="do not require every camera image on disk")
+  prepare.set_defaults(_data_main=_main_prepare)
+  synth = subparsers.add_parser("synth", help="write a synthetic nuScenes-format world")
+  synth.set_defaults(_data_main=_main_synth)
+  try:  # the synthetic world is another module; `prepare` must work without it
+    synth_module = importlib.import_module("mvlad_jax.data.synth")
+  except ModuleNotFoundError as e:
+    if e.name != "mvlad_jax.data.synth":
+      raise
+    synth_module = None
+  if synth_module is not None:
+    synth_module.add_arguments_synth(synth)
+  synth.set_defaults(_synth_module=synth_module)
+
+
+def main(args: argparse.Namespace) -> int:
+  return args._data_main(args)
+
+
+def _main_prepare(args: argparse.Namespace) -> int:
+  from mvlad_jax.data.boxes import BoxOptions
+  from mvlad_jax.data.nuscenes import ExtractOptions
+  from mvlad_jax.data.prepare import format_summary, prepare
+
+  options = ExtractOptions(check_images=not args.no_image_check)
+  if args.config:
+    from mvlad_jax.config import load_config
+    config = load_config(args.config, args.config_overrides)
+    options = ExtractOptions(past_steps=config.data.past_steps, future_steps=config.data.future_steps,
+                             cameras=tuple(config.vision.cameras), boxes=BoxOptions(max_boxes=config.data.max_boxes),
+                             check_images=not args.no_image_check)
+  elif args.config_overrides:
+    raise ConfigError("--config.* overrides need --config FILE")
+  summary = prepare(args.nuscenes_root, args.version, args.split, args.out, options,
+                    nux_dir=args.nux_dir or None, qa_dir=args.qa_dir or None, progress=True)
+  print(format_summary(summary))
+  print(f"wrote {args.out}/{args.split}.jsonl and {args.split}.store")
+  return 0
+
+
+def _main_synth(args: argparse.Namespace) -> int:
+  if args._synth_module is None:
+    raise ConfigError("`mvlad data synth` needs mvlad_jax.data.synth, which this installation lacks")
+  return int(args._synth_module.main_synth(args) or 0)

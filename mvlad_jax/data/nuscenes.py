@@ -1,0 +1,307 @@
+"""Keyframe extraction from a nuScenes-format dataset through the official nuscenes-devkit ``NuScenes`` class.
+
+Conventions (../shared/reference/eval-conventions.md):
+- The ego pose of a keyframe is the ego_pose of its LIDAR_TOP sample_data. Past and future points are the translations
+  of the neighbouring keyframes' ego poses expressed in the current ego frame (full 3-D inverse rotation; x forward,
+  y left, metres). Past points are oldest first and exclude the current position (the origin).
+- Validity: a future (past) step is valid while the keyframe exists in the scene and its pose and every nearer one is
+  finite; a scene shorter than the horizon gives zero-valid tail steps, never padded positions that look real.
+- Command, VAD's rule (vad_nuscenes_converter): the last valid future point's lateral offset; in VAD's LiDAR axes
+  (x right) >= 2 m is "right", <= -2 m "left", else "straight". In our ego axes (y left): y <= -2 right, y >= 2 left.
+  No valid future step: "straight". Ids: 0 left, 1 right, 2 straight.
+- Ego state (causal, never from the future unless the scene offers no past): CAN bus `pose` messages when ROOT/can_bus
+  has the scene (last message at or before the keyframe: |vel_xy|, accel_x, rotation_rate_z); otherwise backward
+  differences of the keyframe ego poses (speed from t-1 -> t, acceleration from the two last speeds, yaw rate from
+  t-1 -> t). The first keyframes of a scene use forward differences; `ego_state_source` in the index says which.
+- Splits: official versions (v1.0-trainval/-test/-mini) use nuscenes.utils.splits (intersected with the scenes the
+  version holds, so `--version v1.0-mini --split val` is mini_val). Any other version declares its splits in
+  ROOT/VERSION/splits.json = {"train": [scene names], "val": [...], ...}.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from mvlad_jax.data.boxes import BoxOptions, boxes_in_ego_frame
+from mvlad_jax.errors import DataError
+
+OFFICIAL_VERSIONS = ("v1.0-trainval", "v1.0-test", "v1.0-mini")
+TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene",
+          "sample", "sample_data", "sample_annotation", "map")
+COMMANDS = ("left", "right", "straight")
+COMMAND_THRESHOLD_M = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ExtractOptions:
+  past_steps: int = 4
+  future_steps: int = 6
+  cameras: tuple[str, ...] = (
+      "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+  boxes: BoxOptions = BoxOptions()
+  check_images: bool = True
+
+
+@dataclasses.dataclass
+class Extraction:
+  """Per-keyframe index records (JSON-ready), stacked numeric arrays, and the counted skips / notes."""
+
+  records: list[dict]
+  arrays: dict[str, np.ndarray]
+  skips: collections.Counter
+  notes: collections.Counter
+
+
+def open_nuscenes(root: str | Path, version: str):
+  """The devkit's NuScenes over ROOT/VERSION; a missing or malformed table is a DataError naming its file."""
+  from nuscenes.nuscenes import NuScenes
+
+  table_root = Path(root) / version
+  if not table_root.is_dir():
+    raise DataError(f"nuScenes version folder not found: {table_root}")
+  for table in TABLES:
+    if not (table_root / f"{table}.json").is_file():
+      raise DataError(f"nuScenes table missing: {table_root / f'{table}.json'}")
+
+  class CheckedNuScenes(NuScenes):
+    def __load_table__(self, table_name):  # the devkit would raise a bare JSONDecodeError without the file name
+      path = table_root / f"{table_name}.json"
+      try:
+        table = json.loads(path.read_text())
+      except json.JSONDecodeError as e:
+        raise DataError(f"{path}: malformed JSON ({e})") from None
+      if not isinstance(table, list):
+        raise DataError(f"{path}: expected a JSON list of records, got {type(table).__name__}")
+      return table
+
+  try:
+    return CheckedNuScenes(version=version, dataroot=str(root), verbose=False)
+  except (KeyError, AssertionError, TypeError, IndexError) as e:
+    raise DataError(f"{table_root}: inconsistent nuScenes tables ({type(e).__name__}: {e})") from None
+  except Exception as e:  # the devkit raises bare Exception for e.g. a map table without log_tokens
+    if isinstance(e, DataError):
+      raise
+    raise DataError(f"{table_root}: cannot load with nuscenes-devkit ({e})") from None
+
+
+def split_scene_names(nusc, split: str) -> list[str]:
+  """Scene names of ``split``: official splits for official versions, ROOT/VERSION/splits.json otherwise."""
+  present = {scene["name"] for scene in nusc.scene}
+  if nusc.version in OFFICIAL_VERSIONS:
+    from nuscenes.utils.splits import create_splits_scenes
+    splits = create_splits_scenes()
+    source = "nuscenes.utils.splits"
+  else:
+    path = Path(nusc.dataroot) / nusc.version / "splits.json"
+    source = str(path)
+    try:
+      splits = json.loads(path.read_text())
+    except FileNotFoundError:
+      raise DataError(f"version {nusc.version} is not official and declares no splits: {path} missing") from None
+    except json.JSONDecodeError as e:
+      raise DataError(f"{path}: malformed JSON ({e})") from None
+    if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
+      raise DataError(f"{path}: expected {{split name: [scene names]}}")
+  if split not in splits:
+    raise DataError(f"unknown split {split!r} (known in {source}: {', '.join(sorted(splits))})")
+  names = list(splits[split])
+  if nusc.version in OFFICIAL_VERSIONS:
+    names = [n for n in names if n in present]
+  else:
+    missing = [n for n in names if n not in present]
+    if missing:
+      raise DataError(f"{source}: split {split!r} names scenes not in scene.json: {', '.join(missing[:5])}")
+  if not names:
+    raise DataError(f"split {split!r} has no scenes in {nusc.version}")
+  return names
+
+
+def _yaw(quaternion) -> float:
+  return float(quaternion.yaw_pitch_roll[0])
+
+
+def _scene_keyframes(nusc, scene: dict) -> list[dict]:
+  samples, token = [], scene["first_sample_token"]
+  while token:
+    sample = nusc.get("sample", token)
+    samples.append(sample)
+    token = sample["next"]
+  return samples
+
+
+def _keyframe_pose(nusc, sample: dict):
+  """(translation float64 [3], pyquaternion.Quaternion) of the LIDAR_TOP ego pose, or None if missing / not finite."""
+  from pyquaternion import Quaternion
+
+  lidar_token = sample["data"].get("LIDAR_TOP")
+  if lidar_token is None:
+    return None
+  pose = nusc.get("ego_pose", nusc.get("sample_data", lidar_token)["ego_pose_token"])
+  translation = np.asarray(pose["translation"], np.float64)
+  rotation = np.asarray(pose["rotation"], np.float64)
+  if translation.shape != (3,) or rotation.shape != (4,) or not (np.all(np.isfinite(translation))
+                                                                 and np.all(np.isfinite(rotation))):
+    return None
+  if np.linalg.norm(rotation) < 1e-6:
+    return None
+  return translation, Quaternion(rotation).normalised
+
+
+def global_to_ego(points: np.ndarray, translation: np.ndarray, rotation) -> np.ndarray:
+  """Global points float64 [n, 3] -> the ego frame of (translation, rotation): R^T (p - t)."""
+  return (points - translation) @ rotation.rotation_matrix
+
+
+def command_of(future: np.ndarray, valid: np.ndarray) -> int:
+  """VAD's command from the last valid future point (ego axes, y left); 0 left, 1 right, 2 straight."""
+  valid_steps = np.flatnonzero(valid)
+  if valid_steps.size == 0:
+    return 2
+  lateral = float(future[valid_steps[-1], 1])
+  if lateral <= -COMMAND_THRESHOLD_M:
+    return 1
+  if lateral >= COMMAND_THRESHOLD_M:
+    return 0
+  return 2
+
+
+def _can_bus_poses(root: Path) -> Optional[object]:
+  if not (root / "can_bus").is_dir():
+    return None
+  from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+  return NuScenesCanBus(dataroot=str(root))
+
+
+def _can_state(can_bus, scene_name: str, timestamp: int, cache: dict) -> Optional[tuple[float, float, float]]:
+  if can_bus is None:
+    return None
+  if scene_name not in cache:
+    try:
+      messages = can_bus.get_messages(scene_name, "pose", print_warnings=False)
+      cache[scene_name] = sorted(messages, key=lambda m: m["utime"]) if messages else []
+    except Exception:  # blacklisted scenes raise a bare Exception; odd names an AssertionError; both mean "no CAN"
+      cache[scene_name] = []
+  earlier = [m for m in cache[scene_name] if m["utime"] <= timestamp]
+  if not earlier:
+    return None
+  m = earlier[-1]
+  values = (math.hypot(m["vel"][0], m["vel"][1]), float(m["accel"][0]), float(m["rotation_rate"][2]))
+  return values if all(math.isfinite(v) for v in values) else None
+
+
+def _pose_state(poses: list, times: np.ndarray, i: int) -> tuple[tuple[float, float, float], str]:
+  """(speed, acceleration, yaw rate) at keyframe i by backward differences, forward where the past is missing."""
+  def speed_between(a: int, b: int) -> float:
+    return float(np.linalg.norm(poses[b][0][:2] - poses[a][0][:2]) / (times[b] - times[a]))
+
+  def usable(j: int) -> bool:
+    return 0 <= j < len(poses) and poses[j] is not None
+
+  if usable(i - 1):
+    speed = speed_between(i - 1, i)
+    dt = times[i] - times[i - 1]
+    yaw_rate = math.remainder(_yaw(poses[i][1]) - _yaw(poses[i - 1][1]), 2 * math.pi) / dt
+    # Each difference speed sits mid-interval, so two of them are (t[b] - t[a]) / 2 apart.
+    accel = (speed - speed_between(i - 2, i - 1)) / ((times[i] - times[i - 2]) / 2) if usable(i - 2) else (
+        (speed_between(i, i + 1) - speed) / ((times[i + 1] - times[i - 1]) / 2) if usable(i + 1) else 0.0)
+    return (speed, accel, yaw_rate), "ego_pose" if usable(i - 2) else "ego_pose_forward"
+  if usable(i + 1):
+    speed = speed_between(i, i + 1)
+    dt = times[i + 1] - times[i]
+    yaw_rate = math.remainder(_yaw(poses[i + 1][1]) - _yaw(poses[i][1]), 2 * math.pi) / dt
+    accel = (speed_between(i + 1, i + 2) - speed) / ((times[i + 2] - times[i]) / 2) if usable(i + 2) else 0.0
+    return (speed, accel, yaw_rate), "ego_pose_forward"
+  return (0.0, 0.0, 0.0), "unavailable"
+
+
+def extract(nusc, scene_names: list[str], options: ExtractOptions = ExtractOptions(), progress: bool = False
+            ) -> Extraction:
+  """Extracts every keyframe of ``scene_names`` (in split order, then time order)."""
+  from tqdm import tqdm
+
+  root = Path(nusc.dataroot)
+  scenes_by_name = {scene["name"]: scene for scene in nusc.scene}
+  can_bus, can_cache = _can_bus_poses(root), {}
+  records, skips, notes = [], collections.Counter(), collections.Counter()
+  columns = collections.defaultdict(list)
+  horizon_p, horizon_f = options.past_steps, options.future_steps
+  for scene_name in tqdm(scene_names, desc="scenes", disable=not progress):
+    scene = scenes_by_name[scene_name]
+    keyframes = _scene_keyframes(nusc, scene)
+    poses = [_keyframe_pose(nusc, s) for s in keyframes]
+    times = np.asarray([s["timestamp"] for s in keyframes], np.float64) * 1e-6
+    if len(keyframes) < horizon_f + 1:
+      notes["scenes_shorter_than_horizon"] += 1
+    for i, sample in enumerate(keyframes):
+      if poses[i] is None:
+        skips["bad_or_missing_ego_pose"] += 1
+        continue
+      cameras = {}
+      for channel in options.cameras:
+        token = sample["data"].get(channel)
+        if token is None:
+          break
+        cameras[channel] = nusc.get("sample_data", token)["filename"]
+      if len(cameras) != len(options.cameras):
+        skips["missing_camera_channel"] += 1
+        continue
+      if options.check_images and not all((root / p).is_file() for p in cameras.values()):
+        skips["missing_image_file"] += 1
+        continue
+      translation, rotation = poses[i]
+
+      def steps(offsets: range) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        points, valid, indices, ok = np.zeros((len(offsets), 2)), np.zeros(len(offsets), np.int32), [], True
+        for n, offset in enumerate(offsets):
+          j = i + offset
+          ok = ok and 0 <= j < len(keyframes) and poses[j] is not None
+          if ok:
+            points[n] = global_to_ego(poses[j][0][None], translation, rotation)[0, :2]
+            valid[n] = 1
+          indices.append(j if ok else -1)
+        return points, valid, indices
+
+      future, future_valid, future_indices = steps(range(1, horizon_f + 1))
+      past_rev, past_valid_rev, _ = steps(range(-1, -horizon_p - 1, -1))
+      past, past_valid = past_rev[::-1].copy(), past_valid_rev[::-1].copy()  # oldest first
+      state = _can_state(can_bus, scene_name, sample["timestamp"], can_cache)
+      if state is not None:
+        source = "can_bus"
+      else:
+        state, source = _pose_state(poses, times, i)
+      notes[f"ego_state_{source}"] += 1
+      if future_valid.sum() < horizon_f:
+        notes["partial_future"] += 1
+      command = command_of(future, future_valid)
+      box_samples = [sample] + [keyframes[j] if j >= 0 else None for j in future_indices]
+      boxes, box_valid, box_class, truncated = boxes_in_ego_frame(nusc, box_samples, translation, rotation,
+                                                                  options.boxes)
+      notes["boxes_truncated"] += truncated
+      records.append({
+          "sample_token": sample["token"], "scene_name": scene_name, "scene_token": scene["token"],
+          "timestamp": int(sample["timestamp"]), "index_in_scene": i, "cameras": cameras,
+          "future_waypoints": np.round(future, 4).tolist(), "future_valid": future_valid.tolist(),
+          "past_waypoints": np.round(past, 4).tolist(), "past_valid": past_valid.tolist(),
+          "ego_speed": round(state[0], 4), "ego_acceleration": round(state[1], 4), "ego_yaw_rate": round(state[2], 5),
+          "ego_state_source": source, "command": command, "command_name": COMMANDS[command],
+          "num_boxes": int(box_valid[0].sum()),
+      })
+      columns["future_waypoints"].append(future.astype(np.float32))
+      columns["future_valid"].append(future_valid)
+      columns["past_waypoints"].append(past.astype(np.float32))
+      columns["past_valid"].append(past_valid)
+      columns["ego_state"].append(np.asarray(state, np.float32))
+      columns["command"].append(np.int32(command))
+      columns["timestamp"].append(np.int64(sample["timestamp"]))
+      columns["boxes"].append(boxes)
+      columns["box_valid"].append(box_valid)
+      columns["box_class"].append(box_class)
+  arrays = {name: np.stack(values) for name, values in columns.items()} if records else {}
+  return Extraction(records=records, arrays=arrays, skips=skips, notes=notes)

@@ -1,0 +1,110 @@
+"""`mvlad data prepare`: nuScenes keyframes (+ Nu-X, nuScenes-QA joined by sample token) -> a prepared split.
+
+Output in DIR (each file written atomically):
+  SPLIT.jsonl         one JSON object per keyframe (nuscenes.extract's record, plus has_nux / narration / reasoning)
+  SPLIT.store/        keyframe columns for training (store.py): future_waypoints, future_valid, past_waypoints,
+                      past_valid, ego_state [speed, acceleration, yaw rate], command, timestamp, boxes, box_valid,
+                      box_class, has_nux; texts sample_token, scene_name, camera_<CHANNEL> (path relative to the
+                      nuScenes root, which info.nuscenes_root records), narration, reasoning
+  SPLIT.qa.jsonl, SPLIT.qa.store/   when QA is given: one row per matched question (keyframe_row into SPLIT.store)
+  SPLIT.summary.json  counts: keyframes, skips by reason, notes, Nu-X / QA matched and unmatched
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from mvlad_jax.data import nuscenes as nus
+from mvlad_jax.data import nux, qa
+from mvlad_jax.data.store import write_store
+from mvlad_jax.errors import DataError
+from mvlad_jax.fileio import atomic_write_json, atomic_write_text
+
+
+def _jsonl(rows: list[dict]) -> str:
+  return "".join(json.dumps(row, separators=(",", ":")) + "\n" for row in rows)
+
+
+def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | Path,
+            options: nus.ExtractOptions = nus.ExtractOptions(), nux_dir: Optional[str | Path] = None,
+            qa_dir: Optional[str | Path] = None, progress: bool = False) -> dict:
+  """Prepares one split; returns the summary (also written to SPLIT.summary.json)."""
+  root = Path(nuscenes_root).resolve()
+  out_dir = Path(out_dir)
+  nusc = nus.open_nuscenes(root, version)
+  scene_names = nus.split_scene_names(nusc, split)
+  extraction = nus.extract(nusc, scene_names, options, progress=progress)
+  records = extraction.records
+  if not records:
+    raise DataError(f"split {split!r} of {root / version}: no usable keyframe (skips: {dict(extraction.skips)})")
+  row_of_token = {r["sample_token"]: n for n, r in enumerate(records)}
+  summary = {"nuscenes_root": str(root), "version": version, "split": split, "scenes": len(scene_names),
+             "keyframes": len(records), "full_future": int(sum(min(r["future_valid"]) for r in records)),
+             "skips": dict(extraction.skips), "notes": dict(extraction.notes)}
+
+  narrations, reasonings = [""] * len(records), [""] * len(records)
+  has_nux = np.zeros(len(records), bool)
+  if nux_dir:
+    path = nux.split_file(nux_dir, "Nu_X_{}.json", split)
+    entries = nux.load_nux(path)
+    for token, (narration, reasoning) in entries.items():
+      row = row_of_token.get(token)
+      if row is not None:
+        narrations[row], reasonings[row], has_nux[row] = narration, reasoning, True
+    summary["nux"] = {"file": str(path), "entries": len(entries), "matched": int(has_nux.sum()),
+                      "unmatched_entries": len(entries) - int(has_nux.sum()),
+                      "keyframes_without_nux": len(records) - int(has_nux.sum())}
+  for record, narration, reasoning, flag in zip(records, narrations, reasonings, has_nux):
+    record["has_nux"] = bool(flag)
+    if flag:
+      record["narration"], record["reasoning"] = narration, reasoning
+
+  questions: list[qa.Question] = []
+  if qa_dir:
+    path = nux.split_file(qa_dir, "NuScenes_{}_questions.json", split)
+    loaded = qa.load_questions(path)
+    questions = [q for q in loaded if q.sample_token in row_of_token]
+    vocabulary = qa.load_answer_vocabulary(qa_dir)
+    summary["qa"] = {"file": str(path), "questions": len(loaded), "matched": len(questions),
+                     "unmatched_questions": len(loaded) - len(questions),
+                     "out_of_vocabulary_answers": None if vocabulary is None else sum(
+                         qa.normalize_answer(q.answer) not in set(vocabulary) for q in questions)}
+
+  info = {"nuscenes_root": str(root), "version": version, "split": split, "cameras": list(options.cameras),
+          "past_steps": options.past_steps, "future_steps": options.future_steps,
+          "max_boxes": options.boxes.max_boxes, "bev_range": options.boxes.bev_range}
+  texts = {"sample_token": [r["sample_token"] for r in records], "scene_name": [r["scene_name"] for r in records],
+           "narration": narrations, "reasoning": reasonings}
+  for channel in options.cameras:
+    texts[f"camera_{channel}"] = [r["cameras"][channel] for r in records]
+  write_store(out_dir / f"{split}.store", {**extraction.arrays, "has_nux": has_nux}, texts, info)
+  atomic_write_text(out_dir / f"{split}.jsonl", _jsonl(records))
+  if qa_dir:
+    rows = [{"sample_token": q.sample_token, "keyframe_row": row_of_token[q.sample_token], "question": q.question,
+             "answer": q.answer, "num_hop": q.num_hop, "template_type": q.template_type} for q in questions]
+    write_store(out_dir / f"{split}.qa.store",
+                {"keyframe_row": np.asarray([r["keyframe_row"] for r in rows], np.int32).reshape(-1),
+                 "num_hop": np.asarray([r["num_hop"] for r in rows], np.int32).reshape(-1)},
+                {"question": [q.question for q in questions], "answer": [q.answer for q in questions],
+                 "template_type": [q.template_type for q in questions]}, info)
+    atomic_write_text(out_dir / f"{split}.qa.jsonl", _jsonl(rows))
+  atomic_write_json(out_dir / f"{split}.summary.json", summary)
+  return summary
+
+
+def format_summary(summary: dict) -> str:
+  """A few lines for the terminal: what was written and every counted skip."""
+  lines = [f"{summary['split']}: {summary['keyframes']} keyframes from {summary['scenes']} scenes "
+           f"({summary['full_future']} with all future steps valid)"]
+  if summary["skips"]:
+    lines.append("skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["skips"].items())))
+  if summary["notes"]:
+    lines.append("notes: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["notes"].items())))
+  for key in ("nux", "qa"):
+    if key in summary:
+      lines.append(f"{key}: " + ", ".join(f"{k} {v}" for k, v in summary[key].items() if k != "file"))
+  return "\n".join(lines)

@@ -1,0 +1,72 @@
+"""nuScenes-QA questions: ``NuScenes_{train,val}_questions.json`` = {"questions": [{question, answer, sample_token,
+num_hop, template_type, ...}]}.
+
+How a question becomes a sample (sequences.build_qa): the instruction slot holds ``"Question: <question>"``, the action
+slot the keyframe's ground-truth action tokens (planning stays a target), and the reasoning slot the answer text alone
+followed by EOS padding; the batch's ``task`` field is 1 (0 = drive / explain). The answer is read back unambiguously
+as the decoded reasoning slot up to its first EOS, normalised by ``normalize_answer`` (lower case, single spaces, no
+trailing period) and compared by exact match with the normalised ground truth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from mvlad_jax.errors import DataError
+
+
+@dataclasses.dataclass(frozen=True)
+class Question:
+  sample_token: str
+  question: str
+  answer: str
+  num_hop: int
+  template_type: str
+
+
+def normalize_answer(text: str) -> str:
+  return " ".join(text.strip().lower().split()).rstrip(".").strip()
+
+
+def question_text(question: str) -> str:
+  """The instruction of a QA sample."""
+  return f"Question: {' '.join(question.split())}"
+
+
+def load_questions(path: str | Path) -> list[Question]:
+  path = Path(path)
+  try:
+    data = json.loads(path.read_text())
+  except FileNotFoundError:
+    raise DataError(f"nuScenes-QA file not found: {path}") from None
+  except json.JSONDecodeError as e:
+    raise DataError(f"{path}: malformed JSON ({e})") from None
+  items = data.get("questions") if isinstance(data, dict) else None
+  if not isinstance(items, list):
+    raise DataError(f"{path}: expected {{\"questions\": [...]}}")
+  questions = []
+  for n, item in enumerate(items):
+    try:
+      questions.append(Question(
+          sample_token=str(item["sample_token"]), question=str(item["question"]), answer=str(item["answer"]),
+          num_hop=int(item.get("num_hop", 0)), template_type=str(item.get("template_type", ""))))
+    except (KeyError, TypeError, ValueError) as e:
+      raise DataError(f"{path}: questions[{n}] is malformed ({type(e).__name__}: {e})") from None
+  return questions
+
+
+def load_answer_vocabulary(directory: str | Path) -> list[str] | None:
+  """The answer vocabulary from answer_dict.json (a list, or a dict keyed by answer) when the folder has one."""
+  path = Path(directory) / "answer_dict.json"
+  if not path.is_file():
+    return None
+  try:
+    data = json.loads(path.read_text())
+  except json.JSONDecodeError as e:
+    raise DataError(f"{path}: malformed JSON ({e})") from None
+  answers = list(data) if isinstance(data, (list, dict)) else None
+  if answers is None:
+    raise DataError(f"{path}: expected a list or dict of answers")
+  return [normalize_answer(str(a)) for a in answers]
