@@ -135,6 +135,10 @@ class DataConfig:
   num_workers: int = 0
   prefetch: int = 2
   shuffle_seed: int = 0
+  max_boxes: int = 64  # GT agent boxes kept per time step (nearest first) for the collision metric
+  # Training uses only keyframes with all future steps valid (the rest are counted); evaluation may keep them all.
+  require_full_future: bool = True
+  use_qa: bool = True  # stage 2 mixes nuScenes-QA samples (task 1) in when the prepared split has them
   # Synthetic world used when prepared_dir is missing (tiny configs, demo, tests).
   synth_if_missing: bool = False
   synth_scenes: int = 40
