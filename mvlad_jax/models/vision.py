@@ -18,12 +18,13 @@ Token count per camera = ceil(grid / pool) ** 2: at 384 px, patch 14, pool 2 tha
 ``VisionConfig.cameras`` (mvlad_jax.data.images.NUSCENES_CAMERAS order), see mvlad_jax.data.images.
 
 Parameters are stored in ``param_dtype``; matmuls run in ``compute_dtype``; LayerNorm statistics and the softmax run in
-float32; both modules return float32. Every parameter carries logical axis names (``out_sharding``), so modules are
-built under ``mvlad_jax.sharding.activate(mesh, rules)`` or inside ``nnx.use_eager_sharding(False)``.
+float32; both modules return float32. Every parameter carries logical axis names (``out_sharding``); built under
+``mvlad_jax.sharding.activate(mesh, rules)`` the parameters are sharded at creation, without a mesh they are not.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any, Sequence
 
@@ -48,10 +49,18 @@ def _dtype(name: str, field: str) -> jnp.dtype:
     raise ConfigError(f"vision.{field}: unknown dtype {name!r}") from None
 
 
+def _sharding_context():
+  """Eager sharding only when a mesh is active (without one: tests, conversion on one host)."""
+  if jax.sharding.get_abstract_mesh().empty:
+    return nnx.use_eager_sharding(False)
+  return contextlib.nullcontext()
+
+
 def _param(rngs: nnx.Rngs | None, init, shape: Sequence[int], axes: Sequence[str | None], dtype) -> nnx.Param:
   """A parameter of ``shape`` from ``init(key, shape, dtype)`` annotated with logical ``axes``."""
   value = init(rngs.params() if rngs is not None else None, tuple(shape), dtype)
-  return nnx.Param(value, out_sharding=tuple(axes))
+  with _sharding_context():
+    return nnx.Param(value, out_sharding=tuple(axes))
 
 
 def _normal(std: float):

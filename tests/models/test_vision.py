@@ -56,8 +56,7 @@ def set_params(module: nnx.Module, flat: dict[str, np.ndarray]) -> None:
 def tower_from_hf(model: SiglipVisionModel, config: VisionConfig) -> vision.SiglipVisionTower:
   tensors = {k: v.detach().numpy() for k, v in model.state_dict().items()}
   prefix = siglip_table.detect_prefix(tensors)
-  with nnx.use_eager_sharding(False):
-    tower = vision.SiglipVisionTower(config, rngs=nnx.Rngs(0))
+  tower = vision.SiglipVisionTower(config, rngs=nnx.Rngs(0))
   set_params(tower, siglip_table.import_tower(tensors, prefix, config.num_layers))
   return tower
 
@@ -108,8 +107,7 @@ def test_token_budget():
 
 def test_multi_camera_encoder_layout_and_camera_embedding():
   model = hf_model(TINY)
-  with nnx.use_eager_sharding(False):
-    encoder = vision.MultiCameraEncoder(TINY, d_model=24, rngs=nnx.Rngs(0))
+  encoder = vision.MultiCameraEncoder(TINY, d_model=24, rngs=nnx.Rngs(0))
   encoder.tower = tower_from_hf(model, TINY)
   rng = np.random.default_rng(2)
   images = rng.uniform(-1, 1, (3, 2, 30, 30, 3)).astype(np.float32)
@@ -129,8 +127,7 @@ def test_multi_camera_encoder_layout_and_camera_embedding():
 
 
 def test_encoder_rejects_bad_images():
-  with nnx.use_eager_sharding(False):
-    encoder = vision.MultiCameraEncoder(TINY, d_model=8, rngs=nnx.Rngs(0))
+  encoder = vision.MultiCameraEncoder(TINY, d_model=8, rngs=nnx.Rngs(0))
   with pytest.raises(DataError, match="2 cameras"):
     encoder(jnp.zeros((1, 3, 30, 30, 3)))
   with pytest.raises(DataError, match="30, 30, 3"):
