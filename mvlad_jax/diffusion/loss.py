@@ -1,0 +1,143 @@
+"""The masked-diffusion training objective of MVLAD (LLaDA's SFT loss over action and reasoning targets).
+
+Glossary of the masks (all bool [batch, T] over the token region, interfaces item 4):
+  condition_mask  the real instruction tokens; never masked, never a target.
+  attention_mask  what may be attended; False only on the instruction slot's padding.
+  action_mask     the N_a action-token positions (target, action vocabulary).
+  reasoning_mask  the reasoning positions incl. their EOS padding (target, text vocabulary); all False in stage 1.
+  target_mask     action_mask | reasoning_mask: the positions that may be masked.
+  masked          the target positions replaced by the mask token in this sample's noisy input x_t.
+
+Objective (LLaDA, ../shared/reference/llada.md): per sample t ~ U(0, 1), p_mask = (1 - eps) t + eps, every target
+position masked independently with probability p_mask;
+  loss = mean_b [ sum_{i masked} CE_i / p_mask_b ] / n_target_b
+where n_target_b counts the sample's target positions. Logits are computed only at the (statically many) target
+positions: hidden states are gathered there first, then action positions go through the action head (action
+vocabulary) and reasoning positions through the text head (text vocabulary), as the decoder reads them.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import optax
+
+Array = jax.Array
+
+
+def sample_mask(rng: Array, target_mask: Array, eps: float) -> tuple[Array, Array]:
+  """Draws t per sample and masks each target position with probability p_mask = (1 - eps) t + eps.
+
+  Returns masked bool [b, T] (a subset of target_mask) and p_mask float32 [b].
+  """
+  t_rng, mask_rng = jax.random.split(rng)
+  batch = target_mask.shape[0]
+  t = jax.random.uniform(t_rng, (batch,), jnp.float32)
+  p_mask = (1.0 - eps) * t + eps  # float32 [b]
+  draws = jax.random.uniform(mask_rng, target_mask.shape, jnp.float32)
+  masked = (draws < p_mask[:, None]) & target_mask
+  return masked, p_mask
+
+
+def noisy_tokens(token_ids: Array, masked: Array, mask_token_id: int) -> Array:
+  """x_t: the clean token ids with the masked positions replaced by the mask token. int32 [b, T]."""
+  return jnp.where(masked, jnp.int32(mask_token_id), token_ids)
+
+
+def target_indices(mask: Array, count: int) -> tuple[Array, Array]:
+  """The first ``count`` True positions of each row, in order: indices int32 [b, count] and valid bool [b, count].
+
+  ``count`` is static (the layout's slot size), so the gather has a fixed shape; rows with fewer True positions get
+  trailing invalid entries.
+  """
+  order = jnp.argsort(~mask, axis=1, stable=True)[:, :count].astype(jnp.int32)
+  valid = jnp.take_along_axis(mask, order, axis=1)
+  return order, valid
+
+
+def _gather(x: Array, indices: Array) -> Array:
+  """x [b, T, ...] at indices int32 [b, n] -> [b, n, ...]."""
+  return jnp.take_along_axis(x, indices.reshape(indices.shape + (1,) * (x.ndim - 2)), axis=1)
+
+
+def loss_from_hidden(
+    hidden: Array,
+    text_logits_fn: Callable[[Array], Array],
+    action_logits_fn: Callable[[Array], Array],
+    batch: Mapping[str, Array],
+    masked: Array,
+    p_mask: Array,
+    *,
+    text_vocab_size: int,
+    num_action_targets: int,
+    num_reasoning_targets: int,
+) -> tuple[Array, dict[str, Array]]:
+  """The loss given the hidden states of the noisy sequence. hidden float32 [b, T, d] over the token region.
+
+  batch holds token_ids int32 [b, T] (the clean tokens) and action_mask / reasoning_mask bool [b, T]; masked bool
+  [b, T] and p_mask float32 [b] come from ``sample_mask``. Returns (loss, metrics) with per-modality losses summing
+  to the loss, and the masked action-token counts behind the accuracy.
+  """
+  token_ids = batch["token_ids"]
+  action_mask = batch["action_mask"]
+  reasoning_mask = batch["reasoning_mask"]
+  n_target = jnp.sum(action_mask | reasoning_mask, axis=1).astype(jnp.float32)  # float32 [b]
+  # Each sample's weight on one masked token: 1 / (p_mask * n_target), then the batch mean.
+  weight = 1.0 / (p_mask * jnp.maximum(n_target, 1.0) * token_ids.shape[0])  # float32 [b]
+
+  def modality(mask, count, logits_fn, label_offset):
+    indices, valid = target_indices(mask, count)  # int32 / bool [b, n]
+    logits = logits_fn(_gather(hidden, indices))  # float32 [b, n, V]
+    labels = _gather(token_ids, indices) - label_offset  # int32 [b, n]
+    labels = jnp.clip(labels, 0, logits.shape[-1] - 1)
+    ce = optax.softmax_cross_entropy_with_integer_labels(logits.astype(jnp.float32), labels)  # float32 [b, n]
+    counted = valid & _gather(masked, indices)  # bool [b, n]
+    loss = jnp.sum(jnp.where(counted, ce, 0.0) * weight[:, None])
+    correct = jnp.sum(counted & (jnp.argmax(logits, axis=-1) == labels))
+    return loss, correct, jnp.sum(counted)
+
+  action_loss, action_correct, action_masked = modality(
+      action_mask, num_action_targets, action_logits_fn, text_vocab_size)
+  metrics = {
+      "action_loss": action_loss,
+      "action_correct": action_correct.astype(jnp.float32),
+      "action_masked": action_masked.astype(jnp.float32),
+  }
+  loss = action_loss
+  if num_reasoning_targets > 0:
+    reasoning_loss, reasoning_correct, reasoning_masked = modality(
+        reasoning_mask, num_reasoning_targets, text_logits_fn, 0)
+    loss = loss + reasoning_loss
+    metrics.update(reasoning_loss=reasoning_loss, reasoning_correct=reasoning_correct.astype(jnp.float32),
+                   reasoning_masked=reasoning_masked.astype(jnp.float32))
+  metrics["loss"] = loss
+  return loss, metrics
+
+
+def diffusion_loss(model, batch: Mapping[str, Array], masked: Array, p_mask: Array, *, mask_token_id: int,
+                   text_vocab_size: int, num_action_targets: int, num_reasoning_targets: int
+                   ) -> tuple[Array, dict[str, Array]]:
+  """Replaces the ``masked`` targets of ``batch`` by the mask token, runs ``model.hidden`` on x_t, returns the loss.
+
+  ``model`` is an MVLAD-like module: hidden(batch) -> float32 [b, T, d]; backbone.text_logits / action_logits.
+  The masks are drawn outside (``sample_mask`` over the whole global batch) so that gradient accumulation over
+  micro-batches sees exactly the masks of one large batch.
+  """
+  noisy = dict(batch)
+  noisy["token_ids"] = noisy_tokens(batch["token_ids"], masked, mask_token_id)
+  hidden = model.hidden(noisy)
+  return loss_from_hidden(
+      hidden, model.backbone.text_logits, model.backbone.action_logits, batch, masked, p_mask,
+      text_vocab_size=text_vocab_size, num_action_targets=num_action_targets,
+      num_reasoning_targets=num_reasoning_targets)
+
+
+def summarize(metrics: Mapping[str, Array]) -> dict[str, Array]:
+  """Derived metrics from summed ones: masked action accuracy (and reasoning accuracy in stage 2)."""
+  out = {k: v for k, v in metrics.items() if not k.endswith(("_correct", "_masked"))}
+  out["action_accuracy"] = metrics["action_correct"] / jnp.maximum(metrics["action_masked"], 1.0)
+  if "reasoning_correct" in metrics:
+    out["reasoning_accuracy"] = metrics["reasoning_correct"] / jnp.maximum(metrics["reasoning_masked"], 1.0)
+  return out

@@ -1,0 +1,87 @@
+"""The assembled MVLAD model: multi-camera vision tokens + the LLaDA backbone over one bidirectional sequence.
+
+The full sequence is [vision (cameras * tokens_per_camera); token region], where the token region is the layout of
+mvlad_jax.data.sequences (instruction slot, action tokens, reasoning tokens). Vision tokens are projected embeddings
+prepended inside ``hidden`` and always attended; the token region follows its attention_mask. Action tokens are
+ids vocab_size + code: their embedding rows (``backbone.extra_embed``) start from the geometry-aware embeddings
+E.npz when ``action.embedding_path`` is set, and their logits come from the action rows of the output head
+(``backbone.extra_head``). With ``vision.enabled`` False the model is vision-blind: the token region alone.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from mvlad_jax.config import Config
+from mvlad_jax.data.images import to_model_range
+from mvlad_jax.errors import ConfigError, DataError
+from mvlad_jax.models.llada import LLaDA
+from mvlad_jax.models.vision import MultiCameraEncoder, tokens_per_camera
+
+
+def check_config(config: Config) -> None:
+  """The model-level consistency checks that no single section can make."""
+  if config.model.extra_vocab_size < config.action.num_codes:
+    raise ConfigError(f"model.extra_vocab_size {config.model.extra_vocab_size} is smaller than action.num_codes "
+                      f"{config.action.num_codes}: every action code needs an embedding row")
+
+
+def num_vision_tokens(config: Config) -> int:
+  """Vision tokens prepended to the token region (0 for the vision-blind variant)."""
+  if not config.vision.enabled:
+    return 0
+  return len(config.vision.cameras) * tokens_per_camera(config.vision)
+
+
+class MVLAD(nnx.Module):
+  """Vision encoder (or None) + LLaDA backbone; ``hidden`` and ``logits`` run over the token region."""
+
+  def __init__(self, config: Config, *, rngs: nnx.Rngs):
+    check_config(config)
+    self.config = config
+    self.vision = MultiCameraEncoder(config.vision, config.model.d_model, rngs=rngs) if config.vision.enabled else None
+    self.backbone = LLaDA(config.model, config.lora, rngs=rngs)
+    if config.action.embedding_path:
+      self._init_action_rows(config)
+
+  def _init_action_rows(self, config: Config) -> None:
+    from mvlad_jax.actions.embeddings import load_action_embeddings
+    rows = np.asarray(load_action_embeddings(config.action.embedding_path, config.model.d_model), np.float32)
+    if rows.shape != (config.action.num_codes, config.model.d_model):
+      raise ConfigError(f"{config.action.embedding_path}: action embeddings have shape {rows.shape}, expected "
+                        f"({config.action.num_codes}, {config.model.d_model}) (action.num_codes, model.d_model)")
+    table = self.backbone.extra_embed[...]  # [extra_vocab_size, d]; rows past num_codes keep their random init
+    self.backbone.extra_embed[...] = table.at[:rows.shape[0]].set(jnp.asarray(rows, table.dtype))
+
+  def hidden(self, batch: Mapping[str, jax.Array]) -> jax.Array:
+    """float32 hidden states over the token region [b, T, d].
+
+    batch: token_ids int32 [b, T], attention_mask bool [b, T], and images uint8 [b, cameras, S, S, 3] unless the
+    model is vision-blind.
+    """
+    token_ids = batch["token_ids"]
+    attention_mask = batch["attention_mask"].astype(bool)
+    x = self.backbone.embed(token_ids)  # [b, T, d] compute dtype
+    if self.vision is None:
+      return self.backbone.encode(x, attention_mask).astype(jnp.float32)
+    if "images" not in batch:
+      raise DataError("batch has no 'images' entry but vision.enabled is True (set data.use_images=true, or "
+                      "vision.enabled=false for the vision-blind model)")
+    images = batch["images"]
+    if jnp.issubdtype(images.dtype, jnp.integer):
+      images = to_model_range(images)  # uint8 -> float32 in [-1, 1]
+    vision_tokens = self.vision(images).astype(x.dtype)  # [b, V, d]
+    n_vision = vision_tokens.shape[1]
+    sequence = jnp.concatenate([vision_tokens, x], axis=1)  # [b, V + T, d]
+    mask = jnp.concatenate([jnp.ones((token_ids.shape[0], n_vision), bool), attention_mask], axis=1)
+    return self.backbone.encode(sequence, mask)[:, n_vision:].astype(jnp.float32)
+
+  def logits(self, batch: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
+    """(text_logits float32 [b, T, V_text], action_logits float32 [b, T, V_action]) over the token region."""
+    hidden = self.hidden(batch)
+    return self.backbone.text_logits(hidden), self.backbone.action_logits(hidden)

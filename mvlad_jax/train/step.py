@@ -1,0 +1,131 @@
+"""The jitted train step, built by one factory: in/out NamedShardings over the mesh, donated state,
+rng = fold_in(seed, step), gradient accumulation over micro-batches.
+
+The masks are drawn once for the whole global batch; micro-batch m takes rows m, m + A, m + 2A, ... (A = the number
+of accumulation steps), so every device keeps its own rows and the accumulated gradient is that of the big batch.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+from jax.sharding import Mesh, NamedSharding
+
+from mvlad_jax.config import Config
+from mvlad_jax.diffusion.loss import diffusion_loss, sample_mask, summarize
+from mvlad_jax.errors import ConfigError, DataError
+from mvlad_jax.sharding import logical_to_spec
+from mvlad_jax.train.optimizer import learning_rate_schedule
+from mvlad_jax.train.state import TrainState, pure
+
+# The batch entries the step reads (interfaces item 4); images only when the model sees them.
+STEP_KEYS = ("token_ids", "attention_mask", "action_mask", "reasoning_mask")
+
+
+def step_keys(config: Config) -> tuple[str, ...]:
+  return STEP_KEYS + (("images",) if config.vision.enabled and config.data.use_images else ())
+
+
+def batch_shardings(config: Config, mesh: Mesh) -> dict[str, NamedSharding]:
+  """Every batch entry sharded along its leading (logical "batch") axis."""
+  spec = logical_to_spec(("batch",), config.mesh.logical_axis_rules)
+  return {key: NamedSharding(mesh, spec) for key in step_keys(config)}
+
+
+def num_reasoning_targets(config: Config) -> int:
+  return config.data.max_reasoning_tokens if config.train.stage == 2 else 0
+
+
+def make_grad_fn(config: Config, graphdef: nnx.GraphDef, trainable) -> Callable:
+  """grad_fn(params, frozen, batch, masked, p_mask) -> ((loss, summed metrics), grads of params); pure.
+
+  nnx.value_and_grad over the merged model (with the trainable filter as its DiffState) rather than jax.grad over
+  the params: nnx's scanned layers require all of a module's variables to live at one trace level.
+  """
+
+  def model_loss(model, batch, masked, p_mask):
+    return diffusion_loss(
+        model, batch, masked, p_mask, mask_token_id=config.model.mask_token_id,
+        text_vocab_size=config.model.vocab_size, num_action_targets=config.action.num_waypoints,
+        num_reasoning_targets=num_reasoning_targets(config))
+
+  model_grad = nnx.value_and_grad(model_loss, argnums=nnx.DiffState(0, trainable), has_aux=True)
+
+  def grad_fn(params, frozen, batch, masked, p_mask):
+    (loss, metrics), grads = model_grad(nnx.merge(graphdef, params, frozen), batch, masked, p_mask)
+    return (loss, metrics), pure(grads)
+
+  return grad_fn
+
+
+def _micro_batches(tree: Any, accum: int, mesh: Mesh, spec) -> Any:
+  """[B, ...] -> [accum, B / accum, ...] with micro-batch m = rows m, m + accum, ...; keeps rows on their device."""
+
+  def split(x):
+    micro = x.reshape((x.shape[0] // accum, accum) + x.shape[1:]).swapaxes(0, 1)
+    return jax.lax.with_sharding_constraint(micro, NamedSharding(mesh, jax.sharding.PartitionSpec(None, *spec)))
+
+  return jax.tree.map(split, tree)
+
+
+def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax.GradientTransformation,
+                    mesh: Mesh, state_shardings: TrainState, total_steps: int) -> Callable:
+  """The jitted step(state, batch) -> (state, metrics); state is donated. Metrics are float32 scalars."""
+  accum = config.train.grad_accum_steps
+  if accum < 1:
+    raise ConfigError(f"train.grad_accum_steps must be >= 1, got {accum}")
+  if config.train.global_batch_size % accum:
+    raise ConfigError(f"train.global_batch_size {config.train.global_batch_size} is not divisible by "
+                      f"train.grad_accum_steps {accum}")
+  grad_fn = make_grad_fn(config, graphdef, trainable)
+  schedule = learning_rate_schedule(config.train, total_steps)
+  base_rng = jax.random.key(config.train.seed)
+  spec = logical_to_spec(("batch",), config.mesh.logical_axis_rules)
+
+  def step(state: TrainState, batch: Mapping[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
+    rng = jax.random.fold_in(base_rng, state.step)
+    masked, p_mask = sample_mask(rng, batch["action_mask"] | batch["reasoning_mask"], config.train.mask_eps)
+    if accum == 1:
+      (_, metrics), grads = grad_fn(state.params, state.frozen, batch, masked, p_mask)
+    else:
+      micro = _micro_batches((dict(batch), masked, p_mask), accum, mesh, spec)
+
+      def body(carry, xs):
+        grads_sum, metrics_sum = carry
+        (_, metrics), grads = grad_fn(state.params, state.frozen, *xs)
+        return (jax.tree.map(jnp.add, grads_sum, grads), jax.tree.map(jnp.add, metrics_sum, metrics)), None
+
+      zero_grads = jax.tree.map(jnp.zeros_like, state.params)
+      zero_metrics = jax.eval_shape(lambda: grad_fn(state.params, state.frozen, *jax.tree.map(lambda x: x[0], micro))
+                                    )[0][1]
+      zero_metrics = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), zero_metrics)
+      (grads, metrics), _ = jax.lax.scan(body, (zero_grads, zero_metrics), micro)
+      grads = jax.tree.map(lambda g: g / accum, grads)
+      # Losses are per-micro-batch means: average them; counts stay sums.
+      metrics = {k: (v / accum if k.endswith("loss") else v) for k, v in metrics.items()}
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = summarize(metrics)
+    metrics["grad_norm"] = optax.global_norm(grads)
+    metrics["learning_rate"] = schedule(state.step)
+    metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
+    return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+  return jax.jit(step, in_shardings=(state_shardings, batch_shardings(config, mesh)),
+                 out_shardings=(state_shardings, NamedSharding(mesh, jax.sharding.PartitionSpec())),
+                 donate_argnums=(0,))
+
+
+def global_batch(config: Config, mesh: Mesh, local_batch: Mapping[str, Any]) -> dict[str, jax.Array]:
+  """This process's rows of the batch -> global jax Arrays sharded over the mesh (multi-host safe)."""
+  shardings = batch_shardings(config, mesh)
+  out = {}
+  for key, sharding in shardings.items():
+    if key not in local_batch:
+      raise DataError(f"the data pipeline's batch has no {key!r} entry (needed by the train step)")
+    out[key] = jax.make_array_from_process_local_data(sharding, local_batch[key])
+  return out
