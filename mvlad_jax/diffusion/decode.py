@@ -1,0 +1,296 @@
+"""Masked-diffusion decoding of the plan (action tokens) and its explanation (reasoning tokens).
+
+One jitted function; the denoising loop is a ``jax.lax.while_loop`` over a ``DecodeState``. Paper, "Inference
+Process". Glossary:
+  target positions  action_mask | reasoning_mask: set to the mask token at the start, filled in by the decoder.
+  candidates        the masked target positions of the current *stage*; only they may be unmasked this step.
+  stage             action_priority: 0 = actions, 1 = reasoning (no reasoning token is a candidate before every
+                    action is unmasked); global_confidence: one stage over all targets; semi_ar: LLaDA's blocks of
+                    ``block_length`` target positions in position order (actions first by the sequence layout).
+  confidence        the probability of the chosen token under the modality's own distribution (softmax over the
+                    text head without the mask token, or over the action head): the max probability when greedy,
+                    LLaDA's ``low_confidence`` remasking score when sampling.
+  schedule          fixed: stage g with M_g targets and S_g steps unmasks M_g // S_g tokens per step, the first
+                    M_g % S_g steps one more (LLaDA's get_num_transfer_tokens; S_g is capped at M_g so no step is
+                    empty); threshold: the best candidate plus every candidate with confidence >= threshold
+                    (Fast-dLLM).
+  sampling          temperature 0: argmax; > 0: Gumbel-max argmax(logits + temperature * g), g ~ Gumbel(0, 1) drawn
+                    with ``jax.random.fold_in(rng, step)`` (LLaDA's exp(l) / (-log u)^temperature in log space).
+Action positions take the argmax over the action head only (token id = vocab_size + code), text positions over the
+text head with the mask token excluded, so every output is a valid trajectory and text by construction.
+
+Steps are global (the batch steps together) but done is per sample: a finished sample is frozen and its counters
+stop. ``plan_only`` stops when every sample's actions are complete (time-to-trajectory).
+
+The optional prefix cache (Fast-dLLM, approximate): the first step runs the full sequence and keeps the condition's
+keys/values (computed while every target was still masked); later steps run only the suffix [condition_length, T)
+against those stale keys/values. Forward functions for the LLaDA backbone are in mvlad_jax.diffusion.forwards.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Union
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mvlad_jax.config import Config, DecodeConfig
+from mvlad_jax.errors import ConfigError
+
+POLICIES = ("action_priority", "global_confidence", "semi_ar")
+SCHEDULES = ("fixed", "threshold")
+
+# forward(tokens int32 [b, T]) -> (text_logits float32 [b, T, V_text], action_logits float32 [b, T, V_action])
+ForwardFn = Callable[[jax.Array], tuple[jax.Array, jax.Array]]
+
+
+@dataclasses.dataclass(frozen=True)
+class CachedForward:
+  """A forward split for the prefix cache.
+
+  full(tokens [b, T]) -> (text_logits [b, T, V_text], action_logits [b, T, V_action], cache pytree)
+  suffix(cache, suffix_tokens [b, T - condition_length]) -> (text_logits, action_logits) over the suffix.
+  """
+
+  full: Callable[[jax.Array], tuple[jax.Array, jax.Array, Any]]
+  suffix: Callable[[Any, jax.Array], tuple[jax.Array, jax.Array]]
+
+
+@dataclasses.dataclass(frozen=True)
+class TokenLayout:
+  """Static facts about the token region: vocabularies and the fixed slot layout [condition | actions | reasoning]."""
+
+  vocab_size: int  # V_text; action token id = vocab_size + code
+  num_codes: int  # V_action
+  mask_token_id: int
+  condition_length: int  # I: actions start here
+  num_actions: int  # N_a
+
+  @classmethod
+  def from_config(cls, config: Config) -> "TokenLayout":
+    return cls(vocab_size=config.model.vocab_size, num_codes=config.model.extra_vocab_size,
+               mask_token_id=config.model.mask_token_id, condition_length=config.data.max_instruction_tokens,
+               num_actions=config.action.num_waypoints)
+
+
+@struct.dataclass
+class DecodeState:
+  """Loop state; everything evolves per step (batch constants live in ``DecodePlan``)."""
+
+  tokens: jax.Array  # int32 [b, T]
+  step: jax.Array  # int32 [] forward passes run so far
+  rng: jax.Array  # key
+  done: jax.Array  # bool [b]
+  stage: jax.Array  # int32 [b] stage of the last step (-1 before the first)
+  stage_step: jax.Array  # int32 [b] steps already spent in that stage
+  unmask_step: jax.Array  # int32 [b, T] step at which a position was unmasked; -1 if never
+  steps_to_trajectory: jax.Array  # int32 [b] forward passes until every action was unmasked (0 = not yet)
+  total_steps: jax.Array  # int32 [b] forward passes until done (0 = not yet)
+  cache: Any = None  # prefix keys/values (prefix_cache only)
+
+  @classmethod
+  def make(cls, tokens: jax.Array, target_mask: jax.Array, action_mask: jax.Array, rng: jax.Array,
+           mask_token_id: int, plan_only: bool) -> "DecodeState":
+    batch = tokens.shape[0]
+    tokens = jnp.where(target_mask, mask_token_id, tokens).astype(jnp.int32)
+    done_mask = action_mask if plan_only else target_mask
+    return cls(
+        tokens=tokens, step=jnp.zeros((), jnp.int32), rng=rng, done=~jnp.any(done_mask, axis=1),
+        stage=jnp.full((batch,), -1, jnp.int32), stage_step=jnp.zeros((batch,), jnp.int32),
+        unmask_step=jnp.full(tokens.shape, -1, jnp.int32), steps_to_trajectory=jnp.zeros((batch,), jnp.int32),
+        total_steps=jnp.zeros((batch,), jnp.int32))
+
+
+@struct.dataclass
+class DecodePlan:
+  """Per-batch constants of a decode: which positions are targets, their stages and each stage's step budget."""
+
+  target_mask: jax.Array  # bool [b, T]
+  action_mask: jax.Array  # bool [b, T]
+  stage_of_position: jax.Array  # int32 [b, T] (meaningful on targets)
+  first_stage_steps: jax.Array  # int32 [b] S_0
+  later_stage_steps: jax.Array  # int32 [b] S_g for g >= 1
+
+
+@struct.dataclass
+class DecodeOutput:
+  token_ids: jax.Array  # int32 [b, T]
+  action_codes: jax.Array  # int32 [b, N_a] codebook ids
+  reasoning_ids: jax.Array  # int32 [b, R] (still masked in plan_only mode)
+  steps_to_trajectory: jax.Array  # int32 [b] forward passes until the trajectory was complete
+  total_steps: jax.Array  # int32 [b] forward passes until the sample was done
+  unmask_step: jax.Array  # int32 [b, T] step at which each position was unmasked (-1: not a target / not yet)
+
+
+def validate_config(config: DecodeConfig) -> None:
+  """Raises ConfigError naming the first bad decode.* field."""
+  if config.policy not in POLICIES:
+    raise ConfigError(f"decode.policy must be one of {', '.join(POLICIES)}, got {config.policy!r}")
+  if config.schedule not in SCHEDULES:
+    raise ConfigError(f"decode.schedule must be one of {', '.join(SCHEDULES)}, got {config.schedule!r}")
+  if config.steps < 1:
+    raise ConfigError(f"decode.steps must be >= 1, got {config.steps}")
+  if config.action_steps < 0:
+    raise ConfigError(f"decode.action_steps must be >= 0, got {config.action_steps}")
+  if config.block_length < 1:
+    raise ConfigError(f"decode.block_length must be >= 1, got {config.block_length}")
+  if not 0.0 <= config.threshold <= 1.0:
+    raise ConfigError(f"decode.threshold must be in [0, 1], got {config.threshold}")
+  if config.temperature < 0.0:
+    raise ConfigError(f"decode.temperature must be >= 0, got {config.temperature}")
+
+
+def make_plan(action_mask: jax.Array, reasoning_mask: jax.Array, config: DecodeConfig) -> DecodePlan:
+  """The stages of every target position and each stage's step budget (fixed schedule)."""
+  action_mask = action_mask.astype(bool)
+  target_mask = action_mask | reasoning_mask.astype(bool)
+  num_actions = jnp.sum(action_mask, axis=1).astype(jnp.int32)  # [b]
+  num_targets = jnp.sum(target_mask, axis=1).astype(jnp.int32)  # [b]
+  steps = jnp.int32(config.steps)
+  if config.policy == "action_priority":
+    stage = jnp.where(action_mask, 0, 1).astype(jnp.int32)
+    has_reasoning = num_targets > num_actions
+    if config.action_steps > 0:
+      first = jnp.full_like(num_actions, config.action_steps)
+    else:  # proportional share of the steps, rounded half up, leaving the reasoning at least one
+      first = (steps * num_actions + num_targets // 2) // jnp.maximum(num_targets, 1)
+      first = jnp.where(has_reasoning, jnp.clip(first, 1, jnp.maximum(steps - 1, 1)), steps)
+    later = jnp.maximum(steps - first, 1)
+  elif config.policy == "global_confidence":
+    stage = jnp.zeros(target_mask.shape, jnp.int32)
+    first = later = jnp.full_like(num_actions, config.steps)
+  else:  # semi_ar: blocks of block_length target positions in position order
+    rank = jnp.cumsum(target_mask, axis=1, dtype=jnp.int32) - 1  # [b, T]
+    stage = jnp.maximum(rank, 0) // config.block_length
+    num_blocks = (num_targets + config.block_length - 1) // config.block_length
+    first = later = jnp.maximum(steps // jnp.maximum(num_blocks, 1), 1)
+  return DecodePlan(target_mask=target_mask, action_mask=action_mask, stage_of_position=stage,
+                    first_stage_steps=first.astype(jnp.int32), later_stage_steps=later.astype(jnp.int32))
+
+
+def _choose(logits: jax.Array, key: jax.Array, temperature: float) -> tuple[jax.Array, jax.Array]:
+  """(chosen ids int32 [...], confidence float32 [...]) from logits float32 [..., V] (-inf rows excluded)."""
+  scores = logits
+  if temperature > 0.0:
+    scores = logits + temperature * jax.random.gumbel(key, logits.shape, jnp.float32)
+  choice = jnp.argmax(scores, axis=-1).astype(jnp.int32)
+  chosen_logit = jnp.take_along_axis(logits, choice[..., None], axis=-1)[..., 0]
+  confidence = jnp.exp(chosen_logit - jax.nn.logsumexp(logits, axis=-1))
+  return choice, confidence
+
+
+def decode_step(state: DecodeState, text_logits: jax.Array, action_logits: jax.Array, plan: DecodePlan,
+                config: DecodeConfig, layout: TokenLayout) -> DecodeState:
+  """Unmasks this step's tokens given the logits of the current tokens (one forward pass)."""
+  key_text, key_action = jax.random.split(jax.random.fold_in(state.rng, state.step))
+  text_logits = text_logits.astype(jnp.float32).at[..., layout.mask_token_id].set(-jnp.inf)
+  text_choice, text_confidence = _choose(text_logits, key_text, config.temperature)  # [b, T]
+  code_choice, action_confidence = _choose(action_logits.astype(jnp.float32), key_action, config.temperature)
+  is_action = plan.action_mask
+  proposal = jnp.where(is_action, layout.vocab_size + code_choice, text_choice)  # int32 [b, T]
+  confidence = jnp.where(is_action, action_confidence, text_confidence)  # float32 [b, T]
+
+  masked = plan.target_mask & (state.tokens == layout.mask_token_id)  # [b, T]
+  no_stage = jnp.iinfo(jnp.int32).max
+  stage = jnp.min(jnp.where(masked, plan.stage_of_position, no_stage), axis=1)  # [b] lowest unfinished stage
+  candidates = masked & (plan.stage_of_position == stage[:, None])
+  num_candidates = jnp.sum(candidates, axis=1).astype(jnp.int32)
+  scored = jnp.where(candidates, confidence, -jnp.inf)
+  order = jnp.argsort(-scored, axis=1, stable=True)  # ties: lower position first
+  rank = jnp.argsort(order, axis=1)  # [b, T] rank of each position by confidence
+
+  stage_step = jnp.where(stage == state.stage, state.stage_step, 0)
+  if config.schedule == "fixed":
+    stage_size = jnp.sum(plan.target_mask & (plan.stage_of_position == stage[:, None]), axis=1).astype(jnp.int32)
+    stage_steps = jnp.where(stage == 0, plan.first_stage_steps, plan.later_stage_steps)
+    stage_steps = jnp.clip(stage_steps, 1, jnp.maximum(stage_size, 1))
+    count = stage_size // stage_steps + (stage_step < stage_size % stage_steps)
+    count = jnp.where(stage_step >= stage_steps - 1, num_candidates, jnp.minimum(count, num_candidates))
+    selected = candidates & (rank < count[:, None])
+  else:
+    selected = candidates & ((scored >= config.threshold) | (rank == 0))
+  active = ~state.done
+  selected = selected & active[:, None]
+
+  tokens = jnp.where(selected, proposal, state.tokens)
+  unmask_step = jnp.where(selected, state.step, state.unmask_step)
+  still_masked = tokens == layout.mask_token_id
+  actions_complete = ~jnp.any(plan.action_mask & still_masked, axis=1)
+  targets_complete = ~jnp.any(plan.target_mask & still_masked, axis=1)
+  finished = actions_complete if config.plan_only else targets_complete
+  steps_done = state.step + 1
+  return state.replace(
+      tokens=tokens, step=steps_done, done=state.done | finished,
+      stage=jnp.where(active, stage, state.stage), stage_step=jnp.where(active, stage_step + 1, state.stage_step),
+      unmask_step=unmask_step,
+      steps_to_trajectory=jnp.where(active & actions_complete & (state.steps_to_trajectory == 0), steps_done,
+                                    state.steps_to_trajectory),
+      total_steps=jnp.where(active & finished, steps_done, state.total_steps))
+
+
+def decode(forward: Union[ForwardFn, CachedForward], token_ids: jax.Array, action_mask: jax.Array,
+           reasoning_mask: jax.Array, rng: jax.Array, *, config: DecodeConfig, layout: TokenLayout) -> DecodeOutput:
+  """Decodes the target positions of a batch (traceable: call it under jit, or use make_decoder).
+
+  Args:
+    forward: logits of the current tokens, or a CachedForward when config.prefix_cache.
+    token_ids: int32 [b, T] the sequence; target positions are overwritten with the mask token.
+    action_mask, reasoning_mask: bool [b, T] (the attention/condition masks are closed over by ``forward``).
+    rng: a key (used only when config.temperature > 0).
+  """
+  validate_config(config)
+  plan = make_plan(action_mask, reasoning_mask, config)
+  state = DecodeState.make(token_ids, plan.target_mask, plan.action_mask, rng, layout.mask_token_id,
+                           config.plan_only)
+  max_steps = token_ids.shape[1] + 1  # every step unmasks >= 1 token per unfinished sample
+  start = layout.condition_length
+
+  if config.prefix_cache:
+    if not isinstance(forward, CachedForward):
+      raise ConfigError("decode.prefix_cache=true needs a CachedForward (mvlad_jax.diffusion.forwards)")
+    text_logits, action_logits, cache = forward.full(state.tokens)
+    state = decode_step(state, text_logits, action_logits, plan, config, layout).replace(cache=cache)
+
+    def logits_of(s: DecodeState) -> tuple[jax.Array, jax.Array]:
+      text_suffix, action_suffix = forward.suffix(s.cache, s.tokens[:, start:])
+      pad = ((0, 0), (start, 0), (0, 0))  # prefix positions are never candidates
+      return jnp.pad(text_suffix, pad), jnp.pad(action_suffix, pad)
+  else:
+    def logits_of(s: DecodeState) -> tuple[jax.Array, jax.Array]:
+      if isinstance(forward, CachedForward):  # exact decoding with a cache-capable forward
+        return forward.full(s.tokens)[:2]
+      return forward(s.tokens)
+
+  def cond(s: DecodeState) -> jax.Array:
+    return (s.step < max_steps) & ~jnp.all(s.done)
+
+  def body(s: DecodeState) -> DecodeState:
+    text_logits, action_logits = logits_of(s)
+    return decode_step(s, text_logits, action_logits, plan, config, layout)
+
+  state = jax.lax.while_loop(cond, body, state)
+  actions = state.tokens[:, start:start + layout.num_actions]
+  return DecodeOutput(
+      token_ids=state.tokens, action_codes=actions - layout.vocab_size,
+      reasoning_ids=state.tokens[:, start + layout.num_actions:], steps_to_trajectory=state.steps_to_trajectory,
+      total_steps=state.total_steps, unmask_step=state.unmask_step)
+
+
+def make_decoder(build_forward: Callable[[Any, dict], Union[ForwardFn, CachedForward]], config: DecodeConfig,
+                 layout: TokenLayout) -> Callable[[Any, dict, jax.Array], DecodeOutput]:
+  """A jitted ``decode_batch(forward_args, batch, rng) -> DecodeOutput``.
+
+  ``build_forward(forward_args, batch)`` runs inside the trace and returns the forward (e.g. merging an nnx graphdef
+  with the state in forward_args and closing over the batch's attention mask and images), so weights and batches are
+  arguments, not constants. ``batch`` holds at least token_ids, action_mask and reasoning_mask.
+  """
+  validate_config(config)
+
+  @jax.jit
+  def decode_batch(forward_args: Any, batch: dict, rng: jax.Array) -> DecodeOutput:
+    return decode(build_forward(forward_args, batch), batch["token_ids"], batch["action_mask"], batch["reasoning_mask"],
+                  rng, config=config, layout=layout)
+
+  return decode_batch

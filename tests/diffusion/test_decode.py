@@ -1,0 +1,199 @@
+"""The while_loop decoder against the step-by-step Python reference, and its invariants over 1,000+ decodes."""
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from mvlad_jax.config import DecodeConfig, load_config
+from mvlad_jax.diffusion.decode import TokenLayout, make_decoder, validate_config
+from mvlad_jax.diffusion.forwards import llada_build_forward, llada_cached_forward, llada_forward
+from mvlad_jax.errors import ConfigError
+from mvlad_jax.models.llada import LLaDA
+
+from tests.diffusion.reference_decode import reference_decode
+
+REPO = Path(__file__).resolve().parents[2]
+CONFIG = load_config(REPO / "configs" / "tiny.py")
+MODEL = CONFIG.model
+LAYOUT = TokenLayout(vocab_size=MODEL.vocab_size, num_codes=MODEL.extra_vocab_size,
+                     mask_token_id=MODEL.mask_token_id, condition_length=CONFIG.data.max_instruction_tokens,
+                     num_actions=CONFIG.action.num_waypoints)
+REASONING = CONFIG.data.max_reasoning_tokens
+
+
+def make_batch(seed: int, batch: int, reasoning: int = REASONING) -> dict:
+  """A batch in the sequences.py layout: [chat instruction | EOS pads (not attended)] [N_a actions] [reasoning]."""
+  rng = np.random.default_rng(seed)
+  cond, num_actions = LAYOUT.condition_length, LAYOUT.num_actions
+  length = cond + num_actions + reasoning
+  token_ids = rng.integers(7, MODEL.vocab_size, (batch, length)).astype(np.int32)
+  lengths = rng.integers(4, cond + 1, batch)
+  positions = np.arange(length)
+  attention_mask = ~((positions[None] >= lengths[:, None]) & (positions[None] < cond))
+  token_ids[~attention_mask] = MODEL.eos_token_id
+  condition_mask = positions[None] < lengths[:, None]
+  action_mask = np.broadcast_to((positions >= cond) & (positions < cond + num_actions), (batch, length))
+  reasoning_mask = np.broadcast_to(positions >= cond + num_actions, (batch, length))
+  return dict(token_ids=token_ids, attention_mask=attention_mask, condition_mask=condition_mask,
+              action_mask=action_mask.copy(), reasoning_mask=reasoning_mask.copy())
+
+
+def make_model(seed: int, sharpen: float = 1.0) -> LLaDA:
+  """The tiny backbone with random weights; ``sharpen`` scales the heads so confidences spread over (0, 1)."""
+  model = LLaDA(MODEL, CONFIG.lora, rngs=nnx.Rngs(seed))
+  model.lm_head[...] = model.lm_head[...] * sharpen
+  model.extra_head[...] = model.extra_head[...] * sharpen
+  return model
+
+
+@pytest.fixture(scope="module")
+def sharp_model():
+  return make_model(0, sharpen=40.0)
+
+
+def numpy_forward(model: LLaDA, attention_mask: np.ndarray):
+  """The reference's forward: the same weights, one jitted call per step."""
+
+  @jax.jit
+  def logits(tokens, mask):
+    return llada_forward(model, mask)(tokens)
+
+  def forward(tokens: np.ndarray):
+    text, action = logits(jnp.asarray(tokens), jnp.asarray(attention_mask))
+    return np.asarray(text), np.asarray(action)
+
+  return forward
+
+
+def run_decoder(model: LLaDA, batch: dict, config: DecodeConfig, seed: int = 0):
+  graphdef, state = nnx.split(model)
+  decoder = make_decoder(llada_build_forward(graphdef, cached=config.prefix_cache,
+                                             condition_length=LAYOUT.condition_length), config, LAYOUT)
+  out = decoder(state, {k: jnp.asarray(v) for k, v in batch.items()}, jax.random.key(seed))
+  return jax.tree.map(np.asarray, out)
+
+
+CASES = [
+    DecodeConfig(policy="action_priority", steps=8),
+    DecodeConfig(policy="action_priority", steps=8, temperature=0.7),
+    DecodeConfig(policy="action_priority", steps=10, action_steps=3, schedule="threshold", threshold=0.6),
+    DecodeConfig(policy="action_priority", steps=6, plan_only=True, temperature=1.0),
+    DecodeConfig(policy="global_confidence", steps=7),
+    DecodeConfig(policy="global_confidence", steps=7, schedule="threshold", threshold=0.5, temperature=0.5),
+    DecodeConfig(policy="semi_ar", steps=12, block_length=16),
+    DecodeConfig(policy="semi_ar", steps=4, block_length=8, schedule="threshold", threshold=0.7, temperature=0.8),
+]
+
+
+@pytest.mark.parametrize("config", CASES, ids=lambda c: f"{c.policy}-{c.schedule}-t{c.temperature}-p{c.plan_only}")
+def test_while_loop_equals_python_reference(sharp_model, config):
+  batch = make_batch(1, 4)
+  out = run_decoder(sharp_model, batch, config, seed=3)
+  ref = reference_decode(numpy_forward(sharp_model, batch["attention_mask"]), batch["token_ids"],
+                         batch["action_mask"], batch["reasoning_mask"], jax.random.key(3), config,
+                         vocab_size=MODEL.vocab_size, mask_token_id=MODEL.mask_token_id)
+  np.testing.assert_array_equal(out.token_ids, ref.tokens)
+  np.testing.assert_array_equal(out.unmask_step, ref.unmask_step)
+  np.testing.assert_array_equal(out.steps_to_trajectory, ref.steps_to_trajectory)
+  np.testing.assert_array_equal(out.total_steps, ref.total_steps)
+  cond, n_a = LAYOUT.condition_length, LAYOUT.num_actions
+  np.testing.assert_array_equal(out.action_codes, ref.tokens[:, cond:cond + n_a] - MODEL.vocab_size)
+  np.testing.assert_array_equal(out.reasoning_ids, ref.tokens[:, cond + n_a:])
+  if config.schedule == "threshold":  # the sharpened heads make the threshold commit several tokens in some steps
+    assert ref.total_steps.max() < int(batch["action_mask"][0].sum() + batch["reasoning_mask"][0].sum())
+
+
+def test_stage_one_layout_without_reasoning(sharp_model):
+  config = DecodeConfig(policy="action_priority", steps=4)
+  batch = make_batch(2, 3, reasoning=0)
+  out = run_decoder(sharp_model, batch, config)
+  ref = reference_decode(numpy_forward(sharp_model, batch["attention_mask"]), batch["token_ids"],
+                         batch["action_mask"], batch["reasoning_mask"], jax.random.key(0), config,
+                         vocab_size=MODEL.vocab_size, mask_token_id=MODEL.mask_token_id)
+  np.testing.assert_array_equal(out.token_ids, ref.tokens)
+  assert out.reasoning_ids.shape == (3, 0)
+  assert (out.steps_to_trajectory == 4).all() and (out.total_steps == 4).all()  # 6 actions over 4 steps
+
+
+def check_valid(out, batch: dict, policy: str) -> None:
+  """Every target holds a token of its modality; the rest is untouched; action-priority order."""
+  tokens, action, reasoning = out.token_ids, batch["action_mask"], batch["reasoning_mask"]
+  target = action | reasoning
+  assert not (tokens[target] == MODEL.mask_token_id).any()
+  assert ((tokens[action] >= MODEL.vocab_size) & (tokens[action] < MODEL.vocab_size + MODEL.extra_vocab_size)).all()
+  assert ((tokens[reasoning] >= 0) & (tokens[reasoning] < MODEL.vocab_size)).all()
+  np.testing.assert_array_equal(tokens[~target], batch["token_ids"][~target])
+  assert ((out.action_codes >= 0) & (out.action_codes < MODEL.extra_vocab_size)).all()
+  assert (out.unmask_step[target] >= 0).all() and (out.unmask_step[~target] == -1).all()
+  if policy == "action_priority":
+    last_action = np.where(action, out.unmask_step, -1).max(axis=1)
+    first_reasoning = np.where(reasoning, out.unmask_step, np.iinfo(np.int32).max).min(axis=1)
+    assert (last_action < first_reasoning).all()
+    assert (out.steps_to_trajectory == last_action + 1).all()
+  assert (out.steps_to_trajectory <= out.total_steps).all()
+
+
+@pytest.mark.parametrize("policy,schedule", [("action_priority", "fixed"), ("global_confidence", "threshold")])
+def test_thousand_decodes_are_valid(policy, schedule):
+  """8 random models x 128 samples, greedy and sampled: never a mask or an out-of-modality id at a target."""
+  config = DecodeConfig(policy=policy, steps=8, schedule=schedule, threshold=0.3, temperature=1.0)
+  graphdef, _ = nnx.split(make_model(0))
+  decoder = make_decoder(llada_build_forward(graphdef), config, LAYOUT)
+  greedy = make_decoder(llada_build_forward(graphdef), dataclasses.replace(config, temperature=0.0), LAYOUT)
+  decodes = 0
+  for seed in range(8):
+    batch = make_batch(100 + seed, 128)
+    _, state = nnx.split(make_model(seed, sharpen=1.0 + 10.0 * seed))
+    run = decoder if seed % 2 else greedy
+    out = jax.tree.map(np.asarray, run(state, {k: jnp.asarray(v) for k, v in batch.items()}, jax.random.key(seed)))
+    check_valid(out, batch, policy)
+    decodes += len(batch["token_ids"])
+  assert decodes >= 1000
+
+
+def test_action_priority_finishes_trajectory_before_global_confidence(sharp_model):
+  batch = make_batch(5, 16)
+  priority = run_decoder(sharp_model, batch, DecodeConfig(policy="action_priority", steps=16))
+  global_ = run_decoder(sharp_model, batch, DecodeConfig(policy="global_confidence", steps=16))
+  # 6 actions take a proportional 3 of the 16 steps; the global schedule reaches all 6 only later.
+  assert (priority.steps_to_trajectory == 3).all()
+  assert (priority.total_steps == 16).all() and (global_.total_steps == 16).all()
+  assert global_.steps_to_trajectory.mean() > priority.steps_to_trajectory.mean()
+  plan = run_decoder(sharp_model, batch, DecodeConfig(policy="action_priority", steps=16, plan_only=True))
+  np.testing.assert_array_equal(plan.action_codes, priority.action_codes)
+  assert (plan.total_steps == 3).all() and (plan.reasoning_ids == MODEL.mask_token_id).all()
+
+
+def test_prefix_cache_suffix_matches_full_forward_with_fresh_keys(sharp_model):
+  """With keys/values of the current tokens, the suffix pass equals the full pass (the cache is only stale)."""
+  batch = make_batch(6, 2)
+  tokens, mask = jnp.asarray(batch["token_ids"]), jnp.asarray(batch["attention_mask"])
+  cached = llada_cached_forward(sharp_model, mask, LAYOUT.condition_length)
+  text, action, cache = cached.full(tokens)
+  text_suffix, action_suffix = cached.suffix(cache, tokens[:, LAYOUT.condition_length:])
+  np.testing.assert_allclose(text_suffix, text[:, LAYOUT.condition_length:], rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(action_suffix, action[:, LAYOUT.condition_length:], rtol=1e-4, atol=1e-4)
+
+
+def test_prefix_cache_decode_is_valid_and_keeps_the_schedule(sharp_model):
+  batch = make_batch(7, 8)
+  config = DecodeConfig(policy="action_priority", steps=8)
+  exact = run_decoder(sharp_model, batch, config)
+  cached = run_decoder(sharp_model, batch, dataclasses.replace(config, prefix_cache=True))
+  check_valid(cached, batch, "action_priority")
+  np.testing.assert_array_equal(cached.steps_to_trajectory, exact.steps_to_trajectory)
+  first = exact.unmask_step == 0  # the first step runs the full, exact forward
+  np.testing.assert_array_equal(cached.token_ids[first], exact.token_ids[first])
+  np.testing.assert_array_equal(cached.unmask_step == 0, first)
+
+
+@pytest.mark.parametrize("field,value", [("policy", "beam"), ("schedule", "cosine"), ("steps", 0),
+                                         ("threshold", 1.5), ("temperature", -1.0), ("block_length", 0)])
+def test_bad_decode_config_names_the_field(field, value):
+  with pytest.raises(ConfigError, match=f"decode.{field}"):
+    validate_config(dataclasses.replace(DecodeConfig(), **{field: value}))
