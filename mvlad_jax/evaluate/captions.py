@@ -1,0 +1,127 @@
+"""Caption metrics for Nu-X explanations: BLEU-1..4, METEOR, ROUGE-L and CIDEr from pycocoevalcap.
+
+The COCO caption protocol (Hint-AD / Nu-X): both sides are tokenised by the Stanford PTBTokenizer (lower case,
+punctuation removed), then Bleu(4) ("closest" reference length), Meteor 1.5, Rouge-L and CIDEr-D score the corpus.
+Narration and reasoning are scored separately, each against its single Nu-X reference. Scores are pycocoevalcap's raw
+values (fractions in [0, 1]; CIDEr on its own scale); papers usually print them x100.
+
+pycocoevalcap's Bleu prints its statistics to stdout and Meteor starts a Java process (~7 s); ``CaptionScorer`` keeps
+one Meteor process for all the corpora it scores and keeps stdout clean.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+from typing import Any, Mapping, Optional, Sequence
+
+from mvlad_jax.errors import DataError
+
+CAPTION_METRICS = ("bleu_1", "bleu_2", "bleu_3", "bleu_4", "meteor", "rouge_l", "cider")
+NUX_PARTS = ("narration", "reasoning")
+_EXPLANATION = re.compile(r"^\s*narration\s*:\s*(?P<narration>.*?)\s*(?:reasoning\s*:\s*(?P<reasoning>.*))?$",
+                          re.IGNORECASE | re.DOTALL)
+
+
+def format_explanation(narration: str, reasoning: str) -> str:
+  """The Nu-X target text: "Narration: ... Reasoning: ..."."""
+  return f"Narration: {narration.strip()} Reasoning: {reasoning.strip()}"
+
+
+def split_explanation(text: str) -> tuple[str, str]:
+  """"Narration: A Reasoning: B" -> (A, B). Without the "Narration:" header the whole text is the narration and
+  the reasoning is empty; without "Reasoning:" the reasoning is empty (a truncated output scores what it has)."""
+  match = _EXPLANATION.match(text)
+  if match is None:
+    lower = text.lower()
+    cut = lower.find("reasoning:")
+    if cut < 0:
+      return text.strip(), ""
+    return text[:cut].strip(), text[cut + len("reasoning:"):].strip()
+  return match.group("narration").strip(), (match.group("reasoning") or "").strip()
+
+
+class CaptionScorer:
+  """Scores corpora of candidate captions against references; holds one METEOR process (close() or ``with``)."""
+
+  def __init__(self, meteor: Optional[Any] = None):
+    self._meteor = meteor
+    self._owns_meteor = meteor is None
+
+  def __enter__(self) -> "CaptionScorer":
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self.close()
+
+  def close(self) -> None:
+    if self._owns_meteor and self._meteor is not None:
+      meteor, self._meteor = self._meteor, None
+      with meteor.lock:  # Meteor.__del__ repeats these later; on a reaped process they are no-ops
+        meteor.meteor_p.stdin.close()
+        meteor.meteor_p.kill()
+        meteor.meteor_p.wait()
+
+  def _meteor_scorer(self):
+    if self._meteor is None:
+      from pycocoevalcap.meteor.meteor import Meteor
+      self._meteor = Meteor()
+    return self._meteor
+
+  def score(self, references: Mapping[str, str | Sequence[str]], candidates: Mapping[str, str]) -> dict[str, float]:
+    """Corpus scores of ``candidates`` (id -> text) against ``references`` (id -> text or list of texts).
+
+    Every reference id needs a candidate (an empty string is allowed and scores 0); extra candidates are an error.
+    Returns {bleu_1..bleu_4, meteor, rouge_l, cider, num_captions}.
+    """
+    from pycocoevalcap.bleu.bleu import Bleu
+    from pycocoevalcap.cider.cider import Cider
+    from pycocoevalcap.rouge.rouge import Rouge
+    from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
+
+    missing = [key for key in references if key not in candidates]
+    extra = [key for key in candidates if key not in references]
+    if missing or extra:
+      which = f"no candidate for {missing[0]!r}" if missing else f"no reference for {extra[0]!r}"
+      raise DataError(f"caption scoring: {which} ({len(missing)} missing, {len(extra)} extra)")
+    if not references:
+      return {**{name: None for name in CAPTION_METRICS}, "num_captions": 0}
+    # One tokenizer run (one Java start) for both sides: references under ids 2i, candidates under 2i + 1.
+    keys = list(references)
+    captions = {2 * i: [{"caption": text} for text in _as_list(references[key])] for i, key in enumerate(keys)}
+    captions.update({2 * i + 1: [{"caption": candidates[key]}] for i, key in enumerate(keys)})
+    tokens = PTBTokenizer().tokenize(captions)
+    gts_tokens = {i: tokens[2 * i] for i in range(len(keys))}
+    res_tokens = {i: tokens[2 * i + 1] for i in range(len(keys))}
+    with contextlib.redirect_stdout(io.StringIO()):  # Bleu prints its n-gram statistics
+      bleu, _ = Bleu(4).compute_score(gts_tokens, res_tokens)
+    meteor, _ = self._meteor_scorer().compute_score(gts_tokens, res_tokens)
+    rouge, _ = Rouge().compute_score(gts_tokens, res_tokens)
+    cider, _ = Cider().compute_score(gts_tokens, res_tokens)
+    values = list(bleu) + [meteor, rouge, cider]
+    scores = {name: float(value) for name, value in zip(CAPTION_METRICS, values)}
+    scores["num_captions"] = len(keys)
+    return scores
+
+  def score_nux(self, references: Mapping[str, Mapping[str, str]], explanations: Mapping[str, str]
+                ) -> dict[str, float]:
+    """Nu-X scores: references token -> {"narration", "reasoning"}, explanations token -> generated text.
+
+    The generated text is split by ``split_explanation``; tokens without an explanation are an error. Returns
+    {narration_bleu_4, ..., reasoning_cider, num_explanations}.
+    """
+    out: dict[str, Any] = {}
+    for part_index, part in enumerate(NUX_PARTS):
+      part_references = {token: entry[part] for token, entry in references.items()}
+      part_candidates = {token: split_explanation(text)[part_index] for token, text in explanations.items()}
+      for name, value in self.score(part_references, part_candidates).items():
+        if name != "num_captions":
+          out[f"{part}_{name}"] = value
+    out["num_explanations"] = len(references)
+    return out
+
+
+def _as_list(text: str | Sequence[str]) -> list[str]:
+  return [text] if isinstance(text, str) else list(text)
+
