@@ -1,0 +1,166 @@
+"""Per-sample token sequences with fixed shapes: [instruction slot (I); N_a action tokens; reasoning slot (R)].
+
+Glossary (interfaces.md section 4): I = data.max_instruction_tokens, N_a = action.num_waypoints, R =
+data.max_reasoning_tokens in stage 2 and 0 in stage 1, T = I + N_a + R.
+- Instruction slot: LLaDA's chat template around the instruction text, right-padded with EOS that are NOT attended.
+  Too long: content tokens are cut from the end (the template's closing tokens stay) and counted in ``truncations``.
+- Action slot at I .. I+N_a-1: ``text_vocab_size + code``. A future step that is not valid (only when a caller builds
+  samples without a full future, e.g. evaluation) holds the mask token: never a made-up code.
+- Reasoning slot at I+N_a ..: drive samples "Narration: ... Reasoning: ..." (nux.target_text), QA samples the answer
+  (qa.py); then EOS up to R. EOS padding is attended and is a target (LLaDA SFT).
+Masks (bool [T]): attention_mask (False only on instruction padding), condition_mask (real instruction tokens),
+action_mask, reasoning_mask. ``task``: 0 drive / explain, 1 QA.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+from typing import Optional, Protocol
+
+import numpy as np
+
+from mvlad_jax.data import nux, qa
+from mvlad_jax.data.tokenizer import BOS, END_HEADER, EOT, START_HEADER, special_ids
+from mvlad_jax.errors import DataError
+
+COMMAND_TEXT = ("turn left", "turn right", "go straight")  # ids 0 left, 1 right, 2 straight
+TASK_DRIVE, TASK_QA = 0, 1
+PROMPT_PREFIX = f"{BOS}{START_HEADER}user{END_HEADER}\n\n"
+PROMPT_SUFFIX = f"{EOT}{START_HEADER}assistant{END_HEADER}\n\n"
+
+
+class ActionEncoder(Protocol):
+  def __call__(self, waypoints: np.ndarray) -> np.ndarray:
+    """float32 [N_a, 2] ego-frame waypoints -> int [N_a] codes."""
+
+
+def codebook_encoder(codebook) -> ActionEncoder:
+  """An ActionEncoder over a mvlad_jax.actions.codebook.Codebook."""
+  from mvlad_jax.actions.codebook import encode_trajectory
+  return lambda waypoints: np.asarray(encode_trajectory(codebook, waypoints))
+
+
+@dataclasses.dataclass(frozen=True)
+class SequenceLayout:
+  instruction_tokens: int
+  num_actions: int
+  reasoning_tokens: int  # 0 = stage 1 (no reasoning slot)
+  text_vocab_size: int
+  num_codes: int
+
+  @classmethod
+  def from_config(cls, config, stage: Optional[int] = None) -> "SequenceLayout":
+    stage = config.train.stage if stage is None else stage
+    return cls(instruction_tokens=config.data.max_instruction_tokens, num_actions=config.action.num_waypoints,
+               reasoning_tokens=config.data.max_reasoning_tokens if stage == 2 else 0,
+               text_vocab_size=config.model.vocab_size, num_codes=config.action.num_codes)
+
+  @property
+  def length(self) -> int:
+    return self.instruction_tokens + self.num_actions + self.reasoning_tokens
+
+  @property
+  def action_start(self) -> int:
+    return self.instruction_tokens
+
+  @property
+  def reasoning_start(self) -> int:
+    return self.instruction_tokens + self.num_actions
+
+
+def instruction_text(command: int, speed: float, acceleration: float, yaw_rate: float, past_waypoints: np.ndarray,
+                     past_valid: np.ndarray) -> str:
+  """The drive instruction: command, ego state and the valid past waypoints (oldest first), two decimals."""
+  points = " ".join(f"({x:.2f}, {y:.2f})" for (x, y), ok in zip(np.asarray(past_waypoints), past_valid) if ok)
+  return (f"Command: {COMMAND_TEXT[int(command)]}. Speed: {speed:.2f} m/s. Acceleration: {acceleration:.2f} m/s2. "
+          f"Yaw rate: {yaw_rate:.3f} rad/s. Past waypoints: {points or 'none'}.")
+
+
+class SequenceBuilder:
+  """Builds the token/mask arrays of one sample; counts truncations (``truncations``, a Counter)."""
+
+  def __init__(self, tokenizer, layout: SequenceLayout, encode_actions: ActionEncoder):
+    self.tokenizer = tokenizer
+    self.layout = layout
+    self.encode_actions = encode_actions
+    self.ids = special_ids(tokenizer)
+    self.suffix_ids = self._encode(PROMPT_SUFFIX)
+    self.truncations: collections.Counter = collections.Counter()
+
+  def _encode(self, text: str) -> list[int]:
+    return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+
+  def prompt_ids(self, instruction: str) -> list[int]:
+    """The chat-templated instruction, cut to the instruction slot if needed (the template's end is kept)."""
+    ids = self._encode(PROMPT_PREFIX + instruction.strip() + PROMPT_SUFFIX)
+    limit = self.layout.instruction_tokens
+    if len(ids) > limit:
+      self.truncations["instruction"] += 1
+      ids = ids[:limit - len(self.suffix_ids)] + self.suffix_ids
+    return ids
+
+  def action_ids(self, future_waypoints: np.ndarray, future_valid: np.ndarray) -> np.ndarray:
+    codes = np.asarray(self.encode_actions(np.asarray(future_waypoints, np.float32)), np.int64).reshape(-1)
+    if codes.shape != (self.layout.num_actions,):
+      raise DataError(f"action encoder returned shape {codes.shape}, expected ({self.layout.num_actions},)")
+    if codes.min() < 0 or codes.max() >= self.layout.num_codes:
+      raise DataError(f"action code out of range [0, {self.layout.num_codes}): {codes.tolist()}")
+    ids = self.layout.text_vocab_size + codes
+    return np.where(np.asarray(future_valid, bool), ids, self.ids.mask).astype(np.int32)
+
+  def reasoning_ids(self, text: str) -> list[int]:
+    ids = self._encode(text) + [self.ids.eos]
+    if len(ids) > self.layout.reasoning_tokens:
+      self.truncations["reasoning"] += 1
+      ids = ids[:self.layout.reasoning_tokens]
+    return ids
+
+  def build(self, instruction: str, future_waypoints: np.ndarray, future_valid: np.ndarray,
+            reasoning: Optional[str], task: int) -> dict[str, np.ndarray]:
+    """The sequence arrays for one sample (reasoning is ignored in stage-1 layouts)."""
+    layout = self.layout
+    token_ids = np.full(layout.length, self.ids.eos, np.int32)
+    attention_mask = np.ones(layout.length, bool)
+    condition_mask = np.zeros(layout.length, bool)
+    action_mask = np.zeros(layout.length, bool)
+    reasoning_mask = np.zeros(layout.length, bool)
+    prompt = self.prompt_ids(instruction)
+    token_ids[:len(prompt)] = prompt
+    condition_mask[:len(prompt)] = True
+    attention_mask[len(prompt):layout.instruction_tokens] = False
+    token_ids[layout.action_start:layout.reasoning_start] = self.action_ids(future_waypoints, future_valid)
+    action_mask[layout.action_start:layout.reasoning_start] = True
+    if layout.reasoning_tokens:
+      if reasoning is None:
+        raise DataError("stage-2 layout needs a reasoning target for every sample")
+      ids = self.reasoning_ids(reasoning)
+      token_ids[layout.reasoning_start:layout.reasoning_start + len(ids)] = ids
+      reasoning_mask[layout.reasoning_start:] = True
+    return {"token_ids": token_ids, "attention_mask": attention_mask, "condition_mask": condition_mask,
+            "action_mask": action_mask, "reasoning_mask": reasoning_mask, "task": np.int32(task)}
+
+  def build_drive(self, row: dict) -> dict[str, np.ndarray]:
+    """A drive / explain sample from a keyframe store row (reasoning from its Nu-X text)."""
+    speed, acceleration, yaw_rate = (float(v) for v in row["ego_state"])
+    instruction = instruction_text(row["command"], speed, acceleration, yaw_rate, row["past_waypoints"],
+                                   row["past_valid"])
+    reasoning = nux.target_text(row["narration"], row["reasoning"]) if row.get("has_nux") else None
+    if self.layout.reasoning_tokens and reasoning is None:
+      raise DataError(f"keyframe {row.get('sample_token')}: stage 2 needs its Nu-X narration and reasoning")
+    return self.build(instruction, row["future_waypoints"], row["future_valid"], reasoning, TASK_DRIVE)
+
+  def build_qa(self, row: dict, question: str, answer: str) -> dict[str, np.ndarray]:
+    """A QA sample: the question as instruction, the keyframe's actions, the answer as the reasoning target."""
+    if not self.layout.reasoning_tokens:
+      raise DataError("QA samples need the stage-2 layout (a reasoning slot for the answer)")
+    return self.build(qa.question_text(question), row["future_waypoints"], row["future_valid"],
+                      qa.normalize_answer(answer), TASK_QA)
+
+  def decode_reasoning(self, token_ids: np.ndarray) -> str:
+    """The text of a (decoded) sequence's reasoning slot up to its first EOS."""
+    slot = [int(t) for t in np.asarray(token_ids)[self.layout.reasoning_start:]]
+    if self.ids.eos in slot:
+      slot = slot[:slot.index(self.ids.eos)]
+    slot = [t for t in slot if t < self.layout.text_vocab_size and t != self.ids.mask]
+    return self.tokenizer.decode(slot, skip_special_tokens=True).strip()
