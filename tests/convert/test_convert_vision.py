@@ -1,0 +1,149 @@
+"""Vision conversion: HF SigLIP folders (and LLaDA-V) -> our checkpoints -> HF, against transformers' own models."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.numpy import load_file, save_file
+from transformers import SiglipConfig, SiglipModel, SiglipVisionConfig, SiglipVisionModel
+
+import mvlad_jax
+from mvlad_jax.convert import siglip
+from mvlad_jax.errors import CheckpointError
+
+VISION = dict(hidden_size=32, intermediate_size=48, num_hidden_layers=2, num_attention_heads=4, image_size=30,
+              patch_size=8, layer_norm_eps=1e-5)
+
+
+def perturbed(model: torch.nn.Module, seed: int) -> torch.nn.Module:
+  """Norms and biases moved off their init (1 and 0) so a swapped or dropped one shows."""
+  torch.manual_seed(seed)
+  with torch.no_grad():
+    for name, p in model.named_parameters():
+      if name.endswith("bias"):
+        p.copy_(0.3 * torch.randn_like(p))
+      elif "norm" in name:
+        p.copy_(1.0 + 0.3 * torch.randn_like(p))
+  return model.eval()
+
+
+def all_tensors(folder) -> dict[str, np.ndarray]:
+  out = {}
+  for path in sorted(folder.glob("*.safetensors")):
+    out.update(load_file(path))
+  return out
+
+
+@pytest.fixture(scope="module")
+def siglip_folder(tmp_path_factory):
+  """A transformers-5 SiglipVisionModel with its pooling head, saved in two shards."""
+  torch.manual_seed(0)
+  model = perturbed(SiglipVisionModel(SiglipVisionConfig(**VISION)), seed=1)
+  folder = tmp_path_factory.mktemp("hf") / "siglip"
+  model.save_pretrained(folder, max_shard_size="40KB")
+  assert (folder / "model.safetensors.index.json").is_file()
+  return folder, model
+
+
+def test_siglip_folder_converts_loads_and_round_trips(siglip_folder, tmp_path):
+  folder, model = siglip_folder
+  config = siglip.convert_siglip(folder, tmp_path / "ckpt", progress=False)
+  assert (config.vision.num_layers, config.vision.feature_layer, config.vision.param_dtype) == (2, -1, "float32")
+  loaded_config, tower = mvlad_jax.load_checkpoint(tmp_path / "ckpt")
+  assert loaded_config.vision == config.vision
+  pixels = np.random.default_rng(0).uniform(-1, 1, (2, 30, 30, 3)).astype(np.float32)
+  with torch.no_grad():
+    want = model(torch.from_numpy(pixels).permute(0, 3, 1, 2)).last_hidden_state.numpy()
+  got = np.asarray(tower(pixels))
+  assert got.shape == want.shape == (2, 9, 32)
+  assert np.abs(got - want).max() < 1e-4
+
+  siglip.export_siglip(tmp_path / "ckpt", tmp_path / "back", progress=False)
+  original, back = all_tensors(folder), all_tensors(tmp_path / "back")
+  assert sorted(back) == sorted(original)  # the pooling head is carried through
+  for key, value in original.items():
+    assert back[key].dtype == value.dtype and back[key].shape == value.shape, key
+    assert back[key].tobytes() == value.tobytes(), key
+  reloaded = SiglipVisionModel.from_pretrained(tmp_path / "back").eval()
+  with torch.no_grad():
+    again = reloaded(torch.from_numpy(pixels).permute(0, 3, 1, 2))
+    pooled = model(torch.from_numpy(pixels).permute(0, 3, 1, 2)).pooler_output
+  np.testing.assert_array_equal(again.last_hidden_state.numpy(), want)
+  np.testing.assert_array_equal(again.pooler_output.numpy(), pooled.numpy())
+
+
+def test_siglip_model_folder_keeps_the_vision_tower_only(tmp_path):
+  torch.manual_seed(2)
+  text = dict(hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2, vocab_size=50,
+              bos_token_id=0, eos_token_id=1, pad_token_id=1)
+  model = SiglipModel(SiglipConfig(vision_config=dict(VISION, vision_use_head=False), text_config=text))
+  model = perturbed(model, seed=3)
+  model.save_pretrained(tmp_path / "hf")
+  assert any(k.startswith("text_model.") for k in all_tensors(tmp_path / "hf"))
+  siglip.convert_siglip(tmp_path / "hf", tmp_path / "ckpt", progress=False)
+  _, tower = mvlad_jax.load_checkpoint(tmp_path / "ckpt")
+  pixels = np.random.default_rng(1).uniform(-1, 1, (1, 30, 30, 3)).astype(np.float32)
+  with torch.no_grad():
+    want = model.vision_model(torch.from_numpy(pixels).permute(0, 3, 1, 2)).last_hidden_state.numpy()
+  assert np.abs(np.asarray(tower(pixels)) - want).max() < 1e-4
+  siglip.export_siglip(tmp_path / "ckpt", tmp_path / "back", progress=False)
+  original = all_tensors(tmp_path / "hf")
+  back = all_tensors(tmp_path / "back")
+  assert sorted("vision_model." + k for k in back) == sorted(k for k in original if k.startswith("vision_model."))
+  for key, value in back.items():
+    assert value.tobytes() == original["vision_model." + key].tobytes(), key
+
+
+def test_bfloat16_folder_round_trips_bit_identical(tmp_path):
+  torch.manual_seed(4)
+  model = perturbed(SiglipVisionModel(SiglipVisionConfig(**VISION, vision_use_head=False)), 5).to(torch.bfloat16)
+  model.save_pretrained(tmp_path / "hf")
+  config = siglip.convert_siglip(tmp_path / "hf", tmp_path / "ckpt", progress=False)
+  assert (config.vision.param_dtype, config.vision.compute_dtype) == ("bfloat16", "bfloat16")
+  siglip.export_siglip(tmp_path / "ckpt", tmp_path / "back", progress=False)
+  original, back = all_tensors(tmp_path / "hf"), all_tensors(tmp_path / "back")
+  assert sorted(back) == sorted(original)
+  for key, value in original.items():
+    assert str(back[key].dtype) == "bfloat16" and back[key].tobytes() == value.tobytes(), key
+  assert json.loads((tmp_path / "back" / "config.json").read_text())["vision_use_head"] is False
+
+
+def _single_file_folder(tmp_path, name="hf"):
+  torch.manual_seed(6)
+  model = SiglipVisionModel(SiglipVisionConfig(**VISION, vision_use_head=False))
+  model.save_pretrained(tmp_path / name)
+  return tmp_path / name
+
+
+@pytest.mark.parametrize("damage,message", [
+    ("drop", "missing tensor 'encoder.layers.1.mlp.fc2.bias'"),
+    ("shape", "'encoder.layers.0.self_attn.q_proj.weight' has shape"),
+    ("stray", "unexpected tensor 'extra.weight'"),
+    ("layers", "num_hidden_layers 3"),
+])
+def test_bad_folders_are_refused_without_output(tmp_path, damage, message):
+  folder = _single_file_folder(tmp_path)
+  tensors = load_file(folder / "model.safetensors")
+  if damage == "drop":
+    del tensors["encoder.layers.1.mlp.fc2.bias"]
+  elif damage == "shape":
+    tensors["encoder.layers.0.self_attn.q_proj.weight"] = np.zeros((32, 16), np.float32)
+  elif damage == "stray":
+    tensors["extra.weight"] = np.zeros((2,), np.float32)
+  else:
+    config = json.loads((folder / "config.json").read_text())
+    (folder / "config.json").write_text(json.dumps(dict(config, num_hidden_layers=3)))
+  save_file(tensors, folder / "model.safetensors")
+  with pytest.raises(CheckpointError, match=message.replace("(", r"\(")):
+    siglip.convert_siglip(folder, tmp_path / "ckpt", progress=False)
+  assert not (tmp_path / "ckpt").exists()
+  assert not [p for p in tmp_path.iterdir() if p.name.startswith(".ckpt")]
+
+
+def test_detect_tells_folders_apart(tmp_path, siglip_folder):
+  assert siglip.detect(siglip_folder[0]) == "siglip"
+  folder = tmp_path / "llada_like"
+  folder.mkdir()
+  save_file({"model.embed_tokens.weight": np.zeros((4, 2), np.float32)}, folder / "model.safetensors")
+  assert siglip.detect(folder) is None
