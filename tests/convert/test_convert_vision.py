@@ -147,3 +147,87 @@ def test_detect_tells_folders_apart(tmp_path, siglip_folder):
   folder.mkdir()
   save_file({"model.embed_tokens.weight": np.zeros((4, 2), np.float32)}, folder / "model.safetensors")
   assert siglip.detect(folder) is None
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# LLaDA-V: llama-style backbone + SigLIP tower (last layer dropped) + mlp2x_gelu projector in one folder
+
+
+@pytest.fixture(scope="module")
+def llada_v_folder(tmp_path_factory):
+  from transformers import LlamaConfig, LlamaForCausalLM
+
+  torch.manual_seed(7)
+  llama = LlamaForCausalLM(LlamaConfig(hidden_size=16, intermediate_size=24, num_hidden_layers=2,
+                                       num_attention_heads=2, num_key_value_heads=2, vocab_size=40,
+                                       max_position_embeddings=64, tie_word_embeddings=False))
+  tower = perturbed(SiglipVisionModel(SiglipVisionConfig(**dict(VISION, num_hidden_layers=3), vision_use_head=False)),
+                    seed=8)
+  projector = perturbed(torch.nn.Sequential(torch.nn.Linear(32, 20), torch.nn.GELU(), torch.nn.Linear(20, 16)), 9)
+  tensors = {k: v.detach().numpy().copy() for k, v in llama.state_dict().items()}
+  # LLaDA-V drops SigLIP's last layer: only layers 0 and 1 are stored.
+  tensors.update({"model.vision_tower.vision_tower.vision_model." + k: v.detach().numpy().copy()
+                  for k, v in tower.state_dict().items() if not k.startswith("encoder.layers.2.")})
+  tensors.update({"model.mm_projector." + k: v.detach().numpy().copy() for k, v in projector.state_dict().items()})
+  tensors["model.image_newline"] = np.random.default_rng(0).normal(size=16).astype(np.float32)
+  folder = tmp_path_factory.mktemp("hf") / "llada_v"
+  folder.mkdir()
+  save_file(tensors, folder / "model.safetensors")
+  config = {"architectures": ["LLaDAModelLM"], "model_type": "llada", "hidden_size": 16, "intermediate_size": 24,
+            "num_hidden_layers": 2, "num_attention_heads": 2, "num_key_value_heads": 2, "vocab_size": 40,
+            "max_position_embeddings": 64, "rms_norm_eps": 1e-5, "rope_theta": 10000.0, "hidden_act": "silu",
+            "tie_word_embeddings": False, "attention_bias": False, "torch_dtype": "float32",
+            "mm_projector_type": "mlp2x_gelu", "mm_hidden_size": 32,
+            "vision_config": dict(VISION, num_hidden_layers=2, model_type="siglip_vision_model")}
+  (folder / "config.json").write_text(json.dumps(config))
+  return folder, tower, projector, tensors
+
+
+def test_llada_v_folder_converts_to_one_mvlad_checkpoint(llada_v_folder, tmp_path):
+  from mvlad_jax.convert import llada_v
+
+  folder, tower, projector, tensors = llada_v_folder
+  assert siglip.detect(folder) == "llada_v"
+  config = llada_v.convert_llada_v(folder, tmp_path / "ckpt", progress=False)
+  assert (config.vision.num_layers, config.vision.feature_layer, config.model.num_layers) == (2, 2, 2)
+  assert (config.vision.projector_hidden_size, config.model.d_model) == (20, 16)
+  _, model = mvlad_jax.load_checkpoint(tmp_path / "ckpt")
+  np.testing.assert_array_equal(np.asarray(model.backbone.text_embed[...]), tensors["model.embed_tokens.weight"])
+  # Vision tokens = LLaDA-V's features (hidden_states[2] of the 3-layer SigLIP: the stored layers, no post-LN),
+  # ceil-mode 2x2 pooling, its projector, + our camera rows.
+  cams = len(config.vision.cameras)
+  images = np.random.default_rng(3).uniform(-1, 1, (1, cams, 30, 30, 3)).astype(np.float32)
+  with torch.no_grad():
+    feats = tower(torch.from_numpy(images[0]).permute(0, 3, 1, 2), output_hidden_states=True).hidden_states[2]
+    grid = feats.reshape(cams, 3, 3, 32).permute(0, 3, 1, 2)
+    pooled = torch.nn.functional.avg_pool2d(grid, 2, 2, ceil_mode=True).permute(0, 2, 3, 1)
+    want = projector(pooled.reshape(cams, 4, 32)).numpy() + np.asarray(model.vision.camera_embed[...])[:, None]
+  got = np.asarray(model.vision(images))
+  assert got.shape == (1, cams * 4, 16)
+  assert np.abs(got[0] - want.reshape(cams * 4, 16)).max() < 1e-4
+
+  llada_v.export_llada_v(tmp_path / "ckpt", tmp_path / "back", max_shard_bytes=20_000, progress=False)
+  assert (tmp_path / "back" / "model.safetensors.index.json").is_file()
+  back = all_tensors(tmp_path / "back")
+  assert sorted(set(back) - set(tensors)) == [llada_v.CAMERA_EMBED_KEY]
+  for key, value in tensors.items():
+    assert back[key].tobytes() == value.tobytes(), key
+  # Our export converts again to the same checkpoint (camera rows included).
+  again = llada_v.convert_llada_v(tmp_path / "back", tmp_path / "again", progress=False)
+  assert again.vision == config.vision and again.model == config.model
+  _, model2 = mvlad_jax.load_checkpoint(tmp_path / "again")
+  np.testing.assert_array_equal(np.asarray(model2.vision.camera_embed[...]), np.asarray(model.vision.camera_embed[...]))
+
+
+def test_llada_v_missing_tensor_is_refused(llada_v_folder, tmp_path):
+  from mvlad_jax.convert import llada_v
+
+  folder, _, _, tensors = llada_v_folder
+  bad = dict(tensors)
+  del bad["model.layers.1.mlp.up_proj.weight"]
+  (tmp_path / "hf").mkdir()
+  save_file(bad, tmp_path / "hf" / "model.safetensors")
+  (tmp_path / "hf" / "config.json").write_text((folder / "config.json").read_text())
+  with pytest.raises(CheckpointError, match="model.layers.1.mlp.up_proj.weight"):
+    llada_v.convert_llada_v(tmp_path / "hf", tmp_path / "ckpt", progress=False)
+  assert not (tmp_path / "ckpt").exists()
