@@ -3,7 +3,8 @@
 Glossary of the masks (all bool [batch, T] over the token region, interfaces item 4):
   condition_mask  the real instruction tokens; never masked, never a target.
   attention_mask  what may be attended; False only on the instruction slot's padding.
-  action_mask     the N_a action-token positions (target, action vocabulary).
+  action_mask     the N_a action-token positions (target, action vocabulary; a slot holding no action id, i.e. a
+                  future step without ground truth, is not a target).
   reasoning_mask  the reasoning positions incl. their EOS padding (target, text vocabulary); all False in stage 1.
   target_mask     action_mask | reasoning_mask: the positions that may be masked.
   masked          the target positions replaced by the mask token in this sample's noisy input x_t.
@@ -81,7 +82,9 @@ def loss_from_hidden(
   to the loss, and the masked action-token counts behind the accuracy.
   """
   token_ids = batch["token_ids"]
-  action_mask = batch["action_mask"]
+  # An action slot whose clean token is not an action id (a step without a valid future holds the mask token) is
+  # not a target.
+  action_mask = batch["action_mask"] & (token_ids >= text_vocab_size)
   reasoning_mask = batch["reasoning_mask"]
   n_target = jnp.sum(action_mask | reasoning_mask, axis=1).astype(jnp.float32)  # float32 [b]
   # Each sample's weight on one masked token: 1 / (p_mask * n_target), then the batch mean.

@@ -1,0 +1,199 @@
+"""The training loop: resume from the workdir's latest checkpoint, step, log, checkpoint, stop on a bad loss.
+
+Outputs in WORKDIR: checkpoints/<step>/ (orbax, async, keep-N), metrics.jsonl (one JSON object per logged step with
+``step``, ``loss``, the per-modality losses, masked action accuracy, learning rate, tokens/s and MFU), tensorboard/
+(tensorboardX), config.json. A resumed run first drops the metrics.jsonl lines past the restored step, so the file
+reads as if the run had never stopped. Losses are checked every step; a NaN or inf stops the run before anything of
+that step is saved, leaving the last good checkpoint as the latest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator, Protocol
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from mvlad_jax.config import Config, save_config
+from mvlad_jax.errors import ConfigError, MvladError
+from mvlad_jax.fileio import atomic_write_text
+from mvlad_jax.models.mvlad import MVLAD, num_vision_tokens
+from mvlad_jax.sharding import make_mesh
+from mvlad_jax.train import flops
+from mvlad_jax.train.checkpoint import RunCheckpoints
+from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
+from mvlad_jax.train.state import TrainState, abstract_train_state, count_parameters, init_train_state
+from mvlad_jax.train.step import global_batch, make_train_step
+
+
+class TrainingDiverged(MvladError):
+  """The loss became NaN or inf."""
+
+
+class BatchIterator(Protocol):
+  """What the loop needs from the data pipeline: local batches and a checkpointable position."""
+
+  def __next__(self) -> dict[str, np.ndarray]: ...
+  def get_state(self) -> Any: ...
+  def set_state(self, state: Any) -> None: ...
+
+
+@dataclasses.dataclass
+class RunResult:
+  start_step: int
+  final_step: int
+  last_metrics: dict[str, float]
+
+
+def total_steps(config: Config, dataset_size: int | None) -> int:
+  """train.steps, or train.epochs * (dataset_size // global_batch_size) when epochs > 0."""
+  if config.train.epochs <= 0:
+    return config.train.steps
+  if not dataset_size:
+    raise ConfigError("train.epochs > 0 needs the dataset size, which the data pipeline did not report")
+  per_epoch = dataset_size // config.train.global_batch_size
+  if per_epoch == 0:
+    raise ConfigError(f"train.global_batch_size {config.train.global_batch_size} exceeds the dataset "
+                      f"({dataset_size} samples)")
+  return config.train.epochs * per_epoch
+
+
+def _truncate_metrics(path: Path, last_step: int) -> None:
+  """Keeps the complete metrics.jsonl lines with step <= last_step (a killed run may leave later or partial ones)."""
+  if not path.exists():
+    return
+  kept = []
+  for line in path.read_text().splitlines():
+    try:
+      record = json.loads(line)
+    except json.JSONDecodeError:
+      continue
+    if isinstance(record, dict) and record.get("step", math.inf) <= last_step:
+      kept.append(line)
+  atomic_write_text(path, "".join(line + "\n" for line in kept))
+
+
+class MetricsLog:
+  """metrics.jsonl + TensorBoard, written by process 0 only."""
+
+  def __init__(self, workdir: Path, tensorboard: bool):
+    self.enabled = jax.process_index() == 0
+    self.path = workdir / "metrics.jsonl"
+    self.writer = None
+    if self.enabled and tensorboard:
+      from tensorboardX import SummaryWriter
+      self.writer = SummaryWriter(str(workdir / "tensorboard"))
+
+  def write(self, record: dict[str, float]) -> None:
+    if not self.enabled:
+      return
+    with open(self.path, "a") as f:
+      f.write(json.dumps(record) + "\n")
+      f.flush()
+    if self.writer is not None:
+      for key, value in record.items():
+        if key != "step":
+          self.writer.add_scalar(f"train/{key}", value, record["step"])
+
+  def close(self) -> None:
+    if self.writer is not None:
+      self.writer.close()
+
+
+def _init_from(source: str, abstract: TrainState, fresh: TrainState, tx) -> TrainState:
+  """Weights from another run's latest checkpoint (stage 1 -> stage 2), with a fresh step and optimiser state."""
+  source_dir = Path(source)
+  if not (source_dir / "checkpoints").is_dir():
+    raise ConfigError(f"train.init_checkpoint {source!r}: not a training workdir (no checkpoints/ inside)")
+  checkpoints = RunCheckpoints(source_dir, keep=1, async_save=False)
+  step = checkpoints.latest_step()
+  if step is None:
+    raise ConfigError(f"train.init_checkpoint {source!r}: its checkpoints/ folder holds no checkpoint")
+  restored, _, _ = checkpoints.restore(step, abstract)
+  checkpoints.close()
+  opt_state = jax.jit(tx.init, out_shardings=jax.tree.map(lambda x: x.sharding, fresh.opt_state))(restored.params)
+  return fresh.replace(params=restored.params, frozen=restored.frozen, opt_state=opt_state)
+
+
+def train(config: Config, workdir: str | Path, batches: BatchIterator, *, dataset_size: int | None = None,
+          token_region_length: int | None = None, progress: bool = True,
+          model_factory: Callable | None = None) -> RunResult:
+  """Trains ``config`` in ``workdir`` on ``batches`` (local rows of each global batch), resuming if possible."""
+  workdir = Path(workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
+  steps = total_steps(config, dataset_size)
+  mesh = make_mesh(config.mesh)
+  rules = config.mesh.logical_axis_rules
+  tx = make_optimizer(config.train, steps)
+  trainable = trainable_filter(config)
+  factory = model_factory or (lambda rngs: MVLAD(config, rngs=rngs))
+  checkpoints = RunCheckpoints(workdir, keep=config.train.keep_checkpoints)
+  metrics_path = workdir / "metrics.jsonl"
+  latest = checkpoints.latest_step()
+  if latest is None:
+    graphdef, state, shardings = init_train_state(factory, trainable, tx, mesh, rules, config.train.seed)
+    if config.train.init_checkpoint:
+      _, abstract, _ = abstract_train_state(factory, trainable, tx, mesh, rules)
+      state = _init_from(config.train.init_checkpoint, abstract, state, tx)
+    start = 0
+    if jax.process_index() == 0:
+      atomic_write_text(metrics_path, "")
+  else:
+    graphdef, abstract, shardings = abstract_train_state(factory, trainable, tx, mesh, rules)
+    state, iterator_state, _ = checkpoints.restore(latest, abstract)
+    batches.set_state(iterator_state)
+    start = latest
+    if jax.process_index() == 0:
+      _truncate_metrics(metrics_path, latest)
+      print(f"mvlad train: resuming {workdir} from step {latest}")
+  if jax.process_index() == 0:
+    save_config(config, workdir / "config.json")
+  step_fn = make_train_step(config, graphdef, trainable, tx, mesh, shardings, steps)
+  n_trainable, n_frozen = count_parameters(state)
+  log = MetricsLog(workdir, config.train.tensorboard)
+  peak = flops.device_peak_flops() or flops.measure_matmul_peak(seconds=0.2)
+  result = RunResult(start, start, {})
+  bar = tqdm(total=steps, initial=start, desc=f"train {config.name}", disable=not progress or jax.process_index(),
+             unit="step", dynamic_ncols=True)
+  if progress and jax.process_index() == 0:
+    bar.write(f"mvlad train: {n_trainable:,} trainable / {n_frozen:,} frozen parameters, {steps} steps, "
+              f"mesh {dict(mesh.shape)}")
+  last_saved = latest
+  tick = time.perf_counter()
+  try:
+    for step in range(start, steps):
+      local = next(batches)
+      if token_region_length is None:
+        token_region_length = int(local["token_ids"].shape[1])
+      state, metrics = step_fn(state, global_batch(config, mesh, local))
+      values = {k: float(v) for k, v in jax.device_get(metrics).items()}
+      done = step + 1
+      if not math.isfinite(values["loss"]):
+        raise TrainingDiverged(
+            f"loss is {values['loss']} at step {done}; stopped without saving it. The last good checkpoint is "
+            + (f"step {last_saved} in {checkpoints.directory}" if last_saved is not None else "none (none saved yet)"))
+      now = time.perf_counter()
+      seconds, tick = now - tick, now
+      tokens = config.train.global_batch_size * (num_vision_tokens(config) + token_region_length)
+      values["tokens_per_second"] = tokens / seconds
+      values["mfu"] = flops.step_flops(config, token_region_length) / seconds / (peak * mesh.devices.size)
+      bar.update(1)
+      bar.set_postfix(loss=f"{values['loss']:.4f}", tok_s=f"{values['tokens_per_second']:.0f}",
+                      mfu=f"{100 * values['mfu']:.1f}%")
+      if done % config.train.log_every == 0 or done == steps:
+        log.write({"step": done, **values})
+      if done % config.train.checkpoint_every == 0 or done == steps:
+        checkpoints.save(done, state, batches.get_state(), config)
+        last_saved = done
+      result = RunResult(start, done, values)
+  finally:
+    bar.close()
+    log.close()
+    checkpoints.close()
+  return result
