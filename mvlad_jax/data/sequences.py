@@ -35,10 +35,15 @@ class ActionEncoder(Protocol):
     """float32 [N_a, 2] ego-frame waypoints -> int [N_a] codes."""
 
 
-def codebook_encoder(codebook) -> ActionEncoder:
-  """An ActionEncoder over a mvlad_jax.actions.codebook.Codebook."""
-  from mvlad_jax.actions.codebook import encode_trajectory
-  return lambda waypoints: np.asarray(encode_trajectory(codebook, waypoints))
+class CodebookEncoder:
+  """An ActionEncoder over a mvlad_jax.actions.codebook.Codebook (a class, so it pickles into data workers)."""
+
+  def __init__(self, codebook):
+    self.codebook = codebook
+
+  def __call__(self, waypoints: np.ndarray) -> np.ndarray:
+    from mvlad_jax.actions.codebook import encode_trajectory
+    return np.asarray(encode_trajectory(self.codebook, waypoints))
 
 
 @dataclasses.dataclass(frozen=True)

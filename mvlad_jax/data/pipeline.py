@@ -1,0 +1,193 @@
+"""The grain input pipeline: prepared split -> per-process batches of fixed-shape numpy arrays.
+
+  MapDataset.source(PreparedSource).shuffle(seed).repeat()[process_index::process_count]
+    .map(SampleTransform).batch(global_batch // process_count, drop_remainder=True)   (training)
+  MapDataset.source(PreparedSource)[process_index::process_count] padded to whole batches, .map(...).batch(...)  (eval)
+then .to_iter_dataset() and, with data.num_workers > 0, .mp_prefetch(workers). Image decode + resize happen in the
+transform, so in the workers. The iterator's state (``iterator_state`` / ``restore_iterator``) is JSON bytes: saved
+with the model checkpoint, it resumes with exactly the next batches.
+
+Which samples (PreparedSource, counted in ``excluded``):
+- stage 1: drive samples (task 0) of keyframes with all future steps valid (data.require_full_future);
+- stage 2: drive samples of those keyframes that have Nu-X text, plus (data.use_qa) one QA sample (task 1) per
+  matched question whose keyframe qualifies.
+With require_full_future=False (evaluation) every keyframe is kept; invalid future steps hold the mask token.
+Batch fields: sequences.py's token_ids and masks, task, images uint8 [cameras, S, S, 3] (data.use_images),
+future_waypoints, future_valid, past_waypoints, past_valid, ego_speed, ego_state [speed, accel, yaw rate], command,
+sample_index (row of SPLIT.jsonl), qa_index (-1 for drive samples), is_padding (eval padding rows), and with
+with_boxes gt_boxes [1 + future_steps, max_boxes, 5], gt_box_valid.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from mvlad_jax.data.images import load_image
+from mvlad_jax.data.sequences import TASK_DRIVE, TASK_QA, SequenceBuilder
+from mvlad_jax.data.store import Store
+from mvlad_jax.errors import ConfigError, DataError
+
+
+class PreparedSource:
+  """Random access over the samples of a prepared split (a grain RandomAccessDataSource)."""
+
+  def __init__(self, prepared_dir: str | Path, split: str, *, stage: int, require_full_future: bool = True,
+               use_qa: bool = True):
+    self.prepared_dir, self.split, self.stage = Path(prepared_dir), split, stage
+    self.require_full_future, self.use_qa = require_full_future, use_qa
+    self.store = Store(self.prepared_dir / f"{split}.store")
+    qa_path = self.prepared_dir / f"{split}.qa.store"
+    self.qa_store = Store(qa_path) if stage == 2 and use_qa and qa_path.is_dir() else None
+    self.excluded: collections.Counter = collections.Counter()
+    full = self.store.column("future_valid").min(axis=1) > 0  # bool [keyframes]
+    keep = full if require_full_future else np.ones(len(self.store), bool)
+    self.excluded["partial_future"] = int((~keep).sum())
+    drive = keep.copy()
+    if stage == 2:
+      has_nux = self.store.column("has_nux")
+      self.excluded["no_nux_text"] = int((keep & ~has_nux).sum())
+      drive &= has_nux
+    items = [np.stack([np.full(int(drive.sum()), TASK_DRIVE), np.flatnonzero(drive)], axis=1)]
+    if self.qa_store is not None and len(self.qa_store):
+      qa_keep = keep[self.qa_store.column("keyframe_row")]
+      self.excluded["qa_partial_future"] = int((~qa_keep).sum())
+      items.append(np.stack([np.full(int(qa_keep.sum()), TASK_QA), np.flatnonzero(qa_keep)], axis=1))
+    self.items = np.concatenate(items).astype(np.int64)  # [samples, (task, row)]
+    if not len(self.items):
+      raise DataError(f"{self.prepared_dir}/{split}: no sample qualifies for stage {stage} ({dict(self.excluded)})")
+
+  def __len__(self) -> int:
+    return len(self.items)
+
+  def __getitem__(self, index: int) -> dict[str, Any]:
+    task, row = (int(v) for v in self.items[index])
+    if task == TASK_QA:
+      question = self.qa_store[row]
+      sample = self.store[int(question["keyframe_row"])]
+      sample.update(task=TASK_QA, qa_index=row, question=question["question"], answer=question["answer"],
+                    sample_index=int(question["keyframe_row"]))
+    else:
+      sample = self.store[row]
+      sample.update(task=TASK_DRIVE, qa_index=-1, sample_index=row)
+    return sample
+
+  def __repr__(self) -> str:  # grain checks it on restore: stable across runs for the same data
+    return (f"PreparedSource(dir={str(self.prepared_dir)!r}, split={self.split!r}, stage={self.stage}, "
+            f"require_full_future={self.require_full_future}, use_qa={self.use_qa}, samples={len(self.items)})")
+
+
+class _ShardPadSource:
+  """One process's contiguous-stride shard of a source, padded (repeating its last sample) to whole batches."""
+
+  def __init__(self, source: PreparedSource, process_index: int, process_count: int, multiple: int):
+    self.source = source
+    self.indices = np.arange(process_index, len(source), process_count)
+    self.length = -(-len(self.indices) // multiple) * multiple if len(self.indices) else 0
+    self.process_index, self.process_count = process_index, process_count
+
+  def __len__(self) -> int:
+    return self.length
+
+  def __getitem__(self, index: int) -> dict[str, Any]:
+    sample = self.source[int(self.indices[min(index, len(self.indices) - 1)])]
+    sample["is_padding"] = index >= len(self.indices)
+    return sample
+
+  def __repr__(self) -> str:
+    return f"_ShardPadSource({self.source!r}, {self.process_index}/{self.process_count}, length={self.length})"
+
+
+class SampleTransform:
+  """Raw store row -> fixed-shape numpy sample (grain map transform; runs in the data workers)."""
+
+  def __init__(self, builder: SequenceBuilder, nuscenes_root: str | Path, cameras: tuple[str, ...],
+               image_size: int, use_images: bool, with_boxes: bool = False):
+    self.builder, self.nuscenes_root = builder, Path(nuscenes_root)
+    self.cameras, self.image_size, self.use_images, self.with_boxes = tuple(cameras), image_size, use_images, with_boxes
+
+  def map(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
+    if raw["task"] == TASK_QA:
+      sample = self.builder.build_qa(raw, raw["question"], raw["answer"])
+    else:
+      sample = self.builder.build_drive(raw)
+    if self.use_images:
+      sample["images"] = np.stack([load_image(self.nuscenes_root / raw[f"camera_{c}"], self.image_size)
+                                   for c in self.cameras])  # uint8 [cameras, S, S, 3]
+    state = np.asarray(raw["ego_state"], np.float32)
+    sample.update(
+        future_waypoints=np.asarray(raw["future_waypoints"], np.float32),
+        future_valid=np.asarray(raw["future_valid"], np.int32),
+        past_waypoints=np.asarray(raw["past_waypoints"], np.float32),
+        past_valid=np.asarray(raw["past_valid"], np.int32), ego_speed=state[0], ego_state=state,
+        command=np.int32(raw["command"]), sample_index=np.int32(raw["sample_index"]),
+        qa_index=np.int32(raw["qa_index"]), is_padding=np.bool_(raw.get("is_padding", False)))
+    if self.with_boxes:
+      sample["gt_boxes"] = np.asarray(raw["boxes"], np.float32)
+      sample["gt_box_valid"] = np.asarray(raw["box_valid"], bool)
+    return sample
+
+
+def builder_from_config(config, encode_actions=None, stage: Optional[int] = None) -> SequenceBuilder:
+  """The SequenceBuilder of a config: its tokenizer folder and (unless given) its action codebook."""
+  from mvlad_jax.data.sequences import CodebookEncoder, SequenceLayout
+  from mvlad_jax.data.tokenizer import load_tokenizer
+
+  if not config.data.tokenizer_dir:
+    raise ConfigError("data.tokenizer_dir is not set (a local Hugging Face tokenizer folder)")
+  if encode_actions is None:
+    if not config.action.codebook_path:
+      raise ConfigError("action.codebook_path is not set (CODEBOOK.npz from `mvlad codebook build`)")
+    from mvlad_jax.actions.codebook import load_codebook
+    encode_actions = CodebookEncoder(load_codebook(config.action.codebook_path))
+  return SequenceBuilder(load_tokenizer(config.data.tokenizer_dir, config.model),
+                         SequenceLayout.from_config(config, stage), encode_actions)
+
+
+def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, process_index: Optional[int] = None,
+                 process_count: Optional[int] = None, with_boxes: bool = False, batch_size: Optional[int] = None):
+  """The grain IterDataset of per-process batches (see the module docstring)."""
+  import grain
+  import jax
+
+  process_index = jax.process_index() if process_index is None else process_index
+  process_count = jax.process_count() if process_count is None else process_count
+  global_batch = batch_size or (config.train.global_batch_size if train else config.decode.batch_size)
+  if global_batch % process_count:
+    raise ConfigError(f"batch size {global_batch} is not divisible by the {process_count} processes")
+  per_process = global_batch // process_count
+  data = config.data
+  source = PreparedSource(data.prepared_dir, split, stage=config.train.stage,
+                          require_full_future=data.require_full_future if train else False, use_qa=data.use_qa)
+  transform = SampleTransform(builder, source.store.info["nuscenes_root"], tuple(config.vision.cameras),
+                              data.image_size, data.use_images and config.vision.enabled, with_boxes)
+  missing = [c for c in transform.cameras if f"camera_{c}" not in source.store.text_names]
+  if missing:
+    raise DataError(f"{data.prepared_dir}/{split}.store lacks cameras {missing} that config.vision.cameras names")
+  if train:
+    dataset = grain.MapDataset.source(source).shuffle(seed=data.shuffle_seed).repeat(None)
+    dataset = dataset[process_index::process_count]
+  else:
+    dataset = grain.MapDataset.source(_ShardPadSource(source, process_index, process_count, per_process))
+  dataset = dataset.map(transform.map).batch(per_process, drop_remainder=train)
+  iterable = dataset.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=max(1, data.prefetch)))
+  if data.num_workers > 0:
+    iterable = iterable.mp_prefetch(grain.MultiprocessingOptions(num_workers=data.num_workers))
+  return iterable
+
+
+def iterator_state(iterator) -> bytes:
+  """The iterator's position as JSON bytes, to save next to the model checkpoint."""
+  return json.dumps(iterator.get_state(), sort_keys=True).encode("utf-8")
+
+
+def restore_iterator(iterator, state: bytes) -> None:
+  """Moves a fresh iterator of the same pipeline to a saved position (the next batches are the same)."""
+  try:
+    iterator.set_state(json.loads(state.decode("utf-8")))
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    raise DataError(f"data iterator state is not valid JSON ({e})") from None
