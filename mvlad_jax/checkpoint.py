@@ -1,0 +1,160 @@
+"""Model checkpoints: a folder with ``config.json`` (our Config), ``checkpoint.json`` (what model it holds) and
+``state/`` (an orbax checkpoint of the model's parameters as a nested dict of arrays, keyed by nnx path).
+
+``save_checkpoint`` writes atomically (nothing is left at ``path`` if it fails); ``load_checkpoint(path)`` builds the
+model abstractly (nnx.eval_shape) and restores the arrays straight into it, optionally into a mesh's shardings.
+Kinds: "llada" (a converted backbone; models.llada.LLaDA(config.model, config.lora)) and "mvlad" (the assembled
+planner, models.mvlad.MVLAD(config)).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from flax import nnx
+
+from mvlad_jax.config import Config, read_config_json, save_config
+from mvlad_jax.errors import CheckpointError, ConfigError
+from mvlad_jax.fileio import atomic_directory, atomic_write_json
+
+CONFIG_FILE = "config.json"
+META_FILE = "checkpoint.json"
+STATE_DIR = "state"
+FORMAT_VERSION = 1
+
+
+def _build_llada(config: Config, rngs: nnx.Rngs) -> nnx.Module:
+  from mvlad_jax.models.llada import LLaDA
+
+  return LLaDA(config.model, config.lora, rngs=rngs)
+
+
+def _build_mvlad(config: Config, rngs: nnx.Rngs) -> nnx.Module:
+  from mvlad_jax.models.mvlad import MVLAD
+
+  return MVLAD(config, rngs=rngs)
+
+
+BUILDERS: dict[str, Callable[[Config, nnx.Rngs], nnx.Module]] = {"llada": _build_llada, "mvlad": _build_mvlad}
+
+
+def write_state(directory: Path, tree: dict[str, Any]) -> None:
+  """Writes a nested dict of arrays (numpy or jax) as an orbax checkpoint at ``directory`` (must not exist)."""
+  checkpointer = ocp.StandardCheckpointer()
+  checkpointer.save(Path(directory).absolute(), tree)
+  checkpointer.wait_until_finished()
+  checkpointer.close()
+
+
+def write_checkpoint_folder(path: str | Path, config: Config, tree: dict[str, Any], kind: str = "llada") -> None:
+  """Atomically writes ``path`` = config.json + checkpoint.json + state/ from a nested dict of arrays."""
+  if kind not in BUILDERS:
+    raise CheckpointError(f"unknown checkpoint kind {kind!r} ({', '.join(BUILDERS)})")
+  with atomic_directory(path) as tmp:
+    save_config(config, tmp / CONFIG_FILE)
+    atomic_write_json(tmp / META_FILE, {"kind": kind, "format": FORMAT_VERSION})
+    write_state(tmp / STATE_DIR, tree)
+
+
+def save_checkpoint(path: str | Path, config: Config, model: nnx.Module, kind: str = "llada") -> None:
+  """Saves ``model``'s parameters (all nnx.Param, LoRA included) with ``config``."""
+  write_checkpoint_folder(path, config, nnx.to_pure_dict(nnx.state(model, nnx.Param)), kind)
+
+
+def read_meta(path: Path) -> tuple[Config, str]:
+  if not path.is_dir():
+    raise CheckpointError(f"checkpoint not found: {path}")
+  for name in (CONFIG_FILE, META_FILE, STATE_DIR):
+    if not (path / name).exists():
+      raise CheckpointError(f"{path}: not a checkpoint folder (missing {name})")
+  try:
+    meta = json.loads((path / META_FILE).read_text())
+  except json.JSONDecodeError as e:
+    raise CheckpointError(f"{path / META_FILE}: malformed JSON ({e})") from None
+  kind = meta.get("kind") if isinstance(meta, dict) else None
+  if kind not in BUILDERS:
+    raise CheckpointError(f"{path / META_FILE}: unknown kind {kind!r} ({', '.join(BUILDERS)})")
+  try:
+    config = read_config_json(path / CONFIG_FILE)
+  except ConfigError as e:
+    raise CheckpointError(str(e)) from None
+  return config, kind
+
+
+def abstract_model(config: Config, kind: str = "llada") -> nnx.Module:
+  """The model for ``config`` with ShapeDtypeStruct leaves (no memory allocated)."""
+  return nnx.eval_shape(lambda: BUILDERS[kind](config, nnx.Rngs(0)))
+
+
+def restore_state(directory: Path, target: dict[str, Any]) -> dict[str, Any]:
+  """Restores an orbax state into ``target`` (nested dict of ShapeDtypeStruct with shardings); errors name keys."""
+  checkpointer = ocp.StandardCheckpointer()
+  try:
+    stored = checkpointer.metadata(Path(directory).absolute())
+    stored_tree = getattr(stored, "item_metadata", stored)
+    stored_tree = getattr(stored_tree, "tree", stored_tree)
+    check_tree_matches(_flatten(stored_tree), _flatten(target), str(directory))
+    return checkpointer.restore(Path(directory).absolute(), target)
+  finally:
+    checkpointer.close()
+
+
+def load_checkpoint(path: str | Path, *, mesh: jax.sharding.Mesh | None = None,
+                    config: Config | None = None) -> tuple[Config, nnx.Module]:
+  """Loads a checkpoint folder; returns (config, model).
+
+  With ``mesh``, every array is restored directly into the sharding its logical axes map to under
+  ``config.mesh.logical_axis_rules``; otherwise onto the first device. ``config`` overrides the stored one (it must
+  describe the same parameters, e.g. other dtypes of computation or remat policy).
+  """
+  from mvlad_jax import sharding
+
+  path = Path(path)
+  stored_config, kind = read_meta(path)
+  config = config or stored_config
+  model = abstract_model(config, kind)
+  graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+  if mesh is None:
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    shardings = jax.tree.map(lambda _: device, params)
+  else:
+    shardings = sharding.state_shardings(params, mesh, config.mesh.logical_axis_rules)
+  target = jax.tree.map(lambda v, s: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=s), nnx.to_pure_dict(params),
+                        nnx.to_pure_dict(shardings))
+  restored = restore_state(path / STATE_DIR, target)
+  nnx.replace_by_pure_dict(params, restored)
+  if jax.tree.leaves(rest):
+    raise CheckpointError(f"{path}: model kind {kind!r} has non-parameter state, which checkpoints do not hold")
+  return config, nnx.merge(graphdef, params, rest)
+
+
+def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
+  if isinstance(tree, dict):
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+      out.update(_flatten(value, f"{prefix}/{key}" if prefix else str(key)))
+    return out
+  return {prefix: tree}
+
+
+def check_tree_matches(stored: dict[str, Any], wanted: dict[str, Any], where: str) -> None:
+  """Same keys, shapes and dtypes, or a CheckpointError naming the first difference."""
+  missing = sorted(set(wanted) - set(stored))
+  if missing:
+    raise CheckpointError(f"{where}: missing parameter {missing[0]!r} ({len(missing)} missing)")
+  unexpected = sorted(set(stored) - set(wanted))
+  if unexpected:
+    raise CheckpointError(f"{where}: unexpected parameter {unexpected[0]!r} ({len(unexpected)} unexpected)")
+  for key in sorted(wanted):
+    have, want = stored[key], wanted[key]
+    have_shape = tuple(getattr(have, "shape", ()))
+    if have_shape != tuple(want.shape):
+      raise CheckpointError(f"{where}: parameter {key!r} has shape {have_shape}, expected {tuple(want.shape)}")
+    have_dtype = getattr(have, "dtype", None)
+    if have_dtype is not None and np.dtype(have_dtype) != np.dtype(want.dtype):
+      raise CheckpointError(f"{where}: parameter {key!r} has dtype {np.dtype(have_dtype)}, expected {want.dtype}")
