@@ -85,9 +85,12 @@ def _check_replaceable(root: Path, name: str) -> None:
 
 def synthesize(out_root: str | Path, num_scenes: int, seed: int, *, name: str = "synth", num_keyframes: int = 40,
                image_scale: float = 0.125, val_fraction: float = 0.2, jpeg_quality: int = 90,
-               progress: bool = False) -> Path:
+               themes: tuple[str, ...] = (), progress: bool = False) -> Path:
   """Writes a synthetic nuScenes-format world of ``num_scenes`` scenes (``num_keyframes`` keyframes each) to
-  ``out_root`` atomically and returns ``out_root``."""
+  ``out_root`` atomically and returns ``out_root``.
+
+  ``themes`` (cycled over the scenes) forces each scene's theme, e.g. ("light/turns_red", "lead"); empty = random.
+  """
   if num_scenes < 1 or num_keyframes < 2:
     raise ConfigError(f"synth needs scenes >= 1 and keyframes >= 2 (got {num_scenes}, {num_keyframes})")
   if not 0.0 < image_scale <= 1.0 or not 0.0 <= val_fraction < 1.0:
@@ -97,7 +100,7 @@ def synthesize(out_root: str | Path, num_scenes: int, seed: int, *, name: str = 
   _check_replaceable(root, name)
   version = f"v1.0-{name}"
   cameras = rig(image_scale)
-  scenes = [build_scene(np.random.default_rng([seed, i]), num_keyframes)
+  scenes = [build_scene(np.random.default_rng([seed, i]), num_keyframes, themes[i % len(themes)] if themes else None)
             for i in tqdm(range(num_scenes), desc="synth: simulating", disable=not progress)]
   # All scenes share one map (one town): their local frames are shifted so every global coordinate is positive.
   road_quads = [_near_path_road(scene) for scene in scenes]
@@ -257,12 +260,15 @@ def add_arguments_synth(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--keyframes", type=int, default=40, help="2 Hz keyframes per scene")
   parser.add_argument("--image-scale", type=float, default=0.125, help="camera resolution as a fraction of 1600x900")
   parser.add_argument("--val-fraction", type=float, default=0.2, help="share of scenes in the val split")
+  parser.add_argument("--themes", default="", help="comma-separated themes cycled over the scenes (default random): "
+                      "light[/turns_red|red_then_green|green], lead, pedestrian, curve, turn[/left|right], lane_change")
 
 
 def main_synth(args: argparse.Namespace) -> int:
   start = time.perf_counter()
   root = synthesize(args.out, args.scenes, args.seed, name=args.name, num_keyframes=args.keyframes,
-                    image_scale=args.image_scale, val_fraction=args.val_fraction, progress=True)
+                    image_scale=args.image_scale, val_fraction=args.val_fraction,
+                    themes=tuple(t.strip() for t in args.themes.split(",") if t.strip()), progress=True)
   splits = json.loads((root / f"v1.0-{args.name}" / "splits.json").read_text())
   print(f"wrote {root}/v1.0-{args.name}: {args.scenes} scenes x {args.keyframes} keyframes "
         f"({len(splits['train'])} train / {len(splits['val'])} val) in {time.perf_counter() - start:.1f} s")

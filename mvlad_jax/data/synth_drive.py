@@ -57,6 +57,7 @@ class EgoPath:
   route_s: np.ndarray  # float64 [steps + 1]
   reason: list[str]  # per step: what limits the speed (free | curve | lead | red_light | pedestrian)
   lane_change_start: float | None  # time the lane change began
+  lane_change_side: str | None = None  # left | right
 
 
 def smoothstep(u):
@@ -172,5 +173,6 @@ def drive(scene, p: DriverParams, steps: int, start_s: float, start_offset: floa
     yaw[i + 1] = yaw[i] + yaw_rate * SIM_DT
     speed[i + 1] = v_next
     route_s[i + 1] = route.project(xy[i + 1], s + v_mid * SIM_DT, window=6.0)[0]
+  side = None if lane_change_t is None else ("left" if lane_to > lane_from else "right")
   return EgoPath(xy=xy, yaw=yaw, speed=speed, accel=accel, route_s=route_s, reason=reasons,
-                 lane_change_start=lane_change_t)
+                 lane_change_start=lane_change_t, lane_change_side=side)

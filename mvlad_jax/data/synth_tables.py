@@ -69,7 +69,7 @@ def lidar_file(rng: np.random.Generator, boxes: list[tuple[np.ndarray, float, tu
   rotation = quaternion_matrix(LIDAR_ROTATION)
   parts = []
   angles = np.linspace(-np.pi, np.pi, 256, endpoint=False)
-  ground_ego = np.stack([6.0 * np.cos(angles), 6.0 * np.sin(angles), np.zeros_like(angles)], axis=-1)
+  ground_ego = np.stack([6.0 * np.cos(angles), 6.0 * np.sin(angles), np.full_like(angles, -0.05)], axis=-1)
   parts.append(ground_ego)
   for centre, yaw, size, count in boxes:
     w, l, h = size

@@ -50,18 +50,12 @@ def _lateral_phrase(scene, i: int, j: int) -> tuple[str, str | None]:
     t_lc = ego.lane_change_start
     duration = max(25.0, 4.0 * scene.params.desired_speed) / max(scene.params.desired_speed, 1.0)
     if i * SIM_DT - duration <= t_lc <= j * SIM_DT:
-      offset_now = _offset(scene, i)
-      side = "left" if offset_now < 1.75 else "right"
-      return f"changes to the {side} lane", "a stopped vehicle blocks its lane ahead"
+      return f"changes to the {ego.lane_change_side} lane", "a stopped vehicle blocks its lane ahead"
   turn = float(np.degrees(ego.yaw[j] - ego.yaw[i]))
   if abs(turn) > 8.0 and ego.speed[i:j + 1].max() > 0.5:
     side = "left" if turn > 0 else "right"
     return f"follows the road curving to the {side}", f"the road ahead curves to the {side}"
   return "drives straight", None
-
-
-def _offset(scene, i: int) -> float:
-  return float(scene.route.project(scene.ego.xy[i], scene.ego.route_s[i], window=4.0)[1])
 
 
 def narration_and_reasoning(scene, step: int) -> tuple[str, str]:

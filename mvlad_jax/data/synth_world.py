@@ -13,6 +13,7 @@ import numpy as np
 
 from mvlad_jax.data import synth_road as road
 from mvlad_jax.data.synth_drive import EGO_FRONT, SIM_DT, DriverParams, EgoPath, Track, drive
+from mvlad_jax.errors import ConfigError
 
 THEMES = ("light", "lead", "pedestrian", "curve", "turn", "lane_change")
 THEME_WEIGHTS = (0.26, 0.2, 0.14, 0.14, 0.14, 0.12)
@@ -92,11 +93,20 @@ def _positions(s0: float, v: np.ndarray) -> np.ndarray:
   return s0 + np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * SIM_DT)])
 
 
-def build_scene(rng: np.random.Generator, num_keyframes: int) -> Scene:
-  """Draws one scene (theme, road, traffic) and drives the ego through it."""
+def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None = None) -> Scene:
+  """Draws one scene (theme, road, traffic) and drives the ego through it.
+
+  ``theme`` forces the theme (one of THEMES), optionally with its variant: "light/turns_red", "turn/left".
+  """
   steps = (num_keyframes - 1) * 10
   duration = steps * SIM_DT
-  theme = THEMES[int(rng.choice(len(THEMES), p=THEME_WEIGHTS))]
+  forced_variant = None
+  if theme is None:
+    theme = THEMES[int(rng.choice(len(THEMES), p=THEME_WEIGHTS))]
+  else:
+    theme, _, forced_variant = theme.partition("/")
+    if theme not in THEMES:
+      raise ConfigError(f"unknown synth theme {theme!r} (known: {', '.join(THEMES)})")
   v0 = float(rng.uniform(6.0, 11.5))
   params = DriverParams(desired_speed=v0, max_accel=float(rng.uniform(1.0, 1.5)), comfort_decel=2.0,
                         headway=float(rng.uniform(1.0, 1.6)), lateral_accel=float(rng.uniform(1.6, 2.4)),
@@ -110,10 +120,15 @@ def build_scene(rng: np.random.Generator, num_keyframes: int) -> Scene:
   crosswalks: list[road.Crosswalk] = []
   variant = theme
   if theme in ("light", "turn"):
-    if theme == "light":
-      variant = str(rng.choice(["turns_red", "red_then_green", "green"], p=[0.4, 0.3, 0.3]))
+    options = ["turns_red", "red_then_green", "green"] if theme == "light" else ["left", "right"]
+    if forced_variant:
+      if forced_variant not in options:
+        raise ConfigError(f"unknown variant {forced_variant!r} of synth theme {theme!r} (known: {', '.join(options)})")
+      variant = forced_variant
+    elif theme == "light":
+      variant = str(rng.choice(options, p=[0.4, 0.3, 0.3]))
     else:
-      variant = str(rng.choice(["left", "right"]))
+      variant = str(rng.choice(options))
     turn = "straight"
     if theme == "turn" or (variant == "green" and rng.random() < 0.4):
       turn = str(rng.choice(["left", "right"])) if theme == "light" else variant
