@@ -1,0 +1,35 @@
+"""`mvlad convert hf-to-jax --hf-dir DIR --out CKPT` and `mvlad convert jax-to-hf --checkpoint CKPT --out DIR`."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+  sub = parser.add_subparsers(dest="direction", metavar="DIRECTION", required=True)
+  to_jax = sub.add_parser("hf-to-jax", help="a Hugging Face LLaDA folder (either layout) -> our checkpoint")
+  to_jax.add_argument("--hf-dir", required=True, help="folder with config.json and safetensors")
+  to_jax.add_argument("--out", required=True, help="checkpoint folder to write (replaced only when complete)")
+  to_hf = sub.add_parser("jax-to-hf", help="our checkpoint -> Hugging Face folder, original LLaDA layout")
+  to_hf.add_argument("--checkpoint", required=True, help="checkpoint folder (from hf-to-jax or training)")
+  to_hf.add_argument("--out", required=True, help="folder to write (replaced only when complete)")
+  to_hf.add_argument("--max-shard-mb", type=int, default=5 * 1024, help="largest safetensors shard, MiB")
+  for p in (to_jax, to_hf):
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def main(args: argparse.Namespace) -> int:
+  if args.direction == "hf-to-jax":
+    from mvlad_jax.convert import hf_to_jax
+
+    config = hf_to_jax.convert(args.hf_dir, args.out, progress=not args.quiet)
+    m = config.model
+    print(f"wrote {args.out}: {m.num_layers} layers, d_model {m.d_model}, vocab {m.vocab_size}"
+          f"{f' + {m.extra_vocab_size} extra' if m.extra_vocab_size else ''}, {m.param_dtype}")
+  else:
+    from mvlad_jax.convert import jax_to_hf
+
+    jax_to_hf.convert(args.checkpoint, args.out, max_shard_bytes=args.max_shard_mb * 1024 * 1024,
+                      progress=not args.quiet)
+    print(f"wrote {args.out}")
+  return 0

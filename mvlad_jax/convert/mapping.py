@@ -1,0 +1,161 @@
+"""The conversion mapping, as data: our parameter paths <-> Hugging Face keys, read by both directions.
+
+A ``Table`` is one component of a checkpoint layout (the LLaDA backbone today; a vision tower or projector can be
+added as another table). Each ``Entry`` says:
+
+  ours       our nnx state path, "/"-joined, relative to the table's ``prefix`` (e.g. "layers/q_proj/kernel");
+  hf         the HF key; "{layer}" marks a per-layer key whose tensors stack on our leading "layers" axis;
+  transform  the name of a reversible ``Transform`` in TRANSFORMS (HF array <-> our array, given the target shape).
+
+A layout is a list of tables (``LAYOUTS[name]``); a layout is recognised by its tables' ``detect`` keys. To extend:
+``register_table("llada_v", Table(...))`` and, for a new array layout, ``register_transform(name, Transform(...))``.
+hf_to_jax reads each table's keys one tensor at a time; jax_to_hf writes the same keys back from our arrays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from typing import Callable, Iterator
+
+import numpy as np
+
+LAYER = "{layer}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Transform:
+  """A reversible array transform, given our (per-layer) shape.
+
+  hf_shape(our_shape) is the HF tensor shape we expect; to_ours(hf_array, our_shape) and to_hf(our_array,
+  our_shape) convert; to_hf(to_ours(w)) == w exactly (pure data movement, no arithmetic).
+  """
+
+  hf_shape: Callable[[tuple[int, ...]], tuple[int, ...]]
+  to_ours: Callable[[np.ndarray, tuple[int, ...]], np.ndarray]
+  to_hf: Callable[[np.ndarray, tuple[int, ...]], np.ndarray]
+
+
+def linear(num_in_dims: int) -> Transform:
+  """torch nn.Linear weight [out, in] <-> our kernel [*in_dims, *out_dims] with ``num_in_dims`` input dims."""
+
+  def hf_shape(shape):
+    return (math.prod(shape[num_in_dims:]), math.prod(shape[:num_in_dims]))
+
+  return Transform(
+      hf_shape=hf_shape,
+      to_ours=lambda w, shape: np.ascontiguousarray(w.T).reshape(shape),
+      to_hf=lambda w, shape: np.ascontiguousarray(w.reshape(hf_shape(shape)[::-1]).T))
+
+
+SAME = Transform(  # same shape and element order (norm scales, embedding rows)
+    hf_shape=tuple, to_ours=lambda w, shape: np.ascontiguousarray(w).reshape(shape),
+    to_hf=lambda w, shape: np.ascontiguousarray(w))
+
+TRANSFORMS: dict[str, Transform] = {"linear": linear(1), "linear_in2": linear(2), "same": SAME}
+
+
+@dataclasses.dataclass(frozen=True)
+class Entry:
+  ours: str
+  hf: str
+  transform: str = "linear"
+
+  @property
+  def per_layer(self) -> bool:
+    return LAYER in self.hf
+
+  def hf_key(self, layer: int | None = None) -> str:
+    return self.hf.replace(LAYER, str(layer)) if self.per_layer else self.hf
+
+
+@dataclasses.dataclass(frozen=True)
+class Table:
+  """One component of a layout. ``prefix`` is prepended to every ``ours`` path ("" = the model root)."""
+
+  name: str
+  detect: str  # an HF key whose presence identifies this table
+  entries: tuple[Entry, ...]
+  prefix: str = ""
+
+  def our_path(self, entry: Entry) -> str:
+    return f"{self.prefix}/{entry.ours}" if self.prefix else entry.ours
+
+  def hf_keys(self, num_layers: int) -> Iterator[tuple[Entry, int | None, str]]:
+    """Every (entry, layer or None, HF key) this table expects for a model of ``num_layers`` layers."""
+    for entry in self.entries:
+      if entry.per_layer:
+        for layer in range(num_layers):
+          yield entry, layer, entry.hf_key(layer)
+      else:
+        yield entry, None, entry.hf_key()
+
+  def key_pattern(self, entry: Entry) -> re.Pattern:
+    return re.compile(re.escape(entry.hf).replace(re.escape(LAYER), r"(\d+)") + "$")
+
+
+def _backbone(embed: str, block: str, names: dict[str, str], final_norm: str, head: str, name: str) -> Table:
+  entries = [Entry("text_embed", embed, "same")]
+  def transform(ours: str) -> str:
+    if ours.endswith("scale"):
+      return "same"
+    return "linear_in2" if ours == "layers/attn_out/kernel" else "linear"  # attn_out kernel [heads, head_dim, d]
+
+  entries += [Entry(ours, f"{block}.{hf}", transform(ours)) for ours, hf in names.items()]
+  entries += [Entry("final_norm/scale", final_norm, "same"), Entry("lm_head", head, "linear")]
+  return Table(name=name, detect=embed, entries=tuple(entries))
+
+
+# The original LLaDA layout (GSAI-ML/LLaDA-8B-Instruct: model.transformer.blocks.*).
+LLADA_BACKBONE = _backbone(
+    "model.transformer.wte.weight", "model.transformer.blocks.{layer}",
+    {
+        "layers/attn_norm/scale": "attn_norm.weight",
+        "layers/q_proj/kernel": "q_proj.weight",
+        "layers/k_proj/kernel": "k_proj.weight",
+        "layers/v_proj/kernel": "v_proj.weight",
+        "layers/attn_out/kernel": "attn_out.weight",
+        "layers/ff_norm/scale": "ff_norm.weight",
+        "layers/ff_proj/kernel": "ff_proj.weight",
+        "layers/up_proj/kernel": "up_proj.weight",
+        "layers/ff_out/kernel": "ff_out.weight",
+    },
+    "model.transformer.ln_f.weight", "model.transformer.ff_out.weight", "llada")
+
+# LLaDA-V's llama-style renaming of the same weights (model.layers.*); also what LlamaForCausalLM saves.
+LLAMA_BACKBONE = _backbone(
+    "model.embed_tokens.weight", "model.layers.{layer}",
+    {
+        "layers/attn_norm/scale": "input_layernorm.weight",
+        "layers/q_proj/kernel": "self_attn.q_proj.weight",
+        "layers/k_proj/kernel": "self_attn.k_proj.weight",
+        "layers/v_proj/kernel": "self_attn.v_proj.weight",
+        "layers/attn_out/kernel": "self_attn.o_proj.weight",
+        "layers/ff_norm/scale": "post_attention_layernorm.weight",
+        "layers/ff_proj/kernel": "mlp.gate_proj.weight",
+        "layers/up_proj/kernel": "mlp.up_proj.weight",
+        "layers/ff_out/kernel": "mlp.down_proj.weight",
+    },
+    "model.norm.weight", "lm_head.weight", "llama")
+
+# layout name -> its component tables. jax_to_hf writes the "llada" layout (loadable by LLaDA's own code).
+LAYOUTS: dict[str, list[Table]] = {"llada": [LLADA_BACKBONE], "llama": [LLAMA_BACKBONE]}
+
+
+def register_table(layout: str, table: Table) -> None:
+  """Adds a component table to a layout (a new layout name starts a new list)."""
+  LAYOUTS.setdefault(layout, []).append(table)
+
+
+def register_transform(name: str, transform: Transform) -> None:
+  TRANSFORMS[name] = transform
+
+
+def detect_layout(keys: set[str]) -> str | None:
+  """The layout whose first table's ``detect`` key is among ``keys``, or None."""
+  for name, tables in LAYOUTS.items():
+    if tables and tables[0].detect in keys:
+      return name
+  return None
+
