@@ -137,3 +137,26 @@ def test_nux_and_qa_joined_and_unmatched_counted(dataset):
   assert [records[q["keyframe_row"]]["sample_token"] for q in qa_rows] == [q["sample_token"] for q in qa_rows]
   qa_store = Store(out / "train.qa.store")
   assert len(qa_store) == 5 and qa_store[0]["answer"] == "Yes" and int(qa_store[0]["keyframe_row"]) == 0
+
+
+def test_can_bus_pose_messages_give_the_ego_state(tmp_path):
+  from mvlad_jax.data.prepare import prepare
+
+  root = write_nuscenes(tmp_path / "nus", VERSION, [driving_scene("scene-0001", 5, 1_000_000, 4.0, 0.1),
+                                                    driving_scene("scene-0002", 5, 9_000_000, 4.0, 0.1)],
+                        {"train": ["scene-0001", "scene-0002"]})
+  (root / "can_bus").mkdir()
+  # 10 Hz pose messages for scene-0001 only; each keyframe must read the last one at or before its timestamp.
+  messages = [{"utime": 1_000_000 + 100_000 * k - 1, "vel": [3.0 + 0.1 * k, 0.4, 0.0], "accel": [0.01 * k, 0.0, 9.8],
+               "rotation_rate": [0.0, 0.0, 0.001 * k], "pos": [0, 0, 0], "orientation": [1, 0, 0, 0]}
+              for k in range(30)]
+  (root / "can_bus" / "scene-0001_pose.json").write_text(json.dumps(messages))
+  prepare(root, VERSION, "train", tmp_path / "out")
+  records = [json.loads(line) for line in (tmp_path / "out" / "train.jsonl").read_text().splitlines()]
+  for record in records[:5]:
+    k = (record["timestamp"] - 1_000_000) // 100_000  # the message 1 us before the keyframe
+    assert record["ego_state_source"] == "can_bus"
+    assert record["ego_speed"] == pytest.approx(np.hypot(3.0 + 0.1 * k, 0.4), abs=1e-4)
+    assert record["ego_acceleration"] == pytest.approx(0.01 * k, abs=1e-4)
+    assert record["ego_yaw_rate"] == pytest.approx(0.001 * k, abs=1e-5)
+  assert [r["ego_state_source"] for r in records[5:]] == ["ego_pose_forward"] * 2 + ["ego_pose"] * 3
