@@ -71,17 +71,22 @@ def _idm_interaction(v: float, gap: float, v_obstacle: float, s0: float, p: Driv
   return -p.max_accel * (s_star / max(gap, 0.1)) ** 2
 
 
-def _curve_speed(route: Route, s: float, v: float, p: DriverParams) -> float:
+def _curve_speed(route: Route, s: float, v: float, desired: float, p: DriverParams) -> float:
   """Highest speed that lets the ego brake comfortably to every curve's limit sqrt(a_lat/|k|) ahead."""
   ahead = s + EGO_FRONT + np.arange(0.0, 4.0 * max(v, 5.0) + 10.0, 1.0)
   k = np.abs(route.curvature_at(ahead))
   limit = np.sqrt(p.lateral_accel / np.maximum(k, 1e-4))
   allowed = np.sqrt(limit ** 2 + 2.0 * p.comfort_decel * 0.5 * (ahead - s - EGO_FRONT))
-  return float(min(p.desired_speed, allowed.min()))
+  return float(min(desired, allowed.min()))
 
 
-def drive(scene, p: DriverParams, steps: int, start_s: float, start_offset: float, start_speed: float) -> EgoPath:
-  """Simulates the ego for ``steps`` steps through ``scene`` (a synth_world.Scene)."""
+def drive(scene, p: DriverParams, steps: int, start_s: float, start_offset: float, start_speed: float,
+          speed_factor: np.ndarray, lateral_wander: np.ndarray) -> EgoPath:
+  """Simulates the ego for ``steps`` steps through ``scene`` (a synth_world.Scene).
+
+  ``speed_factor`` [steps + 1] scales the desired speed and ``lateral_wander`` [steps + 1] (metres) shifts the lane
+  target over time: the imperfect speed and lane keeping of a human driver.
+  """
   route: Route = scene.route
   delay = max(1, int(round(p.reaction_delay / SIM_DT)))
   xy = np.zeros((steps + 1, 2))
@@ -104,8 +109,9 @@ def drive(scene, p: DriverParams, steps: int, start_s: float, start_offset: floa
     seen = max(0, i - delay)  # the world state the driver has perceived
     t_seen = seen * SIM_DT
     ego_lane = offset_at(s + EGO_FRONT)
-    terms = {"free": p.max_accel * (1.0 - (v / p.desired_speed) ** 4)}
-    v_curve = _curve_speed(route, s, v, p)
+    desired = p.desired_speed * speed_factor[i]
+    terms = {"free": p.max_accel * (1.0 - (v / desired) ** 4)}
+    v_curve = _curve_speed(route, s, v, desired, p)
     terms["curve"] = p.max_accel * (1.0 - (v / max(v_curve, 0.5)) ** 4) - terms["free"]
     # Vehicles ahead in the ego's lane (blockers only until the ego decides to change lanes around them).
     for track in scene.tracks:
@@ -158,7 +164,7 @@ def drive(scene, p: DriverParams, steps: int, start_s: float, start_offset: floa
       break
     # Pure pursuit towards the lane centre ``lookahead`` metres ahead.
     lookahead = max(4.0, 0.9 * v + 2.0)
-    target = route.point(s + lookahead, offset_at(s + lookahead))
+    target = route.point(s + lookahead, offset_at(s + lookahead) + lateral_wander[i])
     c, si = np.cos(yaw[i]), np.sin(yaw[i])
     dx, dy = target - xy[i]
     local_x, local_y = c * dx + si * dy, -si * dx + c * dy

@@ -16,7 +16,7 @@ from mvlad_jax.data.synth_drive import EGO_FRONT, SIM_DT, DriverParams, EgoPath,
 from mvlad_jax.errors import ConfigError
 
 THEMES = ("light", "lead", "pedestrian", "curve", "turn", "lane_change")
-THEME_WEIGHTS = (0.26, 0.2, 0.14, 0.14, 0.14, 0.12)
+THEME_WEIGHTS = (0.23, 0.17, 0.13, 0.15, 0.21, 0.11)
 START_S = 60.0  # the ego starts this far along its route, so the rear cameras see road behind it
 CAR_COLOURS = ((200, 30, 30), (30, 60, 170), (230, 230, 230), (40, 40, 40), (120, 120, 130), (20, 110, 60),
                (220, 170, 30), (110, 60, 30))
@@ -107,7 +107,7 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
     theme, _, forced_variant = theme.partition("/")
     if theme not in THEMES:
       raise ConfigError(f"unknown synth theme {theme!r} (known: {', '.join(THEMES)})")
-  v0 = float(rng.uniform(6.0, 11.5))
+  v0 = float(rng.uniform(4.5, 10.5))
   params = DriverParams(desired_speed=v0, max_accel=float(rng.uniform(1.0, 1.5)), comfort_decel=2.0,
                         headway=float(rng.uniform(1.0, 1.6)), lateral_accel=float(rng.uniform(1.6, 2.4)),
                         reaction_delay=float(rng.uniform(0.4, 0.9)))
@@ -130,40 +130,40 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
     else:
       variant = str(rng.choice(options))
     turn = "straight"
-    if theme == "turn" or (variant == "green" and rng.random() < 0.4):
+    if theme == "turn" or (variant == "green" and rng.random() < 0.5):
       turn = str(rng.choice(["left", "right"])) if theme == "light" else variant
     if variant == "red_then_green":
       distance = float(rng.uniform(6.0, 70.0))
       start_speed = 0.0 if distance < 15.0 else v0 * float(rng.uniform(0.6, 1.0))
-      signal = [(0.0, "red"), (float(rng.uniform(2.0, 12.0)), "green")]
+      signal = [(0.0, "red"), (float(rng.uniform(2.0, 16.0)), "green")]
     elif variant == "turns_red":
       distance = v0 * float(rng.uniform(6.0, 11.0))
       red_at = max(1.0, (distance - float(rng.uniform(25.0, 50.0))) / v0)
-      signal = [(0.0, "green"), (red_at, "red"), (red_at + float(rng.uniform(5.0, 12.0)), "green")]
+      signal = [(0.0, "green"), (red_at, "red"), (red_at + float(rng.uniform(6.0, 16.0)), "green")]
     else:
       distance = v0 * float(rng.uniform(4.0, 11.0))
       signal = [(0.0, "green")] if theme == "light" else None
     radius = float(rng.uniform(13.0, 20.0) if turn == "left" else rng.uniform(9.0, 14.0))
     s_stop = START_S + EGO_FRONT + distance
-    segments = [(s_stop, 0.0, 0.0)] + road.turn_segments(turn, radius)
+    segments = _gentle(rng, s_stop - 40.0)  # a straight last 40 m before the junction
+    segments += [(s_stop - sum(seg[0] for seg in segments), 0.0, 0.0)] + road.turn_segments(turn, radius)
     junctions.append((s_stop, turn, radius, signal))
   elif theme == "curve":
-    segments = [(START_S + float(rng.uniform(10.0, 70.0)), 0.0, 0.0)]
+    segments = _gentle(rng, START_S + float(rng.uniform(10.0, 70.0)))
     for _ in range(int(rng.integers(1, 3))):
-      radius = float(rng.uniform(30.0, 150.0))
+      radius = float(rng.uniform(25.0, 150.0))
       angle = float(rng.uniform(np.radians(25), np.radians(90)))
       k = float(rng.choice([-1.0, 1.0])) / radius
       ramp = 10.0
-      segments += [(ramp, 0.0, k), (max(1.0, radius * angle - ramp), k, k), (ramp, k, 0.0),
-                   (float(rng.uniform(15.0, 60.0)), 0.0, 0.0)]
+      segments += [(ramp, 0.0, k), (max(1.0, radius * angle - ramp), k, k), (ramp, k, 0.0)]
+      segments += _gentle(rng, float(rng.uniform(15.0, 60.0)))
   else:
     # Straight roads, sometimes with a gentle bend, for the traffic themes.
-    segments = [(START_S + float(rng.uniform(30.0, 120.0)), 0.0, 0.0)]
+    segments = _gentle(rng, START_S + float(rng.uniform(30.0, 120.0)))
     if rng.random() < 0.4:
       k = float(rng.choice([-1.0, 1.0]) / rng.uniform(150.0, 400.0))
       segments += [(15.0, 0.0, k), (float(rng.uniform(20.0, 60.0)), k, k), (15.0, k, 0.0)]
-  used = sum(seg[0] for seg in segments)
-  segments.append((max(20.0, length - used), 0.0, 0.0))
+  segments += _gentle(rng, max(20.0, length - sum(seg[0] for seg in segments)))
   route = road.build_route(start_xy, heading0, segments)
   intersections = [road.junction(route, s_stop, turn, radius, signal, float(route.heading_at(s_stop)))
                    for s_stop, turn, radius, signal in junctions]
@@ -176,9 +176,10 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
     v_lead = v0 * float(rng.uniform(0.75, 0.95))
     start_speed = v_lead
     gap = 2.0 + v_lead * params.headway + float(rng.uniform(2.0, 12.0))
-    v_low = 0.0 if rng.random() < 0.5 else v_lead * float(rng.uniform(0.3, 0.6))
-    v, braking = speed_profile(steps, v_lead, float(rng.uniform(2.5, 0.6 * duration)), float(rng.uniform(1.5, 3.5)),
-                               v_low, float(rng.uniform(1.5, 6.0)))
+    v_low = 0.0 if rng.random() < 0.6 else v_lead * float(rng.uniform(0.3, 0.6))
+    brake_at = float(rng.uniform(2.5, max(2.6, 0.6 * duration)))
+    v, braking = speed_profile(steps, v_lead, brake_at, float(rng.uniform(1.5, 3.5)), v_low,
+                               float(rng.uniform(1.5, 8.0)))
     kind = _vehicle_kind(rng)
     size = _size(rng, kind)
     s_lead = _positions(START_S + EGO_FRONT + gap + 0.5 * size[1], v)
@@ -216,8 +217,34 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
   tracks += _traffic(rng, route, intersections, crosswalks, theme, start_offset, steps)
   scene = Scene(theme=theme, variant=variant, route=route, strips=strips, intersections=intersections,
                 crosswalks=crosswalks, crossings=crossings, tracks=tracks, params=params, steps=steps)
-  scene.ego = drive(scene, params, steps, START_S, start_offset, start_speed)
+  # Drivers do not hold speed or lane position perfectly: slow Ornstein-Uhlenbeck wander of both.
+  speed_factor = 1.0 + _ou(rng, steps, sigma=0.08, tau=3.0)
+  lateral_wander = _ou(rng, steps, sigma=0.12, tau=3.0)
+  scene.ego = drive(scene, params, steps, START_S, start_offset, start_speed, speed_factor, lateral_wander)
   return scene
+
+
+def _ou(rng: np.random.Generator, steps: int, sigma: float, tau: float) -> np.ndarray:
+  """A stationary Ornstein-Uhlenbeck path [steps + 1] with standard deviation ``sigma`` and time constant ``tau``."""
+  out = np.empty(steps + 1)
+  x = float(rng.normal(0.0, sigma))
+  decay = np.exp(-SIM_DT / tau)
+  kicks = rng.normal(0.0, sigma * np.sqrt(1.0 - decay ** 2), steps + 1)
+  for i in range(steps + 1):
+    out[i] = x
+    x = x * decay + kicks[i]
+  return out
+
+
+def _gentle(rng: np.random.Generator, length: float) -> list[tuple[float, float, float]]:
+  """Curvature segments covering ``length`` metres of road that bends gently (radius >= 250 m) now and then."""
+  segments, left = [], length
+  while left > 0.0:
+    piece = min(left, float(rng.uniform(30.0, 80.0)))
+    k = float(rng.uniform(-1.0, 1.0) / 250.0) if rng.random() < 0.6 and piece >= 30.0 else 0.0
+    segments += [(10.0, 0.0, k), (piece - 20.0, k, k), (10.0, k, 0.0)] if k else [(piece, 0.0, 0.0)]
+    left -= piece
+  return segments
 
 
 def _clear_of(s_lo: float, s_hi: float, intersections, crosswalks, margin: float) -> bool:

@@ -196,11 +196,11 @@ def test_reactions_come_after_causes_visible_in_front_camera(nusc, world):
       assert times[k] <= event["reaction_time"] + 0.5
       assert _visible_in_front_camera(nusc, samples[k], event["object_position"]), event
       if event["kind"] in ("light_red", "pedestrian_crossing", "lead_brake"):
-        # Steady before the cause (history gives no hint), clearly slower within 4 s of it.
+        # Steady before the cause (history gives no hint), clearly slower within 6 s of it.
         before = speed[max(1, k - 3):k + 1]
-        assert np.ptp(before) < 0.6, (event, before)
-        later = speed[k + 1:k + 9]
-        assert later.min() < speed[k] - 1.5, (event, speed[k], later)
+        assert np.ptp(before) < 0.8, (event, before)
+        later = speed[k + 1:k + 13]
+        assert later.min() < speed[k] - 1.0, (event, speed[k], later)
   assert {"light_red", "lead_brake", "pedestrian_crossing", "blocked_lane"} <= kinds
 
 
