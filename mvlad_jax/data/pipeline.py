@@ -191,3 +191,27 @@ def restore_iterator(iterator, state: bytes) -> None:
     iterator.set_state(json.loads(state.decode("utf-8")))
   except (json.JSONDecodeError, UnicodeDecodeError) as e:
     raise DataError(f"data iterator state is not valid JSON ({e})") from None
+
+
+def corpus_from_prepared(prepared_dir: str | Path, split: str) -> list[str]:
+  """Every text a prepared split puts into sequences (instructions, Nu-X targets, questions, answers): the corpus to
+  train an in-process tokenizer on (tokenizer.train_tokenizer) for a dataset without LLaDA's tokenizer."""
+  from mvlad_jax.data import nux, qa
+  from mvlad_jax.data.sequences import instruction_text
+
+  store = Store(Path(prepared_dir) / f"{split}.store")
+  state, command = store.column("ego_state"), store.column("command")
+  past, past_valid, has_nux = store.column("past_waypoints"), store.column("past_valid"), store.column("has_nux")
+  texts = []
+  for row in range(len(store)):
+    speed, acceleration, yaw_rate = (float(v) for v in state[row])
+    texts.append(instruction_text(int(command[row]), speed, acceleration, yaw_rate, past[row], past_valid[row]))
+    if has_nux[row]:
+      texts.append(nux.target_text(store.text("narration", row), store.text("reasoning", row)))
+  qa_path = Path(prepared_dir) / f"{split}.qa.store"
+  if qa_path.is_dir():
+    questions = Store(qa_path)
+    for row in range(len(questions)):
+      texts.append(qa.question_text(questions.text("question", row)))
+      texts.append(qa.normalize_answer(questions.text("answer", row)))
+  return texts

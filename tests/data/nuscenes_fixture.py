@@ -178,5 +178,21 @@ def write_nuscenes(root: Path, version: str, scenes: list[Scene], splits: dict[s
   return root
 
 
-def sample_tokens_of(root: Path, version: str) -> list[str]:
-  return [s["token"] for s in json.loads((Path(root) / version / "sample.json").read_text())]
+def raw_lidar_poses(root: Path, version: str) -> dict:
+  """scene name -> [(sample token, translation, rotation matrix)] of the LIDAR_TOP keyframe poses, in time order."""
+  tables = {n: json.loads((Path(root) / version / f"{n}.json").read_text())
+            for n in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor")}
+  by_token = {n: {r["token"]: r for r in rows} for n, rows in tables.items()}
+  lidar_calibs = {c["token"] for c in tables["calibrated_sensor"]
+                  if by_token["sensor"][c["sensor_token"]]["channel"] == "LIDAR_TOP"}
+  lidar_of = {d["sample_token"]: d for d in tables["sample_data"]
+              if d["calibrated_sensor_token"] in lidar_calibs and d["is_key_frame"]}
+  result = {}
+  for scene in tables["scene"]:
+    poses, token = [], scene["first_sample_token"]
+    while token:
+      pose = by_token["ego_pose"][lidar_of[token]["ego_pose_token"]]
+      poses.append((token, np.array(pose["translation"]), rotation_matrix(pose["rotation"])))
+      token = by_token["sample"][token]["next"]
+    result[scene["name"]] = poses
+  return result

@@ -7,7 +7,7 @@ import pytest
 
 from mvlad_jax import cli
 from mvlad_jax.data.store import Store
-from nuscenes_fixture import CAMERAS, driving_scene, rotation_matrix, write_nuscenes
+from nuscenes_fixture import CAMERAS, driving_scene, raw_lidar_poses, write_nuscenes
 
 VERSION = "v1.0-fixture"
 SPLITS = {"train": ["scene-0001", "scene-0003"], "val": ["scene-0002"]}
@@ -41,28 +41,9 @@ def dataset(tmp_path_factory):
   return root, out
 
 
-def _raw_lidar_poses(root):
-  """scene name -> [(timestamp, translation, rotation matrix)] from the raw tables, following sample.next."""
-  tables = {n: json.loads((root / VERSION / f"{n}.json").read_text())
-            for n in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor")}
-  by_token = {n: {r["token"]: r for r in rows} for n, rows in tables.items()}
-  lidar_calibs = {c["token"] for c in tables["calibrated_sensor"]
-                  if by_token["sensor"][c["sensor_token"]]["channel"] == "LIDAR_TOP"}
-  lidar_of = {d["sample_token"]: d for d in tables["sample_data"] if d["calibrated_sensor_token"] in lidar_calibs}
-  result = {}
-  for scene in tables["scene"]:
-    poses, token = [], scene["first_sample_token"]
-    while token:
-      pose = by_token["ego_pose"][lidar_of[token]["ego_pose_token"]]
-      poses.append((token, np.array(pose["translation"]), rotation_matrix(pose["rotation"])))
-      token = by_token["sample"][token]["next"]
-    result[scene["name"]] = poses
-  return result
-
-
 def test_trajectories_match_independent_pose_math(dataset):
   root, out = dataset
-  raw = _raw_lidar_poses(root)
+  raw = raw_lidar_poses(root, VERSION)
   for split in ("train", "val"):
     records = [json.loads(line) for line in (out / f"{split}.jsonl").read_text().splitlines()]
     store = Store(out / f"{split}.store")
