@@ -284,3 +284,35 @@ def tensor_table_of_file(path: Path) -> dict[str, TensorInfo]:
   from mvlad_jax.convert.hf_to_jax import scan_file
 
   return scan_file(path)
+
+
+def hf_to_jax(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Config | None:
+  """`mvlad convert hf-to-jax` for vision folders: converts a SigLIP or LLaDA-V folder and returns its config, or
+  returns None (writing nothing) when ``hf_dir`` holds neither, for the caller to convert as a plain LLaDA folder."""
+  hf_dir = Path(hf_dir)
+  if not hf_dir.is_dir():
+    return None
+  found = detect(hf_dir)
+  if found == "siglip":
+    return convert_siglip(hf_dir, out, progress)
+  if found == "llada_v":
+    from mvlad_jax.convert import llada_v
+
+    return llada_v.convert_llada_v(hf_dir, out, progress)
+  return None
+
+
+def jax_to_hf(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes: int = 5 * 1024 ** 3,
+              progress: bool = True) -> bool:
+  """`mvlad convert jax-to-hf` for vision checkpoints: a "siglip" checkpoint -> SiglipVisionModel folder, an "mvlad"
+  checkpoint with vision -> LLaDA-V folder; returns False (writing nothing) for other kinds."""
+  _, kind = checkpoint.read_meta(Path(checkpoint_dir))
+  if kind == KIND:
+    export_siglip(checkpoint_dir, out, progress)
+    return True
+  if kind == "mvlad":
+    from mvlad_jax.convert import llada_v
+
+    llada_v.export_llada_v(checkpoint_dir, out, max_shard_bytes, progress)
+    return True
+  return False

@@ -141,12 +141,17 @@ def test_bad_folders_are_refused_without_output(tmp_path, damage, message):
   assert not [p for p in tmp_path.iterdir() if p.name.startswith(".ckpt")]
 
 
-def test_detect_tells_folders_apart(tmp_path, siglip_folder):
+def test_dispatch_converts_vision_folders_and_leaves_others(tmp_path, siglip_folder):
   assert siglip.detect(siglip_folder[0]) == "siglip"
+  assert siglip.hf_to_jax(siglip_folder[0], tmp_path / "ckpt", progress=False).vision.num_layers == 2
+  assert siglip.jax_to_hf(tmp_path / "ckpt", tmp_path / "back", progress=False)
+  assert (tmp_path / "back" / "model.safetensors").is_file()
   folder = tmp_path / "llada_like"
   folder.mkdir()
   save_file({"model.embed_tokens.weight": np.zeros((4, 2), np.float32)}, folder / "model.safetensors")
   assert siglip.detect(folder) is None
+  assert siglip.hf_to_jax(folder, tmp_path / "other", progress=False) is None
+  assert not (tmp_path / "other").exists()
 
 
 # ----------------------------------------------------------------------------------------------------------------------
