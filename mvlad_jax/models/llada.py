@@ -20,7 +20,6 @@ Deviation from interfaces.md item 1: the base embedding parameter is ``text_embe
 
 from __future__ import annotations
 
-import contextlib
 from typing import NamedTuple
 
 import jax
@@ -29,7 +28,7 @@ from flax import nnx
 
 from mvlad_jax.config import LLaDAConfig, LoRAConfig
 from mvlad_jax.errors import ConfigError
-from mvlad_jax.models.lora import Projection, check_lora_config, merge_lora
+from mvlad_jax.models.lora import Projection, check_lora_config, merge_lora, sharding_context
 
 REMAT_POLICIES = {
     "full": jax.checkpoint_policies.nothing_saveable,
@@ -52,13 +51,6 @@ def dtype_of(name: str, key: str):
     return jnp.dtype(name)
   except TypeError:
     raise ConfigError(f"{key}: unknown dtype {name!r}") from None
-
-
-def sharding_context():
-  """Builds variables without eager sharding when no mesh is active (tests, conversion on one host)."""
-  if jax.sharding.get_abstract_mesh().empty:
-    return nnx.use_eager_sharding(False)
-  return contextlib.nullcontext()
 
 
 class RMSNorm(nnx.Module):

@@ -9,6 +9,7 @@ every variable has an extra leading "layers" axis; ``merge`` handles any number 
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Sequence
 
@@ -24,6 +25,13 @@ LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", 
 
 # What TrainConfig.trainable may name, besides LoRA (always trainable when enabled).
 TRAINABLE_GROUPS = ("action_rows", "backbone", "vision", "projector", "camera_embed")
+
+
+def sharding_context():
+  """Builds variables without eager sharding when no mesh is active (tests, conversion on one host)."""
+  if jax.sharding.get_abstract_mesh().empty:
+    return nnx.use_eager_sharding(False)
+  return contextlib.nullcontext()
 
 
 class LoRAParam(nnx.Param):
@@ -53,9 +61,13 @@ class Projection(nnx.Module):
     self.in_shape = tuple(in_shape)
     self.out_shape = tuple(out_shape)
     self.compute_dtype = compute_dtype
+    self.lora_scale = float(lora_alpha) / lora_rank if lora_rank else 0.0
+    with sharding_context():
+      self._build(in_names, out_names, param_dtype, lora_rank, lora_dtype, init_std, rngs)
+
+  def _build(self, in_names, out_names, param_dtype, lora_rank, lora_dtype, init_std, rngs) -> None:
     init = nnx.with_partitioning(nnx.initializers.normal(init_std), tuple(in_names) + tuple(out_names))
     self.kernel = nnx.Param(init(rngs.params(), self.in_shape + self.out_shape, param_dtype))
-    self.lora_scale = float(lora_alpha) / lora_rank if lora_rank else 0.0
     if lora_rank:
       fan_in = math.prod(self.in_shape)
       bound = 1.0 / math.sqrt(fan_in)  # peft's kaiming-uniform bound for A
