@@ -6,7 +6,8 @@ Narration and reasoning are scored separately, each against its single Nu-X refe
 values (fractions in [0, 1]; CIDEr on its own scale); papers usually print them x100.
 
 pycocoevalcap's Bleu prints its statistics to stdout and Meteor starts a Java process (~7 s); ``CaptionScorer`` keeps
-one Meteor process for all the corpora it scores and keeps stdout clean.
+stdout clean and every scorer of a process shares one Meteor process (``shared_meteor``); pycocoevalcap stops it when
+the interpreter exits.
 """
 
 from __future__ import annotations
@@ -42,32 +43,26 @@ def split_explanation(text: str) -> tuple[str, str]:
   return match.group("narration").strip(), (match.group("reasoning") or "").strip()
 
 
+_METEOR = None  # one METEOR Java process per Python process, started on first use and stopped at exit
+
+
+def shared_meteor():
+  """pycocoevalcap's Meteor scorer of this process (its start-up loads the paraphrase tables, ~7 s or more)."""
+  global _METEOR
+  if _METEOR is None:
+    from pycocoevalcap.meteor.meteor import Meteor
+    _METEOR = Meteor()
+  return _METEOR
+
+
 class CaptionScorer:
-  """Scores corpora of candidate captions against references; holds one METEOR process (close() or ``with``)."""
+  """Scores corpora of candidate captions against references with the process's METEOR (or a given one)."""
 
   def __init__(self, meteor: Optional[Any] = None):
     self._meteor = meteor
-    self._owns_meteor = meteor is None
-
-  def __enter__(self) -> "CaptionScorer":
-    return self
-
-  def __exit__(self, *exc) -> None:
-    self.close()
-
-  def close(self) -> None:
-    if self._owns_meteor and self._meteor is not None:
-      meteor, self._meteor = self._meteor, None
-      with meteor.lock:  # Meteor.__del__ repeats these later; on a reaped process they are no-ops
-        meteor.meteor_p.stdin.close()
-        meteor.meteor_p.kill()
-        meteor.meteor_p.wait()
 
   def _meteor_scorer(self):
-    if self._meteor is None:
-      from pycocoevalcap.meteor.meteor import Meteor
-      self._meteor = Meteor()
-    return self._meteor
+    return self._meteor if self._meteor is not None else shared_meteor()
 
   def score(self, references: Mapping[str, str | Sequence[str]], candidates: Mapping[str, str]) -> dict[str, float]:
     """Corpus scores of ``candidates`` (id -> text) against ``references`` (id -> text or list of texts).

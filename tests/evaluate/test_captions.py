@@ -49,14 +49,12 @@ def _coco_reference(meteor, references: dict, candidates: dict) -> dict:
 
 @pytest.fixture(scope="module")
 def scores(shared_data):
-  """Every caption figure the tests check, from one METEOR process."""
-  from pycocoevalcap.meteor.meteor import Meteor
-
+  """Every caption figure the tests check, from the process's one METEOR (shared with `mvlad evaluate` tests)."""
   drivelm = json.loads((shared_data / "DriveLM/challenge/output.json").read_text())
   references = {item["id"]: item["gt_answer"] for item in drivelm}
   candidates = {item["id"]: item["answer"] for item in drivelm}
-  meteor = Meteor()
-  scorer = captions.CaptionScorer(meteor=meteor)
+  meteor = captions.shared_meteor()
+  scorer = captions.CaptionScorer()
   stdout = io.StringIO()
   with contextlib.redirect_stdout(stdout):
     ours = scorer.score(references, candidates)
@@ -73,7 +71,6 @@ def scores(shared_data):
       nux_reference[f"{part}_{name}"] = value
   result = {"drivelm": ours, "drivelm_reference": _coco_reference(meteor, references, candidates), "nux": nux,
             "nux_reference": nux_reference, "identical": identical, "stdout": stdout.getvalue()}
-  del meteor
   return result
 
 

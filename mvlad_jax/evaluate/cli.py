@@ -1,0 +1,57 @@
+"""`mvlad evaluate --config FILE --checkpoint CKPT --split SPLIT --out metrics.json`.
+
+Decodes every sample of the prepared split (config.data.prepared_dir) with jitted batch decoding sharded over the
+mesh's data axis, then writes, each atomically:
+  metrics.json                planning L2 (both conventions), failure rate, collision rate, Nu-X caption metrics and
+                              nuScenes-QA accuracy (stage 2), latency and throughput (mvlad_jax.evaluate.runner)
+  metrics.predictions.json    sample_token -> [[x, y] x 6], the `mvlad score` P.json format (ego frame, x forward)
+  metrics.ground_truth.json   sample_token -> {"waypoints", "valid"}, the G.json format
+  metrics.explanations.json   sample_token -> generated "Narration: ... Reasoning: ..." (stage 2)
+so `mvlad score --predictions metrics.predictions.json --ground-truth metrics.ground_truth.json` re-scores the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from mvlad_jax.fileio import atomic_write_json
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+  parser.add_argument("--config", required=True, help="config file (configs/*.py); --config.x.y=v overrides")
+  parser.add_argument("--checkpoint", required=True, help="model checkpoint folder or training workdir")
+  parser.add_argument("--split", default="", help="prepared split to evaluate (default: data.eval_split)")
+  parser.add_argument("--out", required=True, help="metrics JSON to write; the decoded outputs go beside it")
+  parser.add_argument("--no-latency", action="store_true", help="skip the plan-only timing pass")
+  parser.add_argument("--no-captions", action="store_true", help="skip the caption metrics (they need Java)")
+
+
+def side_path(out: Path, what: str) -> Path:
+  """metrics.json -> metrics.<what>.json beside it."""
+  return out.with_name(f"{out.stem}.{what}.json")
+
+
+def main(args: argparse.Namespace) -> int:
+  from mvlad_jax.config import load_config
+  from mvlad_jax.evaluate.model_loading import load_model
+  from mvlad_jax.evaluate.runner import evaluate_split
+  from mvlad_jax.sharding import activate, make_mesh
+
+  config = load_config(args.config, args.config_overrides)
+  split = args.split or config.data.eval_split
+  mesh = make_mesh(config.mesh)
+  with activate(mesh, config.mesh.logical_axis_rules):
+    model = load_model(args.checkpoint, config, mesh)
+  metrics, outputs = evaluate_split(config, model, mesh, split, measure_latency=not args.no_latency,
+                                    score_captions=not args.no_captions)
+  metrics["checkpoint"] = str(args.checkpoint)
+  out = Path(args.out)
+  atomic_write_json(side_path(out, "predictions"), outputs.trajectories)
+  atomic_write_json(side_path(out, "ground_truth"), outputs.ground_truth)
+  if outputs.explanations:
+    atomic_write_json(side_path(out, "explanations"), outputs.explanations)
+  atomic_write_json(out, metrics)
+  print(json.dumps({k: v for k, v in metrics.items() if k != "decode"}, indent=2))
+  return 0

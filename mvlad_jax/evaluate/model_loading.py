@@ -1,0 +1,59 @@
+"""The MVLAD model to evaluate, from either kind of checkpoint, restored straight into the mesh's shardings.
+
+``--checkpoint`` may be
+- a model checkpoint folder of kind "mvlad" (config.json + checkpoint.json + state/, mvlad_jax.checkpoint), or
+- a training workdir (WORKDIR/checkpoints/<step>/, mvlad_jax.train.checkpoint): its latest step, or
+- one step folder of a workdir (WORKDIR/checkpoints/<step>).
+The parameters must match the given config's model; the config's decode/data sections are what evaluation uses.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+from flax import nnx
+
+from mvlad_jax.config import Config
+from mvlad_jax.errors import CheckpointError
+
+
+def load_model(checkpoint: str | Path, config: Config, mesh: jax.sharding.Mesh) -> nnx.Module:
+  """The MVLAD model of ``checkpoint`` with its parameters sharded on ``mesh`` by config.mesh's rules."""
+  path = Path(checkpoint)
+  if not path.exists():
+    raise CheckpointError(f"checkpoint not found: {path}")
+  if (path / "checkpoint.json").is_file():
+    from mvlad_jax.checkpoint import load_checkpoint, read_meta
+
+    _, kind = read_meta(path)
+    if kind != "mvlad":
+      raise CheckpointError(f"{path}: holds a {kind!r} model; evaluation needs an assembled 'mvlad' checkpoint")
+    _, model = load_checkpoint(path, mesh=mesh, config=config)
+    return model
+  if (path / "checkpoints").is_dir():
+    return _load_training_step(path, None, config, mesh)
+  if path.parent.name == "checkpoints" and path.name.isdigit():
+    return _load_training_step(path.parent.parent, int(path.name), config, mesh)
+  raise CheckpointError(f"{path}: neither a model checkpoint (checkpoint.json) nor a training workdir (checkpoints/)")
+
+
+def _load_training_step(workdir: Path, step: int | None, config: Config, mesh: jax.sharding.Mesh) -> nnx.Module:
+  from mvlad_jax.models.mvlad import MVLAD
+  from mvlad_jax.train.checkpoint import RunCheckpoints
+  from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
+  from mvlad_jax.train.state import abstract_train_state
+
+  checkpoints = RunCheckpoints(workdir, keep=1, async_save=False)
+  try:
+    step = checkpoints.latest_step() if step is None else step
+    if step is None:
+      raise CheckpointError(f"{workdir}/checkpoints holds no checkpoint")
+    # The optimiser only shapes the restore target; its moments are restored and dropped.
+    tx = make_optimizer(config.train, max(config.train.steps, 1))
+    graphdef, abstract, _ = abstract_train_state(lambda rngs: MVLAD(config, rngs=rngs), trainable_filter(config), tx,
+                                                 mesh, config.mesh.logical_axis_rules)
+    state, _, _ = checkpoints.restore(step, abstract)
+  finally:
+    checkpoints.close()
+  return nnx.merge(graphdef, state.params, state.frozen)

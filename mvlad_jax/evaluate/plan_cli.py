@@ -1,0 +1,141 @@
+"""`mvlad plan --config FILE --checkpoint CKPT --sample-token T --out DIR`: plan one keyframe and show it.
+
+Prints the decoded trajectory (ego frame: x forward, y left, 0.5 s apart) and, in stage 2, the explanation, with
+the time to the trajectory and to the full output. Writes, each atomically:
+  DIR/plan.json         sample_token, trajectory, ground truth + valid, explanation, codes, step counts, latency
+  DIR/front_camera.png  predicted (red) and GT (green) waypoints projected onto the CAM_FRONT image with its
+                        calibrated_sensor (read from the nuScenes tables through the devkit)
+  DIR/bev.png           bird's-eye view: current agents, the ego box, past, GT and predicted waypoints
+The keyframe is looked up in the prepared split (``--split``, default data.eval_split) by its sample token.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from mvlad_jax.errors import DataError
+from mvlad_jax.fileio import atomic_write_json
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+  parser.add_argument("--config", required=True, help="config file (configs/*.py); --config.x.y=v overrides")
+  parser.add_argument("--checkpoint", required=True, help="model checkpoint folder or training workdir")
+  parser.add_argument("--sample-token", required=True, help="nuScenes sample token of the keyframe")
+  parser.add_argument("--split", default="", help="prepared split holding it (default: data.eval_split)")
+  parser.add_argument("--out", required=True, help="folder for plan.json and the pictures")
+
+
+def find_row(store, token: str) -> int:
+  tokens = [store.text("sample_token", i) for i in range(len(store))]
+  if token not in tokens:
+    raise DataError(f"{store.path}: no keyframe with sample_token {token}")
+  return tokens.index(token)
+
+
+def sample_batch(config, source, transform, row: int, copies: int) -> tuple[dict, dict]:
+  """The keyframe's drive sample as a batch of ``copies`` identical rows (to fill the mesh's data axis)."""
+  from mvlad_jax.data.sequences import TASK_DRIVE
+
+  raw = source.store[row]
+  raw.update(task=TASK_DRIVE, qa_index=-1, sample_index=row)
+  if config.train.stage == 2 and not raw.get("has_nux"):  # the reasoning slot is decoded, its reference unknown
+    raw.update(has_nux=True, narration="", reasoning="")
+  sample = transform.map(raw)
+  batch = {key: np.stack([np.asarray(value)] * copies) for key, value in sample.items()}
+  return batch, raw
+
+
+def front_camera(nuscenes_root: Path, version: str, token: str):
+  """(image uint8 [H, W, 3], CameraCalibration) of the keyframe's CAM_FRONT."""
+  from PIL import Image
+  from pyquaternion import Quaternion
+
+  from mvlad_jax.data.nuscenes import open_nuscenes
+  from mvlad_jax.evaluate.plots import CameraCalibration
+
+  nusc = open_nuscenes(nuscenes_root, version)
+  try:
+    sample_data = nusc.get("sample_data", nusc.get("sample", token)["data"]["CAM_FRONT"])
+  except KeyError:
+    raise DataError(f"{nuscenes_root / version}: sample {token} has no CAM_FRONT sample_data") from None
+  sensor = nusc.get("calibrated_sensor", sample_data["calibrated_sensor_token"])
+  path = nuscenes_root / sample_data["filename"]
+  try:
+    with Image.open(path) as picture:
+      image = np.asarray(picture.convert("RGB"))
+  except (FileNotFoundError, OSError) as e:
+    raise DataError(f"{path}: cannot read the CAM_FRONT image ({e})") from None
+  calibration = CameraCalibration(intrinsic=np.asarray(sensor["camera_intrinsic"], np.float64),
+                                  rotation=Quaternion(sensor["rotation"]).rotation_matrix,
+                                  translation=np.asarray(sensor["translation"], np.float64))
+  return image, calibration
+
+
+def main(args: argparse.Namespace) -> int:
+  from mvlad_jax.actions.codebook import decode_trajectory, load_codebook
+  from mvlad_jax.config import load_config
+  from mvlad_jax.data.pipeline import PreparedSource, SampleTransform, builder_from_config
+  from mvlad_jax.evaluate import plots
+  from mvlad_jax.evaluate.decoding import BatchDecoder
+  from mvlad_jax.evaluate.model_loading import load_model
+  from mvlad_jax.sharding import activate, make_mesh
+
+  config = load_config(args.config, args.config_overrides)
+  split = args.split or config.data.eval_split
+  codebook = load_codebook(config.action.codebook_path)
+  builder = builder_from_config(config)
+  source = PreparedSource(config.data.prepared_dir, split, stage=config.train.stage, require_full_future=False,
+                          use_qa=False)
+  nuscenes_root = Path(source.store.info["nuscenes_root"])
+  transform = SampleTransform(builder, nuscenes_root, tuple(config.vision.cameras), config.data.image_size,
+                              config.data.use_images and config.vision.enabled, with_boxes=True)
+  row = find_row(source.store, args.sample_token)
+  mesh = make_mesh(config.mesh)
+  with activate(mesh, config.mesh.logical_axis_rules):
+    model = load_model(args.checkpoint, config, mesh)
+  copies = int(mesh.shape.get("data", 1))  # one sample, repeated over the data axis
+  decoder = BatchDecoder(dataclasses.replace(config, decode=dataclasses.replace(config.decode, batch_size=copies)),
+                         model, mesh)
+  batch, raw = sample_batch(config, source, transform, row, copies)
+  key = jax.random.key(config.train.seed)
+  decoder(batch, key, plan_only=True)  # compile both, then time
+  decoder(batch, key, plan_only=False)
+  plan = decoder(batch, key, plan_only=True)
+  full = decoder(batch, key, plan_only=False)
+  codes = full.output["action_codes"][0]
+  trajectory = np.asarray(decode_trajectory(codebook, codes[None]))[0]  # [6, 2]
+  explanation = builder.decode_reasoning(full.output["token_ids"][0]) if config.train.stage == 2 else ""
+  ground_truth, valid = np.asarray(raw["future_waypoints"]), np.asarray(raw["future_valid"], bool)
+
+  out = Path(args.out)
+  record = {"sample_token": args.sample_token, "trajectory": trajectory.tolist(), "action_codes": codes.tolist(),
+            "ground_truth": ground_truth.tolist(), "ground_truth_valid": valid.astype(int).tolist(),
+            "explanation": explanation, "steps_to_trajectory": int(full.output["steps_to_trajectory"][0]),
+            "total_steps": int(full.output["total_steps"][0]), "time_to_trajectory_s": plan.seconds,
+            "time_to_full_output_s": full.seconds}
+  atomic_write_json(out / "plan.json", record)
+  # Current agents, (x, y, width, length, yaw) -> the plots' (x, y, length, width, heading).
+  current_boxes = np.asarray(raw["boxes"][0], np.float64)[np.asarray(raw["box_valid"][0], bool)][:, [0, 1, 3, 2, 4]]
+  title = f"{args.sample_token}  L2@3s {np.linalg.norm(trajectory[-1] - ground_truth[-1]):.2f} m" if valid.all() \
+      else args.sample_token
+  plots.save_bev_plot(out / "bev.png", trajectory, ground_truth=ground_truth[valid],
+                      past=np.asarray(raw["past_waypoints"])[np.asarray(raw["past_valid"], bool)],
+                      agent_boxes=current_boxes, title=title)
+  image, calibration = front_camera(nuscenes_root, source.store.info.get("version", config.data.version),
+                                    args.sample_token)
+  plots.save_camera_plot(out / "front_camera.png", image, calibration, trajectory, ground_truth[valid],
+                         title=args.sample_token)
+  print("trajectory (x forward, y left; m; 0.5 s apart):")
+  for step, (x, y) in enumerate(trajectory, start=1):
+    print(f"  t={step * 0.5:.1f}s  x={x:7.2f}  y={y:7.2f}")
+  if explanation:
+    print(f"explanation: {explanation}")
+  print(f"time to trajectory {plan.seconds * 1e3:.1f} ms, to full output {full.seconds * 1e3:.1f} ms "
+        f"({record['steps_to_trajectory']} / {record['total_steps']} forward passes)")
+  print(f"wrote {out}/plan.json, front_camera.png, bev.png")
+  return 0

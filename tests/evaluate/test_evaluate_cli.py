@@ -1,0 +1,89 @@
+"""`mvlad evaluate` and `mvlad plan` end to end: a synthetic nuScenes-format world, prepared by `prepare`, a random
+tiny stage-2 MVLAD checkpoint, the tiny tokenizer and a grid codebook."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from flax import nnx
+from PIL import Image
+
+from mvlad_jax import cli
+from mvlad_jax.actions.codebook import Codebook, save_codebook
+from mvlad_jax.checkpoint import save_checkpoint
+from mvlad_jax.config import load_config
+from mvlad_jax.data.prepare import prepare
+from mvlad_jax.data.store import Store
+from mvlad_jax.data.synth import synthesize
+from mvlad_jax.models.mvlad import MVLAD
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "tiny_stage2.py"
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory, tiny_tokenizer_dir):
+  tmp = tmp_path_factory.mktemp("evaluate")
+  root = synthesize(tmp / "world", 2, seed=0, num_keyframes=10, val_fraction=0.5, image_scale=0.05)
+  # Six of the world's questions keep the QA part (and the test) small.
+  (tmp / "qa").mkdir()
+  questions = json.loads((root / "NuScenes_val_questions.json").read_text())
+  (tmp / "qa" / "NuScenes_val_questions.json").write_text(json.dumps({"questions": questions["questions"][:6]}))
+  prepare(root, "v1.0-synth", "val", tmp / "prepared", nux_dir=root, qa_dir=tmp / "qa")
+  grid_x, grid_y = np.meshgrid(np.linspace(0.0, 30.0, 8), np.linspace(-6.0, 6.0, 8), indexing="ij")
+  save_codebook(Codebook(np.stack([grid_x.ravel(), grid_y.ravel()], -1)), tmp / "CODEBOOK.npz")
+  overrides = [f"data.prepared_dir={tmp / 'prepared'}", f"data.tokenizer_dir={tiny_tokenizer_dir}",
+               f"action.codebook_path={tmp / 'CODEBOOK.npz'}", "decode.batch_size=8", "data.eval_split=val"]
+  config = load_config(CONFIG, overrides)
+  save_checkpoint(tmp / "ckpt", config, MVLAD(config, rngs=nnx.Rngs(0)), kind="mvlad")
+  return tmp, ["--config", str(CONFIG), "--checkpoint", str(tmp / "ckpt")] + [f"--config.{o}" for o in overrides]
+
+
+def test_evaluate_writes_every_metric_and_rescoring_agrees(setup, capsys):
+  tmp, common = setup
+  out = tmp / "run" / "metrics.json"
+  assert cli.main(["evaluate", *common, "--split", "val", "--out", str(out)]) == 0
+  metrics = json.loads(out.read_text())
+  store = Store(tmp / "prepared" / "val.store")
+  full_future = store.column("future_valid").min(1) > 0
+  assert metrics["num_samples"] == int(full_future.sum()) > 0 and metrics["failure_rate"] == 0.0
+  # L2 from the written predictions against the store's GT, by numpy.
+  predictions = json.loads((tmp / "run" / "metrics.predictions.json").read_text())
+  assert len(predictions) == len(store)
+  tokens = [store.text("sample_token", i) for i in range(len(store))]
+  errors = np.stack([np.linalg.norm(np.asarray(predictions[t]) - store.column("future_waypoints")[i], axis=-1)
+                     for i, t in enumerate(tokens) if full_future[i]])
+  assert metrics["l2_cumulative_3s"] == pytest.approx(errors.mean(), rel=1e-5)
+  assert metrics["l2_at_2s"] == pytest.approx(errors[:, 3].mean(), rel=1e-5)
+  # Every trajectory is a sequence of codebook centroids (a valid plan by construction).
+  centroids = np.stack(np.meshgrid(np.linspace(0, 30, 8), np.linspace(-6, 6, 8), indexing="ij"), -1).reshape(-1, 2)
+  points = np.asarray(list(predictions.values())).reshape(-1, 2)
+  assert np.min(np.linalg.norm(points[:, None] - centroids[None], axis=-1), axis=1).max() < 1e-5
+  for key in ("collision_cumulative_3s", "narration_bleu_4", "reasoning_cider", "qa_accuracy_all", "qa_accuracy_h0",
+              "time_to_trajectory_median_s", "time_to_full_output_p90_s", "samples_per_second"):
+    assert metrics[key] is not None, key
+  assert metrics["qa_num_all"] == len(Store(tmp / "prepared" / "val.qa.store")) == 6
+  assert 0 < metrics["mean_steps_to_trajectory"] < metrics["mean_total_steps"]
+  explanations = json.loads((tmp / "run" / "metrics.explanations.json").read_text())
+  assert set(explanations) == set(tokens)
+  rescored = tmp / "run" / "rescored.json"
+  assert cli.main(["score", "--predictions", str(tmp / "run" / "metrics.predictions.json"), "--ground-truth",
+                   str(tmp / "run" / "metrics.ground_truth.json"), "--out", str(rescored)]) == 0
+  assert json.loads(rescored.read_text())["l2_cumulative_avg"] == pytest.approx(metrics["l2_cumulative_avg"])
+
+
+def test_plan_prints_and_saves_pictures(setup, capsys):
+  tmp, common = setup
+  token = Store(tmp / "prepared" / "val.store").text("sample_token", 0)
+  assert cli.main(["plan", *common, "--sample-token", token, "--out", str(tmp / "plan")]) == 0
+  printed = capsys.readouterr().out
+  assert "t=3.0s" in printed and "explanation:" in printed and "time to trajectory" in printed
+  record = json.loads((tmp / "plan" / "plan.json").read_text())
+  assert np.asarray(record["trajectory"]).shape == (6, 2) and record["sample_token"] == token
+  for name in ("front_camera.png", "bev.png"):
+    with Image.open(tmp / "plan" / name) as picture:
+      assert picture.size[0] > 0
+  assert cli.main(["plan", *common, "--sample-token", "no-such-token", "--out", str(tmp / "plan2")]) == 2
+  assert "no keyframe with sample_token no-such-token" in capsys.readouterr().err
