@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import warnings
 from typing import Optional, Protocol
 
 import numpy as np
@@ -101,9 +102,17 @@ class SequenceBuilder:
     ids = self._encode(PROMPT_PREFIX + instruction.strip() + PROMPT_SUFFIX)
     limit = self.layout.instruction_tokens
     if len(ids) > limit:
-      self.truncations["instruction"] += 1
+      self._truncated("instruction", len(ids), limit)
       ids = ids[:limit - len(self.suffix_ids)] + self.suffix_ids
     return ids
+
+  def _truncated(self, slot: str, length: int, limit: int) -> None:
+    """Counts a cut; the first one of each slot also warns (data workers have no other channel to the user)."""
+    if not self.truncations[slot]:
+      config_key = "max_instruction_tokens" if slot == "instruction" else "max_reasoning_tokens"
+      warnings.warn(f"{slot} of {length} tokens cut to {limit}: raise data.{config_key} (further cuts are only "
+                    f"counted)", stacklevel=3)
+    self.truncations[slot] += 1
 
   def action_ids(self, future_waypoints: np.ndarray, future_valid: np.ndarray) -> np.ndarray:
     codes = np.asarray(self.encode_actions(np.asarray(future_waypoints, np.float32)), np.int64).reshape(-1)
@@ -117,7 +126,7 @@ class SequenceBuilder:
   def reasoning_ids(self, text: str) -> list[int]:
     ids = self._encode(text) + [self.ids.eos]
     if len(ids) > self.layout.reasoning_tokens:
-      self.truncations["reasoning"] += 1
+      self._truncated("reasoning", len(ids), self.layout.reasoning_tokens)
       ids = ids[:self.layout.reasoning_tokens]
     return ids
 

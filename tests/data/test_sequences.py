@@ -85,7 +85,9 @@ def test_truncation_keeps_template_end_and_is_counted(tokenizer):
   layout = SequenceLayout(instruction_tokens=24, num_actions=6, reasoning_tokens=8, text_vocab_size=512,
                           num_codes=64)
   builder = SequenceBuilder(tokenizer, layout, NumpyCodebook(64))
-  sample = builder.build_drive(_row())
+  with pytest.warns(UserWarning, match="raise data.max_instruction_tokens"), pytest.warns(
+      UserWarning, match="raise data.max_reasoning_tokens"):
+    sample = builder.build_drive(_row())
   end = tokenizer("<|eot_id|><|start_header_id|>assistant<|end_header_id|>\n\n", add_special_tokens=False)["input_ids"]
   np.testing.assert_array_equal(sample["token_ids"][24 - len(end):24], end)
   assert sample["condition_mask"][:24].all()
