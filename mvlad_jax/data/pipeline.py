@@ -58,8 +58,14 @@ class PreparedSource:
       self.excluded["qa_partial_future"] = int((~qa_keep).sum())
       items.append(np.stack([np.full(int(qa_keep.sum()), TASK_QA), np.flatnonzero(qa_keep)], axis=1))
     self.items = np.concatenate(items).astype(np.int64)  # [samples, (task, row)]
+    self.action_codes: Optional[np.ndarray] = None  # int [keyframes, N_a], set by encode_actions
     if not len(self.items):
       raise DataError(f"{self.prepared_dir}/{split}: no sample qualifies for stage {stage} ({dict(self.excluded)})")
+
+  def encode_actions(self, encoder) -> None:
+    """Encodes every keyframe's future once, here in the main process (the codebook's encoder may run JAX, which
+    data workers must not touch: on an accelerator host they would claim the device)."""
+    self.action_codes = np.asarray(encoder(np.asarray(self.store.column("future_waypoints"), np.float32)))
 
   def __len__(self) -> int:
     return len(self.items)
@@ -74,6 +80,8 @@ class PreparedSource:
     else:
       sample = self.store[row]
       sample.update(task=TASK_DRIVE, qa_index=-1, sample_index=row)
+    if self.action_codes is not None:
+      sample["action_codes"] = self.action_codes[sample["sample_index"]]
     return sample
 
   def __repr__(self) -> str:  # grain checks it on restore: stable across runs for the same data
@@ -163,6 +171,7 @@ def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, p
   data = config.data
   source = PreparedSource(data.prepared_dir, split, stage=config.train.stage,
                           require_full_future=data.require_full_future if train else False, use_qa=data.use_qa)
+  source.encode_actions(builder.encode_actions)
   transform = SampleTransform(builder, source.store.info["nuscenes_root"], tuple(config.vision.cameras),
                               data.image_size, data.use_images and config.vision.enabled, with_boxes)
   missing = [c for c in transform.cameras if f"camera_{c}" not in source.store.text_names]

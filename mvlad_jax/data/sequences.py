@@ -33,7 +33,7 @@ PROMPT_SUFFIX = f"{EOT}{START_HEADER}assistant{END_HEADER}\n\n"
 
 class ActionEncoder(Protocol):
   def __call__(self, waypoints: np.ndarray) -> np.ndarray:
-    """float32 [N_a, 2] ego-frame waypoints -> int [N_a] codes."""
+    """float32 [..., N_a, 2] ego-frame waypoints -> int [..., N_a] codes (encode_trajectory semantics)."""
 
 
 class CodebookEncoder:
@@ -114,8 +114,12 @@ class SequenceBuilder:
                     f"counted)", stacklevel=3)
     self.truncations[slot] += 1
 
-  def action_ids(self, future_waypoints: np.ndarray, future_valid: np.ndarray) -> np.ndarray:
-    codes = np.asarray(self.encode_actions(np.asarray(future_waypoints, np.float32)), np.int64).reshape(-1)
+  def action_ids(self, future_waypoints: np.ndarray, future_valid: np.ndarray,
+                 codes: Optional[np.ndarray] = None) -> np.ndarray:
+    """Action token ids; ``codes`` precomputed for the whole split (pipeline.py) skip the encoder."""
+    if codes is None:
+      codes = self.encode_actions(np.asarray(future_waypoints, np.float32))
+    codes = np.asarray(codes, np.int64).reshape(-1)
     if codes.shape != (self.layout.num_actions,):
       raise DataError(f"action encoder returned shape {codes.shape}, expected ({self.layout.num_actions},)")
     if codes.min() < 0 or codes.max() >= self.layout.num_codes:
@@ -131,7 +135,7 @@ class SequenceBuilder:
     return ids
 
   def build(self, instruction: str, future_waypoints: np.ndarray, future_valid: np.ndarray,
-            reasoning: Optional[str], task: int) -> dict[str, np.ndarray]:
+            reasoning: Optional[str], task: int, codes: Optional[np.ndarray] = None) -> dict[str, np.ndarray]:
     """The sequence arrays for one sample (reasoning is ignored in stage-1 layouts)."""
     layout = self.layout
     token_ids = np.full(layout.length, self.ids.eos, np.int32)
@@ -143,7 +147,7 @@ class SequenceBuilder:
     token_ids[:len(prompt)] = prompt
     condition_mask[:len(prompt)] = True
     attention_mask[len(prompt):layout.instruction_tokens] = False
-    token_ids[layout.action_start:layout.reasoning_start] = self.action_ids(future_waypoints, future_valid)
+    token_ids[layout.action_start:layout.reasoning_start] = self.action_ids(future_waypoints, future_valid, codes)
     action_mask[layout.action_start:layout.reasoning_start] = True
     if layout.reasoning_tokens:
       if reasoning is None:
@@ -162,14 +166,15 @@ class SequenceBuilder:
     reasoning = nux.target_text(row["narration"], row["reasoning"]) if row.get("has_nux") else None
     if self.layout.reasoning_tokens and reasoning is None:
       raise DataError(f"keyframe {row.get('sample_token')}: stage 2 needs its Nu-X narration and reasoning")
-    return self.build(instruction, row["future_waypoints"], row["future_valid"], reasoning, TASK_DRIVE)
+    return self.build(instruction, row["future_waypoints"], row["future_valid"], reasoning, TASK_DRIVE,
+                      row.get("action_codes"))
 
   def build_qa(self, row: dict, question: str, answer: str) -> dict[str, np.ndarray]:
     """A QA sample: the question as instruction, the keyframe's actions, the answer as the reasoning target."""
     if not self.layout.reasoning_tokens:
       raise DataError("QA samples need the stage-2 layout (a reasoning slot for the answer)")
     return self.build(qa.question_text(question), row["future_waypoints"], row["future_valid"],
-                      qa.normalize_answer(answer), TASK_QA)
+                      qa.normalize_answer(answer), TASK_QA, row.get("action_codes"))
 
   def decode_reasoning(self, token_ids: np.ndarray) -> str:
     """The text of a (decoded) sequence's reasoning slot up to its first EOS."""

@@ -25,7 +25,7 @@ class NearestCentroid:
     self.centroids = np.random.default_rng(1).uniform([-2, -10], [40, 10], (num_codes, 2))
 
   def __call__(self, waypoints):
-    return np.argmin(((waypoints[:, None] - self.centroids[None]) ** 2).sum(-1), axis=1)
+    return np.argmin(((waypoints[..., None, :] - self.centroids) ** 2).sum(-1), axis=-1)  # [..., T]
 
 
 @pytest.fixture(scope="module")

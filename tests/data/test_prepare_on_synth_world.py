@@ -46,12 +46,21 @@ def test_synth_world_prepares_with_all_text_joined(world):
                                atol=1e-4)
 
 
-def test_synth_world_batches_in_stage2(world, tiny_tokenizer_dir):
+@pytest.fixture(scope="module")
+def world_tokenizer(world, tmp_path_factory):
+  from mvlad_jax.data.pipeline import corpus_from_prepared
+  from mvlad_jax.data.tokenizer import train_tokenizer
+
+  return load_tokenizer(train_tokenizer(corpus_from_prepared(world[1], "train"), 512,
+                                        tmp_path_factory.mktemp("tok") / "tok"), load_config("configs/tiny.py").model)
+
+
+def test_synth_world_batches_in_stage2(world, world_tokenizer):
   _, out = world
   config = load_config("configs/tiny_stage2.py")
   config = dataclasses.replace(config, data=dataclasses.replace(config.data, prepared_dir=str(out)))
-  builder = SequenceBuilder(load_tokenizer(tiny_tokenizer_dir, config.model), SequenceLayout.from_config(config),
-                            lambda waypoints: np.zeros(len(waypoints), int))
+  builder = SequenceBuilder(world_tokenizer, SequenceLayout.from_config(config),
+                            lambda waypoints: np.zeros(waypoints.shape[:-1], int))
   batch = next(iter(make_dataset(config, "train", builder, train=True, batch_size=8)))
   assert batch["images"].shape == (8, 6, 64, 64, 3) and batch["images"].std() > 5  # rendered, not blank
   assert batch["reasoning_mask"].any(axis=1).all()
@@ -60,17 +69,14 @@ def test_synth_world_batches_in_stage2(world, tiny_tokenizer_dir):
     assert builder.decode_reasoning(batch["token_ids"][n]).startswith("Narration:")
 
 
-def test_tokenizer_trained_on_the_world_fits_the_tiny_slots(world, tmp_path):
+def test_tokenizer_trained_on_the_world_fits_the_tiny_slots(world, world_tokenizer):
   from mvlad_jax.data.pipeline import PreparedSource, corpus_from_prepared
-  from mvlad_jax.data.tokenizer import train_tokenizer
 
   _, out = world
   config = load_config("configs/tiny_stage2.py")
-  texts = corpus_from_prepared(out, "train")
   source = PreparedSource(out, "train", stage=2, require_full_future=False)
-  assert len(texts) == 2 * len(source.store) + 2 * len(source.qa_store)
-  tokenizer = load_tokenizer(train_tokenizer(texts, 512, tmp_path / "tok"), config.model)
-  builder = SequenceBuilder(tokenizer, SequenceLayout.from_config(config), lambda w: np.zeros(len(w), int))
+  assert len(corpus_from_prepared(out, "train")) == 2 * len(source.store) + 2 * len(source.qa_store)
+  builder = SequenceBuilder(world_tokenizer, SequenceLayout.from_config(config), lambda w: np.zeros(w.shape[:-1], int))
   for index in range(len(source)):
     raw = source[index]
     if raw["task"] == 1:

@@ -5,7 +5,8 @@ import pytest
 
 from mvlad_jax.config import load_config
 from mvlad_jax.data import nux, qa
-from mvlad_jax.data.sequences import SequenceBuilder, SequenceLayout, instruction_text
+from mvlad_jax.actions.codebook import Codebook
+from mvlad_jax.data.sequences import CodebookEncoder, SequenceBuilder, SequenceLayout, instruction_text
 from mvlad_jax.data.tokenizer import load_tokenizer
 from mvlad_jax.errors import DataError
 
@@ -19,7 +20,7 @@ class NumpyCodebook:
     self.centroids = np.random.default_rng(seed).uniform([-2, -10], [40, 10], (num_codes, 2)).astype(np.float32)
 
   def __call__(self, waypoints):
-    return np.argmin(((waypoints[:, None] - self.centroids[None]) ** 2).sum(-1), axis=1)
+    return np.argmin(((waypoints[..., None, :] - self.centroids) ** 2).sum(-1), axis=-1)  # [..., T]
 
 
 def _row(has_nux=True):
@@ -37,8 +38,9 @@ def tokenizer(tiny_tokenizer_dir):
 
 def test_stage2_layout_tokens_and_masks(tokenizer):
   layout = SequenceLayout.from_config(TINY, stage=2)
-  codebook = NumpyCodebook(TINY.action.num_codes)
-  sample = SequenceBuilder(tokenizer, layout, codebook).build_drive(_row())
+  codebook = NumpyCodebook(TINY.action.num_codes)  # the reference; the builder uses the project's Codebook
+  encoder = CodebookEncoder(Codebook(centroids=codebook.centroids, mode="waypoint"))
+  sample = SequenceBuilder(tokenizer, layout, encoder).build_drive(_row())
   I, A, R = TINY.data.max_instruction_tokens, TINY.action.num_waypoints, TINY.data.max_reasoning_tokens
   assert sample["token_ids"].shape == (I + A + R,) and sample["token_ids"].dtype == np.int32
   text = instruction_text(0, 5.2, 0.31, 0.012, _row()["past_waypoints"], _row()["past_valid"])
