@@ -20,6 +20,7 @@ Conventions (../shared/reference/eval-conventions.md):
 
 from __future__ import annotations
 
+import bisect
 import collections
 import dataclasses
 import json
@@ -184,14 +185,16 @@ def _can_state(can_bus, scene_name: str, timestamp: int, cache: dict) -> Optiona
     return None
   if scene_name not in cache:
     try:
-      messages = can_bus.get_messages(scene_name, "pose", print_warnings=False)
-      cache[scene_name] = sorted(messages, key=lambda m: m["utime"]) if messages else []
+      messages = sorted(can_bus.get_messages(scene_name, "pose", print_warnings=False) or [],
+                        key=lambda m: m["utime"])
     except Exception:  # blacklisted scenes raise a bare Exception; odd names an AssertionError; both mean "no CAN"
-      cache[scene_name] = []
-  earlier = [m for m in cache[scene_name] if m["utime"] <= timestamp]
-  if not earlier:
+      messages = []
+    cache[scene_name] = ([m["utime"] for m in messages], messages)
+  times, messages = cache[scene_name]
+  last = bisect.bisect_right(times, timestamp) - 1  # the last message at or before the keyframe
+  if last < 0:
     return None
-  m = earlier[-1]
+  m = messages[last]
   values = (math.hypot(m["vel"][0], m["vel"][1]), float(m["accel"][0]), float(m["rotation_rate"][2]))
   return values if all(math.isfinite(v) for v in values) else None
 

@@ -58,7 +58,8 @@ def load_questions(path: str | Path) -> list[Question]:
 
 
 def load_answer_vocabulary(directory: str | Path) -> list[str] | None:
-  """The answer vocabulary from answer_dict.json (a list, or a dict keyed by answer) when the folder has one."""
+  """The answer vocabulary from answer_dict.json (a list, a dict keyed by answer, or [that dict, its inverse]) when the
+  folder has one."""
   path = Path(directory) / "answer_dict.json"
   if not path.is_file():
     return None
@@ -66,7 +67,8 @@ def load_answer_vocabulary(directory: str | Path) -> list[str] | None:
     data = json.loads(path.read_text())
   except json.JSONDecodeError as e:
     raise DataError(f"{path}: malformed JSON ({e})") from None
-  answers = list(data) if isinstance(data, (list, dict)) else None
-  if answers is None:
-    raise DataError(f"{path}: expected a list or dict of answers")
-  return [normalize_answer(str(a)) for a in answers]
+  if isinstance(data, list) and data and isinstance(data[0], dict):
+    data = data[0]  # VQA-style [answer -> index, index -> answer]
+  if not isinstance(data, (list, dict)) or not all(isinstance(a, (str, int)) for a in data):
+    raise DataError(f"{path}: expected a list of answers or a dict keyed by answer")
+  return [normalize_answer(str(a)) for a in data]
