@@ -2,7 +2,8 @@
 
 Prints the decoded trajectory (ego frame: x forward, y left, 0.5 s apart) and, in stage 2, the explanation, with
 the time to the trajectory and to the full output. Writes, each atomically:
-  DIR/plan.json         sample_token, trajectory, ground truth + valid, explanation, codes, step counts, latency
+  DIR/plan.json         sample_token, trajectory, ground truth + valid, explanation, codes (of the full and of the
+                        plan-only decode), step counts, latency
   DIR/front_camera.png  predicted (red) and GT (green) waypoints projected onto the CAM_FRONT image with its
                         calibrated_sensor (read from the nuScenes tables through the devkit)
   DIR/bev.png           bird's-eye view: current agents, the ego box, past, GT and predicted waypoints
@@ -114,6 +115,7 @@ def main(args: argparse.Namespace) -> int:
 
   out = Path(args.out)
   record = {"sample_token": args.sample_token, "trajectory": trajectory.tolist(), "action_codes": codes.tolist(),
+            "plan_only_action_codes": plan.output["action_codes"][0].tolist(),
             "ground_truth": ground_truth.tolist(), "ground_truth_valid": valid.astype(int).tolist(),
             "explanation": explanation, "steps_to_trajectory": int(full.output["steps_to_trajectory"][0]),
             "total_steps": int(full.output["total_steps"][0]), "time_to_trajectory_s": plan.seconds,

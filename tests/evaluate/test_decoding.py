@@ -1,5 +1,6 @@
 """MVLAD batch decoding for evaluation: the per-step forward equals MVLAD.logits, the prefix-cache pair is exact on
-the step it was built from, and decoding sharded over 8 devices gives the single-device result."""
+the step it was built from, and decoding sharded over 8 devices gives the single-device result (plan-only decoding
+is covered end to end in test_evaluate_cli)."""
 
 from __future__ import annotations
 
@@ -50,20 +51,24 @@ def test_forward_equals_mvlad_logits_and_cache_is_exact_on_its_step(tiny):
   config, model = tiny
   batch = {k: jax.numpy.asarray(v) for k, v in _batch(config, 2).items()}
   graphdef, state = nnx.split(model)
-  text_ref, action_ref = model.logits(batch)
-  forward = decoding.mvlad_build_forward(graphdef, cached=False, condition_length=24)(state, batch)
-  text, action = forward(batch["token_ids"])
+
+  @jax.jit
+  def run(state, batch):
+    reference = nnx.merge(graphdef, state).logits(batch)
+    forward = decoding.mvlad_build_forward(graphdef, cached=False, condition_length=24)(state, batch)
+    cached = decoding.mvlad_build_forward(graphdef, cached=True, condition_length=24)(state, batch)
+    _, action_full, cache = cached.full(batch["token_ids"])
+    return reference, forward(batch["token_ids"]), action_full, cached.suffix(cache, batch["token_ids"][:, 24:])
+
+  (text_ref, action_ref), (text, action), action_full, (text_suffix, action_suffix) = run(state, batch)
   np.testing.assert_allclose(text, text_ref, rtol=1e-4, atol=1e-4)
   np.testing.assert_allclose(action, action_ref, rtol=1e-4, atol=1e-4)
-  cached = decoding.mvlad_build_forward(graphdef, cached=True, condition_length=24)(state, batch)
-  text_full, action_full, cache = cached.full(batch["token_ids"])
   np.testing.assert_allclose(action_full, action_ref, rtol=1e-4, atol=1e-4)
-  text_suffix, action_suffix = cached.suffix(cache, batch["token_ids"][:, 24:])
   np.testing.assert_allclose(text_suffix, text_ref[:, 24:], rtol=1e-4, atol=1e-4)
   np.testing.assert_allclose(action_suffix, action_ref[:, 24:], rtol=1e-4, atol=1e-4)
 
 
-def test_sharded_decode_matches_one_device_and_plan_only_stops_early(tiny):
+def test_sharded_decode_matches_one_device(tiny):
   config, model = tiny
   batch = _batch(config, 8, seed=1)
   eight = decoding.BatchDecoder(config, model, make_mesh(MeshConfig(shape=(8, 1, 1))))
@@ -76,10 +81,7 @@ def test_sharded_decode_matches_one_device_and_plan_only_stops_early(tiny):
   assert codes.shape == (8, 6) and codes.min() >= 0 and codes.max() < config.model.extra_vocab_size
   assert (full.output["token_ids"][:, 30:] < config.model.vocab_size).all()  # reasoning decoded as text
   assert (full.output["token_ids"] != config.model.mask_token_id).all()
-  plan = eight(batch, key, plan_only=True)
-  np.testing.assert_array_equal(plan.output["action_codes"], codes)  # action-priority: same trajectory
-  assert (plan.output["total_steps"] < full.output["total_steps"]).all()
-  assert full.seconds > 0 and plan.seconds > 0
+  assert full.seconds > 0
 
 
 def test_batch_size_must_split_over_the_data_axis(tiny):

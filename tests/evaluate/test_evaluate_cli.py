@@ -82,6 +82,8 @@ def test_plan_prints_and_saves_pictures(setup, capsys):
   assert "t=3.0s" in printed and "explanation:" in printed and "time to trajectory" in printed
   record = json.loads((tmp / "plan" / "plan.json").read_text())
   assert np.asarray(record["trajectory"]).shape == (6, 2) and record["sample_token"] == token
+  assert record["plan_only_action_codes"] == record["action_codes"]  # action priority: same plan, sooner
+  assert record["steps_to_trajectory"] < record["total_steps"]
   for name in ("front_camera.png", "bev.png"):
     with Image.open(tmp / "plan" / name) as picture:
       assert picture.size[0] > 0
