@@ -90,20 +90,24 @@ class PreparedSource:
 
 
 class _ShardPadSource:
-  """One process's contiguous-stride shard of a source, padded (repeating its last sample) to whole batches."""
+  """One process's strided shard of a source, padded with is_padding rows to whole batches. Every process gets the
+  same number of batches (the largest shard's), so multi-host evaluation steps stay in lockstep."""
 
   def __init__(self, source: PreparedSource, process_index: int, process_count: int, multiple: int):
     self.source = source
     self.indices = np.arange(process_index, len(source), process_count)
-    self.length = -(-len(self.indices) // multiple) * multiple if len(self.indices) else 0
+    largest_shard = -(-len(source) // process_count)
+    self.length = -(-largest_shard // multiple) * multiple
     self.process_index, self.process_count = process_index, process_count
 
   def __len__(self) -> int:
     return self.length
 
   def __getitem__(self, index: int) -> dict[str, Any]:
-    sample = self.source[int(self.indices[min(index, len(self.indices) - 1)])]
-    sample["is_padding"] = index >= len(self.indices)
+    real = index < len(self.indices)
+    # Padding repeats the shard's last sample (or the source's first, for a shard with none).
+    sample = self.source[int(self.indices[index] if real else self.indices[-1] if len(self.indices) else 0)]
+    sample["is_padding"] = not real
     return sample
 
   def __repr__(self) -> str:

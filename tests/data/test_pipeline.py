@@ -131,6 +131,12 @@ def test_eval_covers_every_keyframe_once_with_padding(prepared, tiny_tokenizer_d
   assert sorted(real.tolist()) == list(range(30))
   assert sum(int(b["is_padding"].sum()) for b in batches) == 2
   assert batches[0]["gt_boxes"].shape == (8, 7, 64, 5)
+  # 7 processes: shards of 5 and 4 keyframes, 4 rows per process batch; all take 2 batches (multi-host lockstep).
+  shards = [list(make_dataset(config, "train", _builder(tiny_tokenizer_dir, config), train=False, batch_size=28,
+                              process_index=p, process_count=7)) for p in range(7)]
+  assert [len(s) for s in shards] == [2] * 7
+  real = np.concatenate([b["sample_index"][~b["is_padding"]] for s in shards for b in s])
+  assert sorted(real.tolist()) == list(range(30))
 
 
 @pytest.mark.parametrize("workers", [0, pytest.param(2, marks=[pytest.mark.multiprocess, pytest.mark.slow])])
