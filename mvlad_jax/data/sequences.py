@@ -88,14 +88,21 @@ class SequenceBuilder:
 
   def __init__(self, tokenizer, layout: SequenceLayout, encode_actions: ActionEncoder):
     self.tokenizer = tokenizer
+    self.backend = tokenizer.backend_tokenizer  # tokenizers.Tokenizer: what the HF fast tokenizer runs
     self.layout = layout
     self.encode_actions = encode_actions
     self.ids = special_ids(tokenizer)
     self.suffix_ids = self._encode(PROMPT_SUFFIX)
     self.truncations: collections.Counter = collections.Counter()
 
+  def __getstate__(self) -> dict:
+    # Data workers get only the Rust tokenizer (``tokenizers``): they need not import transformers to start.
+    state = dict(self.__dict__)
+    state["tokenizer"] = None
+    return state
+
   def _encode(self, text: str) -> list[int]:
-    return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+    return self.backend.encode(text, add_special_tokens=False).ids
 
   def prompt_ids(self, instruction: str) -> list[int]:
     """The chat-templated instruction, cut to the instruction slot if needed (the template's end is kept)."""
@@ -182,4 +189,4 @@ class SequenceBuilder:
     if self.ids.eos in slot:
       slot = slot[:slot.index(self.ids.eos)]
     slot = [t for t in slot if t < self.layout.text_vocab_size and t != self.ids.mask]
-    return self.tokenizer.decode(slot, skip_special_tokens=True).strip()
+    return self.backend.decode(slot, skip_special_tokens=True).strip()
