@@ -61,7 +61,7 @@ def save_codebook(codebook: Codebook, path: str | Path) -> None:
 def load_codebook(path: str | Path) -> Codebook:
   """Reads CODEBOOK.npz; a missing, truncated or malformed file is a DataError naming the file and key."""
   path = Path(path)
-  arrays = _load_npz(path, ("centroids", "mode"))
+  arrays = read_npz(path, ("centroids", "mode"))
   mode = str(arrays["mode"])
   metadata = {}
   if "metadata" in arrays:
@@ -75,7 +75,8 @@ def load_codebook(path: str | Path) -> Codebook:
     raise DataError(f"{path}: {e}") from None
 
 
-def _load_npz(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]:
+def read_npz(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]:
+  """All arrays of an .npz we did not necessarily write (no pickles), checking that ``required`` keys exist."""
   if not path.is_file():
     raise DataError(f"file not found: {path}")
   try:
