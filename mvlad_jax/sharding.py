@@ -63,10 +63,10 @@ def named_sharding(mesh: Mesh, logical_axes: Sequence[str | None], rules) -> Nam
 
 
 def state_shardings(state: nnx.State, mesh: Mesh, rules) -> nnx.State:
-  """NamedShardings for an nnx State from each Variable's ``sharding_names`` metadata (replicated if none)."""
+  """NamedShardings for an nnx State from each Variable's ``out_sharding`` metadata (replicated if none)."""
 
   def one(variable):
-    names = getattr(variable, "sharding_names", None) or getattr(variable, "sharding", None)
+    names = variable.get_metadata().get("out_sharding")  # flax 0.12 key (sharding_names is deprecated)
     value = variable.get_value() if hasattr(variable, "get_value") else variable.value
     if not names or len(names) != np.ndim(value):
       return NamedSharding(mesh, PartitionSpec())
