@@ -178,6 +178,11 @@ def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, p
   source.encode_actions(builder.encode_actions)
   transform = SampleTransform(builder, source.store.info["nuscenes_root"], tuple(config.vision.cameras),
                               data.image_size, data.use_images and config.vision.enabled, with_boxes)
+  info = source.store.info
+  for key, want in (("past_steps", data.past_steps), ("future_steps", config.action.num_waypoints)):
+    if info.get(key) != want:
+      raise DataError(f"{data.prepared_dir}/{split}.store was prepared with {key}={info.get(key)}, but the config "
+                      f"needs {want} (re-run `mvlad data prepare --config ...`)")
   missing = [c for c in transform.cameras if f"camera_{c}" not in source.store.text_names]
   if missing:
     raise DataError(f"{data.prepared_dir}/{split}.store lacks cameras {missing} that config.vision.cameras names")

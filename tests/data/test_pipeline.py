@@ -154,3 +154,13 @@ def test_resume_yields_the_same_next_batches(prepared, tiny_tokenizer_dir, worke
   for it in (iterator, resumed):
     if hasattr(it, "close"):
       it.close()
+
+
+def test_config_that_does_not_match_the_prepared_split_is_an_error(prepared, tiny_tokenizer_dir):
+  from mvlad_jax.errors import DataError
+
+  _, out = prepared
+  config = _config(out)
+  config = dataclasses.replace(config, data=dataclasses.replace(config.data, past_steps=6))
+  with pytest.raises(DataError, match="prepared with past_steps=4, but the config needs 6"):
+    make_dataset(config, "train", _builder(tiny_tokenizer_dir, config), train=True)
