@@ -4,7 +4,8 @@
     .map(SampleTransform).batch(global_batch // process_count, drop_remainder=True)   (training)
   MapDataset.source(PreparedSource)[process_index::process_count] padded to whole batches, .map(...).batch(...)  (eval)
 then .to_iter_dataset() and, with data.num_workers > 0, .mp_prefetch(workers). Image decode + resize happen in the
-transform, so in the workers. The iterator's state (``iterator_state`` / ``restore_iterator``) is JSON bytes: saved
+transform, so in the workers; action codes are computed once for the whole split in the main process
+(PreparedSource.encode_actions), so workers never run the codebook's JAX code. The iterator's state (``iterator_state`` / ``restore_iterator``) is JSON bytes: saved
 with the model checkpoint, it resumes with exactly the next batches.
 
 Which samples (PreparedSource, counted in ``excluded``):
