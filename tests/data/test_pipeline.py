@@ -1,7 +1,6 @@
 """The grain pipeline over a prepared split: shapes, image decode, seeded shuffling, sharding, padding, exact resume."""
 
 import dataclasses
-import itertools
 import json
 
 import numpy as np
