@@ -5,7 +5,16 @@ sequence is 6 * 196 vision tokens + instruction + 6 action tokens. Start from a 
 checkpoint: `mvlad convert hf-to-jax --hf-dir ... --out CKPT`, then `--config.train.init_checkpoint=CKPT`.
 """
 
+import dataclasses
+
 from mvlad_jax import config as C
+
+
+def fsdp_mesh() -> C.MeshConfig:
+  """ZeRO-3 style FSDP over every device: weights, optimiser state and the batch are all split over "fsdp"."""
+  remap = {"batch": "fsdp"}
+  rules = tuple((name, remap.get(name, axis)) for name, axis in C.MeshConfig().logical_axis_rules)
+  return dataclasses.replace(C.MeshConfig(), shape=(1, -1, 1), logical_axis_rules=rules)
 
 
 def get_config() -> C.Config:
@@ -17,7 +26,7 @@ def get_config() -> C.Config:
       action=C.ActionConfig(num_codes=256),
       data=C.DataConfig(version="v1.0-trainval", max_instruction_tokens=160, max_reasoning_tokens=128,
                         image_size=384, num_workers=8),
-      mesh=C.MeshConfig(shape=(1, -1, 1)),  # FSDP over the 4 devices
+      mesh=fsdp_mesh(),  # FSDP over the 4 devices, the batch split over them too
       train=C.TrainConfig(stage=1, epochs=8, global_batch_size=32, learning_rate=2e-4, warmup_steps=200,
                           trainable=("action_rows", "projector", "camera_embed"), checkpoint_every=1000),
       decode=C.DecodeConfig(steps=32, batch_size=8),
