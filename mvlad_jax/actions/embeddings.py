@@ -52,12 +52,12 @@ class ActionEmbeddingModel(nnx.Module):
                rngs: nnx.Rngs):
     with _sharding_context():
       self.embeddings = _param(0.02 * jax.random.normal(rngs.params(), (num_codes, dim)), ("action_vocab", "embed"))
-      self.projection = None
-      out_dim = dim
-      if model_dim is not None and model_dim != dim:
+      out_dim = dim if model_dim is None else model_dim
+      if out_dim != dim:
         scale = 1.0 / np.sqrt(dim)
-        self.projection = _param(scale * jax.random.normal(rngs.params(), (dim, model_dim)), ("embed", "model_embed"))
-        out_dim = model_dim
+        self.projection = _param(scale * jax.random.normal(rngs.params(), (dim, out_dim)), ("embed", "model_embed"))
+      else:
+        self.projection = nnx.data(None)
       init = nnx.initializers.lecun_normal()
       self.hidden_1 = _param(init(rngs.params(), (out_dim, hidden)), ("model_embed", "mlp"))
       self.bias_1 = _param(jnp.zeros((hidden,)), ("mlp",))
