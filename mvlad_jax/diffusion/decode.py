@@ -42,7 +42,8 @@ from mvlad_jax.errors import ConfigError
 POLICIES = ("action_priority", "global_confidence", "semi_ar")
 SCHEDULES = ("fixed", "threshold")
 
-# forward(tokens int32 [b, T]) -> (text_logits float32 [b, T, V_text], action_logits float32 [b, T, V_action])
+# forward(tokens int32 [b, T]) -> (text_logits float32 [b, T, V_text], action_logits float32 [b, T, V_action]); the
+# logits may also cover only the suffix [condition_length, T) (length T - I), which saves the head on the condition.
 ForwardFn = Callable[[jax.Array], tuple[jax.Array, jax.Array]]
 
 
@@ -50,7 +51,7 @@ ForwardFn = Callable[[jax.Array], tuple[jax.Array, jax.Array]]
 class CachedForward:
   """A forward split for the prefix cache.
 
-  full(tokens [b, T]) -> (text_logits [b, T, V_text], action_logits [b, T, V_action], cache pytree)
+  full(tokens [b, T]) -> (text_logits [b, T or T - I, V_text], action_logits [b, T or T - I, V_action], cache)
   suffix(cache, suffix_tokens [b, T - condition_length]) -> (text_logits, action_logits) over the suffix.
   """
 
@@ -79,13 +80,13 @@ class TokenLayout:
 class DecodeState:
   """Loop state; everything evolves per step (batch constants live in ``DecodePlan``)."""
 
-  tokens: jax.Array  # int32 [b, T]
+  tokens: jax.Array  # int32 [b, T - I] the suffix (actions, reasoning); the condition never changes
   step: jax.Array  # int32 [] forward passes run so far
   rng: jax.Array  # key
   done: jax.Array  # bool [b]
   stage: jax.Array  # int32 [b] stage of the last step (-1 before the first)
   stage_step: jax.Array  # int32 [b] steps already spent in that stage
-  unmask_step: jax.Array  # int32 [b, T] step at which a position was unmasked; -1 if never
+  unmask_step: jax.Array  # int32 [b, T - I] step at which a position was unmasked; -1 if never
   steps_to_trajectory: jax.Array  # int32 [b] forward passes until every action was unmasked (0 = not yet)
   total_steps: jax.Array  # int32 [b] forward passes until done (0 = not yet)
   cache: Any = None  # prefix keys/values (prefix_cache only)
@@ -105,11 +106,12 @@ class DecodeState:
 
 @struct.dataclass
 class DecodePlan:
-  """Per-batch constants of a decode: which positions are targets, their stages and each stage's step budget."""
+  """Per-batch constants of a decode: which positions are targets, their stages and each stage's step budget.
+  Positions are those of the suffix [condition_length, T)."""
 
-  target_mask: jax.Array  # bool [b, T]
-  action_mask: jax.Array  # bool [b, T]
-  stage_of_position: jax.Array  # int32 [b, T] (meaningful on targets)
+  target_mask: jax.Array  # bool [b, T - I]
+  action_mask: jax.Array  # bool [b, T - I]
+  stage_of_position: jax.Array  # int32 [b, T - I] (meaningful on targets)
   first_stage_steps: jax.Array  # int32 [b] S_0
   later_stage_steps: jax.Array  # int32 [b] S_g for g >= 1
 
@@ -183,23 +185,23 @@ def _choose(logits: jax.Array, key: jax.Array, temperature: float) -> tuple[jax.
 
 def decode_step(state: DecodeState, text_logits: jax.Array, action_logits: jax.Array, plan: DecodePlan,
                 config: DecodeConfig, layout: TokenLayout) -> DecodeState:
-  """Unmasks this step's tokens given the logits of the current tokens (one forward pass)."""
+  """Unmasks this step's tokens given the suffix logits [b, T - I, V] of the current tokens (one forward pass)."""
   key_text, key_action = jax.random.split(jax.random.fold_in(state.rng, state.step))
   text_logits = text_logits.astype(jnp.float32).at[..., layout.mask_token_id].set(-jnp.inf)
-  text_choice, text_confidence = _choose(text_logits, key_text, config.temperature)  # [b, T]
+  text_choice, text_confidence = _choose(text_logits, key_text, config.temperature)  # [b, T - I]
   code_choice, action_confidence = _choose(action_logits.astype(jnp.float32), key_action, config.temperature)
   is_action = plan.action_mask
-  proposal = jnp.where(is_action, layout.vocab_size + code_choice, text_choice)  # int32 [b, T]
-  confidence = jnp.where(is_action, action_confidence, text_confidence)  # float32 [b, T]
+  proposal = jnp.where(is_action, layout.vocab_size + code_choice, text_choice)  # int32 [b, T - I]
+  confidence = jnp.where(is_action, action_confidence, text_confidence)  # float32 [b, T - I]
 
-  masked = plan.target_mask & (state.tokens == layout.mask_token_id)  # [b, T]
+  masked = plan.target_mask & (state.tokens == layout.mask_token_id)  # [b, T - I]
   no_stage = jnp.iinfo(jnp.int32).max
   stage = jnp.min(jnp.where(masked, plan.stage_of_position, no_stage), axis=1)  # [b] lowest unfinished stage
   candidates = masked & (plan.stage_of_position == stage[:, None])
   num_candidates = jnp.sum(candidates, axis=1).astype(jnp.int32)
   scored = jnp.where(candidates, confidence, -jnp.inf)
   order = jnp.argsort(-scored, axis=1, stable=True)  # ties: lower position first
-  rank = jnp.argsort(order, axis=1)  # [b, T] rank of each position by confidence
+  rank = jnp.argsort(order, axis=1)  # [b, T - I] rank of each position by confidence
 
   stage_step = jnp.where(stage == state.stage, state.stage_step, 0)
   if config.schedule == "fixed":
@@ -235,47 +237,55 @@ def decode(forward: Union[ForwardFn, CachedForward], token_ids: jax.Array, actio
   """Decodes the target positions of a batch (traceable: call it under jit, or use make_decoder).
 
   Args:
-    forward: logits of the current tokens, or a CachedForward when config.prefix_cache.
-    token_ids: int32 [b, T] the sequence; target positions are overwritten with the mask token.
+    forward: logits of the current tokens, or a CachedForward when config.prefix_cache. It may return logits over
+      all T positions or over the suffix [condition_length, T) only (cheaper: the condition is never decoded).
+    token_ids: int32 [b, T] the sequence; target positions are overwritten with the mask token. Targets lie in the
+      suffix [condition_length, T) (the sequence layout); mask bits inside the condition are ignored.
     action_mask, reasoning_mask: bool [b, T] (the attention/condition masks are closed over by ``forward``).
     rng: a key (used only when config.temperature > 0).
   """
   validate_config(config)
-  plan = make_plan(action_mask, reasoning_mask, config)
-  state = DecodeState.make(token_ids, plan.target_mask, plan.action_mask, rng, layout.mask_token_id,
-                           config.plan_only)
-  max_steps = token_ids.shape[1] + 1  # every step unmasks >= 1 token per unfinished sample
   start = layout.condition_length
+  condition = token_ids[:, :start].astype(jnp.int32)  # [b, I] never changes
+  plan = make_plan(action_mask[:, start:], reasoning_mask[:, start:], config)  # all over the suffix [b, T - I]
+  state = DecodeState.make(token_ids[:, start:], plan.target_mask, plan.action_mask, rng, layout.mask_token_id,
+                           config.plan_only)
+  max_steps = state.tokens.shape[1] + 1  # every step unmasks >= 1 token per unfinished sample
 
+  def suffix_logits(logits: jax.Array) -> jax.Array:
+    return logits[:, start:] if logits.shape[1] == token_ids.shape[1] and start else logits
+
+  def full_logits(s: DecodeState) -> tuple[jax.Array, jax.Array]:
+    tokens = jnp.concatenate([condition, s.tokens], axis=1)  # [b, T]
+    if isinstance(forward, CachedForward):  # exact decoding with a cache-capable forward
+      return forward.full(tokens)[:2]
+    return forward(tokens)
+
+  logits_of = full_logits
   if config.prefix_cache:
     if not isinstance(forward, CachedForward):
       raise ConfigError("decode.prefix_cache=true needs a CachedForward (mvlad_jax.diffusion.forwards)")
-    text_logits, action_logits, cache = forward.full(state.tokens)
-    state = decode_step(state, text_logits, action_logits, plan, config, layout).replace(cache=cache)
+    text_logits, action_logits, cache = forward.full(jnp.concatenate([condition, state.tokens], axis=1))
+    state = decode_step(state, suffix_logits(text_logits), suffix_logits(action_logits), plan, config, layout)
+    state = state.replace(cache=cache)
 
     def logits_of(s: DecodeState) -> tuple[jax.Array, jax.Array]:
-      text_suffix, action_suffix = forward.suffix(s.cache, s.tokens[:, start:])
-      pad = ((0, 0), (start, 0), (0, 0))  # prefix positions are never candidates
-      return jnp.pad(text_suffix, pad), jnp.pad(action_suffix, pad)
-  else:
-    def logits_of(s: DecodeState) -> tuple[jax.Array, jax.Array]:
-      if isinstance(forward, CachedForward):  # exact decoding with a cache-capable forward
-        return forward.full(s.tokens)[:2]
-      return forward(s.tokens)
+      return forward.suffix(s.cache, s.tokens)
 
   def cond(s: DecodeState) -> jax.Array:
     return (s.step < max_steps) & ~jnp.all(s.done)
 
   def body(s: DecodeState) -> DecodeState:
     text_logits, action_logits = logits_of(s)
-    return decode_step(s, text_logits, action_logits, plan, config, layout)
+    return decode_step(s, suffix_logits(text_logits), suffix_logits(action_logits), plan, config, layout)
 
   state = jax.lax.while_loop(cond, body, state)
-  actions = state.tokens[:, start:start + layout.num_actions]
+  never = jnp.full(condition.shape, -1, jnp.int32)
   return DecodeOutput(
-      token_ids=state.tokens, action_codes=actions - layout.vocab_size,
-      reasoning_ids=state.tokens[:, start + layout.num_actions:], steps_to_trajectory=state.steps_to_trajectory,
-      total_steps=state.total_steps, unmask_step=state.unmask_step)
+      token_ids=jnp.concatenate([condition, state.tokens], axis=1),
+      action_codes=state.tokens[:, :layout.num_actions] - layout.vocab_size,
+      reasoning_ids=state.tokens[:, layout.num_actions:], steps_to_trajectory=state.steps_to_trajectory,
+      total_steps=state.total_steps, unmask_step=jnp.concatenate([never, state.unmask_step], axis=1))
 
 
 def make_decoder(build_forward: Callable[[Any, dict], Union[ForwardFn, CachedForward]], config: DecodeConfig,

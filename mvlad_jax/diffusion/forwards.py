@@ -24,21 +24,21 @@ def _pure(model: LLaDA) -> Callable[[], LLaDA]:
   return lambda: nnx.merge(graphdef, state, copy=True)
 
 
-def llada_forward(model: LLaDA, attention_mask: jax.Array | None) -> ForwardFn:
-  """Exact logits of the whole token region; attention_mask bool [b, T] (None = all attended)."""
+def llada_forward(model: LLaDA, attention_mask: jax.Array | None, logits_from: int = 0) -> ForwardFn:
+  """Exact logits of positions [logits_from, T) of the token region; attention_mask bool [b, T] (None = all)."""
   current = _pure(model)
 
   def forward(tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
     model = current()
-    hidden = model.encode(model.embed(tokens), attention_mask)  # float32 [b, T, d]
+    hidden = model.encode(model.embed(tokens), attention_mask)[:, logits_from:]  # float32 [b, T - from, d]
     return model.text_logits(hidden), model.action_logits(hidden)
 
   return forward
 
 
 def llada_cached_forward(model: LLaDA, attention_mask: jax.Array | None, condition_length: int) -> CachedForward:
-  """The prefix-cache pair: ``full`` runs everything and keeps the keys/values of positions [0, condition_length);
-  ``suffix`` runs only [condition_length, T) against them (stale: the prefix saw the suffix of the first step)."""
+  """The prefix-cache pair: ``full`` runs everything, keeps the keys/values of positions [0, condition_length) and
+  returns the suffix's logits; ``suffix`` runs only [condition_length, T) against them (stale: the prefix saw the suffix of the first step)."""
   current = _pure(model)
 
   def full(tokens: jax.Array) -> tuple[jax.Array, jax.Array, KVCache]:
@@ -49,6 +49,7 @@ def llada_cached_forward(model: LLaDA, attention_mask: jax.Array | None, conditi
     hidden, kv = model.encode(model.embed(tokens), mask, return_kv=True)
     cache = KVCache(keys=kv.keys[:, :, :condition_length], values=kv.values[:, :, :condition_length],
                     mask=mask[:, :condition_length])  # [layers, b, I, kv_heads, head_dim]
+    hidden = hidden[:, condition_length:]  # logits of the suffix only
     return model.text_logits(hidden), model.action_logits(hidden), cache
 
   def suffix(cache: KVCache, suffix_tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -60,8 +61,7 @@ def llada_cached_forward(model: LLaDA, attention_mask: jax.Array | None, conditi
   return CachedForward(full=full, suffix=suffix)
 
 
-def llada_build_forward(graphdef: nnx.GraphDef, *, cached: bool = False,
-                        condition_length: int = 0) -> Callable[[Any, dict], Union[ForwardFn, CachedForward]]:
+def llada_build_forward(graphdef: nnx.GraphDef, condition_length: int, *, cached: bool = False) -> Callable[[Any, dict], Union[ForwardFn, CachedForward]]:
   """``build_forward(state, batch)`` for make_decoder: merges the model from ``state`` inside the trace."""
 
   def build_forward(state: Any, batch: dict) -> Union[ForwardFn, CachedForward]:
@@ -69,6 +69,6 @@ def llada_build_forward(graphdef: nnx.GraphDef, *, cached: bool = False,
     mask = batch.get("attention_mask")
     if cached:
       return llada_cached_forward(model, mask, condition_length)
-    return llada_forward(model, mask)
+    return llada_forward(model, mask, condition_length)
 
   return build_forward

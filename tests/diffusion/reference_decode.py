@@ -2,7 +2,8 @@
 Fast-dLLM's threshold rule, the paper's action-priority rule) one sample and one position at a time.
 
 It shares only the random numbers with the code under test: the Gumbel noise of step s is
-jax.random.gumbel(k, shape) for (k_text, k_action) = jax.random.split(jax.random.fold_in(rng, s)).
+jax.random.gumbel(k, [b, T - condition_length, V]) for (k_text, k_action) = jax.random.split(jax.random.fold_in(rng,
+s)), over the suffix that holds the targets.
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ def _pick(logits: np.ndarray, noise: np.ndarray, temperature: float) -> tuple[in
 
 def reference_decode(forward: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], token_ids: np.ndarray,
                      action_mask: np.ndarray, reasoning_mask: np.ndarray, rng: jax.Array, config, *,
-                     vocab_size: int, mask_token_id: int) -> ReferenceResult:
+                     vocab_size: int, mask_token_id: int, condition_length: int) -> ReferenceResult:
   """Decodes with Python loops over steps, samples and positions; ``forward`` maps numpy tokens to numpy logits."""
   tokens = np.array(token_ids, dtype=np.int64)
   action_mask = np.asarray(action_mask, bool)
@@ -98,8 +99,9 @@ def reference_decode(forward: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
     key_text, key_action = jax.random.split(jax.random.fold_in(rng, step))
     text_noise = action_noise = None
     if config.temperature > 0.0:
-      text_noise = np.asarray(jax.random.gumbel(key_text, text_logits.shape, np.float32))
-      action_noise = np.asarray(jax.random.gumbel(key_action, action_logits.shape, np.float32))
+      suffix = length - condition_length
+      text_noise = np.asarray(jax.random.gumbel(key_text, (batch, suffix, text_logits.shape[-1]), np.float32))
+      action_noise = np.asarray(jax.random.gumbel(key_action, (batch, suffix, action_logits.shape[-1]), np.float32))
     for i in range(batch):
       if done[i]:
         continue
@@ -113,13 +115,13 @@ def reference_decode(forward: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
       proposals, confidences = {}, {}
       for p in candidates:
         if action_mask[i, p]:
-          noise = None if action_noise is None else action_noise[i, p]
+          noise = None if action_noise is None else action_noise[i, p - condition_length]
           code, confidences[p] = _pick(action_logits[i, p], noise, config.temperature)
           proposals[p] = vocab_size + code
         else:
           row = np.array(text_logits[i, p], np.float64)
           row[mask_token_id] = -np.inf
-          noise = None if text_noise is None else text_noise[i, p]
+          noise = None if text_noise is None else text_noise[i, p - condition_length]
           proposals[p], confidences[p] = _pick(row, noise, config.temperature)
       by_confidence = sorted(candidates, key=lambda p: (-confidences[p], p))
       if config.schedule == "fixed":

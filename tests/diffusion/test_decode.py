@@ -83,7 +83,7 @@ def numpy_forward(state, attention_mask: np.ndarray):
 
 @functools.lru_cache(maxsize=None)
 def decoder_for(config: DecodeConfig):
-  build = llada_build_forward(GRAPHDEF, cached=config.prefix_cache, condition_length=LAYOUT.condition_length)
+  build = llada_build_forward(GRAPHDEF, LAYOUT.condition_length, cached=config.prefix_cache)
   return make_decoder(build, config, LAYOUT)
 
 
@@ -110,7 +110,8 @@ def test_while_loop_equals_python_reference(sharp_model, config):
   out = run_decoder(sharp_model, batch, config, seed=3)
   ref = reference_decode(numpy_forward(sharp_model, batch["attention_mask"]), batch["token_ids"],
                          batch["action_mask"], batch["reasoning_mask"], jax.random.key(3), config,
-                         vocab_size=MODEL.vocab_size, mask_token_id=MODEL.mask_token_id)
+                         vocab_size=MODEL.vocab_size, mask_token_id=MODEL.mask_token_id,
+                         condition_length=LAYOUT.condition_length)
   np.testing.assert_array_equal(out.token_ids, ref.tokens)
   np.testing.assert_array_equal(out.unmask_step, ref.unmask_step)
   np.testing.assert_array_equal(out.steps_to_trajectory, ref.steps_to_trajectory)
@@ -128,7 +129,8 @@ def test_stage_one_layout_without_reasoning(sharp_model):
   out = run_decoder(sharp_model, batch, config)
   ref = reference_decode(numpy_forward(sharp_model, batch["attention_mask"]), batch["token_ids"],
                          batch["action_mask"], batch["reasoning_mask"], jax.random.key(0), config,
-                         vocab_size=MODEL.vocab_size, mask_token_id=MODEL.mask_token_id)
+                         vocab_size=MODEL.vocab_size, mask_token_id=MODEL.mask_token_id,
+                         condition_length=LAYOUT.condition_length)
   np.testing.assert_array_equal(out.token_ids, ref.tokens)
   assert out.reasoning_ids.shape == (3, 0)
   assert (out.steps_to_trajectory == 4).all() and (out.total_steps == 4).all()  # 6 actions over 4 steps
@@ -193,10 +195,12 @@ def test_prefix_cache_suffix_matches_full_forward_with_fresh_keys(sharp_model):
   batch = make_batch(6, 2)
   tokens, mask = jnp.asarray(batch["token_ids"]), jnp.asarray(batch["attention_mask"])
   cached = llada_cached_forward(nnx.merge(GRAPHDEF, sharp_model), mask, LAYOUT.condition_length)
-  text, action, cache = cached.full(tokens)
+  text, action, cache = cached.full(tokens)  # suffix logits
   text_suffix, action_suffix = cached.suffix(cache, tokens[:, LAYOUT.condition_length:])
-  np.testing.assert_allclose(text_suffix, text[:, LAYOUT.condition_length:], rtol=1e-4, atol=1e-4)
-  np.testing.assert_allclose(action_suffix, action[:, LAYOUT.condition_length:], rtol=1e-4, atol=1e-4)
+  want_text, want_action = _logits(sharp_model, tokens, mask)  # all positions, no cache
+  np.testing.assert_allclose(text, want_text[:, LAYOUT.condition_length:], rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(text_suffix, want_text[:, LAYOUT.condition_length:], rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(action_suffix, want_action[:, LAYOUT.condition_length:], rtol=1e-4, atol=1e-4)
 
 
 def test_prefix_cache_decode_is_valid_and_keeps_the_schedule(sharp_model):
