@@ -316,3 +316,34 @@ def jax_to_hf(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes: int 
     llada_v.export_llada_v(checkpoint_dir, out, max_shard_bytes, progress)
     return True
   return False
+
+
+def load_hf_tensors(tower: Any, tensors: dict[str, np.ndarray], hf_prefix: str | None = None) -> None:
+  """Copies in-memory HF SigLIP tensors (e.g. a torch state_dict as numpy) into a built SiglipVisionTower, through
+  the same table as the converter (for tests, benchmarks and notebooks; folders go through ``convert_siglip``)."""
+  import jax.numpy as jnp
+  from flax import nnx
+
+  prefix = siglip_table.detect_tower_prefix(tensors) if hf_prefix is None else hf_prefix
+  if prefix is None:
+    raise CheckpointError("no SigLIP vision tower among the tensors (no embeddings.patch_embedding.weight)")
+  state = nnx.state(tower, nnx.Param)
+  pure = nnx.to_pure_dict(state)
+  flat = {"/".join(map(str, p)): np.array(v[...]) for p, v in nnx.to_flat_state(state)}
+  shapes = {k: v.shape for k, v in tensors.items()}
+  infos = {k: TensorInfo(Path("<memory>"), tuple(s), "") for k, s in shapes.items()}
+  num_layers = tower.config.num_layers
+  for step in plan_steps([(siglip_table.tower_table(prefix), num_layers)], infos, flat, "tensors"):
+    value = step.transform.to_ours(np.asarray(tensors[step.key]), step.shape)
+    if step.layer is None:
+      flat[step.path] = value.astype(flat[step.path].dtype)
+    else:
+      flat[step.path][step.layer] = value
+  for path, value in flat.items():
+    node = pure
+    *parents, leaf = path.split("/")
+    for part in parents:
+      node = node[part]
+    node[leaf] = jnp.asarray(value)
+  nnx.replace_by_pure_dict(state, pure)
+  nnx.update(tower, state)

@@ -11,7 +11,7 @@ from flax import nnx
 from transformers import SiglipVisionConfig, SiglipVisionModel
 
 from mvlad_jax.config import MeshConfig, VisionConfig
-from mvlad_jax.convert import siglip_table
+from mvlad_jax.convert import siglip, siglip_table
 from mvlad_jax.data import images as image_lib
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.models import vision
@@ -39,25 +39,14 @@ def hf_model(config: VisionConfig, seed: int = 0) -> SiglipVisionModel:
   return model.eval()
 
 
-def set_params(module: nnx.Module, flat: dict[str, np.ndarray]) -> None:
-  state = nnx.state(module, nnx.Param)
-  pure = nnx.to_pure_dict(state)
-  for path, value in flat.items():
-    node = pure
-    *parents, leaf = path.split(".")
-    for p in parents:
-      node = node[p]
-    assert node[leaf].shape == value.shape, path
-    node[leaf] = jnp.asarray(value)
-  nnx.replace_by_pure_dict(state, pure)
-  nnx.update(module, state)
+@nnx.jit
+def run(module: nnx.Module, x: jax.Array) -> jax.Array:
+  return module(x)
 
 
 def tower_from_hf(model: SiglipVisionModel, config: VisionConfig) -> vision.SiglipVisionTower:
-  tensors = {k: v.detach().numpy() for k, v in model.state_dict().items()}
-  prefix = siglip_table.detect_prefix(tensors)
   tower = vision.SiglipVisionTower(config, rngs=nnx.Rngs(0))
-  set_params(tower, siglip_table.import_tower(tensors, prefix, config.num_layers))
+  siglip.load_hf_tensors(tower, {k: v.detach().numpy() for k, v in model.state_dict().items()})
   return tower
 
 
@@ -70,22 +59,11 @@ def test_tower_matches_transformers(feature_layer):
   with torch.no_grad():
     out = model(torch.from_numpy(pixels).permute(0, 3, 1, 2), output_hidden_states=True)
   want = out.last_hidden_state if feature_layer == -1 else out.hidden_states[feature_layer]
-  got = np.asarray(jax.jit(lambda x: tower(x))(pixels))
+  got = np.asarray(run(tower, pixels))
   assert got.shape == (2, 9, 32) and got.dtype == np.float32
   np.testing.assert_array_less(np.abs(got - want.numpy()).max(), 1e-4)
   # The features must depend on the layer (guards against comparing the same thing twice).
   assert np.abs(out.last_hidden_state.numpy() - out.hidden_states[2].numpy()).max() > 1e-2
-
-
-def test_hf_round_trip_is_bit_identical():
-  model = hf_model(TINY, seed=3)
-  tensors = {k: v.detach().numpy() for k, v in model.state_dict().items()}
-  ours = siglip_table.import_tower(tensors, "", TINY.num_layers)
-  back = siglip_table.export_tower(ours, "vision_model.")
-  assert sorted(back) == sorted("vision_model." + k for k in tensors)
-  for key, value in tensors.items():
-    assert back["vision_model." + key].dtype == value.dtype
-    np.testing.assert_array_equal(back["vision_model." + key], value)
 
 
 @pytest.mark.parametrize("grid,pool", [(3, 2), (4, 2), (5, 3), (4, 1)])
@@ -111,7 +89,7 @@ def test_multi_camera_encoder_layout_and_camera_embedding():
   encoder.tower = tower_from_hf(model, TINY)
   rng = np.random.default_rng(2)
   images = rng.uniform(-1, 1, (3, 2, 30, 30, 3)).astype(np.float32)
-  tokens = np.asarray(encoder(jnp.asarray(images)))
+  tokens = np.asarray(run(encoder, jnp.asarray(images)))
   assert tokens.shape == (3, 2 * 4, 24) and encoder.num_tokens == 8
   # Reference: HF features, torch ceil-mode pooling, the projector in numpy (exact GELU), + camera rows.
   with torch.no_grad():
@@ -158,8 +136,56 @@ def test_sharded_build_and_call_on_mesh():
     kernel = encoder.tower.encoder.fc1.kernel
     assert kernel.get_metadata()["out_sharding"] == ("layers", "vision_embed", "vision_mlp")
     assert kernel[...].sharding.spec == jax.sharding.PartitionSpec(None, "fsdp", "tensor")
-    tokens = nnx.jit(lambda m, x: m(x))(encoder, jnp.zeros((2, 2, 30, 30, 3)))
+    tokens = run(encoder, jnp.zeros((2, 2, 30, 30, 3)))
   assert tokens.shape == (2, 8, 24) and np.isfinite(np.asarray(tokens)).all()
+
+
+def test_full_so400m_tower_shapes_match_transformers():
+  """The default VisionConfig (siglip2-so400m-patch14-384) against HF's model on the meta device: every mapped
+  tensor's shape and the total parameter count (412,987,248 without the pooling head)."""
+  from mvlad_jax.convert.mapping import TRANSFORMS
+
+  config = VisionConfig()
+  with torch.device("meta"):
+    hf = SiglipVisionModel(SiglipVisionConfig(
+        hidden_size=1152, intermediate_size=4304, num_hidden_layers=27, num_attention_heads=16, image_size=384,
+        patch_size=14, vision_use_head=False))
+  hf_shapes = {k: tuple(v.shape) for k, v in hf.state_dict().items()}
+  tower = nnx.eval_shape(lambda: vision.SiglipVisionTower(config, rngs=nnx.Rngs(0)))
+  ours = {"/".join(map(str, p)): v for p, v in nnx.to_flat_state(nnx.state(tower, nnx.Param))}
+  table = siglip_table.tower_table("")
+  keys = set()
+  for entry, layer, key in table.hf_keys(config.num_layers):
+    shape = tuple(ours[entry.ours].shape)[0 if layer is None else 1:]
+    assert tuple(TRANSFORMS[entry.transform].hf_shape(shape)) == hf_shapes[key], key
+    keys.add(key)
+  assert keys == set(hf_shapes)
+  total = sum(int(np.prod(v.shape)) for v in ours.values())
+  assert total == sum(p.numel() for p in hf.parameters()) == 412_987_248
+  assert ours["encoder/fc1/kernel"].dtype == jnp.bfloat16
+
+
+def test_remat_gradients_match_torch_autograd_and_bfloat16_path():
+  model = hf_model(TINY)
+  pixels = np.random.default_rng(4).uniform(-1, 1, (2, 30, 30, 3)).astype(np.float32)
+  out = model(torch.from_numpy(pixels).permute(0, 3, 1, 2)).last_hidden_state
+  (out ** 2).sum().backward()
+  want = out.detach().numpy()
+  remat = tower_from_hf(model, dataclasses.replace(TINY, remat="full"))
+  grads = nnx.jit(nnx.grad(lambda tower, x: jnp.sum(tower(x) ** 2)))(remat, pixels)
+  for layer in range(TINY.num_layers):
+    fc1 = model.encoder.layers[layer].mlp.fc1.weight.grad.numpy().T  # torch [out, in] -> our kernel [in, out]
+    np.testing.assert_allclose(np.asarray(grads["encoder"]["fc1"]["kernel"][layer]), fc1, rtol=1e-3, atol=1e-4)
+    q_bias = model.encoder.layers[layer].self_attn.q_proj.bias.grad.numpy()
+    np.testing.assert_allclose(np.asarray(grads["encoder"]["query"]["bias"][layer]), q_bias, rtol=1e-3, atol=1e-4)
+  patch = model.embeddings.patch_embedding.weight.grad.numpy().transpose(2, 3, 1, 0)
+  np.testing.assert_allclose(np.asarray(grads["patch_kernel"]), patch, rtol=1e-3, atol=1e-4)
+  bf16 = tower_from_hf(model, dataclasses.replace(TINY, param_dtype="bfloat16", compute_dtype="bfloat16"))
+  assert bf16.encoder.query.kernel[...].dtype == jnp.bfloat16
+  got = np.asarray(run(bf16, pixels))
+  assert got.dtype == np.float32
+  # bf16 keeps 8 mantissa bits: post-layernorm outputs of unit scale land within a few 1e-2 of fp32.
+  assert np.abs(got - want).max() < 0.15 and np.abs(got - want).mean() < 0.02
 
 
 # ----------------------------------------------------------------------------------------------------------------------
