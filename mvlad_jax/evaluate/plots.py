@@ -83,7 +83,8 @@ def save_camera_plot(path: str | Path, image: np.ndarray, camera: CameraCalibrat
   axes.set_ylim(height - 0.5, -0.5)
   axes.axis("off")
   if title:
-    axes.text(0.01, 0.98, title, transform=axes.transAxes, va="top", color="white", fontsize=10)
+    axes.text(0.01, 0.98, title, transform=axes.transAxes, va="top", color="white",
+              fontsize=float(np.clip(width / 100, 3, 10)))  # small images get small text
   _save(figure, path, dpi)
   return drawn
 
