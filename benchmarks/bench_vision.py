@@ -74,8 +74,7 @@ def main() -> int:
   from transformers import SiglipVisionConfig, SiglipVisionModel
 
   from mvlad_jax.config import VisionConfig
-  from mvlad_jax.convert import siglip_table
-  from mvlad_jax.convert.mapping import TRANSFORMS
+  from mvlad_jax.convert import siglip
   from mvlad_jax.models.vision import SiglipVisionTower
 
   threads = args.threads or os.cpu_count() or 1
@@ -89,25 +88,7 @@ def main() -> int:
                         intermediate_size=args.mlp, num_layers=args.layers, num_heads=args.heads, feature_layer=-1,
                         param_dtype="float32", compute_dtype="float32", remat="none")
   tower = SiglipVisionTower(config, rngs=nnx.Rngs(0))
-  tensors = {k: v.detach().numpy() for k, v in hf.state_dict().items()}
-  pure = nnx.to_pure_dict(nnx.state(tower, nnx.Param))
-  table = siglip_table.tower_table("")
-  for entry, layer, key in table.hf_keys(args.layers):
-    *parents, leaf = entry.ours.split("/")
-    node = pure
-    for part in parents:
-      node = node[part]
-    target = np.array(node[leaf])
-    shape = target.shape[0 if layer is None else 1:]
-    value = TRANSFORMS[entry.transform].to_ours(tensors[key], shape)
-    if layer is None:
-      target = value
-    else:
-      target[layer] = value
-    node[leaf] = target
-  state = nnx.state(tower, nnx.Param)
-  nnx.replace_by_pure_dict(state, pure)
-  nnx.update(tower, state)
+  siglip.load_hf_tensors(tower, {k: v.detach().numpy() for k, v in hf.state_dict().items()})
 
   pixels = np.random.default_rng(0).uniform(-1, 1, (args.batch, args.image_size, args.image_size, 3)).astype(
       np.float32)
