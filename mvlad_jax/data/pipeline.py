@@ -195,6 +195,9 @@ def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, p
   dataset = dataset.map(transform.map).batch(per_process, drop_remainder=train)
   iterable = dataset.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=max(1, data.prefetch)))
   if data.num_workers > 0:
+    from absl import flags
+    if not flags.FLAGS.is_parsed():  # grain's worker start-up reads absl flags; a CLI run never parsed them
+      flags.FLAGS.mark_as_parsed()
     iterable = iterable.mp_prefetch(grain.MultiprocessingOptions(num_workers=data.num_workers))
   return iterable
 
