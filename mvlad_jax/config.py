@@ -139,6 +139,7 @@ class DataConfig:
   # Training uses only keyframes with all future steps valid (the rest are counted); evaluation may keep them all.
   require_full_future: bool = True
   use_qa: bool = True  # stage 2 mixes nuScenes-QA samples (task 1) in when the prepared split has them
+  max_qa_per_keyframe: int = 0  # 0 = every matched question; real nuScenes-QA has ~13 per keyframe (QA would dominate)
   # Synthetic world used when prepared_dir is missing (tiny configs, demo, tests).
   synth_if_missing: bool = False
   synth_scenes: int = 40

@@ -11,7 +11,7 @@ with the model checkpoint, it resumes with exactly the next batches.
 Which samples (PreparedSource, counted in ``excluded``):
 - stage 1: drive samples (task 0) of keyframes with all future steps valid (data.require_full_future);
 - stage 2: drive samples of those keyframes that have Nu-X text, plus (data.use_qa) one QA sample (task 1) per
-  matched question whose keyframe qualifies.
+  matched question whose keyframe qualifies (at most data.max_qa_per_keyframe per keyframe in training, if > 0).
 With require_full_future=False (evaluation) every keyframe is kept; invalid future steps hold the mask token.
 Batch fields: sequences.py's token_ids and masks, task, images uint8 [cameras, S, S, 3] (data.use_images),
 future_waypoints, future_valid, past_waypoints, past_valid, ego_speed, ego_state [speed, accel, yaw rate], command,
@@ -38,9 +38,9 @@ class PreparedSource:
   """Random access over the samples of a prepared split (a grain RandomAccessDataSource)."""
 
   def __init__(self, prepared_dir: str | Path, split: str, *, stage: int, require_full_future: bool = True,
-               use_qa: bool = True):
+               use_qa: bool = True, max_qa_per_keyframe: int = 0):
     self.prepared_dir, self.split, self.stage = Path(prepared_dir), split, stage
-    self.require_full_future, self.use_qa = require_full_future, use_qa
+    self.require_full_future, self.use_qa, self.max_qa_per_keyframe = require_full_future, use_qa, max_qa_per_keyframe
     self.store = Store(self.prepared_dir / f"{split}.store")
     qa_path = self.prepared_dir / f"{split}.qa.store"
     self.qa_store = Store(qa_path) if stage == 2 and use_qa and qa_path.is_dir() else None
@@ -55,8 +55,16 @@ class PreparedSource:
       drive &= has_nux
     items = [np.stack([np.full(int(drive.sum()), TASK_DRIVE), np.flatnonzero(drive)], axis=1)]
     if self.qa_store is not None and len(self.qa_store):
-      qa_keep = keep[self.qa_store.column("keyframe_row")]
+      keyframe_rows = np.asarray(self.qa_store.column("keyframe_row"))
+      qa_keep = keep[keyframe_rows]
       self.excluded["qa_partial_future"] = int((~qa_keep).sum())
+      if max_qa_per_keyframe > 0:  # the first questions of each keyframe, in file order
+        order = np.argsort(keyframe_rows, kind="stable")
+        starts = np.searchsorted(keyframe_rows[order], keyframe_rows[order], side="left")
+        rank = np.empty(len(order), np.int64)
+        rank[order] = np.arange(len(order)) - starts
+        self.excluded["qa_over_cap"] = int((qa_keep & (rank >= max_qa_per_keyframe)).sum())
+        qa_keep &= rank < max_qa_per_keyframe
       items.append(np.stack([np.full(int(qa_keep.sum()), TASK_QA), np.flatnonzero(qa_keep)], axis=1))
     self.items = np.concatenate(items).astype(np.int64)  # [samples, (task, row)]
     self.action_codes: Optional[np.ndarray] = None  # int [keyframes, N_a], set by encode_actions
@@ -87,7 +95,8 @@ class PreparedSource:
 
   def __repr__(self) -> str:  # grain checks it on restore: stable across runs for the same data
     return (f"PreparedSource(dir={str(self.prepared_dir)!r}, split={self.split!r}, stage={self.stage}, "
-            f"require_full_future={self.require_full_future}, use_qa={self.use_qa}, samples={len(self.items)})")
+            f"require_full_future={self.require_full_future}, use_qa={self.use_qa}, "
+            f"max_qa_per_keyframe={self.max_qa_per_keyframe}, samples={len(self.items)})")
 
 
 class _ShardPadSource:
@@ -175,7 +184,8 @@ def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, p
   per_process = global_batch // process_count
   data = config.data
   source = PreparedSource(data.prepared_dir, split, stage=config.train.stage,
-                          require_full_future=data.require_full_future if train else False, use_qa=data.use_qa)
+                          require_full_future=data.require_full_future if train else False, use_qa=data.use_qa,
+                          max_qa_per_keyframe=data.max_qa_per_keyframe if train else 0)
   source.encode_actions(builder.encode_actions)
   transform = SampleTransform(builder, source.store.info["nuscenes_root"], tuple(config.vision.cameras),
                               data.image_size, data.use_images and config.vision.enabled, with_boxes)

@@ -84,3 +84,27 @@ def test_tokenizer_trained_on_the_world_fits_the_tiny_slots(world, world_tokeniz
     else:
       builder.build_drive(raw)
   assert not builder.truncations
+
+
+@pytest.mark.parametrize("cap", [1, 2])
+def test_questions_per_keyframe_cap(world, cap):
+  import collections
+
+  from mvlad_jax.data.pipeline import PreparedSource
+
+  _, out = world
+  records = [json.loads(line) for line in (out / "train.jsonl").read_text().splitlines()]
+  questions = [json.loads(line) for line in (out / "train.qa.jsonl").read_text().splitlines()]
+  per_keyframe = collections.Counter(q["keyframe_row"] for q in questions if min(records[q["keyframe_row"]]
+                                                                                  ["future_valid"]))
+  assert max(per_keyframe.values()) > cap  # the world asks several questions per keyframe
+  source = PreparedSource(out, "train", stage=2, max_qa_per_keyframe=cap)
+  qa_items = source.items[source.items[:, 0] == 1, 1]
+  assert len(qa_items) == sum(min(n, cap) for n in per_keyframe.values())
+  kept = collections.Counter(questions[q]["keyframe_row"] for q in qa_items)
+  assert kept == collections.Counter({k: min(n, cap) for k, n in per_keyframe.items()})
+  first = {}
+  for index, q in enumerate(questions):
+    first.setdefault(q["keyframe_row"], []).append(index)
+  assert all(set(qa_items[[questions[q]["keyframe_row"] == k for q in qa_items]]) == set(first[k][:cap])
+             for k in kept)
