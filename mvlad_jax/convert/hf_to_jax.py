@@ -3,39 +3,32 @@
 Reads config.json and safetensors (sharded with model.safetensors.index.json, or a single model.safetensors), in
 either layout of mvlad_jax.convert.mapping. Every check happens before anything is written: the index names only
 files that exist and keys those files hold; the keys are exactly the layout's; each tensor's shape follows from
-config.json and its dtype is config.json's torch_dtype. Tensors are read one at a time (safetensors safe_open) into
-the preallocated host array of the parameter they belong to (per-layer tensors fill one slice of the stacked array),
-so the host holds one copy of the model; the output folder appears only when complete.
+config.json and its dtype is config.json's torch_dtype. Tensors are read one at a time (safetensors_io: positioned
+reads, no memory map) into the preallocated host array of the parameter they belong to (per-layer tensors fill one
+slice of the stacked array), so the host holds one copy of the model plus one tensor; orbax's write adds one more
+transient copy (docs/benchmarks.md). The output folder appears only when complete.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
-from safetensors import safe_open
 from tqdm import tqdm
 
 from mvlad_jax.checkpoint import abstract_model, write_checkpoint_folder
 from mvlad_jax.config import Config, LoRAConfig
 from mvlad_jax.convert import mapping
 from mvlad_jax.convert.hf_config import llada_config_from_hf, read_hf_config
+from mvlad_jax.convert.safetensors_io import TensorInfo, read_header, read_tensor
 from mvlad_jax.errors import CheckpointError
 
 INDEX_FILE = "model.safetensors.index.json"
 SINGLE_FILE = "model.safetensors"
 SAFETENSORS_DTYPES = {"BF16": "bfloat16", "F32": "float32", "F16": "float16"}
 EXTRA_EMBED, EXTRA_HEAD = "extra_embed", "extra_head"
-
-
-@dataclasses.dataclass(frozen=True)
-class TensorInfo:
-  file: Path
-  shape: tuple[int, ...]
-  dtype: str
 
 
 def weight_files(hf_dir: Path) -> dict[str, Path]:
@@ -57,21 +50,8 @@ def weight_files(hf_dir: Path) -> dict[str, Path]:
     return files
   single = hf_dir / SINGLE_FILE
   if single.is_file():
-    return {key: single for key in scan_file(single)}
+    return {key: single for key in read_header(single)}
   raise CheckpointError(f"{hf_dir}: no {INDEX_FILE} or {SINGLE_FILE}")
-
-
-def scan_file(path: Path) -> dict[str, TensorInfo]:
-  """Reads a safetensors header: every key's shape and dtype (no tensor data)."""
-  try:
-    with safe_open(str(path), framework="numpy") as f:
-      out = {}
-      for key in f.keys():
-        piece = f.get_slice(key)
-        out[key] = TensorInfo(path, tuple(piece.get_shape()), piece.get_dtype())
-      return out
-  except (OSError, ValueError, RuntimeError) as e:
-    raise CheckpointError(f"{path}: not a readable safetensors file ({e})") from None
 
 
 def tensor_table(hf_dir: Path) -> dict[str, TensorInfo]:
@@ -81,7 +61,7 @@ def tensor_table(hf_dir: Path) -> dict[str, TensorInfo]:
   table = {}
   for key, path in files.items():
     if path not in headers:
-      headers[path] = scan_file(path)
+      headers[path] = read_header(path)
     if key not in headers[path]:
       raise CheckpointError(f"{path}: key {key!r} named by {INDEX_FILE} is not in this file")
     table[key] = headers[path][key]
@@ -164,26 +144,18 @@ def convert(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Confi
   arrays = {path: np.empty(tuple(v.shape), np.dtype(v.dtype)) for path, v in ours.items()}
   extra = config.model.extra_vocab_size
   vocab = config.model.vocab_size
-  handles: dict[Path, Any] = {}
-  try:
-    for path, layer, key, transform, shape in tqdm(steps, desc="hf-to-jax", unit="tensor", disable=not progress):
-      info = tensors[key]
-      if info.file not in handles:
-        handles[info.file] = safe_open(str(info.file), framework="numpy").__enter__()
-      value = transform.to_ours(handles[info.file].get_tensor(key), shape)
-      if extra and path == "text_embed":
-        arrays[EXTRA_EMBED][...] = value[vocab:]
-        value = value[:vocab]
-      elif extra and path == "lm_head":
-        arrays[EXTRA_HEAD][...] = value[:, vocab:]
-        value = value[:, :vocab]
-      if layer is None:
-        arrays[path][...] = value
-      else:
-        arrays[path][layer] = value
-  finally:
-    for handle in handles.values():
-      handle.__exit__(None, None, None)
+  for path, layer, key, transform, shape in tqdm(steps, desc="hf-to-jax", unit="tensor", disable=not progress):
+    value = transform.to_ours(read_tensor(tensors[key]), shape)
+    if extra and path == "text_embed":
+      arrays[EXTRA_EMBED][...] = value[vocab:]
+      value = value[:vocab]
+    elif extra and path == "lm_head":
+      arrays[EXTRA_HEAD][...] = value[:, vocab:]
+      value = value[:, :vocab]
+    if layer is None:
+      arrays[path][...] = value
+    else:
+      arrays[path][layer] = value
   filled = {p for p, *_ in steps} | ({EXTRA_EMBED, EXTRA_HEAD} if extra else set())
   unfilled = sorted(set(arrays) - filled)
   if unfilled:

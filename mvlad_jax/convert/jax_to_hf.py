@@ -8,11 +8,9 @@ config.json records their number (hf_config.EXTRA_VOCAB_KEY) so hf_to_jax splits
 
 from __future__ import annotations
 
-import json
 import math
-import struct
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import jax
 import numpy as np
@@ -22,35 +20,12 @@ from tqdm import tqdm
 from mvlad_jax.checkpoint import load_checkpoint
 from mvlad_jax.convert import mapping
 from mvlad_jax.convert.hf_config import hf_config_from_llada
+from mvlad_jax.convert.safetensors_io import write_safetensors
 from mvlad_jax.errors import CheckpointError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
-SAFETENSORS_NAMES = {"bfloat16": "BF16", "float32": "F32", "float16": "F16"}
 DEFAULT_SHARD_BYTES = 5 * 1024 ** 3
 LAYOUT = "llada"
-
-
-def write_safetensors(path: Path, specs: list[tuple[str, tuple[int, ...], np.dtype]],
-                      produce: Callable[[str], np.ndarray]) -> None:
-  """Writes tensors ``specs`` (key, shape, dtype), in order, calling ``produce(key)`` for each one's data."""
-  header: dict[str, Any] = {"__metadata__": {"format": "pt"}}
-  offset = 0
-  for key, shape, dtype in specs:
-    size = math.prod(shape) * np.dtype(dtype).itemsize
-    header[key] = {"dtype": SAFETENSORS_NAMES[np.dtype(dtype).name], "shape": list(shape),
-                   "data_offsets": [offset, offset + size]}
-    offset += size
-  blob = json.dumps(header, separators=(",", ":")).encode()
-  blob += b" " * (-len(blob) % 8)  # the data starts 8-byte aligned
-  with open(path, "wb") as f:
-    f.write(struct.pack("<Q", len(blob)))
-    f.write(blob)
-    for key, shape, dtype in specs:
-      array = np.ascontiguousarray(produce(key))
-      if array.shape != tuple(shape) or array.dtype != np.dtype(dtype):
-        raise CheckpointError(f"{path.name}: tensor {key!r} came out {array.shape} {array.dtype}, "
-                              f"expected {tuple(shape)} {np.dtype(dtype)}")
-      f.write(array.astype(array.dtype.newbyteorder("<"), copy=False).tobytes())
 
 
 def export_tensors(model: nnx.Module, config) -> tuple[list[tuple[str, tuple[int, ...], np.dtype]],
