@@ -29,6 +29,7 @@ from mvlad_jax.config import ActionConfig, Config, LoRAConfig, VisionConfig, sav
 from mvlad_jax.convert import mapping, siglip, siglip_table
 from mvlad_jax.convert.hf_config import EXTRA_VOCAB_KEY, llada_config_from_hf, read_hf_config
 from mvlad_jax.convert.hf_to_jax import SAFETENSORS_DTYPES, tensor_table
+from mvlad_jax.convert.safetensors_io import DTYPES, read_header, read_tensor, write_safetensors
 from mvlad_jax.errors import CheckpointError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
@@ -145,7 +146,7 @@ def export_llada_v(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes:
   import ml_dtypes  # noqa: F401
   from flax import nnx
 
-  from mvlad_jax.convert.jax_to_hf import shard, write_safetensors
+  from mvlad_jax.convert.jax_to_hf import shard
 
   checkpoint_dir = Path(checkpoint_dir)
   _, kind = checkpoint.read_meta(checkpoint_dir)
@@ -169,14 +170,13 @@ def export_llada_v(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes:
   sources[CAMERA_EMBED_KEY] = ("vision/camera_embed", None, mapping.SAME, tuple(params["vision/camera_embed"].shape))
   specs.append((CAMERA_EMBED_KEY, sources[CAMERA_EMBED_KEY][3], dtype))
   passthrough_path = checkpoint_dir / siglip.PASSTHROUGH_FILE
-  kept = siglip.tensor_table_of_file(passthrough_path) if passthrough_path.is_file() else {}
-  specs += [(k, info.shape, np.dtype(SAFETENSORS_DTYPES[info.dtype])) for k, info in sorted(kept.items())]
-  read_kept = siglip._Reader(kept)
+  kept = read_header(passthrough_path) if passthrough_path.is_file() else {}
+  specs += [(k, info.shape, DTYPES[info.dtype]) for k, info in sorted(kept.items())]
 
   def produce(key: str) -> np.ndarray:
     bar.update(1)
     if key in kept:
-      return read_kept(key)
+      return read_tensor(kept[key])
     path, layer, transform, shape = sources[key]
     value = np.asarray(jax.device_get(params[path][...]))
     value = value if layer is None else value[layer]
@@ -200,5 +200,4 @@ def export_llada_v(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes:
         atomic_write_json(tmp / "model.safetensors.index.json",
                           {"metadata": {"total_size": total}, "weight_map": dict(sorted(weight_map.items()))})
   finally:
-    read_kept.close()
     bar.close()

@@ -23,14 +23,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from safetensors import safe_open
 from tqdm import tqdm
 
 from mvlad_jax import checkpoint
 from mvlad_jax.config import Config, LoRAConfig, save_config
 from mvlad_jax.convert import mapping, siglip_table
 from mvlad_jax.convert.hf_config import read_hf_config
-from mvlad_jax.convert.hf_to_jax import SAFETENSORS_DTYPES, TensorInfo, tensor_table
+from mvlad_jax.convert.hf_to_jax import SAFETENSORS_DTYPES, tensor_table
+from mvlad_jax.convert.safetensors_io import DTYPES, TensorInfo, read_header, read_tensor, write_safetensors
 from mvlad_jax.errors import CheckpointError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
@@ -93,46 +93,25 @@ def plan_steps(tables: list[tuple[mapping.Table, int]], tensors: dict[str, Tenso
   return steps
 
 
-class _Reader:
-  """Opens each safetensors file once; reads one tensor at a time."""
-
-  def __init__(self, tensors: dict[str, TensorInfo]):
-    self.tensors, self.handles = tensors, {}
-
-  def __call__(self, key: str) -> np.ndarray:
-    info = self.tensors[key]
-    if info.file not in self.handles:
-      self.handles[info.file] = safe_open(str(info.file), framework="numpy").__enter__()
-    return self.handles[info.file].get_tensor(key)
-
-  def close(self) -> None:
-    for handle in self.handles.values():
-      handle.__exit__(None, None, None)
-
-
 def fill(steps: list[Step], tensors: dict[str, TensorInfo], arrays: dict[str, np.ndarray], progress: bool,
          split_rows: dict[str, tuple[str, int]] | None = None) -> None:
   """Reads every step's tensor into ``arrays``; ``split_rows`` {path: (extra path, our rows)} sends HF rows past
   ``our rows`` (axis 0 for embeddings, last axis for heads) to the extra parameter."""
   split_rows = split_rows or {}
-  read = _Reader(tensors)
-  try:
-    for step in tqdm(steps, desc="hf-to-jax", unit="tensor", disable=not progress):
-      value = step.transform.to_ours(read(step.key), step.shape)
-      if step.path in split_rows:
-        extra_path, rows = split_rows[step.path]
-        if step.path.endswith("embed"):
-          arrays[extra_path][...] = value[rows:]
-          value = value[:rows]
-        else:
-          arrays[extra_path][...] = value[..., rows:]
-          value = value[..., :rows]
-      if step.layer is None:
-        arrays[step.path][...] = value
+  for step in tqdm(steps, desc="hf-to-jax", unit="tensor", disable=not progress):
+    value = step.transform.to_ours(read_tensor(tensors[step.key]), step.shape)
+    if step.path in split_rows:
+      extra_path, rows = split_rows[step.path]
+      if step.path.endswith("embed"):
+        arrays[extra_path][...] = value[rows:]
+        value = value[:rows]
       else:
-        arrays[step.path][step.layer] = value
-  finally:
-    read.close()
+        arrays[extra_path][...] = value[..., rows:]
+        value = value[..., :rows]
+    if step.layer is None:
+      arrays[step.path][...] = value
+    else:
+      arrays[step.path][step.layer] = value
 
 
 def _abstract_params(config: Config, kind: str) -> dict[str, Any]:
@@ -222,15 +201,9 @@ def convert_siglip(hf_dir: str | Path, out: str | Path, progress: bool = True) -
 
 def _copy_tensors(path: Path, tensors: dict[str, TensorInfo], renames: dict[str, str]) -> None:
   """Copies tensors byte for byte (renamed ``renames[key]``) into one safetensors file at ``path``."""
-  from mvlad_jax.convert.jax_to_hf import write_safetensors
-
-  read = _Reader(tensors)
-  try:
-    specs = [(renames[k], tensors[k].shape, np.dtype(SAFETENSORS_DTYPES[tensors[k].dtype])) for k in renames]
-    source = {new: old for old, new in renames.items()}
-    write_safetensors(path, specs, lambda key: read(source[key]))
-  finally:
-    read.close()
+  specs = [(renames[k], tensors[k].shape, DTYPES[tensors[k].dtype]) for k in renames]
+  source = {new: old for old, new in renames.items()}
+  write_safetensors(path, specs, lambda key: read_tensor(tensors[source[key]]))
 
 
 def export_siglip(checkpoint_dir: str | Path, out: str | Path, progress: bool = True) -> None:
@@ -238,8 +211,6 @@ def export_siglip(checkpoint_dir: str | Path, out: str | Path, progress: bool = 
   import ml_dtypes  # noqa: F401
   import jax
   from flax import nnx
-
-  from mvlad_jax.convert.jax_to_hf import write_safetensors
 
   checkpoint_dir = Path(checkpoint_dir)
   _, kind = checkpoint.read_meta(checkpoint_dir)
@@ -257,15 +228,14 @@ def export_siglip(checkpoint_dir: str | Path, out: str | Path, progress: bool = 
     sources[key] = (entry.ours, layer, transform, shape)
     specs.append((key, tuple(transform.hf_shape(shape)), dtype))
   passthrough_path = checkpoint_dir / PASSTHROUGH_FILE
-  extra = tensor_table_of_file(passthrough_path) if passthrough_path.is_file() else {}
-  specs += [(k, info.shape, np.dtype(SAFETENSORS_DTYPES[info.dtype])) for k, info in sorted(extra.items())]
-  read_extra = _Reader(extra)
+  extra = read_header(passthrough_path) if passthrough_path.is_file() else {}
+  specs += [(k, info.shape, DTYPES[info.dtype]) for k, info in sorted(extra.items())]
   bar = tqdm(total=len(specs), desc="jax-to-hf", unit="tensor", disable=not progress)
 
   def produce(key: str) -> np.ndarray:
     bar.update(1)
     if key in extra:
-      return read_extra(key)
+      return read_tensor(extra[key])
     path, layer, transform, shape = sources[key]
     value = np.asarray(jax.device_get(params[path][...]))
     return transform.to_hf(value if layer is None else value[layer], shape).astype(dtype, copy=False)
@@ -276,14 +246,7 @@ def export_siglip(checkpoint_dir: str | Path, out: str | Path, progress: bool = 
       hf = siglip_table.hf_vision_config(vision, vision.param_dtype, use_head=any(k.startswith("head.") for k in extra))
       atomic_write_json(tmp / "config.json", hf)
   finally:
-    read_extra.close()
     bar.close()
-
-
-def tensor_table_of_file(path: Path) -> dict[str, TensorInfo]:
-  from mvlad_jax.convert.hf_to_jax import scan_file
-
-  return scan_file(path)
 
 
 def hf_to_jax(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Config | None:
@@ -331,7 +294,7 @@ def load_hf_tensors(tower: Any, tensors: dict[str, np.ndarray], hf_prefix: str |
   pure = nnx.to_pure_dict(state)
   flat = {"/".join(map(str, p)): np.array(v[...]) for p, v in nnx.to_flat_state(state)}
   shapes = {k: v.shape for k, v in tensors.items()}
-  infos = {k: TensorInfo(Path("<memory>"), tuple(s), "") for k, s in shapes.items()}
+  infos = {k: TensorInfo(Path("<memory>"), "", tuple(s), 0, 0) for k, s in shapes.items()}
   num_layers = tower.config.num_layers
   for step in plan_steps([(siglip_table.tower_table(prefix), num_layers)], infos, flat, "tensors"):
     value = step.transform.to_ours(np.asarray(tensors[step.key]), step.shape)
