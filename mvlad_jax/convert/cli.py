@@ -1,4 +1,8 @@
-"""`mvlad convert hf-to-jax --hf-dir DIR --out CKPT` and `mvlad convert jax-to-hf --checkpoint CKPT --out DIR`."""
+"""`mvlad convert hf-to-jax --hf-dir DIR --out CKPT` and `mvlad convert jax-to-hf --checkpoint CKPT --out DIR`.
+
+Vision folders and checkpoints (SigLIP, LLaDA-V, assembled MVLAD) are handled by mvlad_jax.convert.siglip's
+``hf_to_jax`` / ``jax_to_hf``, asked first; they return None / False for a plain LLaDA folder or checkpoint.
+"""
 
 from __future__ import annotations
 
@@ -19,7 +23,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+  from mvlad_jax.convert import siglip
+
   if args.direction == "hf-to-jax":
+    config = siglip.hf_to_jax(args.hf_dir, args.out, progress=not args.quiet)
+    if config is not None:
+      print(f"wrote {args.out}: {config.name}")
+      return 0
     from mvlad_jax.convert import hf_to_jax
 
     config = hf_to_jax.convert(args.hf_dir, args.out, progress=not args.quiet)
@@ -27,9 +37,10 @@ def main(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}: {m.num_layers} layers, d_model {m.d_model}, vocab {m.vocab_size}"
           f"{f' + {m.extra_vocab_size} extra' if m.extra_vocab_size else ''}, {m.param_dtype}")
   else:
-    from mvlad_jax.convert import jax_to_hf
+    max_shard_bytes = args.max_shard_mb * 1024 * 1024
+    if not siglip.jax_to_hf(args.checkpoint, args.out, max_shard_bytes=max_shard_bytes, progress=not args.quiet):
+      from mvlad_jax.convert import jax_to_hf
 
-    jax_to_hf.convert(args.checkpoint, args.out, max_shard_bytes=args.max_shard_mb * 1024 * 1024,
-                      progress=not args.quiet)
+      jax_to_hf.convert(args.checkpoint, args.out, max_shard_bytes=max_shard_bytes, progress=not args.quiet)
     print(f"wrote {args.out}")
   return 0
