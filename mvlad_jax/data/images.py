@@ -22,13 +22,20 @@ from mvlad_jax.errors import ConfigError, DataError
 NUSCENES_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 
 
-def load_image(path: str | Path, size: int) -> np.ndarray:
-  """Reads an image file as RGB and resizes it (bicubic, as SigLIP's processor) -> uint8 [size, size, 3]."""
+def load_image(path: str | Path, size: int, draft: bool = False) -> np.ndarray:
+  """Reads an image file as RGB and resizes it (bicubic, as SigLIP's processor) -> uint8 [size, size, 3].
+
+  ``draft``: let the JPEG decoder scale by 1/2, 1/4 or 1/8 in the DCT domain first (the largest reduction that keeps
+  both sides >= size), then resize as usual. Several times faster for camera frames much larger than ``size``, but no
+  longer bit-equal to SigLIP's processor (which decodes at full size); train and evaluate with the same setting.
+  """
   from PIL import Image, UnidentifiedImageError
 
   path = Path(path)
   try:
     with Image.open(path) as image:
+      if draft and image.format == "JPEG":
+        image.draft("RGB", (size, size))
       image = image.convert("RGB")
       if image.size != (size, size):
         image = image.resize((size, size), resample=Image.Resampling.BICUBIC)

@@ -211,6 +211,20 @@ def test_preprocessing_matches_siglip_image_processor(tmp_path, mode, shape):
   np.testing.assert_allclose(np.asarray(image_lib.to_model_range(jnp.asarray(loaded))), want, atol=1e-6)
 
 
+def test_jpeg_draft_decoding_stays_close_to_full_decoding(tmp_path):
+  from PIL import Image
+
+  y, x = np.mgrid[0:450, 0:800]
+  noise = np.random.default_rng(0).normal(0, 8, (450, 800, 3))
+  frame = np.stack([x / 800 * 255, y / 450 * 255, (x + y) % 256], -1) + noise
+  Image.fromarray(np.clip(frame, 0, 255).astype(np.uint8)).save(tmp_path / "cam.jpg", quality=90)
+  full = image_lib.load_image(tmp_path / "cam.jpg", 96)
+  fast = image_lib.load_image(tmp_path / "cam.jpg", 96, draft=True)
+  assert fast.shape == full.shape == (96, 96, 3)
+  difference = np.abs(full.astype(np.int32) - fast.astype(np.int32))
+  assert 0 < difference.mean() < 3.0  # a different (DCT-domain) downscale, same picture
+
+
 def test_load_image_errors(tmp_path):
   with pytest.raises(DataError, match="not found"):
     image_lib.load_image(tmp_path / "missing.jpg", 32)
