@@ -134,8 +134,6 @@ def fill_plan(config: Config, layout: str, tensors: dict[str, TensorInfo], ours:
 
 def convert(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Config:
   """Converts ``hf_dir`` to our checkpoint at ``out`` (atomically); returns its config."""
-  import ml_dtypes  # noqa: F401  (registers bfloat16 with numpy)
-
   hf_dir = Path(hf_dir)
   if not hf_dir.is_dir():
     raise CheckpointError(f"Hugging Face folder not found: {hf_dir}")

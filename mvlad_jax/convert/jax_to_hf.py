@@ -80,8 +80,6 @@ def shard(specs: list, max_bytes: int) -> list[list]:
 def convert(checkpoint: str | Path, out: str | Path, max_shard_bytes: int = DEFAULT_SHARD_BYTES,
             progress: bool = True) -> None:
   """Writes ``out`` (atomically): config.json + safetensors (+ index when sharded) in the original LLaDA layout."""
-  import ml_dtypes  # noqa: F401  (registers bfloat16 with numpy)
-
   config, model = load_checkpoint(checkpoint)
   if not hasattr(model, "merge_lora") or not hasattr(model, "text_embed"):
     raise CheckpointError(f"{checkpoint}: holds no LLaDA backbone at its root (jax-to-hf exports kind 'llada')")

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import re
 from typing import Callable, Iterator
 
 import numpy as np
@@ -90,9 +89,6 @@ class Table:
           yield entry, layer, entry.hf_key(layer)
       else:
         yield entry, None, entry.hf_key()
-
-  def key_pattern(self, entry: Entry) -> re.Pattern:
-    return re.compile(re.escape(entry.hf).replace(re.escape(LAYER), r"(\d+)") + "$")
 
 
 def _backbone(embed: str, block: str, names: dict[str, str], final_norm: str, head: str, name: str) -> Table:

@@ -16,7 +16,7 @@ from transformers import LlamaConfig, LlamaForCausalLM
 
 from mvlad_jax import sharding
 from mvlad_jax.config import LLaDAConfig, LoRAConfig, MeshConfig
-from mvlad_jax.models.llada import LLaDA, count_params
+from mvlad_jax.models.llada import LLaDA, attention, count_params, fused_attention
 from mvlad_jax.models.lora import LoRAParam
 
 TINY = LLaDAConfig(vocab_size=96, d_model=32, num_layers=2, num_heads=4, num_kv_heads=4, mlp_hidden_size=48,
@@ -25,7 +25,7 @@ TINY = LLaDAConfig(vocab_size=96, d_model=32, num_layers=2, num_heads=4, num_kv_
 NO_LORA = LoRAConfig(enabled=False)
 
 
-def torch_llama(config: LLaDAConfig, seed: int = 0) -> LlamaForCausalLM:
+def torch_llama(config: LLaDAConfig, seed: int = 0, std: float = 0.3) -> LlamaForCausalLM:
   """A random Llama with LLaDA's shapes; weights large enough that attention is far from uniform."""
   torch.manual_seed(seed)
   model = LlamaForCausalLM(LlamaConfig(
@@ -35,7 +35,7 @@ def torch_llama(config: LLaDAConfig, seed: int = 0) -> LlamaForCausalLM:
       tie_word_embeddings=False, attention_bias=False, max_position_embeddings=config.max_sequence_length))
   with torch.no_grad():
     for name, p in model.named_parameters():
-      p.copy_(1.0 + 0.2 * torch.randn_like(p) if "norm" in name else 0.3 * torch.randn_like(p))
+      p.copy_(1.0 + 0.2 * torch.randn_like(p) if "norm" in name else std * torch.randn_like(p))
   return model.eval().float()
 
 
@@ -151,6 +151,22 @@ def test_prefix_cache_reproduces_full_sequence_suffix():
   prefix = type(cache)(cache.keys[:, :, :6], cache.values[:, :, :6], cache.mask[:, :6])
   suffix = model.encode(embeds[:, 6:], mask[:, 6:], prefix_kv=prefix)
   np.testing.assert_allclose(np.asarray(suffix), np.asarray(full[:, 6:]), atol=1e-5, rtol=0)
+
+
+def test_fused_attention_path_agrees_with_einsum_attention():
+  rng = np.random.default_rng(5)
+  q, k, v = (jnp.asarray(rng.standard_normal((2, 7, h, 8)), jnp.float32) for h in (4, 2, 2))
+  mask = jnp.asarray(np.arange(7)[None] < np.array([[4], [7]]))
+  want = np.asarray(attention(q, k, v, mask, "xla"))
+  np.testing.assert_allclose(np.asarray(fused_attention(q, k, v, mask, "xla")), want, atol=1e-5)
+  # Numpy transcription: softmax over real keys only.
+  qn, kn, vn = (np.asarray(x, np.float64) for x in (q, k, v))
+  kn, vn = np.repeat(kn, 2, axis=2), np.repeat(vn, 2, axis=2)
+  scores = np.einsum("bqhd,bkhd->bhqk", qn, kn) / np.sqrt(8)
+  scores = np.where(np.asarray(mask)[:, None, None, :], scores, -np.inf)
+  probs = np.exp(scores - scores.max(-1, keepdims=True))
+  probs /= probs.sum(-1, keepdims=True)
+  np.testing.assert_allclose(want, np.einsum("bhqk,bkhd->bqhd", probs, vn), atol=1e-5)
 
 
 @pytest.mark.parametrize("remat,scan", [("full", True), ("dots_saveable", False)])
