@@ -89,3 +89,12 @@ def test_plan_prints_and_saves_pictures(setup, capsys):
       assert picture.size[0] > 0
   assert cli.main(["plan", *common, "--sample-token", "no-such-token", "--out", str(tmp / "plan2")]) == 2
   assert "no keyframe with sample_token no-such-token" in capsys.readouterr().err
+
+
+def test_evaluate_reports_a_missing_checkpoint_in_one_line(setup, capsys):
+  tmp, common = setup
+  args = [a if a != str(tmp / "ckpt") else str(tmp / "nope") for a in common]
+  assert cli.main(["evaluate", *args, "--out", str(tmp / "m.json")]) == 2
+  error = capsys.readouterr().err.strip()
+  assert error == f"mvlad evaluate: error: checkpoint not found: {tmp / 'nope'}"
+  assert not (tmp / "m.json").exists()
