@@ -147,7 +147,6 @@ def _block_nearest(blocks, lo, hi, centroids, candidates: int, group: int):
     ids, best = _argmin_axis1(dx * dx + dy * dy, chosen[:, :, None].astype(jnp.float32))  # over the [g, L, B] tile
     return ids, best, needed > candidates
 
-  group = math.gcd(nb, group)
   grouped = (blocks.reshape(nb // group, group, 2, block), lo.reshape(-1, group, 2), hi.reshape(-1, group, 2))
   ids, d2, overflow = jax.lax.map(one_group, grouped)
   ids, d2, overflow = ids.reshape(nb, block), d2.reshape(nb, block), overflow.reshape(nb)
@@ -238,14 +237,21 @@ def kmeans_plus_plus(points: jax.Array, weights: jax.Array, key: jax.Array, num_
 # Spatial blocks and Lloyd
 
 
-def spatial_order(points: np.ndarray, block: int, num_shards: int) -> np.ndarray:
+def block_layout(num_points: int, block: int, num_shards: int, group: int) -> tuple[int, int]:
+  """(number of blocks, blocks per group): a whole number of groups per shard, groups no larger than needed."""
+  per_shard = -(-(-(-num_points // block)) // num_shards)
+  group = max(1, min(group, per_shard))
+  per_shard = -(-per_shard // group) * group
+  return per_shard * num_shards, group
+
+
+def spatial_order(points: np.ndarray, block: int, num_blocks: int) -> np.ndarray:
   """A permutation (padded by repeating the last point) that makes each run of ``block`` points spatially compact.
 
   Points are cut into ~sqrt(#blocks) strips of equal count by x, each a whole number of blocks, and sorted by y
-  within a strip. Returns int64 [num_blocks * block], num_blocks a multiple of num_shards. Host-side, done once.
+  within a strip. Returns int64 [num_blocks * block]. Host-side, done once per fit.
   """
   m = points.shape[0]
-  num_blocks = -(-(-(-m // block)) // num_shards) * num_shards
   strips = max(1, int(round(math.sqrt(num_blocks))))
   strip_points = -(-num_blocks // strips) * block
   rank_by_x = np.empty(m, np.int64)
@@ -319,6 +325,7 @@ def fit_kmeans(points, num_codes: int, *, seed: int = 0, max_iter: int = 300, to
     init: float [num_codes, 2] initial centroids; None = greedy k-means++ with ``seed``.
     mesh / axis: points are sharded over this mesh axis (default: all devices).
     block / candidates: points per spatial block and centroids compared per block before the dense fallback.
+    group: blocks searched together (one [group, candidates, block] distance tile).
   """
   points, weights = validate_points(points, num_codes, weights, where)
   mean = np.average(points.astype(np.float64), axis=0, weights=weights)
@@ -335,7 +342,8 @@ def fit_kmeans(points, num_codes: int, *, seed: int = 0, max_iter: int = 300, to
 
   mesh = mesh or default_mesh(axis=axis)
   shards = mesh.shape[axis]
-  order = spatial_order(centred, block, shards)
+  num_blocks, group = block_layout(points.shape[0], block, shards, group)
+  order = spatial_order(centred, block, num_blocks)
   blocks = np.ascontiguousarray(centred[order].reshape(-1, block, 2).transpose(0, 2, 1))  # [nb, 2, B]
   block_weights = np.where(np.arange(order.size) < points.shape[0], weights[order], 0.0).astype(np.float32)
   sharding = NamedSharding(mesh, P(axis))

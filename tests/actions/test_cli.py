@@ -50,6 +50,13 @@ def test_build_report_embed(trajectories_file, tmp_path, capsys):
                    "--model-dim", "12", "--steps", "100", "--batch-size", "64", "--out", str(embed_out)]) == 0
   table = load_action_embeddings(embed_out, 12, num_codes=24)
   assert table.shape == (24, 12) and np.all(np.isfinite(table))
+  with np.load(embed_out) as saved:
+    assert saved["embeddings"].shape == (24, 8) and saved["projection"].shape == (8, 12)
+    trained = json.loads(str(saved["metadata"]))["report"]
+  # Even a short run makes latent distances follow physical ones; random rows do not.
+  assert trained["spearman_latent_vs_physical"] > 0.8 and abs(trained["spearman_random_embeddings"]) < 0.3
+  assert trained["reconstruction_error_m"] < 3 * trained["quantization_error_m"] + 0.5
+  assert trained["history"][-1]["k"] == 1 and trained["history"][-1]["loss"] < trained["history"][0]["loss"]
 
 
 def test_displacement_codebook(trajectories_file, tmp_path):

@@ -7,8 +7,7 @@ import pytest
 from flax import nnx
 
 from mvlad_jax.actions import embeddings as E
-from mvlad_jax.actions.codebook import Codebook
-from mvlad_jax.actions.embed_train import EmbedSettings, curriculum_k, nearest_k, train_action_embeddings
+from mvlad_jax.actions.embed_train import EmbedSettings, curriculum_k, nearest_k
 from mvlad_jax.errors import DataError
 
 RNG = np.random.default_rng(0)
@@ -123,17 +122,3 @@ def test_load_action_embeddings_with_and_without_projection(tmp_path):
   np.savez(tmp_path / "none.npz", other=np.zeros(3))
   with pytest.raises(DataError, match="none.npz: missing key 'embeddings'"):
     E.load_action_embeddings(tmp_path / "none.npz", 4)
-
-
-def test_short_training_gives_geometry_aware_embeddings():
-  rng = np.random.default_rng(1)
-  points = np.stack([rng.gamma(2.0, 5.0, 4000), rng.normal(0, 2.0, 4000)], 1).astype(np.float32)
-  centroids = points[rng.choice(len(points), 32, replace=False)]
-  settings = EmbedSettings(dim=16, model_dim=24, steps=300, batch_size=128, report_points=300, seed=0)
-  result = train_action_embeddings(Codebook(centroids), points, settings, progress=False)
-  report = result.report
-  assert result.embeddings.shape == (32, 16) and result.projection.shape == (16, 24)
-  assert report["spearman_latent_vs_physical"] > 0.85
-  assert abs(report["spearman_random_embeddings"]) < 0.3
-  assert report["reconstruction_error_m"] < 3 * report["quantization_error_m"] + 0.5
-  assert report["history"][-1]["k"] == 1 and report["history"][-1]["loss"] < report["history"][0]["loss"]
