@@ -22,7 +22,8 @@ def get_config() -> C.Config:
       name="llada8b_stage1",
       model=C.LLaDAConfig(extra_vocab_size=256, remat="full"),
       lora=C.LoRAConfig(enabled=True, rank=256, alpha=256.0),
-      vision=C.VisionConfig(feature_layer=26, pool=2),
+      # LLaDA-V stores SigLIP2-so400m without its last layer: 26 layers, features = layer 26 before post-LN.
+      vision=C.VisionConfig(num_layers=26, feature_layer=26, pool=2),
       action=C.ActionConfig(num_codes=256),
       data=C.DataConfig(version="v1.0-trainval", max_instruction_tokens=160, max_reasoning_tokens=128,
                         image_size=384, num_workers=8),

@@ -1,6 +1,7 @@
 """SigLIP tower parity with transformers' SiglipVisionModel, pooling vs torch, camera order, preprocessing."""
 
 import dataclasses
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -140,28 +141,31 @@ def test_sharded_build_and_call_on_mesh():
   assert tokens.shape == (2, 8, 24) and np.isfinite(np.asarray(tokens)).all()
 
 
-def test_full_so400m_tower_shapes_match_transformers():
-  """The default VisionConfig (siglip2-so400m-patch14-384) against HF's model on the meta device: every mapped
-  tensor's shape and the total parameter count (412,987,248 without the pooling head)."""
+@pytest.mark.parametrize("source", ["default", "llada8b_stage1"])
+def test_full_so400m_tower_shapes_match_transformers(source):
+  """SigLIP2-so400m (the default VisionConfig, 27 layers) and the 8B stage config (LLaDA-V's 26 stored layers)
+  against HF's model on the meta device: every mapped tensor's shape and the parameter count (412,987,248 for the
+  full tower without its pooling head)."""
+  from mvlad_jax.config import load_config
   from mvlad_jax.convert.mapping import TRANSFORMS
-
-  config = VisionConfig()
+  repo = Path(__file__).resolve().parents[2]
+  config = VisionConfig() if source == "default" else load_config(repo / "configs" / f"{source}.py").vision
   with torch.device("meta"):
     hf = SiglipVisionModel(SiglipVisionConfig(
-        hidden_size=1152, intermediate_size=4304, num_hidden_layers=27, num_attention_heads=16, image_size=384,
-        patch_size=14, vision_use_head=False))
+        hidden_size=1152, intermediate_size=4304, num_hidden_layers=config.num_layers, num_attention_heads=16,
+        image_size=384, patch_size=14, vision_use_head=False))
   hf_shapes = {k: tuple(v.shape) for k, v in hf.state_dict().items()}
   tower = nnx.eval_shape(lambda: vision.SiglipVisionTower(config, rngs=nnx.Rngs(0)))
   ours = {"/".join(map(str, p)): v for p, v in nnx.to_flat_state(nnx.state(tower, nnx.Param))}
-  table = siglip_table.tower_table("")
   keys = set()
-  for entry, layer, key in table.hf_keys(config.num_layers):
+  for entry, layer, key in siglip_table.tower_table("").hf_keys(config.num_layers):
     shape = tuple(ours[entry.ours].shape)[0 if layer is None else 1:]
     assert tuple(TRANSFORMS[entry.transform].hf_shape(shape)) == hf_shapes[key], key
     keys.add(key)
   assert keys == set(hf_shapes)
   total = sum(int(np.prod(v.shape)) for v in ours.values())
-  assert total == sum(p.numel() for p in hf.parameters()) == 412_987_248
+  assert total == sum(p.numel() for p in hf.parameters())
+  assert total == {27: 412_987_248, 26: 412_987_248 - 15_239_504}[config.num_layers]
   assert ours["encoder/fc1/kernel"].dtype == jnp.bfloat16
 
 
