@@ -75,11 +75,19 @@ def scene_events(scene: Scene) -> list[dict]:
       i = int(np.flatnonzero(ahead < 100.0)[0]) if (ahead < 100.0).any() else 0
       events.append({"kind": "blocked_lane", "cause_time": float(times[i]), "reaction_time": ego.lane_change_start,
                      "object_position": [*track.xy[i].tolist(), 0.5 * track.size[2]]})
+  for start, _, _ in scene.zones:
+    ahead = start - (ego.route_s + 3.6)
+    if not (ahead < 60.0).any():
+      continue
+    i = int(np.flatnonzero(ahead < 60.0)[0])
+    events.append({"kind": "slow_zone", "cause_time": float(times[i]), "reaction_time": first(reason == "zone", times[i]),
+                   "object_position": [*scene.route.point(start).tolist(), 0.0]})
   return events
 
 
 def _check_replaceable(root: Path, name: str) -> None:
-  if root.exists() and (not root.is_dir() or any(root.iterdir())) and not (root / f"v1.0-{name}" / FACTS_FILE).is_file():
+  is_world = (root / f"v1.0-{name}" / FACTS_FILE).is_file()
+  if root.exists() and (not root.is_dir() or any(root.iterdir())) and not is_world:
     raise DataError(f"refusing to replace {root}: it exists and is not a synthetic world (no v1.0-{name}/{FACTS_FILE})")
 
 

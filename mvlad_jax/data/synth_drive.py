@@ -55,7 +55,7 @@ class EgoPath:
   speed: np.ndarray  # float64 [steps + 1]
   accel: np.ndarray  # float64 [steps + 1]
   route_s: np.ndarray  # float64 [steps + 1]
-  reason: list[str]  # per step: what limits the speed (free | curve | lead | red_light | pedestrian)
+  reason: list[str]  # per step: what limits the speed (free | curve | zone | lead | red_light | pedestrian)
   lane_change_start: float | None  # time the lane change began
   lane_change_side: str | None = None  # left | right
 
@@ -78,6 +78,18 @@ def _curve_speed(route: Route, s: float, v: float, desired: float, p: DriverPara
   limit = np.sqrt(p.lateral_accel / np.maximum(k, 1e-4))
   allowed = np.sqrt(limit ** 2 + 2.0 * p.comfort_decel * 0.5 * (ahead - s - EGO_FRONT))
   return float(min(desired, allowed.min()))
+
+
+def _zone_speed(zones, s: float, desired: float, p: DriverParams) -> float:
+  """Highest speed that lets the ego be at a slow zone's limit when its front enters it (and inside it)."""
+  allowed = desired
+  front = s + EGO_FRONT
+  for start, end, limit in zones:
+    if front > end:
+      continue
+    gap = max(0.0, start - front)
+    allowed = min(allowed, float(np.sqrt(limit ** 2 + 2.0 * p.comfort_decel * 0.5 * gap)))
+  return allowed
 
 
 def drive(scene, p: DriverParams, steps: int, start_s: float, start_offset: float, start_speed: float,
@@ -113,6 +125,8 @@ def drive(scene, p: DriverParams, steps: int, start_s: float, start_offset: floa
     terms = {"free": p.max_accel * (1.0 - (v / desired) ** 4)}
     v_curve = _curve_speed(route, s, v, desired, p)
     terms["curve"] = p.max_accel * (1.0 - (v / max(v_curve, 0.5)) ** 4) - terms["free"]
+    v_zone = _zone_speed(scene.zones, s, desired, p)
+    terms["zone"] = p.max_accel * (1.0 - (v / max(v_zone, 0.5)) ** 4) - terms["free"]
     # Vehicles ahead in the ego's lane (blockers only until the ego decides to change lanes around them).
     for track in scene.tracks:
       if track.route_s is None or track.role in ("oncoming", "parked", "crossing"):

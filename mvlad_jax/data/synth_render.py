@@ -19,6 +19,8 @@ from mvlad_jax.data.synth_cameras import Camera, global_to_ego
 
 SKY, GRASS = (150, 185, 220), (92, 118, 78)
 ROAD, SIDEWALK, WHITE, YELLOW = (72, 72, 76), (165, 163, 155), (235, 235, 230), (225, 190, 40)
+SLOW_ZONE = (165, 55, 45)  # red-surfaced school zone
+ZONE_START, ZONE_END, BEACON = (255, 150, 20), (40, 110, 255), (255, 170, 0)
 RED, GREEN, DIM = (255, 25, 25), (40, 255, 80), (45, 45, 45)
 BRAKE_ON, BRAKE_OFF = (255, 20, 20), (110, 25, 25)
 NEAR = 0.3  # near clipping plane, metres
@@ -63,6 +65,9 @@ def ground_quads(scene) -> tuple[np.ndarray, np.ndarray]:
       layers.append((quads[_outside_boxes(quads, boxes)], SIDEWALK))
   for strip in strips:
     layers.append((_strip_quads(strip, *strip.s_range, 4.0, (road.RIGHT_EDGE, road.LEFT_EDGE)), ROAD))
+  route_strip = road.Strip(scene.route, (0.0, scene.route.length))
+  for start, end, _ in scene.zones:
+    layers.append((_strip_quads(route_strip, start, end, 2.0, (road.RIGHT_EDGE, road.CENTRE_LINE)), SLOW_ZONE))
   for box in boxes:
     layers.append((box.corners()[None], ROAD))
   for strip in strips:
@@ -102,13 +107,33 @@ def scene_cuboids(scene, step: int) -> list[Cuboid]:
     # Brake band across the rear, just behind the rear face.
     back = np.array([x, y]) - (0.5 * l + 0.03) * np.array([np.cos(yaw), np.sin(yaw)])
     band = BRAKE_ON if track.braking[step] else BRAKE_OFF
-    cuboids.append(Cuboid((back[0], back[1], clearance + 0.55 * (h - clearance)), yaw, (w * 0.95, 0.05, 0.35), band))
+    cuboids.append(Cuboid((back[0], back[1], clearance + 0.55 * (h - clearance)), yaw, (w * 0.95, 0.05, 0.5), band))
   t = step * 0.05
   for j in scene.intersections:
     if j.signal is None:
       continue
     cuboids += gantry_cuboids(j, j.signal_state(t))
+  for start, end, _ in scene.zones:  # an orange gate where a slow zone begins, a blue one where it ends
+    cuboids += gate_cuboids(scene.route, start, ZONE_START)
+    cuboids += gate_cuboids(scene.route, end, ZONE_END)
+  for crosswalk in scene.crosswalks:  # beacons on both kerbs
+    for lateral in (road.RIGHT_EDGE - 0.6, road.LEFT_EDGE + 0.6):
+      x, y = scene.route.point(crosswalk.s - crosswalk.width / 2 - 0.5, lateral)
+      cuboids += [Cuboid((x, y, 1.3), 0.0, (0.2, 0.2, 2.6), (235, 235, 235)),
+                  Cuboid((x, y, 2.9), 0.0, (0.7, 0.7, 0.7), BEACON)]
   return cuboids
+
+
+def gate_cuboids(route: road.Route, s: float, colour: tuple[int, int, int]) -> list[Cuboid]:
+  """Two poles and a wide banner across the ego's half of the road at route arc ``s``, facing the ego."""
+  heading = float(route.heading_at(s)) + np.pi
+  parts = []
+  for lateral in (road.RIGHT_EDGE - 0.4, road.CENTRE_LINE):
+    x, y = route.point(s, lateral)
+    parts.append(Cuboid((x, y, 2.6), heading, (0.25, 0.25, 5.2), (70, 70, 70)))
+  x, y = route.point(s, 0.5 * (road.RIGHT_EDGE + road.CENTRE_LINE) - 0.2)
+  parts.append(Cuboid((x, y, 4.6), heading, (road.CENTRE_LINE - road.RIGHT_EDGE + 0.4, 0.2, 1.2), colour))
+  return parts
 
 
 def gantry_cuboids(junction: road.Intersection, state: str) -> list[Cuboid]:

@@ -83,7 +83,8 @@ def narration_and_reasoning(scene, step: int) -> tuple[str, str]:
   if longitudinal in ("slows down to a stop", "slows down", "remains stationary") and reasons:
     main = max(set(reasons), key=reasons.count)
     cause = {"red_light": "the traffic light ahead is red", "lead": "the vehicle ahead is braking",
-             "pedestrian": "a pedestrian is crossing the road ahead", "curve": lateral_cause}.get(main)
+             "pedestrian": "a pedestrian is crossing the road ahead", "curve": lateral_cause,
+             "zone": "it enters a slow zone ahead"}.get(main)
     if main == "lead" and not any(track.braking[step:end + 1].any() for track in scene.tracks if track.role == "lead"):
       cause = "it keeps a safe distance to the slower vehicle ahead"
   elif longitudinal in ("starts moving", "speeds up"):
@@ -91,6 +92,9 @@ def narration_and_reasoning(scene, step: int) -> tuple[str, str]:
       for t_from, state in junction.signal or ():
         if state == "green" and t_from > 0 and t - 2.0 <= t_from <= t + 3.0 and junction.s_stop > ego.route_s[step]:
           cause = "the traffic light ahead turns green"
+    front = ego.route_s[step] + 3.6
+    if cause is None and any(front - 30.0 <= end <= front + 3.0 * max(v_now, 1.0) for _, end, _ in scene.zones):
+      cause = "it leaves the slow zone"
     if cause is None and scene.crossings and "pedestrian" in ego.reason[max(0, step - 20):step + 1]:
       cause = "the pedestrian has crossed the road"
     if cause is None and "lead" in reasons:

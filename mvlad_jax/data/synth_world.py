@@ -36,6 +36,7 @@ class Scene:
   tracks: list[Track]
   params: DriverParams
   steps: int
+  zones: list[tuple[float, float, float]] = dataclasses.field(default_factory=list)  # slow zones (s0, s1, m/s)
   ego: EgoPath | None = None
 
   def times(self) -> np.ndarray:
@@ -110,7 +111,7 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
   v0 = float(rng.uniform(4.5, 10.5))
   params = DriverParams(desired_speed=v0, max_accel=float(rng.uniform(1.0, 1.5)), comfort_decel=2.0,
                         headway=float(rng.uniform(1.0, 1.6)), lateral_accel=float(rng.uniform(1.6, 2.4)),
-                        reaction_delay=float(rng.uniform(0.4, 0.9)))
+                        reaction_delay=float(rng.uniform(0.8, 1.5)))
   heading0 = float(rng.uniform(-np.pi, np.pi))
   start_xy = np.zeros(2)
   length = START_S + 13.0 * duration + 150.0
@@ -138,11 +139,11 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
       signal = [(0.0, "red"), (float(rng.uniform(2.0, 16.0)), "green")]
     elif variant == "turns_red":
       distance = v0 * float(rng.uniform(6.0, 11.0))
-      red_at = max(1.0, (distance - float(rng.uniform(25.0, 50.0))) / v0)
+      red_at = max(1.0, (distance - float(rng.uniform(35.0, 60.0))) / v0)
       signal = [(0.0, "green"), (red_at, "red"), (red_at + float(rng.uniform(6.0, 16.0)), "green")]
     else:
       distance = v0 * float(rng.uniform(4.0, 11.0))
-      signal = [(0.0, "green")] if theme == "light" else None
+      signal = [(0.0, "green")]  # junctions to turn at have a (green) gantry too: visible from far
     radius = float(rng.uniform(13.0, 20.0) if turn == "left" else rng.uniform(9.0, 14.0))
     s_stop = START_S + EGO_FRONT + distance
     segments = _gentle(rng, s_stop - 40.0)  # a straight last 40 m before the junction
@@ -178,7 +179,7 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
     gap = 2.0 + v_lead * params.headway + float(rng.uniform(2.0, 12.0))
     v_low = 0.0 if rng.random() < 0.6 else v_lead * float(rng.uniform(0.3, 0.6))
     brake_at = float(rng.uniform(2.5, max(2.6, 0.6 * duration)))
-    v, braking = speed_profile(steps, v_lead, brake_at, float(rng.uniform(1.5, 3.5)), v_low,
+    v, braking = speed_profile(steps, v_lead, brake_at, float(rng.uniform(1.5, 3.0)), v_low,
                                float(rng.uniform(1.5, 8.0)))
     kind = _vehicle_kind(rng)
     size = _size(rng, kind)
@@ -192,9 +193,9 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
     from_right = rng.random() < 0.6
     walk_speed = float(rng.uniform(1.1, 1.6))
     lateral_from, lateral_to = (-3.4, road.LEFT_EDGE + 1.7) if from_right else (road.LEFT_EDGE + 1.7, -3.4)
-    # Start walking so as to reach the ego's half of the road when the ego is 18-40 m from the crosswalk.
+    # Start walking so as to reach the ego's half of the road when the ego is 25-50 m from the crosswalk.
     to_zone = 0.0 if from_right else lateral_from - (road.CENTRE_LINE + 3.5)
-    walk_at = max(0.5, (s_cw - START_S - EGO_FRONT - float(rng.uniform(18.0, 40.0))) / v0 - to_zone / walk_speed)
+    walk_at = max(0.5, (s_cw - START_S - EGO_FRONT - float(rng.uniform(25.0, 50.0))) / v0 - to_zone / walk_speed)
     progress = np.clip((times - walk_at) * walk_speed, 0.0, abs(lateral_to - lateral_from))
     lateral = lateral_from + np.sign(lateral_to - lateral_from) * progress
     along = s_cw + float(rng.uniform(-1.0, 1.0))
@@ -216,12 +217,26 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
                                np.ones(steps + 1, bool)))
   tracks += _traffic(rng, route, intersections, crosswalks, theme, start_offset, steps)
   scene = Scene(theme=theme, variant=variant, route=route, strips=strips, intersections=intersections,
-                crosswalks=crosswalks, crossings=crossings, tracks=tracks, params=params, steps=steps)
+                crosswalks=crosswalks, crossings=crossings, tracks=tracks, params=params, steps=steps,
+                zones=_slow_zones(rng, v0, intersections, crosswalks, route.length))
   # Drivers do not hold speed or lane position perfectly: slow Ornstein-Uhlenbeck wander of both.
-  speed_factor = 1.0 + _ou(rng, steps, sigma=0.08, tau=3.0)
+  speed_factor = 1.0 + _ou(rng, steps, sigma=0.05, tau=3.0)
   lateral_wander = _ou(rng, steps, sigma=0.12, tau=3.0)
   scene.ego = drive(scene, params, steps, START_S, start_offset, start_speed, speed_factor, lateral_wander)
   return scene
+
+
+def _slow_zones(rng: np.random.Generator, v0: float, intersections, crosswalks, route_length: float):
+  """Zero to two slow zones (a red-surfaced school-zone stretch with a low limit) ahead of the ego, clear of
+  junctions and crosswalks: the ego brakes for them in advance, so only the image shows why and when."""
+  zones = []
+  for _ in range(int(rng.choice([0, 1, 2], p=[0.3, 0.45, 0.25]))):
+    start = START_S + v0 * float(rng.uniform(1.5, 14.0))
+    end = start + float(rng.uniform(30.0, 90.0))
+    if end < route_length - 10.0 and _clear_of(start, end, intersections, crosswalks, 12.0) and all(
+        end + 20.0 < z0 or start > z1 + 20.0 for z0, z1, _ in zones):
+      zones.append((start, end, float(rng.uniform(2.5, 4.5))))
+  return sorted(zones)
 
 
 def _ou(rng: np.random.Generator, steps: int, sigma: float, tau: float) -> np.ndarray:
