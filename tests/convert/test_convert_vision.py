@@ -236,3 +236,23 @@ def test_llada_v_missing_tensor_is_refused(llada_v_folder, tmp_path):
   with pytest.raises(CheckpointError, match="model.layers.1.mlp.up_proj.weight"):
     llada_v.convert_llada_v(tmp_path / "hf", tmp_path / "ckpt", progress=False)
   assert not (tmp_path / "ckpt").exists()
+
+
+def test_convert_cli_handles_vision_folders(siglip_folder, tmp_path, capsys):
+  from mvlad_jax import cli
+
+  ckpt, back = str(tmp_path / "ckpt"), str(tmp_path / "back")
+  assert cli.main(["convert", "hf-to-jax", "--hf-dir", str(siglip_folder[0]), "--out", ckpt, "--quiet"]) == 0
+  assert cli.main(["convert", "jax-to-hf", "--checkpoint", ckpt, "--out", back, "--quiet"]) == 0
+  assert sorted(all_tensors(tmp_path / "back")) == sorted(all_tensors(siglip_folder[0]))
+  broken = tmp_path / "broken"
+  broken.mkdir()
+  tensors = all_tensors(siglip_folder[0])
+  del tensors["post_layernorm.bias"]
+  save_file(tensors, broken / "model.safetensors")
+  (broken / "config.json").write_text((siglip_folder[0] / "config.json").read_text())
+  capsys.readouterr()
+  assert cli.main(["convert", "hf-to-jax", "--hf-dir", str(broken), "--out", str(tmp_path / "no"), "--quiet"]) == 2
+  error = capsys.readouterr().err.strip()
+  assert error.count("\n") == 0 and "missing tensor 'post_layernorm.bias'" in error
+  assert not (tmp_path / "no").exists()
