@@ -118,9 +118,3 @@ def stack_cameras(images: Mapping[str, np.ndarray], cameras: Sequence[str], size
       raise DataError(f"{where}: camera {name}: {e}") from None
   return stacked
 
-
-def check_images(images: np.ndarray, cameras: Sequence[str], size: int, where: str = "batch") -> None:
-  """Raises DataError unless images are uint8/float [..., len(cameras), size, size, 3]."""
-  want = (len(cameras), size, size, 3)
-  if images.ndim < 4 or tuple(images.shape[-4:]) != want:
-    raise DataError(f"{where}: images must be [..., {want[0]} cameras, {size}, {size}, 3], got {tuple(images.shape)}")
