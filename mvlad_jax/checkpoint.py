@@ -1,5 +1,6 @@
 """Model checkpoints: a folder with ``config.json`` (our Config), ``checkpoint.json`` (what model it holds) and
-``state/`` (an orbax checkpoint of the model's parameters as a nested dict of arrays, keyed by nnx path).
+``state/`` (the model's parameters as a nested dict of arrays keyed by nnx path, in orbax checkpoints of at most
+256 MiB each, listed in ``state/parts.json``).
 
 ``save_checkpoint`` writes atomically (nothing is left at ``path`` if it fails); ``load_checkpoint(path)`` builds the
 model abstractly (nnx.eval_shape) and restores the arrays straight into it, optionally into a mesh's shardings.
@@ -25,6 +26,9 @@ from mvlad_jax.fileio import atomic_directory, atomic_write_json
 CONFIG_FILE = "config.json"
 META_FILE = "checkpoint.json"
 STATE_DIR = "state"
+PARTS_FILE = "parts.json"
+PART_NAME = "part-{:05d}"
+PART_BYTES = 256 * 1024 ** 2
 FORMAT_VERSION = 1
 
 
@@ -43,12 +47,34 @@ def _build_mvlad(config: Config, rngs: nnx.Rngs) -> nnx.Module:
 BUILDERS: dict[str, Callable[[Config, nnx.Rngs], nnx.Module]] = {"llada": _build_llada, "mvlad": _build_mvlad}
 
 
-def write_state(directory: Path, tree: dict[str, Any]) -> None:
-  """Writes a nested dict of arrays (numpy or jax) as an orbax checkpoint at ``directory`` (must not exist)."""
+def write_state(directory: Path, tree: dict[str, Any], part_bytes: int | None = None) -> None:
+  """Writes a nested dict of arrays (numpy or jax) at ``directory`` (must not exist), in parts.
+
+  Each part is its own orbax checkpoint of at most ``part_bytes`` (or one larger array), written one after the
+  other, because orbax's write holds a copy of everything it is given: in parts, a save holds the model plus one part.
+  ``parts.json`` lists each part's "/"-joined parameter paths.
+  """
+  directory = Path(directory).absolute()
+  directory.mkdir(parents=True)
+  part_bytes = PART_BYTES if part_bytes is None else part_bytes
+  parts: list[list[tuple[tuple, Any]]] = [[]]
+  size = 0
+  for keys, leaf in _leaves(tree):
+    nbytes = int(np.prod(np.shape(leaf))) * np.dtype(leaf.dtype).itemsize
+    if parts[-1] and size + nbytes > part_bytes:
+      parts.append([])
+      size = 0
+    parts[-1].append((keys, leaf))
+    size += nbytes
+  parts = [part for part in parts if part]
   checkpointer = ocp.StandardCheckpointer()
-  checkpointer.save(Path(directory).absolute(), tree)
-  checkpointer.wait_until_finished()
-  checkpointer.close()
+  try:
+    for i, part in enumerate(parts):
+      checkpointer.save(directory / PART_NAME.format(i), _nest(part))
+      checkpointer.wait_until_finished()
+  finally:
+    checkpointer.close()
+  atomic_write_json(directory / PARTS_FILE, {"parts": [["/".join(map(str, k)) for k, _ in part] for part in parts]})
 
 
 def write_checkpoint_folder(path: str | Path, config: Config, tree: dict[str, Any], kind: str = "llada") -> None:
@@ -92,16 +118,29 @@ def abstract_model(config: Config, kind: str = "llada") -> nnx.Module:
 
 
 def restore_state(directory: Path, target: dict[str, Any]) -> dict[str, Any]:
-  """Restores an orbax state into ``target`` (nested dict of ShapeDtypeStruct with shardings); errors name keys."""
+  """Restores ``write_state``'s arrays into ``target`` (nested dict of ShapeDtypeStruct with shardings), part by
+  part; a missing, unexpected or differently shaped parameter is a CheckpointError naming it."""
+  directory = Path(directory).absolute()
+  wanted = {"/".join(map(str, keys)): (keys, leaf) for keys, leaf in _leaves(target)}
+  try:
+    parts = json.loads((directory / PARTS_FILE).read_text())["parts"]
+  except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+    raise CheckpointError(f"{directory}: unreadable {PARTS_FILE} ({type(e).__name__}: {e})") from None
   checkpointer = ocp.StandardCheckpointer()
   try:
-    stored = checkpointer.metadata(Path(directory).absolute())
-    stored_tree = getattr(stored, "item_metadata", stored)
-    stored_tree = getattr(stored_tree, "tree", stored_tree)
-    check_tree_matches(_flatten(stored_tree), _flatten(target), str(directory))
-    return checkpointer.restore(Path(directory).absolute(), target)
+    stored: dict[str, Any] = {}
+    for i, _ in enumerate(parts):
+      meta = checkpointer.metadata(directory / PART_NAME.format(i))
+      meta = getattr(getattr(meta, "item_metadata", meta), "tree", getattr(meta, "item_metadata", meta))
+      stored.update({"/".join(map(str, k)): leaf for k, leaf in _leaves(meta)})
+    check_tree_matches(stored, {path: leaf for path, (_, leaf) in wanted.items()}, str(directory))
+    restored = []
+    for i, paths in enumerate(parts):
+      sub_target = _nest([wanted[path] for path in paths])
+      restored += _leaves(checkpointer.restore(directory / PART_NAME.format(i), sub_target))
   finally:
     checkpointer.close()
+  return _nest(restored)
 
 
 def load_checkpoint(path: str | Path, *, mesh: jax.sharding.Mesh | None = None,
@@ -133,13 +172,24 @@ def load_checkpoint(path: str | Path, *, mesh: jax.sharding.Mesh | None = None,
   return config, nnx.merge(graphdef, params, rest)
 
 
-def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
+def _leaves(tree: Any, keys: tuple = ()) -> list[tuple[tuple, Any]]:
+  """(key path, leaf) of a nested dict, depth first in key order (keys keep their type, e.g. int list indices)."""
   if isinstance(tree, dict):
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-      out.update(_flatten(value, f"{prefix}/{key}" if prefix else str(key)))
+    out = []
+    for key in tree:
+      out += _leaves(tree[key], keys + (key,))
     return out
-  return {prefix: tree}
+  return [(keys, tree)]
+
+
+def _nest(leaves: list[tuple[tuple, Any]]) -> dict[str, Any]:
+  tree: dict = {}
+  for keys, leaf in leaves:
+    node = tree
+    for key in keys[:-1]:
+      node = node.setdefault(key, {})
+    node[keys[-1]] = leaf
+  return tree
 
 
 def check_tree_matches(stored: dict[str, Any], wanted: dict[str, Any], where: str) -> None:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from mvlad_jax import sharding
+from mvlad_jax import checkpoint, sharding
 from mvlad_jax.checkpoint import load_checkpoint, save_checkpoint
 from mvlad_jax.config import Config, LLaDAConfig, LoRAConfig, MeshConfig
 from mvlad_jax.errors import CheckpointError
@@ -23,7 +23,13 @@ CONFIG = Config(
 def saved(tmp_path_factory):
   path = tmp_path_factory.mktemp("ck") / "model"
   model = LLaDA(CONFIG.model, CONFIG.lora, rngs=nnx.Rngs(0))
-  save_checkpoint(path, CONFIG, model)
+  default = checkpoint.PART_BYTES
+  checkpoint.PART_BYTES = 20_000  # several parts even for this tiny model
+  try:
+    save_checkpoint(path, CONFIG, model)
+  finally:
+    checkpoint.PART_BYTES = default
+  assert len(list((path / checkpoint.STATE_DIR).glob("part-*"))) > 3
   return path, model
 
 
