@@ -14,7 +14,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterator, Protocol
+from typing import Any, Callable, Protocol
 
 import jax
 import numpy as np
@@ -27,8 +27,9 @@ from mvlad_jax.models.mvlad import MVLAD, num_vision_tokens
 from mvlad_jax.sharding import make_mesh
 from mvlad_jax.train import flops
 from mvlad_jax.train.checkpoint import RunCheckpoints
+from mvlad_jax.train.init_from import init_from
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
-from mvlad_jax.train.state import TrainState, abstract_train_state, count_parameters, init_train_state
+from mvlad_jax.train.state import abstract_train_state, count_parameters, init_train_state
 from mvlad_jax.train.step import global_batch, make_train_step
 
 
@@ -106,21 +107,6 @@ class MetricsLog:
       self.writer.close()
 
 
-def _init_from(source: str, abstract: TrainState, fresh: TrainState, tx) -> TrainState:
-  """Weights from another run's latest checkpoint (stage 1 -> stage 2), with a fresh step and optimiser state."""
-  source_dir = Path(source)
-  if not (source_dir / "checkpoints").is_dir():
-    raise ConfigError(f"train.init_checkpoint {source!r}: not a training workdir (no checkpoints/ inside)")
-  checkpoints = RunCheckpoints(source_dir, keep=1, async_save=False)
-  step = checkpoints.latest_step()
-  if step is None:
-    raise ConfigError(f"train.init_checkpoint {source!r}: its checkpoints/ folder holds no checkpoint")
-  restored, _, _ = checkpoints.restore(step, abstract)
-  checkpoints.close()
-  opt_state = jax.jit(tx.init, out_shardings=jax.tree.map(lambda x: x.sharding, fresh.opt_state))(restored.params)
-  return fresh.replace(params=restored.params, frozen=restored.frozen, opt_state=opt_state)
-
-
 def train(config: Config, workdir: str | Path, batches: BatchIterator, *, dataset_size: int | None = None,
           token_region_length: int | None = None, progress: bool = True,
           model_factory: Callable | None = None) -> RunResult:
@@ -140,7 +126,7 @@ def train(config: Config, workdir: str | Path, batches: BatchIterator, *, datase
     graphdef, state, shardings = init_train_state(factory, trainable, tx, mesh, rules, config.train.seed)
     if config.train.init_checkpoint:
       _, abstract, _ = abstract_train_state(factory, trainable, tx, mesh, rules)
-      state = _init_from(config.train.init_checkpoint, abstract, state, tx)
+      state = init_from(config.train.init_checkpoint, state, abstract, tx, mesh)
     start = 0
     if jax.process_index() == 0:
       atomic_write_text(metrics_path, "")
