@@ -77,10 +77,11 @@ def scene_events(scene: Scene) -> list[dict]:
                      "object_position": [*track.xy[i].tolist(), 0.5 * track.size[2]]})
   for start, _, _ in scene.zones:
     ahead = start - (ego.route_s + 3.6)
-    if not (ahead < 60.0).any():
+    if not (ahead < 80.0).any():
       continue
-    i = int(np.flatnonzero(ahead < 60.0)[0])
-    events.append({"kind": "slow_zone", "cause_time": float(times[i]), "reaction_time": first(reason == "zone", times[i]),
+    i = int(np.flatnonzero(ahead < 80.0)[0])  # the gate is in view from 80 m
+    events.append({"kind": "slow_zone", "cause_time": float(times[i]),
+                   "reaction_time": first(reason == "zone", times[i]),
                    "object_position": [*scene.route.point(start).tolist(), 0.0]})
   return events
 

@@ -108,10 +108,10 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
     theme, _, forced_variant = theme.partition("/")
     if theme not in THEMES:
       raise ConfigError(f"unknown synth theme {theme!r} (known: {', '.join(THEMES)})")
-  v0 = float(rng.uniform(4.5, 10.5))
+  v0 = float(rng.uniform(5.5, 11.5))
   params = DriverParams(desired_speed=v0, max_accel=float(rng.uniform(1.0, 1.5)), comfort_decel=2.0,
                         headway=float(rng.uniform(1.0, 1.6)), lateral_accel=float(rng.uniform(1.6, 2.4)),
-                        reaction_delay=float(rng.uniform(0.8, 1.5)))
+                        reaction_delay=round(float(rng.uniform(0.8, 1.5)) / SIM_DT) * SIM_DT)
   heading0 = float(rng.uniform(-np.pi, np.pi))
   start_xy = np.zeros(2)
   length = START_S + 13.0 * duration + 150.0
@@ -220,8 +220,8 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
                 crosswalks=crosswalks, crossings=crossings, tracks=tracks, params=params, steps=steps,
                 zones=_slow_zones(rng, v0, intersections, crosswalks, route.length))
   # Drivers do not hold speed or lane position perfectly: slow Ornstein-Uhlenbeck wander of both.
-  speed_factor = 1.0 + _ou(rng, steps, sigma=0.05, tau=3.0)
-  lateral_wander = _ou(rng, steps, sigma=0.12, tau=3.0)
+  speed_factor = 1.0 + _ou(rng, steps, sigma=0.04, tau=3.0)
+  lateral_wander = _ou(rng, steps, sigma=0.08, tau=3.0)
   scene.ego = drive(scene, params, steps, START_S, start_offset, start_speed, speed_factor, lateral_wander)
   return scene
 
@@ -230,12 +230,12 @@ def _slow_zones(rng: np.random.Generator, v0: float, intersections, crosswalks, 
   """Zero to two slow zones (a red-surfaced school-zone stretch with a low limit) ahead of the ego, clear of
   junctions and crosswalks: the ego brakes for them in advance, so only the image shows why and when."""
   zones = []
-  for _ in range(int(rng.choice([0, 1, 2], p=[0.3, 0.45, 0.25]))):
+  for _ in range(int(rng.choice([0, 1, 2], p=[0.2, 0.45, 0.35]))):
     start = START_S + v0 * float(rng.uniform(1.5, 14.0))
     end = start + float(rng.uniform(30.0, 90.0))
     if end < route_length - 10.0 and _clear_of(start, end, intersections, crosswalks, 12.0) and all(
         end + 20.0 < z0 or start > z1 + 20.0 for z0, z1, _ in zones):
-      zones.append((start, end, float(rng.uniform(2.5, 4.5))))
+      zones.append((start, end, float(rng.uniform(3.0, 5.0))))
   return sorted(zones)
 
 

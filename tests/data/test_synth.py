@@ -191,7 +191,11 @@ def test_reactions_come_after_causes_visible_in_front_camera(nusc, world):
       if event["reaction_time"] is None:
         continue
       kinds.add(event["kind"])
-      assert event["reaction_time"] >= event["cause_time"] + min(scene_facts["reaction_delay"], 0.4) - 1e-6, event
+      # Perceived causes act only after the driver's reaction delay; static ones (a slow zone's gate, a blocked lane
+      # seen from far) are anticipated but never before they are in view.
+      perceived = event["kind"] in ("light_red", "light_green", "lead_brake", "pedestrian_crossing")
+      delay = scene_facts["reaction_delay"] if perceived else 0.0
+      assert event["reaction_time"] >= event["cause_time"] + delay - 1e-6, event
       k = int(np.searchsorted(times, event["cause_time"] - 1e-9))  # first keyframe showing the cause
       assert times[k] <= event["reaction_time"] + 0.5
       assert _visible_in_front_camera(nusc, samples[k], event["object_position"]), event
