@@ -24,7 +24,7 @@ from tqdm import tqdm
 from mvlad_jax.data import synth_tables as T
 from mvlad_jax.data.synth_cameras import rig
 from mvlad_jax.data.synth_drive import KEYFRAME_STEPS
-from mvlad_jax.data.synth_render import ground_quads, render, scene_cuboids
+from mvlad_jax.data.synth_render import ground_quads, prepare_cuboids, render, scene_cuboids
 from mvlad_jax.data.synth_road import LEFT_EDGE, RIGHT_EDGE
 from mvlad_jax.data.synth_text import ANSWERS, SeenObject, narration_and_reasoning, questions
 from mvlad_jax.data.synth_world import Scene, build_scene
@@ -190,7 +190,7 @@ def _write_scene(tmp: Path, tables, text, facts, scene: Scene, index: int, name:
     sample_token = tok("sample", index, k)
     samples.append({"token": sample_token, "timestamp": timestamp, "scene_token": scene_token})
     ego_xy, ego_yaw = scene.ego.xy[step], float(scene.ego.yaw[step])
-    cuboids = scene_cuboids(scene, step)
+    cuboids = prepare_cuboids(scene_cuboids(scene, step))
     for camera in cameras:
       filename = f"samples/{camera.channel}/{logfile}__{camera.channel}__{timestamp}.jpg"
       path = tmp / filename

@@ -10,6 +10,7 @@ y left, z up, its origin at the rear axle on the ground.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -65,7 +66,7 @@ class Camera:
   width: int
   height: int
 
-  @property
+  @functools.cached_property
   def rotation_matrix(self) -> np.ndarray:
     return quaternion_matrix(self.rotation)
 

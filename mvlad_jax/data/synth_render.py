@@ -161,14 +161,39 @@ _FACES = np.array([[0, 1, 2, 3], [4, 7, 6, 5], [0, 4, 5, 1], [3, 2, 6, 7], [0, 3
 _NORMALS = np.array([[0, 0, 1], [0, 0, -1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], np.float64)
 
 
-def _cuboid_corners(c: Cuboid) -> np.ndarray:
-  """Corners [8, 3] (top face 0-3, bottom 4-7) and the rotation [3, 3] of a cuboid."""
-  w, l, h = c.size
-  local = np.array([[l, w, h], [-l, w, h], [-l, -w, h], [l, -w, h],
-                    [l, w, -h], [-l, w, -h], [-l, -w, -h], [l, -w, -h]]) * 0.5
-  cy, sy = np.cos(c.yaw), np.sin(c.yaw)
-  rot = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-  return local @ rot.T + np.asarray(c.centre)
+@dataclasses.dataclass(frozen=True)
+class CuboidSet:
+  """Cuboids ready to draw from any camera: global corners, face normals and shaded face colours."""
+
+  corners: np.ndarray  # float64 [n, 8, 3]: top face 0-3, bottom 4-7
+  normals: np.ndarray  # float64 [n, 6, 3] outward, global
+  colours: np.ndarray  # uint8 [n, 6, 3]
+
+
+_CORNER_SIGNS = np.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [1, -1, 1],
+                          [1, 1, -1], [-1, 1, -1], [-1, -1, -1], [1, -1, -1]], np.float64) * 0.5
+
+
+def prepare_cuboids(cuboids: list[Cuboid]) -> CuboidSet:
+  if not cuboids:
+    return CuboidSet(np.zeros((0, 8, 3)), np.zeros((0, 6, 3)), np.zeros((0, 6, 3), np.uint8))
+  centres = np.array([c.centre for c in cuboids], np.float64)
+  sizes = np.array([(c.size[1], c.size[0], c.size[2]) for c in cuboids], np.float64)  # length, width, height
+  yaw = np.array([c.yaw for c in cuboids], np.float64)
+  cos, sin = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+  local = _CORNER_SIGNS[None] * sizes[:, None]  # [n, 8, 3]
+  corners = np.stack([cos * local[..., 0] - sin * local[..., 1] + centres[:, None, 0],
+                      sin * local[..., 0] + cos * local[..., 1] + centres[:, None, 1],
+                      local[..., 2] + centres[:, None, 2]], axis=-1)
+  normals = np.stack([cos * _NORMALS[None, :, 0] - sin * _NORMALS[None, :, 1],
+                      sin * _NORMALS[None, :, 0] + cos * _NORMALS[None, :, 1],
+                      np.broadcast_to(_NORMALS[None, :, 2], (len(cuboids), 6))], axis=-1)
+  base = np.array([c.colour for c in cuboids], np.float64)
+  shade = 0.6 + 0.4 * np.clip(normals @ _SUN, 0.0, 1.0)  # [n, 6]
+  emissive = base.max(axis=1) >= 250  # lamps emit light: no shading
+  shade[emissive] = 1.0
+  colours = np.clip(base[:, None] * shade[..., None], 0, 255).astype(np.uint8)
+  return CuboidSet(corners, normals, colours)
 
 
 def _clip_near(poly: np.ndarray) -> np.ndarray:
@@ -216,7 +241,7 @@ def _draw(draw: ImageDraw.ImageDraw, camera: Camera, polys_cam: np.ndarray, colo
 
 
 def render(camera: Camera, ego_xy: np.ndarray, ego_yaw: float, ground: tuple[np.ndarray, np.ndarray],
-           cuboids: list[Cuboid]) -> Image.Image:
+           cuboids: list[Cuboid] | CuboidSet) -> Image.Image:
   """One camera image of the world seen from the ego pose (x, y, yaw on the ground)."""
   image = Image.new("RGB", (camera.width, camera.height), SKY)
   draw = ImageDraw.Draw(image)
@@ -227,25 +252,18 @@ def render(camera: Camera, ego_xy: np.ndarray, ego_yaw: float, ground: tuple[np.
   draw_list = [np.concatenate([ego_ground[None], global_to_ego(quads[near], ego_xy, ego_yaw)])]
   _draw(draw, camera, camera.ego_to_camera(draw_list[0]),
         np.concatenate([np.array([GRASS], np.uint8), colours[near]]))
-  if not cuboids:
+  cuboids = cuboids if isinstance(cuboids, CuboidSet) else prepare_cuboids(cuboids)
+  if len(cuboids.corners) == 0:
     return image
-  corners = np.stack([_cuboid_corners(c) for c in cuboids])  # [n, 8, 3] global
-  corners_cam = camera.ego_to_camera(global_to_ego(corners, ego_xy, ego_yaw))
+  corners_cam = camera.ego_to_camera(global_to_ego(cuboids.corners, ego_xy, ego_yaw))  # [n, 8, 3]
   depth = np.linalg.norm(corners_cam.mean(axis=1), axis=-1)
-  rel_yaw = np.array([c.yaw for c in cuboids]) - ego_yaw
-  for i in np.argsort(-depth, kind="stable"):
-    if depth[i] > VIEW_RADIUS or corners_cam[i, :, 2].max() < NEAR:
-      continue
-    cy, sy = np.cos(rel_yaw[i]), np.sin(rel_yaw[i])
-    rot_ego = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    normals_ego = _NORMALS @ rot_ego.T
-    normals_cam = normals_ego @ camera.rotation_matrix
-    faces = corners_cam[i][_FACES]  # [6, 4, 3]
-    facing = np.einsum("fk,fk->f", normals_cam, faces.mean(axis=1)) < 0
-    shade = 0.6 + 0.4 * np.clip(normals_ego @ _SUN, 0.0, 1.0)
-    base = np.array(cuboids[i].colour, np.float64)
-    face_colours = np.clip(base[None] * shade[:, None], 0, 255).astype(np.uint8)
-    if max(cuboids[i].colour) >= 250:  # lamps emit light: no shading
-      face_colours[:] = cuboids[i].colour
-    _draw(draw, camera, faces[facing], face_colours[facing])
+  keep = (depth <= VIEW_RADIUS) & (corners_cam[..., 2].max(axis=1) >= NEAR)
+  order = np.flatnonzero(keep)[np.argsort(-depth[keep], kind="stable")]  # far to near
+  faces = corners_cam[order][:, _FACES]  # [m, 6, 4, 3]
+  c, s = np.cos(ego_yaw), np.sin(ego_yaw)
+  n = cuboids.normals[order]
+  normals_ego = np.stack([c * n[..., 0] + s * n[..., 1], -s * n[..., 0] + c * n[..., 1], n[..., 2]], axis=-1)
+  normals_cam = normals_ego @ camera.rotation_matrix
+  facing = np.einsum("mfk,mfk->mf", normals_cam, faces.mean(axis=2)) < 0  # back faces culled
+  _draw(draw, camera, faces[facing], cuboids.colours[order][facing])
   return image
