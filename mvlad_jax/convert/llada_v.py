@@ -93,8 +93,6 @@ def plan(hf_dir: Path):
 
 def convert_llada_v(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Config:
   """A LLaDA-V folder -> one "mvlad" checkpoint at ``out`` (atomically); returns its config."""
-  import ml_dtypes  # noqa: F401  (registers bfloat16 with numpy)
-
   hf_dir = Path(hf_dir)
   if not hf_dir.is_dir():
     raise CheckpointError(f"Hugging Face folder not found: {hf_dir}")
@@ -143,7 +141,6 @@ def export_llada_v(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes:
                    progress: bool = True) -> None:
   """An "mvlad" checkpoint with vision -> a LLaDA-V folder (safetensors, index when sharded, config.json)."""
   import jax
-  import ml_dtypes  # noqa: F401
   from flax import nnx
 
   from mvlad_jax.convert.jax_to_hf import shard

@@ -186,8 +186,6 @@ def plan_siglip(hf_dir: Path) -> tuple[Config, list[Step], dict[str, TensorInfo]
 
 def convert_siglip(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Config:
   """A SigLIP folder -> a "siglip" checkpoint at ``out`` (atomically); returns its config."""
-  import ml_dtypes  # noqa: F401  (registers bfloat16 with numpy)
-
   hf_dir = Path(hf_dir)
   if not hf_dir.is_dir():
     raise CheckpointError(f"Hugging Face folder not found: {hf_dir}")
@@ -213,7 +211,6 @@ def _copy_tensors(path: Path, tensors: dict[str, TensorInfo], renames: dict[str,
 
 def export_siglip(checkpoint_dir: str | Path, out: str | Path, progress: bool = True) -> None:
   """A "siglip" checkpoint -> a SiglipVisionModel folder (config.json + model.safetensors), atomically."""
-  import ml_dtypes  # noqa: F401
   import jax
   from flax import nnx
 
