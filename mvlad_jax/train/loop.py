@@ -2,7 +2,8 @@
 
 Outputs in WORKDIR: checkpoints/<step>/ (orbax, async, keep-N), metrics.jsonl (one JSON object per logged step with
 ``step``, ``loss``, the per-modality losses, masked action accuracy, learning rate, tokens/s and MFU), tensorboard/
-(tensorboardX), config.json. A resumed run first drops the metrics.jsonl lines past the restored step, so the file
+(tensorboardX), config.json (the resolved config). Throughput is measured from a process's second step on (the first
+one compiles). A resumed run first drops the metrics.jsonl lines past the restored step, so the file
 reads as if the run had never stopped. Losses are checked every step; a NaN or inf stops the run before anything of
 that step is saved, leaving the last good checkpoint as the latest.
 """
@@ -166,12 +167,13 @@ def train(config: Config, workdir: str | Path, batches: BatchIterator, *, datase
             + (f"step {last_saved} in {checkpoints.directory}" if last_saved is not None else "none (none saved yet)"))
       now = time.perf_counter()
       seconds, tick = now - tick, now
-      tokens = config.train.global_batch_size * (num_vision_tokens(config) + token_region_length)
-      values["tokens_per_second"] = tokens / seconds
-      values["mfu"] = flops.step_flops(config, token_region_length) / seconds / (peak * mesh.devices.size)
+      if step > start:  # the first step of a process includes compilation: no throughput figure for it
+        tokens = config.train.global_batch_size * (num_vision_tokens(config) + token_region_length)
+        values["tokens_per_second"] = tokens / seconds
+        values["mfu"] = flops.step_flops(config, token_region_length) / seconds / (peak * mesh.devices.size)
+        bar.set_postfix(loss=f"{values['loss']:.4f}", tok_s=f"{values['tokens_per_second']:.0f}",
+                        mfu=f"{100 * values['mfu']:.1f}%")
       bar.update(1)
-      bar.set_postfix(loss=f"{values['loss']:.4f}", tok_s=f"{values['tokens_per_second']:.0f}",
-                      mfu=f"{100 * values['mfu']:.1f}%")
       if done % config.train.log_every == 0 or done == steps:
         log.write({"step": done, **values})
       if done % config.train.checkpoint_every == 0 or done == steps:
