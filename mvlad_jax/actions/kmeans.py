@@ -184,13 +184,15 @@ def _argmin_axis1(d2: jax.Array, index: jax.Array) -> tuple[jax.Array, jax.Array
 @functools.partial(jax.jit, static_argnames=("num_codes", "num_trials"))
 def kmeans_plus_plus(points: jax.Array, weights: jax.Array, key: jax.Array, num_codes: int,
                      num_trials: int | None = None) -> jax.Array:
-  """Greedy k-means++ (sklearn's variant): each new centre is the best of ``num_trials`` D^2-weighted samples.
+  """Greedy k-means++: each new centre is the best of ``num_trials`` D^2-weighted samples.
 
   points float32 [M, 2], weights float32 [M] -> centres float32 [num_codes, 2]. The points are laid out as
   [rows, DENSE_CHUNK] tiles; sampling picks a row from the row totals, then a point from that row's cumsum, so a
-  step costs two passes over the points plus one per trial (no cumsum over all M).
+  step costs two passes over the points plus one tile pass for all trials (no cumsum over all M).
+  Default trials 4 ln(N) (20 at N = 256), more than sklearn's 2 + ln(N): on 250k resampled real waypoints, N = 256,
+  20 Lloyd updates, 7 trials ended 1.4% above sklearn's inertia on average over seeds, 20 trials within 0.6%.
   """
-  trials = num_trials or 2 + int(math.log(num_codes))
+  trials = num_trials or max(2, 4 * int(math.log(num_codes)))
   m = points.shape[0]
   chunk = min(DENSE_CHUNK, m)
   padded = -(-m // chunk) * chunk

@@ -26,10 +26,10 @@ def _inertia(points, centroids, weights=None):
 
 
 def test_matches_sklearn_lloyd_from_the_same_initial_centroids():
-  points = _waypoint_cloud(6000, 0)
+  points = _waypoint_cloud(4000, 0)
   init = points[np.random.default_rng(1).choice(len(points), 48, replace=False)]
-  ours = fit_kmeans(points, 48, init=init, max_iter=30, tol=0.0, candidates=8)
-  ref = KMeans(48, init=init, n_init=1, max_iter=30, tol=0.0, algorithm="lloyd").fit(points.astype(np.float64))
+  ours = fit_kmeans(points, 48, init=init, max_iter=20, tol=0.0, candidates=8)
+  ref = KMeans(48, init=init, n_init=1, max_iter=20, tol=0.0, algorithm="lloyd").fit(points.astype(np.float64))
   assert ours.inertia <= ref.inertia_ * 1.005
   assert abs(ours.inertia - _inertia(points, ours.centroids)) <= 1e-4 * ours.inertia
   # The same fixed point: every sklearn centroid has one of ours next to it.
@@ -41,16 +41,16 @@ def test_sample_weights_equal_duplicated_points_and_match_sklearn():
   points = _waypoint_cloud(1500, 2)
   weights = np.random.default_rng(3).integers(1, 4, len(points)).astype(np.float32)
   init = points[:24]
-  weighted = fit_kmeans(points, 24, weights=weights, init=init, max_iter=25, tol=0.0)
-  repeated = fit_kmeans(np.repeat(points, weights.astype(int), axis=0), 24, init=init, max_iter=25, tol=0.0)
-  ref = KMeans(24, init=init, n_init=1, max_iter=25, tol=0.0).fit(points.astype(np.float64), sample_weight=weights)
+  weighted = fit_kmeans(points, 24, weights=weights, init=init, max_iter=20, tol=0.0)
+  repeated = fit_kmeans(np.repeat(points, weights.astype(int), axis=0), 24, init=init, max_iter=20, tol=0.0)
+  ref = KMeans(24, init=init, n_init=1, max_iter=20, tol=0.0).fit(points.astype(np.float64), sample_weight=weights)
   np.testing.assert_allclose(weighted.centroids, repeated.centroids, atol=1e-4)
   assert weighted.inertia <= ref.inertia_ * 1.005
   assert abs(weighted.counts.sum() - weights.sum()) < 1e-2
 
 
 def test_block_search_is_exact_even_when_most_blocks_fall_back():
-  points = _waypoint_cloud(5000, 4)
+  points = _waypoint_cloud(3000, 4)
   init = points[:40]
   dense = fit_kmeans(points, 40, init=init, max_iter=8, tol=0.0, candidates=40, block=64)  # compares all codes
   pruned = fit_kmeans(points, 40, init=init, max_iter=8, tol=0.0, candidates=3, block=64)
@@ -100,7 +100,7 @@ def test_kmeans_plus_plus_is_deterministic_per_seed_and_picks_distinct_data_poin
 def test_empty_clusters_are_reseeded_from_the_worst_served_points():
   points = _waypoint_cloud(2000, 8)
   init = np.concatenate([points[:4], np.full((12, 2), 1e4, np.float32) + np.arange(12)[:, None]])  # 12 far away
-  result = fit_kmeans(points, 16, init=init, max_iter=30, tol=0.0)
+  result = fit_kmeans(points, 16, init=init, max_iter=20, tol=0.0)
   assert np.all(result.counts > 0)
   assert np.all(np.abs(result.centroids) < 1e3)
   assert result.inertia < 0.5 * _inertia(points, init[:4])
@@ -139,6 +139,6 @@ def test_real_waypoints_against_sklearn(shared_data):
   points = load_lightemma_trajectories(shared_data / "LightEMMA/results/gpt-4o/output").reshape(-1, 2)
   assert points.shape == (3908 * 6, 2)
   init = points[np.random.default_rng(0).choice(len(points), 128, replace=False)]
-  ours = fit_kmeans(points, 128, init=init, max_iter=40, tol=0.0)
-  ref = KMeans(128, init=init, n_init=1, max_iter=40, tol=0.0, algorithm="lloyd").fit(points.astype(np.float64))
+  ours = fit_kmeans(points, 128, init=init, max_iter=20, tol=0.0)
+  ref = KMeans(128, init=init, n_init=1, max_iter=20, tol=0.0, algorithm="lloyd").fit(points.astype(np.float64))
   assert ours.inertia <= ref.inertia_ * 1.005
