@@ -40,7 +40,9 @@ def _logged_steps(path: Path) -> int:
 
 @pytest.mark.slow
 def test_sigkill_then_restart_logs_the_uninterrupted_losses(tmp_path):
-  env = dict(os.environ, PYTHONPATH=str(REPO))
+  # The restarted child reuses the killed child's compiled programs (persistent cache): same executables, less time.
+  env = dict(os.environ, PYTHONPATH=str(REPO), JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax_cache"),
+             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
   killed = tmp_path / "killed"
   child = subprocess.Popen([sys.executable, str(RUNNER), str(killed), *OVERRIDES], cwd=REPO, env=env,
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
