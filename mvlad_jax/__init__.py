@@ -1,6 +1,6 @@
 """mvlad_jax: MVLAD-AD, a masked vision-language-action diffusion planner, in JAX / Flax NNX.
 
-Public API (docs/api.md): ``load_checkpoint(path) -> (config, model)``.
+Public API (docs/api.md): ``load_checkpoint(path) -> (config, model)`` and the assembled planner ``MVLAD``.
 """
 
 __version__ = "0.1.0"
@@ -11,3 +11,11 @@ def load_checkpoint(path):
   from mvlad_jax.checkpoint import load_checkpoint as _load
 
   return _load(path)
+
+
+def __getattr__(name):
+  if name == "MVLAD":  # imported on first use, so `import mvlad_jax` stays light
+    from mvlad_jax.models.mvlad import MVLAD
+
+    return MVLAD
+  raise AttributeError(f"module 'mvlad_jax' has no attribute {name!r}")
