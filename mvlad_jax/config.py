@@ -211,6 +211,7 @@ class DecodeConfig:
   temperature: float = 0.0  # 0 = greedy; > 0 = Gumbel-max with this temperature
   plan_only: bool = False  # stop when the actions are complete
   prefix_cache: bool = False  # reuse the condition's keys/values across steps (approximate)
+  prefix_cache_refresh: bool = True  # recompute the cached keys/values when a stage (block) begins (Fast-dLLM)
   batch_size: int = 8
 
 

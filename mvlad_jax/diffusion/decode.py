@@ -23,8 +23,10 @@ Steps are global (the batch steps together) but done is per sample: a finished s
 stop. ``plan_only`` stops when every sample's actions are complete (time-to-trajectory).
 
 The optional prefix cache (Fast-dLLM, approximate): the first step runs the full sequence and keeps the condition's
-keys/values (computed while every target was still masked); later steps run only the suffix [condition_length, T)
-against those stale keys/values. Forward functions for the LLaDA backbone are in mvlad_jax.diffusion.forwards.
+keys/values; later steps run only the suffix [condition_length, T) against those stale keys/values (the condition
+attends to the suffix, so they drift as targets are unmasked). With ``prefix_cache_refresh`` the first step of every
+stage (action_priority: the first reasoning step; semi_ar: each block) runs the full sequence again and renews them,
+as Fast-dLLM does per block. Forward functions for the LLaDA backbone are in mvlad_jax.diffusion.forwards.
 """
 
 from __future__ import annotations
@@ -172,15 +174,29 @@ def make_plan(action_mask: jax.Array, reasoning_mask: jax.Array, config: DecodeC
                     first_stage_steps=first.astype(jnp.int32), later_stage_steps=later.astype(jnp.int32))
 
 
+def _first_argmax(x: jax.Array, top: jax.Array) -> jax.Array:
+  """jnp.argmax(x, -1) (first index of the max) as two plain reductions: XLA:CPU's variadic argmax reduce is ~7x
+  slower than a max plus a min over float indices (exact below 2^24 ids)."""
+  ids = jax.lax.broadcasted_iota(jnp.float32, x.shape, x.ndim - 1)
+  return jnp.min(jnp.where(x == top, ids, float(x.shape[-1])), axis=-1).astype(jnp.int32)
+
+
 def _choose(logits: jax.Array, key: jax.Array, temperature: float) -> tuple[jax.Array, jax.Array]:
   """(chosen ids int32 [...], confidence float32 [...]) from logits float32 [..., V] (-inf rows excluded)."""
-  scores = logits
-  if temperature > 0.0:
-    scores = logits + temperature * jax.random.gumbel(key, logits.shape, jnp.float32)
-  choice = jnp.argmax(scores, axis=-1).astype(jnp.int32)
-  chosen_logit = jnp.take_along_axis(logits, choice[..., None], axis=-1)[..., 0]
-  confidence = jnp.exp(chosen_logit - jax.nn.logsumexp(logits, axis=-1))
-  return choice, confidence
+  top = jnp.max(logits, axis=-1, keepdims=True)
+  normaliser = jnp.sum(jnp.exp(logits - top), axis=-1)  # softmax denominator over the allowed ids
+  if temperature == 0.0:  # the choice is the max: its probability is 1 / normaliser
+    return _first_argmax(logits, top), 1.0 / normaliser
+  scores = logits + temperature * jax.random.gumbel(key, logits.shape, jnp.float32)
+  choice = _first_argmax(scores, jnp.max(scores, axis=-1, keepdims=True))
+  chosen_logit = jnp.take_along_axis(logits - top, choice[..., None], axis=-1)[..., 0]
+  return choice, jnp.exp(chosen_logit) / normaliser
+
+
+def current_stage(tokens: jax.Array, plan: DecodePlan, layout: TokenLayout) -> jax.Array:
+  """int32 [b]: the lowest stage that still has masked targets (int32 max when none)."""
+  masked = plan.target_mask & (tokens == layout.mask_token_id)
+  return jnp.min(jnp.where(masked, plan.stage_of_position, jnp.iinfo(jnp.int32).max), axis=1)
 
 
 def decode_step(state: DecodeState, text_logits: jax.Array, action_logits: jax.Array, plan: DecodePlan,
@@ -195,8 +211,7 @@ def decode_step(state: DecodeState, text_logits: jax.Array, action_logits: jax.A
   confidence = jnp.where(is_action, action_confidence, text_confidence)  # float32 [b, T - I]
 
   masked = plan.target_mask & (state.tokens == layout.mask_token_id)  # [b, T - I]
-  no_stage = jnp.iinfo(jnp.int32).max
-  stage = jnp.min(jnp.where(masked, plan.stage_of_position, no_stage), axis=1)  # [b] lowest unfinished stage
+  stage = current_stage(state.tokens, plan, layout)
   candidates = masked & (plan.stage_of_position == stage[:, None])
   num_candidates = jnp.sum(candidates, axis=1).astype(jnp.int32)
   scored = jnp.where(candidates, confidence, -jnp.inf)
@@ -255,29 +270,42 @@ def decode(forward: Union[ForwardFn, CachedForward], token_ids: jax.Array, actio
   def suffix_logits(logits: jax.Array) -> jax.Array:
     return logits[:, start:] if logits.shape[1] == token_ids.shape[1] and start else logits
 
-  def full_logits(s: DecodeState) -> tuple[jax.Array, jax.Array]:
+  def full_pass(s: DecodeState) -> tuple[jax.Array, jax.Array, Any]:
+    """Exact logits of the current tokens (and fresh prefix keys/values when caching)."""
     tokens = jnp.concatenate([condition, s.tokens], axis=1)  # [b, T]
-    if isinstance(forward, CachedForward):  # exact decoding with a cache-capable forward
-      return forward.full(tokens)[:2]
-    return forward(tokens)
+    if isinstance(forward, CachedForward):
+      text, action, cache = forward.full(tokens)
+      cache = cache if config.prefix_cache else s.cache
+    else:
+      (text, action), cache = forward(tokens), s.cache
+    return suffix_logits(text), suffix_logits(action), cache
 
-  logits_of = full_logits
+  def cached_pass(s: DecodeState) -> tuple[jax.Array, jax.Array, Any]:
+    """The suffix against the stored prefix keys/values (approximate)."""
+    return (*forward.suffix(s.cache, s.tokens), s.cache)
+
+  def step_logits(s: DecodeState) -> tuple[jax.Array, jax.Array, Any]:
+    if not config.prefix_cache:
+      return full_pass(s)
+    if config.prefix_cache_refresh:  # Fast-dLLM: fresh keys/values when a stage (block) begins
+      stage_begins = jnp.any(~s.done & (current_stage(s.tokens, plan, layout) != s.stage))
+      return jax.lax.cond(stage_begins, full_pass, cached_pass, s)
+    return cached_pass(s)
+
+  def step(s: DecodeState, logits: tuple[jax.Array, jax.Array, Any]) -> DecodeState:
+    text_logits, action_logits, cache = logits
+    return decode_step(s.replace(cache=cache), text_logits, action_logits, plan, config, layout)
+
   if config.prefix_cache:
     if not isinstance(forward, CachedForward):
       raise ConfigError("decode.prefix_cache=true needs a CachedForward (mvlad_jax.diffusion.forwards)")
-    text_logits, action_logits, cache = forward.full(jnp.concatenate([condition, state.tokens], axis=1))
-    state = decode_step(state, suffix_logits(text_logits), suffix_logits(action_logits), plan, config, layout)
-    state = state.replace(cache=cache)
-
-    def logits_of(s: DecodeState) -> tuple[jax.Array, jax.Array]:
-      return forward.suffix(s.cache, s.tokens)
+    state = step(state, full_pass(state))  # the first step fills the cache (the loop carries its shapes)
 
   def cond(s: DecodeState) -> jax.Array:
     return (s.step < max_steps) & ~jnp.all(s.done)
 
   def body(s: DecodeState) -> DecodeState:
-    text_logits, action_logits = logits_of(s)
-    return decode_step(s, suffix_logits(text_logits), suffix_logits(action_logits), plan, config, layout)
+    return step(s, step_logits(s))
 
   state = jax.lax.while_loop(cond, body, state)
   never = jnp.full(condition.shape, -1, jnp.int32)

@@ -203,16 +203,27 @@ def test_prefix_cache_suffix_matches_full_forward_with_fresh_keys(sharp_model):
   np.testing.assert_allclose(action_suffix, want_action[:, LAYOUT.condition_length:], rtol=1e-4, atol=1e-4)
 
 
-def test_prefix_cache_decode_is_valid_and_keeps_the_schedule(sharp_model):
+@pytest.mark.parametrize("refresh", [False, True])
+def test_prefix_cache_decode_is_valid_and_keeps_the_schedule(sharp_model, refresh):
   batch = make_batch(7, 8)
   config = DecodeConfig(policy="action_priority", steps=8)
   exact = run_decoder(sharp_model, batch, config)
-  cached = run_decoder(sharp_model, batch, dataclasses.replace(config, prefix_cache=True))
+  cached = run_decoder(sharp_model, batch, dataclasses.replace(config, prefix_cache=True,
+                                                               prefix_cache_refresh=refresh))
   check_valid(cached, batch, "action_priority")
   np.testing.assert_array_equal(cached.steps_to_trajectory, exact.steps_to_trajectory)
   first = exact.unmask_step == 0  # the first step runs the full, exact forward
   np.testing.assert_array_equal(cached.token_ids[first], exact.token_ids[first])
   np.testing.assert_array_equal(cached.unmask_step == 0, first)
+  # The first reasoning step refreshes the cache: where the plans agree, that step is exact again.
+  same_plan = (cached.action_codes == exact.action_codes).all(axis=1)
+  assert same_plan.any()
+  reasoning_start = exact.unmask_step == exact.steps_to_trajectory[:, None]
+  agree = [(cached.token_ids[i] == exact.token_ids[i])[reasoning_start[i]].all() for i in np.flatnonzero(same_plan)]
+  if refresh:
+    assert all(agree)
+  else:  # the stale cache really is used: the decode is not the exact one
+    assert (cached.token_ids != exact.token_ids).any()
 
 
 @pytest.mark.parametrize("field,value", [("policy", "beam"), ("schedule", "cosine"), ("steps", 0),
