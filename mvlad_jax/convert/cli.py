@@ -1,4 +1,5 @@
-"""`mvlad convert hf-to-jax --hf-dir DIR --out CKPT` and `mvlad convert jax-to-hf --checkpoint CKPT --out DIR`.
+"""`mvlad convert hf-to-jax --hf-dir DIR --out CKPT`, `mvlad convert jax-to-hf --checkpoint CKPT --out DIR` and
+`mvlad convert export --workdir W --out CKPT` (a training run -> a model checkpoint, mvlad_jax.convert.export).
 
 Vision folders and checkpoints (SigLIP, LLaDA-V, assembled MVLAD) are handled by mvlad_jax.convert.siglip's
 ``hf_to_jax`` / ``jax_to_hf``, asked first; they return None / False for a plain LLaDA folder or checkpoint.
@@ -18,6 +19,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   to_hf.add_argument("--checkpoint", required=True, help="checkpoint folder (from hf-to-jax or training)")
   to_hf.add_argument("--out", required=True, help="folder to write (replaced only when complete)")
   to_hf.add_argument("--max-shard-mb", type=int, default=5 * 1024, help="largest safetensors shard, MiB")
+  export = sub.add_parser("export", help="a training workdir's weights -> an 'mvlad' checkpoint folder")
+  export.add_argument("--workdir", required=True, help="training run folder (config.json + checkpoints/)")
+  export.add_argument("--out", required=True, help="checkpoint folder to write (replaced only when complete)")
+  export.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+  export.add_argument("--merge-lora", action="store_true", help="fold the LoRA adapters into the kernels")
   for p in (to_jax, to_hf):
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -25,6 +31,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
   from mvlad_jax.convert import siglip
 
+  if args.direction == "export":
+    from mvlad_jax.convert.export import export_workdir
+
+    step = export_workdir(args.workdir, args.out, step=args.step, merge_lora=args.merge_lora)
+    print(f"wrote {args.out}: step {step} of {args.workdir}")
+    return 0
   if args.direction == "hf-to-jax":
     config = siglip.hf_to_jax(args.hf_dir, args.out, progress=not args.quiet)
     if config is not None:
