@@ -1,0 +1,30 @@
+"""`mvlad demo`: configs/tiny.py with the demo's budget (15 minutes on 2 CPU cores for everything).
+
+Differences from tiny.py, each for the budget: only CAM_FRONT feeds the model (16 vision tokens instead of 96; the
+synthetic world's deciding cues, traffic lights, lead vehicles and crossing pedestrians, are ahead of the ego), and
+the step counts of the embedding pre-training and of both stages. Stage 2 mixes in at most one nuScenes-QA question
+per keyframe so the drive samples keep most of the batch. The demo runs this config as stage 1, then as stage 2
+initialised from stage 1, and once more without images (vision.enabled=False) for the vision-blind baseline.
+"""
+
+import dataclasses
+import importlib.util
+from pathlib import Path
+
+from mvlad_jax import config as C
+
+
+def get_config() -> C.Config:
+  spec = importlib.util.spec_from_file_location("_tiny", Path(__file__).with_name("tiny.py"))
+  tiny = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(tiny)
+  base = tiny.get_config()
+  return dataclasses.replace(
+      base, name="demo",
+      vision=dataclasses.replace(base.vision, cameras=("CAM_FRONT",)),
+      action=dataclasses.replace(base.action, embed_steps=300),
+      data=dataclasses.replace(base.data, max_qa_per_keyframe=1),
+      train=dataclasses.replace(base.train, steps=300, warmup_steps=20, learning_rate=3e-3, checkpoint_every=1000,
+                                log_every=5, tensorboard=False),
+      decode=dataclasses.replace(base.decode, steps=8, batch_size=16),
+  )

@@ -1,0 +1,279 @@
+"""`mvlad demo --out DIR`: the whole pipeline on a synthetic world, on the CPU, with no downloads (what `make demo` runs).
+
+1. ensure_data: synthesise the world, prepare train/val, train the tokenizer and the action codebook (cached).
+2. Geometry-aware action embeddings (E.npz) from the train split's waypoints; MVLAD's action rows start from them.
+3. Train the tiny MVLAD (random-init backbone and vision tower) through stage 1 and stage 2 (initialised from stage
+   1); the same recipe once more without images (vision.enabled=False): the vision-blind baseline.
+4. Evaluate both on the held-out val scenes (evaluate_split), score constant velocity on the same keyframes, answer a
+   few nuScenes-style questions, draw pictures, and write DIR/ atomically (built in a temp folder beside it, renamed
+   when complete; metrics.json is written last inside it):
+     metrics.json        {"model", "vision_blind", "constant_velocity"}: the L2 keys of `mvlad score` (+ the full
+                         evaluation of each model under "evaluation"), timings, settings
+     report.md           the report: table, pictures, sample explanations and answers
+     figures/            camera_*.png, bev_*.png, loss_curves.png; codebook/ (centroids.png, usage.png, report.json)
+     runs/<variant>/stage{1,2}/   the training workdirs (config.json, metrics.jsonl, checkpoints/)
+     action_embeddings.npz
+`--quick` shrinks everything (steps, scenes) for a smoke test of the plumbing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mvlad_jax.config import Config, apply_overrides, load_config
+from mvlad_jax.errors import ConfigError
+from mvlad_jax.fileio import atomic_directory, atomic_write_json, atomic_write_text
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.py"
+VARIANTS = ("model", "vision_blind")
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoSettings:
+  stage1_steps: int = 300
+  stage2_steps: int = 150
+  embed_steps: int = 300
+  pictures: int = 4  # val keyframes drawn (camera + BEV)
+  questions: int = 8  # val questions answered in the report
+
+
+QUICK_SCENES = 5  # --quick: one val scene
+QUICK = DemoSettings(stage1_steps=3, stage2_steps=2, embed_steps=10, pictures=2, questions=2)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+  parser.add_argument("--out", required=True, help="output folder (replaced atomically when the demo completes)")
+  parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="config file (default configs/demo.py)")
+  parser.add_argument("--quick", action="store_true", help="a few steps and scenes: checks the plumbing only")
+  parser.add_argument("--stage1-steps", type=int, default=None, help="override the stage-1 step count")
+  parser.add_argument("--stage2-steps", type=int, default=None, help="override the stage-2 step count")
+  parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def settings_from_args(args: argparse.Namespace) -> DemoSettings:
+  settings = QUICK if args.quick else DemoSettings()
+  for name in ("stage1_steps", "stage2_steps"):
+    value = getattr(args, name)
+    if value is not None:
+      if value < 1:
+        raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+      settings = dataclasses.replace(settings, **{name: value})
+  return settings
+
+
+def variant_config(config: Config, variant: str, stage: int, steps: int, init: str = "") -> Config:
+  """The config of one training run: stage, steps, images on or off (vision_blind), stage-1 init."""
+  train = dataclasses.replace(config.train, stage=stage, steps=steps, init_checkpoint=init,
+                              warmup_steps=min(config.train.warmup_steps, max(steps // 5, 1)))
+  out = dataclasses.replace(config, name=f"{config.name}-{variant}-stage{stage}", train=train)
+  if variant == "vision_blind":
+    out = dataclasses.replace(out, vision=dataclasses.replace(out.vision, enabled=False),
+                              data=dataclasses.replace(out.data, use_images=False))
+  return out
+
+
+def _train_run(config: Config, workdir: Path, progress: bool) -> float:
+  from mvlad_jax.data.pipeline import PreparedSource, builder_from_config, make_dataset
+  from mvlad_jax.train.cli import PipelineBatches
+  from mvlad_jax.train.loop import train
+
+  data = config.data
+  source = PreparedSource(data.prepared_dir, data.train_split, stage=config.train.stage,
+                          require_full_future=data.require_full_future, use_qa=data.use_qa,
+                          max_qa_per_keyframe=data.max_qa_per_keyframe)
+  dataset = make_dataset(config, data.train_split, builder_from_config(config), train=True)
+  start = time.perf_counter()
+  train(config, workdir, PipelineBatches(dataset), dataset_size=len(source), progress=progress)
+  return time.perf_counter() - start
+
+
+def action_embeddings(config: Config, path: Path, steps: int, progress: bool = True) -> dict[str, Any]:
+  """Trains the geometry-aware action embeddings on the train split's waypoints and saves E.npz at ``path``."""
+  from mvlad_jax.actions.codebook import load_codebook, trajectory_steps
+  from mvlad_jax.actions.embed_train import EmbedSettings, train_action_embeddings
+  from mvlad_jax.actions.embeddings import save_action_embeddings
+
+  action = config.action
+  codebook = load_codebook(action.codebook_path)
+  points = trajectory_steps(train_trajectories(config), codebook.mode).reshape(-1, 2)
+  settings = EmbedSettings(dim=action.embed_dim or config.model.d_model, steps=steps,
+                           batch_size=action.embed_batch_size, learning_rate=action.embed_lr,
+                           topk_start=action.soft_topk_start, topk_end=action.soft_topk_end, tau=action.soft_tau,
+                           contrastive_tau=action.contrastive_tau, loss_weights=tuple(action.loss_weights),
+                           seed=config.train.seed)
+  result = train_action_embeddings(codebook, points, settings, progress=progress)
+  report = {k: v for k, v in result.report.items() if k != "history"}
+  save_action_embeddings(path, result.embeddings, result.projection, {"steps": steps, "report": report})
+  return report
+
+
+def train_trajectories(config: Config) -> np.ndarray:
+  """The train split's fully valid future trajectories, float32 [M, 6, 2]."""
+  from mvlad_jax.data.store import Store
+
+  store = Store(Path(config.data.prepared_dir) / f"{config.data.train_split}.store")
+  future, valid = store.column("future_waypoints"), store.column("future_valid")
+  return np.asarray(future[valid.min(axis=1) > 0], np.float32)
+
+
+def constant_velocity_predictions(config: Config, split: str) -> dict[str, np.ndarray]:
+  """sample_token -> constant-velocity waypoints [6, 2] of every keyframe of ``split`` (the past ends one step
+  before the current position, the ego origin)."""
+  from mvlad_jax.data.store import Store
+  from mvlad_jax.evaluate.baselines import constant_velocity
+
+  store = Store(Path(config.data.prepared_dir) / f"{split}.store")
+  past = np.asarray(store.column("past_waypoints"), np.float64)  # [n, P, 2], oldest first
+  with_current = np.concatenate([past, np.zeros_like(past[:, :1])], axis=1)  # [n, P + 1, 2]
+  predicted = constant_velocity(with_current, config.action.num_waypoints)
+  return {store.text("sample_token", i): predicted[i] for i in range(len(store))}
+
+
+def evaluate_variant(config: Config, workdir: Path) -> tuple[dict[str, Any], Any]:
+  """evaluate_split of the latest checkpoint in ``workdir`` on data.eval_split (drive samples only)."""
+  from mvlad_jax.evaluate.model_loading import load_model
+  from mvlad_jax.evaluate.runner import evaluate_split
+  from mvlad_jax.sharding import activate, make_mesh
+
+  config = dataclasses.replace(config, data=dataclasses.replace(config.data, use_qa=False))
+  mesh = make_mesh(config.mesh)
+  with activate(mesh, config.mesh.logical_axis_rules):
+    model = load_model(workdir, config, mesh)
+    metrics, outputs = evaluate_split(config, model, mesh, config.data.eval_split)
+  return metrics, outputs
+
+
+def answer_questions(config: Config, workdir: Path, count: int) -> list[dict[str, str]]:
+  """The model's answers to the first ``count`` val questions (one per keyframe, spread over the split)."""
+  import jax
+
+  from mvlad_jax.data.pipeline import PreparedSource, SampleTransform, builder_from_config
+  from mvlad_jax.data.sequences import TASK_QA
+  from mvlad_jax.evaluate.decoding import BatchDecoder
+  from mvlad_jax.evaluate.model_loading import load_model
+  from mvlad_jax.evaluate.qa import normalize_answer
+  from mvlad_jax.sharding import activate, make_mesh
+
+  data = config.data
+  source = PreparedSource(data.prepared_dir, data.eval_split, stage=2, require_full_future=False, use_qa=True,
+                          max_qa_per_keyframe=1)
+  qa_items = np.flatnonzero(source.items[:, 0] == TASK_QA)
+  if not len(qa_items) or count < 1:
+    return []
+  chosen = qa_items[np.linspace(0, len(qa_items) - 1, min(count, len(qa_items))).round().astype(int)]
+  builder = builder_from_config(config)
+  source.encode_actions(builder.encode_actions)
+  transform = SampleTransform(builder, source.store.info["nuscenes_root"], tuple(config.vision.cameras),
+                              data.image_size, data.use_images and config.vision.enabled)
+  raws = [source[int(i)] for i in chosen]
+  samples = [transform.map(raw) for raw in raws]
+  batch_size = config.decode.batch_size
+  samples += [samples[-1]] * (-len(samples) % batch_size)  # whole batches
+  mesh = make_mesh(config.mesh)
+  with activate(mesh, config.mesh.logical_axis_rules):
+    decoder = BatchDecoder(config, load_model(workdir, config, mesh), mesh)
+    answers = []
+    for start in range(0, len(samples), batch_size):
+      rows = samples[start:start + batch_size]
+      batch = {key: np.stack([row[key] for row in rows]) for key in rows[0]}
+      output = decoder(batch, jax.random.key(config.train.seed), plan_only=False).output
+      answers += [builder.decode_reasoning(ids) for ids in output["token_ids"]]
+  return [{"sample_token": source.store.text("sample_token", int(raw["sample_index"])), "question": raw["question"],
+           "answer": answer, "reference": normalize_answer(raw["answer"])}
+          for raw, answer in zip(raws, answers)]
+
+
+def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progress: bool = True) -> dict[str, Any]:
+  """Runs every step of the demo and writes ``out`` (see the module docstring); returns metrics.json's content."""
+  from mvlad_jax import report
+  from mvlad_jax.actions.codebook import load_codebook
+  from mvlad_jax.actions.report import write_report
+  from mvlad_jax.evaluate.planning import json_safe, score
+  from mvlad_jax.train.setup_data import ensure_data
+
+  say = (lambda message: print(f"mvlad demo: {message}", flush=True)) if progress else (lambda message: None)
+  started = time.perf_counter()
+  timings: dict[str, float] = {}
+
+  def lap(name: str, since: float) -> float:
+    now = time.perf_counter()
+    timings[name] = round(now - since, 2)
+    return now
+
+  config = ensure_data(config, quiet=not progress)
+  tick = lap("data", started)
+  out = Path(out)
+  with atomic_directory(out) as tmp:
+    say("codebook report and geometry-aware action embeddings")
+    codebook = load_codebook(config.action.codebook_path)
+    codebook_report = write_report(codebook, train_trajectories(config), tmp / "figures" / "codebook")
+    embedding_report = action_embeddings(config, tmp / "action_embeddings.npz", settings.embed_steps, progress)
+    config = dataclasses.replace(config, action=dataclasses.replace(config.action,
+                                                                    embedding_path=str(tmp / "action_embeddings.npz")))
+    tick = lap("codebook_and_embeddings", tick)
+
+    final: dict[str, tuple[Config, Path]] = {}
+    for variant in VARIANTS:
+      stage1 = variant_config(config, variant, 1, settings.stage1_steps)
+      workdir1 = tmp / "runs" / variant / "stage1"
+      say(f"{variant}: stage 1, {settings.stage1_steps} steps")
+      _train_run(stage1, workdir1, progress)
+      tick = lap(f"{variant}_stage1", tick)
+      stage2 = variant_config(config, variant, 2, settings.stage2_steps, init=str(workdir1))
+      workdir2 = tmp / "runs" / variant / "stage2"
+      say(f"{variant}: stage 2, {settings.stage2_steps} steps, initialised from stage 1")
+      _train_run(stage2, workdir2, progress)
+      tick = lap(f"{variant}_stage2", tick)
+      final[variant] = (stage2, workdir2)
+
+    evaluations, outputs = {}, {}
+    for variant, (variant_cfg, workdir) in final.items():
+      say(f"{variant}: evaluating on the held-out {config.data.eval_split} scenes")
+      evaluations[variant], outputs[variant] = evaluate_variant(variant_cfg, workdir)
+      tick = lap(f"{variant}_evaluate", tick)
+    ground_truth = outputs["model"].ground_truth
+    cv = constant_velocity_predictions(config, config.data.eval_split)
+    entries = {variant: score({t: np.asarray(w) for t, w in outputs[variant].trajectories.items()}, ground_truth)
+               for variant in VARIANTS}
+    entries["constant_velocity"] = score({t: cv[t] for t in ground_truth}, ground_truth)
+    answers = answer_questions(final["model"][0], final["model"][1], settings.questions)
+    tick = lap("questions", tick)
+
+    say("pictures and report")
+    figures = report.draw_samples(tmp / "figures", config, outputs, cv, settings.pictures)
+    report.loss_curves(tmp / "figures" / "loss_curves.png",
+                       {f"{variant} stage {stage}": report.read_metrics_log(tmp / "runs" / variant / f"stage{stage}")
+                        for variant in VARIANTS for stage in (1, 2)})
+    lap("report", tick)
+    timings["total"] = round(time.perf_counter() - started, 2)
+    metrics = {
+        **{name: json_safe(entry) for name, entry in entries.items()},
+        "improvement_at_3s": report.improvements(entries, "l2_at_3s"),
+        "evaluation": {variant: json_safe(evaluations[variant]) for variant in VARIANTS},
+        "codebook": {k: v for k, v in codebook_report.items() if k != "usage"},
+        "action_embeddings": embedding_report,
+        "settings": dataclasses.asdict(settings), "seconds": timings,
+        "world": {"scenes": config.data.synth_scenes, "seed": config.data.synth_seed,
+                  "prepared_dir": config.data.prepared_dir},
+    }
+    atomic_write_text(tmp / "report.md", report.markdown(metrics, figures, outputs["model"], answers))
+    atomic_write_json(tmp / "metrics.json", metrics)  # last: its presence says the folder is complete
+  say(f"wrote {out}/ in {timings['total']:.0f} s: " + report.summary_line(metrics))
+  return metrics
+
+
+def main(args: argparse.Namespace) -> int:
+  config = load_config(args.config)
+  if args.quick:  # before the overrides, which may set it
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, synth_scenes=QUICK_SCENES))
+  config = apply_overrides(config, args.config_overrides)
+  settings = settings_from_args(args)
+  run_demo(args.out, config, settings, progress=not args.no_progress)
+  return 0
