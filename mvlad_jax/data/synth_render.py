@@ -3,8 +3,9 @@
 The ground (grass, sidewalks, road, junction boxes, lane markings, stop lines, zebra crossings) is a list of flat quads
 in global coordinates, built once per scene; vehicles, pedestrians and signal gantries are cuboids built per keyframe
 and drawn far to near with back faces culled. Everything is clipped against the camera's near plane. Signal lights
-carry their colour on a wide LED bar under the gantry, and braking vehicles light a full-width brake band, so that
-both stay visible at the small resolutions the tiny model sees.
+carry their colour on a wide LED bar under the gantry, braking vehicles light a full-width brake band, slow zones
+start and end under coloured gates and crosswalks have beacons: tall, wide cues that stay visible at the small
+resolutions the tiny model sees (ground markings shrink to sub-pixel lines beyond ~30 m).
 """
 
 from __future__ import annotations

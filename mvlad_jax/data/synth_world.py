@@ -1,6 +1,7 @@
 """Scenarios of the synthetic world: each scene picks a theme whose cause is visible in the cameras before the ego
 reacts (a light turning red or green, a braking lead car, a crossing pedestrian, a blocked lane to pass, a curve or a
-junction turn), adds traffic around it, and drives the ego through it (synth_drive).
+junction turn), adds slow zones behind visible gates and traffic around it, and drives the ego through it
+(synth_drive). Roads bend gently now and then, and the driver's speed and lane keeping wander a little.
 
 Everything is drawn from one ``numpy.random.Generator`` per scene, so a (seed, scene index) pair fixes the scene.
 """
