@@ -87,13 +87,6 @@ def count_distinct(points: np.ndarray, stop_at: int) -> int:
 # Nearest centroid
 
 
-def _squared_distances(points: jax.Array, centroids: jax.Array) -> jax.Array:
-  """float32 [n, 2] x [K, 2] -> [n, K]."""
-  dx = points[:, None, 0] - centroids[None, :, 0]
-  dy = points[:, None, 1] - centroids[None, :, 1]
-  return dx * dx + dy * dy
-
-
 def _tile_nearest(xs: jax.Array, ys: jax.Array, centroids: jax.Array) -> tuple[jax.Array, jax.Array]:
   """Points as x and y rows float32 [g, B] -> nearest ids int32 [g, B], squared distances [g, B] (all K compared)."""
   dx = xs[:, None, :] - centroids[None, :, 0, None]
@@ -199,6 +192,7 @@ def kmeans_plus_plus(points: jax.Array, weights: jax.Array, key: jax.Array, num_
   xs = jnp.pad(points[:, 0], (0, padded - m)).reshape(-1, chunk)  # [R, C]
   ys = jnp.pad(points[:, 1], (0, padded - m)).reshape(-1, chunk)
   ws = jnp.pad(weights, (0, padded - m)).reshape(-1, chunk)  # padding has weight 0: never sampled
+  padded_points = jnp.pad(points, ((0, padded - m), (0, 0)))  # indexed by the flat tile position
 
   def sample(key, potential, count):  # potential [R, C] >= 0 -> flat indices int32 [count]
     row_total = jnp.sum(potential, axis=1)
@@ -213,7 +207,7 @@ def kmeans_plus_plus(points: jax.Array, weights: jax.Array, key: jax.Array, num_
     return (xs - centre[0]) ** 2 + (ys - centre[1]) ** 2
 
   key, first_key = jax.random.split(key)
-  first = points[sample(first_key, ws, 1)[0]]
+  first = padded_points[sample(first_key, ws, 1)[0]]
   closest = distances_to(first)  # [R, C] squared distance to the nearest centre so far
   centres = jnp.zeros((num_codes, 2), jnp.float32).at[0].set(first)
 
@@ -227,7 +221,7 @@ def kmeans_plus_plus(points: jax.Array, weights: jax.Array, key: jax.Array, num_
   def step(i, carry):
     centres, closest, key = carry
     key, trial_key = jax.random.split(key)
-    trial_points = jnp.pad(points, ((0, padded - m), (0, 0)))[sample(trial_key, ws * closest, trials)]  # [T, 2]
+    trial_points = padded_points[sample(trial_key, ws * closest, trials)]  # [T, 2]
     best = trial_points[jnp.argmin(trial_potentials(closest, trial_points))]
     return centres.at[i].set(best), jnp.minimum(closest, distances_to(best)), key
 
