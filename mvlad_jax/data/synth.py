@@ -34,6 +34,8 @@ from mvlad_jax.fileio import atomic_directory
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene",
           "sample", "sample_data", "sample_annotation", "map")
 FACTS_FILE = "synth_facts.json"
+# Bumped whenever a change to the generator changes the world a seed produces, so caches keyed on it go stale.
+GENERATOR_VERSION = 1
 MAP_MARGIN = 60.0  # metres of map around the roads near every ego path
 BASE_TIMESTAMP = 1_600_000_000_000_000  # microseconds
 
