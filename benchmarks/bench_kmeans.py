@@ -81,6 +81,9 @@ def main() -> None:
     ours, seconds = timed(lambda: fit(init=init, mesh=mesh))
     results[f"ours_lloyd_{name}_s"] = seconds
     results[f"ours_lloyd_{name}_inertia"] = inertia(points, ours.centroids)
+  fit(init=init, candidates=n)  # every block compares all codes: the dense search, for the pruning's effect
+  dense, results["ours_lloyd_dense_alldev_s"] = timed(lambda: fit(init=init, candidates=n))
+  results["ours_lloyd_dense_alldev_inertia"] = inertia(points, dense.centroids)
   sk, results["sklearn_lloyd_s"] = timed(
       lambda: KMeans(n, init=init, n_init=1, max_iter=iters, tol=0.0, algorithm="lloyd").fit(points))
   results["sklearn_lloyd_inertia"] = inertia(points, sk.cluster_centers_)
