@@ -12,7 +12,8 @@ our model does not use (``model.image_newline`` for anyres tiling) are kept byte
 
 Export (``export_llada_v``): LoRA merged, every tensor in the backbone's dtype, extra (action) rows appended to
 embed_tokens / lm_head and counted by hf_config.EXTRA_VOCAB_KEY as the backbone's exporter does; llama-style
-config.json with LLaDA-V's mm_* fields and our vision_config. HF -> ours -> HF is bit-identical.
+config.json with LLaDA-V's mm_* fields, our vision_config, camera order and feature layer (``mvlad_cameras``,
+``mvlad_feature_layer``; import reads them back, LLaDA-V's own files lack them). HF -> ours -> HF is bit-identical.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
 CAMERA_EMBED_KEY = "model.mvlad_camera_embed"
 CAMERAS_KEY = "mvlad_cameras"
+FEATURE_LAYER_KEY = "mvlad_feature_layer"  # our VisionConfig.feature_layer; absent in LLaDA-V's own files
 PASSTHROUGH = ("model.image_newline",)
 BACKBONE = dataclasses.replace(mapping.LLAMA_BACKBONE, prefix="backbone")
 EXTRA_PATHS = {"backbone/text_embed": "backbone/extra_embed", "backbone/lm_head": "backbone/extra_head"}
@@ -60,8 +62,12 @@ def plan(hf_dir: Path):
   if projector_key not in shapes:
     raise CheckpointError(f"{hf_dir}: missing tensor {projector_key!r}")
   cameras = tuple(hf.get(CAMERAS_KEY) or VisionConfig().cameras)
+  feature_layer = hf.get(FEATURE_LAYER_KEY, vision.num_layers)
+  if not isinstance(feature_layer, int) or not (feature_layer == -1 or 1 <= feature_layer <= vision.num_layers):
+    raise CheckpointError(f"{where}: {FEATURE_LAYER_KEY} {feature_layer!r} is not -1 or a layer of the "
+                          f"{vision.num_layers}-layer tower")
   vision = dataclasses.replace(
-      vision, feature_layer=vision.num_layers, projector_hidden_size=int(shapes[projector_key][0]), cameras=cameras,
+      vision, feature_layer=feature_layer, projector_hidden_size=int(shapes[projector_key][0]), cameras=cameras,
       param_dtype=model_config.param_dtype, compute_dtype=model_config.compute_dtype)
   action = dataclasses.replace(ActionConfig(), num_codes=min(extra, ActionConfig().num_codes))
   config = Config(name=f"llada-v-{hf_dir.name}", model=model_config, lora=LoRAConfig(enabled=False), vision=vision,
@@ -131,6 +137,7 @@ def hf_config_llada_v(config: Config) -> dict:
       "use_cache": False, "mm_projector_type": "mlp2x_gelu", "mm_hidden_size": v.hidden_size,
       "mm_vision_tower": "google/siglip2-so400m-patch14-384", "mm_vision_select_layer": -1,
       "vision_config": siglip_table.hf_vision_config(v, m.param_dtype, use_head=False), CAMERAS_KEY: list(v.cameras),
+      FEATURE_LAYER_KEY: v.feature_layer,
   }
   if m.extra_vocab_size:
     out[EXTRA_VOCAB_KEY] = m.extra_vocab_size

@@ -1,6 +1,7 @@
 """Vision conversion: HF SigLIP folders (and LLaDA-V) -> our checkpoints -> HF, against transformers' own models."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -256,3 +257,34 @@ def test_convert_cli_handles_vision_folders(siglip_folder, tmp_path, capsys):
   error = capsys.readouterr().err.strip()
   assert error.count("\n") == 0 and "missing tensor 'post_layernorm.bias'" in error
   assert not (tmp_path / "no").exists()
+
+
+def test_trained_mvlad_with_lora_and_action_rows_exports_as_llada_v(tmp_path):
+  """A tiny MVLAD (LoRA on, 64 action rows, 6 cameras) saved as a checkpoint -> LLaDA-V folder -> MVLAD again: the
+  same vision tokens and the same merged backbone logits."""
+  import jax
+  import jax.numpy as jnp
+  from flax import nnx
+
+  from mvlad_jax.checkpoint import save_checkpoint
+  from mvlad_jax.config import load_config
+  from mvlad_jax.convert import llada_v
+  from mvlad_jax.models.mvlad import MVLAD
+
+  config = load_config(Path(__file__).resolve().parents[2] / "configs" / "tiny.py")
+  model = MVLAD(config, rngs=nnx.Rngs(0))
+  lora_b = [v for p, v in nnx.to_flat_state(nnx.state(model)) if p[-1] == "lora_b"]
+  assert lora_b
+  for variable in lora_b:  # adapters away from their zero init, so merging matters
+    variable[...] = 0.05 * jax.random.normal(jax.random.key(1), variable[...].shape, variable[...].dtype)
+  save_checkpoint(tmp_path / "ckpt", config, model, kind="mvlad")
+  llada_v.export_llada_v(tmp_path / "ckpt", tmp_path / "hf", progress=False)
+  hf = json.loads((tmp_path / "hf" / "config.json").read_text())
+  assert hf["mvlad_extra_vocab_size"] == 64 and hf["vocab_size"] == 512 + 64
+  again = llada_v.convert_llada_v(tmp_path / "hf", tmp_path / "again", progress=False)
+  assert again.vision.cameras == config.vision.cameras and again.model.extra_vocab_size == 64
+  _, restored = mvlad_jax.load_checkpoint(tmp_path / "again")
+  images = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (1, 6, 64, 64, 3)).astype(np.float32))
+  np.testing.assert_allclose(np.asarray(restored.vision(images)), np.asarray(model.vision(images)), atol=1e-5)
+  tokens = jnp.asarray([[0, 5, 9, 512 + 3, 512 + 60, 1]], jnp.int32)
+  np.testing.assert_allclose(np.asarray(restored.backbone(tokens)), np.asarray(model.backbone(tokens)), atol=1e-4)
