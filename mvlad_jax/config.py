@@ -398,11 +398,5 @@ def save_config(config: Config, path: str | Path) -> None:
 
 
 def read_config_json(path: str | Path) -> Config:
-  path = Path(path)
-  try:
-    data = json.loads(path.read_text())
-  except FileNotFoundError:
-    raise ConfigError(f"config not found: {path}") from None
-  except json.JSONDecodeError as e:
-    raise ConfigError(f"{path}: malformed JSON ({e})") from None
-  return from_dict(Config, data, str(path))
+  from mvlad_jax.fileio import read_json
+  return from_dict(Config, read_json(path, "config", ConfigError), str(path))

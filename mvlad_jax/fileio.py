@@ -12,24 +12,13 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
-from mvlad_jax.errors import DataError
+from mvlad_jax.errors import DataError, MvladError
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
   """Writes ``data`` to ``path`` so that a crash leaves either the old file or the new one, never a part."""
-  path = Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-  try:
-    with os.fdopen(fd, "wb") as f:
-      f.write(data)
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(tmp, path)
-  except BaseException:
-    with contextlib.suppress(FileNotFoundError):
-      os.unlink(tmp)
-    raise
+  with atomic_file(path, "wb") as f:
+    f.write(data)
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -82,6 +71,17 @@ def atomic_directory(path: str | Path) -> Iterator[Path]:
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     raise
+
+
+def read_json(path: str | Path, what: str = "file", error: type[MvladError] = DataError) -> Any:
+  """Reads a JSON file; a missing or malformed file is a one-line ``error`` naming it (``what`` says what it is)."""
+  path = Path(path)
+  try:
+    return json.loads(path.read_text())
+  except FileNotFoundError:
+    raise error(f"{what} not found: {path}") from None
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    raise error(f"{path}: malformed JSON ({e})") from None
 
 
 class _NumpyOnlyUnpickler(pickle.Unpickler):

@@ -7,11 +7,11 @@ separately.
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
 from mvlad_jax.errors import DataError
+from mvlad_jax.fileio import read_json
 
 # Prepared split -> the annotation file's split name (Nu-X and nuScenes-QA only ship train and val).
 SPLIT_ALIASES = {"mini_train": "train", "mini_val": "val", "train_detect": "train", "train_track": "train"}
@@ -53,12 +53,7 @@ def split_target(text: str) -> tuple[str, str]:
 def load_nux(path: str | Path) -> dict[str, tuple[str, str]]:
   """sample_token -> (narration, reasoning); a malformed file or entry is a DataError naming it."""
   path = Path(path)
-  try:
-    data = json.loads(path.read_text())
-  except FileNotFoundError:
-    raise DataError(f"Nu-X file not found: {path}") from None
-  except json.JSONDecodeError as e:
-    raise DataError(f"{path}: malformed JSON ({e})") from None
+  data = read_json(path, "Nu-X file")
   if not isinstance(data, dict):
     raise DataError(f"{path}: expected {{sample_token: {{narration, reasoning}}}}, got {type(data).__name__}")
   entries = {}

@@ -11,10 +11,10 @@ trailing period) and compared by exact match with the normalised ground truth.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 from mvlad_jax.errors import DataError
+from mvlad_jax.fileio import read_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,12 +37,7 @@ def question_text(question: str) -> str:
 
 def load_questions(path: str | Path) -> list[Question]:
   path = Path(path)
-  try:
-    data = json.loads(path.read_text())
-  except FileNotFoundError:
-    raise DataError(f"nuScenes-QA file not found: {path}") from None
-  except json.JSONDecodeError as e:
-    raise DataError(f"{path}: malformed JSON ({e})") from None
+  data = read_json(path, "nuScenes-QA file")
   items = data.get("questions") if isinstance(data, dict) else None
   if not isinstance(items, list):
     raise DataError(f"{path}: expected {{\"questions\": [...]}}")
@@ -63,10 +58,7 @@ def load_answer_vocabulary(directory: str | Path) -> list[str] | None:
   path = Path(directory) / "answer_dict.json"
   if not path.is_file():
     return None
-  try:
-    data = json.loads(path.read_text())
-  except json.JSONDecodeError as e:
-    raise DataError(f"{path}: malformed JSON ({e})") from None
+  data = read_json(path, "answer vocabulary")
   if isinstance(data, list) and data and isinstance(data[0], dict):
     data = data[0]  # VQA-style [answer -> index, index -> answer]
   if not isinstance(data, (list, dict)) or not all(isinstance(a, (str, int)) for a in data):

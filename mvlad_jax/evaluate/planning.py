@@ -14,9 +14,7 @@ reported as ``num_ignored_predictions``. With no scored sample the L2 values are
 
 from __future__ import annotations
 
-import json
 import math
-from pathlib import Path
 from typing import Any, Mapping, Optional
 
 import numpy as np
@@ -139,17 +137,6 @@ def parse_ground_truth(obj: Any, source: str) -> dict[str, dict[str, np.ndarray]
       raise DataError(f"{where}: 'valid' must be a list of {NUM_FUTURE_STEPS} ints")
     parsed[token] = {"waypoints": waypoints, "valid": np.asarray(valid, np.int32)}
   return parsed
-
-
-def read_json(path: str | Path) -> Any:
-  """Reads a JSON file; a missing or malformed file is a one-line DataError naming it."""
-  path = Path(path)
-  try:
-    return json.loads(path.read_text())
-  except FileNotFoundError:
-    raise DataError(f"file not found: {path}") from None
-  except (json.JSONDecodeError, UnicodeDecodeError) as e:
-    raise DataError(f"{path}: malformed JSON ({e})") from None
 
 
 def json_safe(metrics: Mapping[str, Any]) -> dict[str, Any]:

@@ -12,7 +12,7 @@ import argparse
 import json
 
 from mvlad_jax.evaluate import planning
-from mvlad_jax.fileio import atomic_write_json
+from mvlad_jax.fileio import atomic_write_json, read_json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,8 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-  predictions = planning.parse_predictions(planning.read_json(args.predictions), str(args.predictions))
-  ground_truth = planning.parse_ground_truth(planning.read_json(args.ground_truth), str(args.ground_truth))
+  predictions = planning.parse_predictions(read_json(args.predictions), str(args.predictions))
+  ground_truth = planning.parse_ground_truth(read_json(args.ground_truth), str(args.ground_truth))
   metrics = planning.json_safe(planning.score(predictions, ground_truth))
   atomic_write_json(args.out, metrics)
   print(json.dumps(metrics, indent=2))

@@ -10,6 +10,7 @@ import pytest
 from mvlad_jax import cli
 from mvlad_jax.errors import DataError
 from mvlad_jax.evaluate import planning
+from mvlad_jax.fileio import read_json
 
 
 def _offset(errors):
@@ -73,7 +74,7 @@ def test_malformed_predictions_name_file_and_token(tmp_path, payload, message):
   path = tmp_path / "P.json"
   path.write_text(json.dumps(payload))
   with pytest.raises(DataError, match=message) as info:
-    planning.parse_predictions(planning.read_json(path), str(path))
+    planning.parse_predictions(read_json(path), str(path))
   assert str(path) in str(info.value) and "\n" not in str(info.value)
 
 
