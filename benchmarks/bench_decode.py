@@ -236,25 +236,31 @@ def main() -> None:
   tiny_batch = make_batch(tiny.setup, 64, seed=3)
   exact_cfg = DecodeConfig(policy="action_priority", steps=16)
   exact_out = tiny.run(exact_cfg, tiny_batch)
-  cached_out = tiny.run(dataclasses.replace(exact_cfg, prefix_cache=True), tiny_batch)
   target = tiny_batch["action_mask"] | tiny_batch["reasoning_mask"]
-  same = np.asarray(exact_out.token_ids)[target] == np.asarray(cached_out.token_ids)[target]
-  same_actions = np.asarray(exact_out.action_codes) == np.asarray(cached_out.action_codes)
-  print(f"    full decode, {tiny.setup.name} (I {tiny.setup.condition}), batch 64, 16 steps: token agreement "
-        f"{same.mean():.1%} (actions {same_actions.mean():.1%})")
+  for refresh in (False, True):
+    cached_out = tiny.run(dataclasses.replace(exact_cfg, prefix_cache=True, prefix_cache_refresh=refresh), tiny_batch)
+    same = np.asarray(exact_out.token_ids)[target] == np.asarray(cached_out.token_ids)[target]
+    same_actions = np.asarray(exact_out.action_codes) == np.asarray(cached_out.action_codes)
+    print(f"    full decode, {tiny.setup.name} (I {tiny.setup.condition}), batch 64, 16 steps, refresh {refresh}: "
+          f"token agreement with the exact decode {same.mean():.1%} (actions {same_actions.mean():.1%})")
 
   if not args.skip_torch:
-    print("\n[4] whole decode (action_priority, fixed, greedy) against a PyTorch LLaDA-style loop, same weights:")
-    for bench, steps_, size, repeats in ((tiny, 8, 4, args.repeats), (mid, 16, 4, 1)):
+    print("\n[4] whole decode (action_priority, fixed, greedy) against a PyTorch LLaDA-style loop, same weights "
+          "(torch at its faster thread count: 2 threads oversubscribe the shared cores for the tiny model):")
+    for bench, steps_, size, repeats, thread_counts in ((tiny, 8, 4, args.repeats, (1, 2)), (mid, 16, 4, 1, (2,))):
       ref = bench.torch_model()
       batch = make_batch(bench.setup, size, seed=4)
       config = DecodeConfig(policy="action_priority", steps=steps_)
-      times, results = best_times({"ours": lambda: bench.run(config, batch),
-                                   "torch": lambda: torch_decode(ref, bench.setup, batch, steps_)}, repeats)
-      theirs, passes = results["torch"]
+      fns = {"ours": lambda: bench.run(config, batch)}
+      for threads in thread_counts:
+        fns[f"torch x{threads}"] = (lambda t: lambda: (torch.set_num_threads(t),
+                                                       torch_decode(ref, bench.setup, batch, steps_))[1])(threads)
+      times, results = best_times(fns, repeats)
+      torch_name = min((k for k in times if k != "ours"), key=times.get)
+      theirs, passes = results[torch_name]
       agreement = np.mean(np.asarray(results["ours"].token_ids) == theirs)
-      print(f"  {bench.setup.name:8s} batch {size}, {passes} passes: ours {times['ours'] * 1e3:7.0f} ms, torch "
-            f"{times['torch'] * 1e3:7.0f} ms, speed-up {times['torch'] / times['ours']:.2f}x; token agreement "
+      print(f"  {bench.setup.name:8s} batch {size}, {passes} passes: ours {times['ours'] * 1e3:7.0f} ms, {torch_name} "
+            f"{times[torch_name] * 1e3:7.0f} ms, speed-up {times[torch_name] / times['ours']:.2f}x; token agreement "
             f"{agreement:.1%}")
 
   print("\n[5] samples/s against batch size (tiny, action_priority, 8 steps, full output):")

@@ -123,6 +123,22 @@ def test_while_loop_equals_python_reference(sharp_model, config):
     assert ref.total_steps.min() < int(batch["action_mask"][0].sum() + batch["reasoning_mask"][0].sum())
 
 
+@pytest.mark.parametrize("config", [CASES[0], CASES[2], CASES[6]], ids=["priority", "threshold", "semi_ar"])
+def test_per_sample_target_counts_match_reference(sharp_model, config):
+  """Samples with different numbers of reasoning targets get their own schedules and finish on their own."""
+  batch = make_batch(8, 4)
+  for i in range(4):
+    batch["reasoning_mask"][i, batch["reasoning_mask"].shape[1] - 4 * i:] = False
+  out = run_decoder(sharp_model, batch, config)
+  ref = reference_decode(numpy_forward(sharp_model, batch["attention_mask"]), batch["token_ids"],
+                         batch["action_mask"], batch["reasoning_mask"], jax.random.key(0), config,
+                         vocab_size=MODEL.vocab_size, mask_token_id=MODEL.mask_token_id,
+                         condition_length=LAYOUT.condition_length)
+  np.testing.assert_array_equal(out.token_ids, ref.tokens)
+  np.testing.assert_array_equal(out.unmask_step, ref.unmask_step)
+  np.testing.assert_array_equal(out.total_steps, ref.total_steps)
+
+
 def test_stage_one_layout_without_reasoning(sharp_model):
   config = DecodeConfig(policy="action_priority", steps=4)
   batch = make_batch(2, 3, reasoning=0)
