@@ -128,7 +128,7 @@ def train_action_embeddings(codebook: Codebook, waypoints: np.ndarray, settings:
     return jax.lax.fori_loop(first_step, first_step + count, one_step, (state, zeros))
 
   history = []
-  chunk = 100
+  chunk = max(1, min(100, settings.steps // 10))  # steps per jitted call (one history record each)
   with tqdm(total=settings.steps, desc="embed", disable=not progress, mininterval=1.0) as bar:
     for first in range(0, settings.steps, chunk):
       count = min(chunk, settings.steps - first)
