@@ -61,13 +61,41 @@ def timed(fn):
   return value, time.perf_counter() - start
 
 
+def memory_plan(points: int, codes: int) -> dict:
+  """Compiled per-device memory (GB) of the three kernels at ``points`` x ``codes``, without running them."""
+  from jax.sharding import NamedSharding, PartitionSpec
+
+  from mvlad_jax.actions import kmeans
+
+  spec = jax.ShapeDtypeStruct
+  num_blocks, group = kmeans.block_layout(points, kmeans.DEFAULT_BLOCK, 1, 64)
+  mesh = default_mesh(jax.devices()[:1])
+  sharded = NamedSharding(mesh, PartitionSpec("data"))
+  lloyd = kmeans._lloyd_runner(mesh, "data", 300, kmeans.DEFAULT_CANDIDATES, group, False).lower(
+      spec((num_blocks, 2, kmeans.DEFAULT_BLOCK), np.float32, sharding=sharded),
+      spec((num_blocks, kmeans.DEFAULT_BLOCK), np.float32, sharding=sharded), spec((codes, 2), np.float32),
+      spec((), np.float32))
+  init = kmeans.kmeans_plus_plus.lower(spec((points, 2), np.float32), spec((points,), np.float32),
+                                       jax.random.key(0), codes)
+  nearest = kmeans.nearest_centroid.lower(spec((points, 2), np.float32), spec((codes, 2), np.float32))
+  plan = {}
+  for name, lowered in (("lloyd", lloyd), ("kmeans_plus_plus", init), ("nearest_centroid", nearest)):
+    analysis = lowered.compile().memory_analysis()
+    plan[name] = {"arguments_gb": analysis.argument_size_in_bytes / 1e9, "temp_gb": analysis.temp_size_in_bytes / 1e9}
+  return plan
+
+
 def main() -> None:
   parser = argparse.ArgumentParser()
   parser.add_argument("--points", type=int, default=1_000_000)
   parser.add_argument("--codes", type=int, default=256)
   parser.add_argument("--iters", type=int, default=20)
   parser.add_argument("--skip-process", action="store_true")
+  parser.add_argument("--memory-plan", action="store_true", help="only print compiled memory at --points x --codes")
   args = parser.parse_args()
+  if args.memory_plan:
+    print(json.dumps(memory_plan(args.points, args.codes), indent=1))
+    return
   points = benchmark_points(args.points)
   n, iters = args.codes, args.iters
   results = {"points": len(points), "codes": n, "iterations": iters, "devices": len(jax.devices()),
