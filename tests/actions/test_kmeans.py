@@ -118,6 +118,11 @@ def test_property_duplicates_and_tiny_inputs(grid_points, seed):
   assert result.inertia == pytest.approx(_inertia(points, result.centroids), rel=1e-4, abs=1e-5)
   if distinct == 6:  # as many distinct points as codes: every point is a centroid
     assert result.inertia == pytest.approx(0.0, abs=1e-6)
+  # Empty clusters: six copies of one centre leave five clusters empty; reseeding must spread them over the data.
+  collapsed = fit_kmeans(points, 6, init=np.repeat(points[:1], 6, axis=0), max_iter=20, tol=0.0, block=16)
+  assert np.all(np.isfinite(collapsed.centroids)) and abs(collapsed.counts.sum() - 40) < 1e-3
+  assert collapsed.inertia < _inertia(points, points[:1]) - 1e-6
+  assert len(np.unique(collapsed.centroids, axis=0)) >= 2
 
 
 @pytest.mark.parametrize("bad, message", [
