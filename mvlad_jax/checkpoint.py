@@ -4,7 +4,8 @@
 
 ``save_checkpoint`` writes atomically (nothing is left at ``path`` if it fails); ``load_checkpoint(path)`` builds the
 model abstractly (nnx.eval_shape) and restores the arrays straight into it, optionally into a mesh's shardings.
-Kinds: "llada" (a converted backbone; models.llada.LLaDA(config.model, config.lora)) and "mvlad" (the assembled
+Kinds: "llada" (a converted backbone; models.llada.LLaDA(config.model, config.lora)), "siglip" (a vision tower;
+models.vision.SiglipVisionTower(config.vision)) and "mvlad" (the assembled
 planner, models.mvlad.MVLAD(config)).
 """
 
@@ -44,7 +45,14 @@ def _build_mvlad(config: Config, rngs: nnx.Rngs) -> nnx.Module:
   return MVLAD(config, rngs=rngs)
 
 
-BUILDERS: dict[str, Callable[[Config, nnx.Rngs], nnx.Module]] = {"llada": _build_llada, "mvlad": _build_mvlad}
+def _build_siglip(config: Config, rngs: nnx.Rngs) -> nnx.Module:
+  from mvlad_jax.models.vision import SiglipVisionTower
+
+  return SiglipVisionTower(config.vision, rngs=rngs)
+
+
+BUILDERS: dict[str, Callable[[Config, nnx.Rngs], nnx.Module]] = {
+    "llada": _build_llada, "mvlad": _build_mvlad, "siglip": _build_siglip}
 
 
 def write_state(directory: Path, tree: dict[str, Any], part_bytes: int | None = None) -> None:

@@ -38,20 +38,6 @@ KIND = "siglip"
 PASSTHROUGH_FILE = "hf_passthrough.safetensors"
 
 
-def build_tower(config: Config, rngs) -> Any:
-  """The model of a "siglip" checkpoint: ``checkpoint.BUILDERS["siglip"]``.
-
-  Registered when this module is imported; for ``mvlad_jax.load_checkpoint`` in a process that never imported it,
-  mvlad_jax/checkpoint.py's BUILDERS must name it too (``"siglip": <a function calling this>``).
-  """
-  from mvlad_jax.models.vision import SiglipVisionTower
-
-  return SiglipVisionTower(config.vision, rngs=rngs)
-
-
-checkpoint.BUILDERS.setdefault(KIND, build_tower)
-
-
 def detect(hf_dir: str | Path) -> str | None:
   """"llada_v" or "siglip" when ``hf_dir`` holds such weights, else None (e.g. a plain LLaDA folder)."""
   keys = set(tensor_table(Path(hf_dir)))

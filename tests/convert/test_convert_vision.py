@@ -1,6 +1,9 @@
 """Vision conversion: HF SigLIP folders (and LLaDA-V) -> our checkpoints -> HF, against transformers' own models."""
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +62,13 @@ def test_siglip_folder_converts_loads_and_round_trips(siglip_folder, tmp_path):
   got = np.asarray(tower(pixels))
   assert got.shape == want.shape == (2, 9, 32)
   assert np.abs(got - want).max() < 1e-4
+  # A fresh process that never imported the converters loads it too (the kind is known to mvlad_jax.checkpoint).
+  np.save(tmp_path / "pixels.npy", pixels)
+  script = ("import sys, numpy as np, mvlad_jax; _, t = mvlad_jax.load_checkpoint(sys.argv[1]); "
+            "np.save(sys.argv[3], np.asarray(t(np.load(sys.argv[2]))))")
+  subprocess.run([sys.executable, "-c", script, str(tmp_path / "ckpt"), str(tmp_path / "pixels.npy"),
+                  str(tmp_path / "fresh.npy")], check=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+  np.testing.assert_array_equal(np.load(tmp_path / "fresh.npy"), got)
 
   siglip.export_siglip(tmp_path / "ckpt", tmp_path / "back", progress=False)
   original, back = all_tensors(folder), all_tensors(tmp_path / "back")
