@@ -37,9 +37,9 @@ LIGHTEMMA = REPO.parent / "shared/data/LightEMMA/results/gpt-4o/output"
 def benchmark_points(count: int, seed: int = 0) -> np.ndarray:
   rng = np.random.default_rng(seed)
   if LIGHTEMMA.is_dir():
-    from mvlad_jax.actions.lightemma import load_lightemma_trajectories
+    from mvlad_jax.data.lightemma import load_lightemma
 
-    real = load_lightemma_trajectories(LIGHTEMMA).reshape(-1, 2)
+    real = load_lightemma(LIGHTEMMA).future_positions.reshape(-1, 2).astype(np.float32)
   else:
     forward = rng.gamma(2.0, 6.0, 25_000)
     real = np.stack([forward, rng.normal(0, 0.3 + 0.08 * forward)], 1)

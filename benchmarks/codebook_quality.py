@@ -25,7 +25,7 @@ sys.path.insert(0, str(REPO))
 from mvlad_jax.actions.codebook import Codebook  # noqa: E402
 from mvlad_jax.actions.embed_train import EmbedSettings, train_action_embeddings  # noqa: E402
 from mvlad_jax.actions.kmeans import fit_kmeans  # noqa: E402
-from mvlad_jax.actions.lightemma import load_lightemma_trajectories  # noqa: E402
+from mvlad_jax.data.lightemma import load_lightemma  # noqa: E402
 from mvlad_jax.actions.report import quantization_errors  # noqa: E402
 
 LIGHTEMMA = REPO.parent / "shared/data/LightEMMA/results/gpt-4o/output"
@@ -38,7 +38,7 @@ def main() -> None:
   parser.add_argument("--embed-dim", type=int, default=64)
   parser.add_argument("--embed-steps", type=int, default=2000)
   args = parser.parse_args()
-  trajectories = load_lightemma_trajectories(LIGHTEMMA)  # [3908, 6, 2]
+  trajectories = load_lightemma(LIGHTEMMA).future_positions.astype(np.float32)  # [3908, 6, 2]
   points = trajectories.reshape(-1, 2)
   results = {"frames": int(trajectories.shape[0]), "waypoints": int(points.shape[0]), "codebooks": {}}
   codebooks = {}

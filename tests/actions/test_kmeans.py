@@ -139,9 +139,9 @@ def test_bad_points_are_data_errors_naming_the_input(bad, message):
 
 
 def test_real_waypoints_against_sklearn(shared_data):
-  from mvlad_jax.actions.lightemma import load_lightemma_trajectories
+  from mvlad_jax.data.lightemma import load_lightemma
 
-  points = load_lightemma_trajectories(shared_data / "LightEMMA/results/gpt-4o/output").reshape(-1, 2)
+  points = load_lightemma(shared_data / "LightEMMA/results/gpt-4o/output").future_positions.reshape(-1, 2).astype(np.float32)
   assert points.shape == (3908 * 6, 2)
   init = points[np.random.default_rng(0).choice(len(points), 128, replace=False)]
   ours = fit_kmeans(points, 128, init=init, max_iter=20, tol=0.0)
