@@ -1,6 +1,7 @@
 """`mvlad demo`: configs/tiny.py with the demo's budget (15 minutes on 2 CPU cores for everything).
 
-Differences from tiny.py, each for the budget: only CAM_FRONT feeds the model (16 vision tokens instead of 96; the
+Differences from tiny.py: a 100-scene world (tiny.py's 40 scenes are too few to learn what the images add), and,
+for the budget, only CAM_FRONT feeds the model (16 vision tokens instead of 96; the
 synthetic world's deciding cues, traffic lights, lead vehicles and crossing pedestrians, are ahead of the ego), and
 the step counts of the embedding pre-training and of both stages. Stage 2 mixes in at most one nuScenes-QA question
 per keyframe so the drive samples keep most of the batch. The demo runs this config as stage 1, then as stage 2
@@ -23,7 +24,9 @@ def get_config() -> C.Config:
       base, name="demo",
       vision=dataclasses.replace(base.vision, cameras=("CAM_FRONT",)),
       action=dataclasses.replace(base.action, embed_steps=300),
-      data=dataclasses.replace(base.data, max_qa_per_keyframe=1),
+      # 100 scenes (~40 s CPU to synthesise): from about 100 scenes on, a model can learn what the front camera
+      # adds to the ego history (docs/benchmarks.md, "Synthetic world"); a separate cache folder from tiny.py's.
+      data=dataclasses.replace(base.data, max_qa_per_keyframe=1, synth_scenes=100),
       train=dataclasses.replace(base.train, steps=300, warmup_steps=20, learning_rate=3e-3, checkpoint_every=1000,
                                 log_every=5, tensorboard=False),
       decode=dataclasses.replace(base.decode, steps=8, batch_size=16),

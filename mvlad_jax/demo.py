@@ -9,6 +9,7 @@
    when complete; metrics.json is written last inside it):
      metrics.json        {"model", "vision_blind", "constant_velocity"}: the L2 keys of `mvlad score` (+ the full
                          evaluation of each model under "evaluation"), timings, settings
+     predictions/        {model,vision_blind,constant_velocity,ground_truth}.json: `mvlad score` inputs
      report.md           the report: table, pictures, sample explanations and answers
      figures/            camera_*.png, bev_*.png, loss_curves.png; codebook/ (centroids.png, usage.png, report.json)
      runs/<variant>/stage{1,2}/   the training workdirs (config.json, metrics.jsonl, checkpoints/)
@@ -37,8 +38,10 @@ VARIANTS = ("model", "vision_blind")
 
 @dataclasses.dataclass(frozen=True)
 class DemoSettings:
-  stage1_steps: int = 300
-  stage2_steps: int = 150
+  # Sized for 15 minutes on 2 idle CPU cores: ~0.25 s (images) / ~0.18 s (no images) CPU per stage-1 step of 16,
+  # ~1.3x that in stage 2; see docs/benchmarks.md "Demo".
+  stage1_steps: int = 1000
+  stage2_steps: int = 250
   embed_steps: int = 300
   pictures: int = 4  # val keyframes drawn (camera + BEV)
   questions: int = 8  # val questions answered in the report
@@ -243,6 +246,11 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
     entries = {variant: score({t: np.asarray(w) for t, w in outputs[variant].trajectories.items()}, ground_truth)
                for variant in VARIANTS}
     entries["constant_velocity"] = score({t: cv[t] for t in ground_truth}, ground_truth)
+    atomic_write_json(tmp / "predictions" / "ground_truth.json", ground_truth)
+    for name, predictions in (("model", outputs["model"].trajectories),
+                              ("vision_blind", outputs["vision_blind"].trajectories),
+                              ("constant_velocity", {t: cv[t].tolist() for t in ground_truth})):
+      atomic_write_json(tmp / "predictions" / f"{name}.json", predictions)
     answers = answer_questions(final["model"][0], final["model"][1], settings.questions)
     tick = lap("questions", tick)
 

@@ -3,7 +3,10 @@ transcription, a --quick run end to end (every metrics.json entry, every picture
 that leaves no output folder behind."""
 
 import json
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +15,8 @@ import pytest
 from mvlad_jax import demo, report
 from mvlad_jax.cli import main as mvlad
 from mvlad_jax.evaluate.planning import METRIC_KEYS
+
+MVLAD = Path(sys.executable).with_name("mvlad")
 
 
 def test_read_metrics_log_keeps_complete_records(tmp_path):
@@ -67,13 +72,28 @@ def test_settings_and_variant_configs(tmp_path):
 
 
 @pytest.fixture(scope="module")
+def small_world(tmp_path_factory):
+  """A cache folder holding a 2-scene world (1 train, 1 val) prepared for configs/demo.py."""
+  from mvlad_jax.config import load_config
+  from mvlad_jax.train.setup_data import ensure_data
+  cache = tmp_path_factory.mktemp("demo_cache")
+  config = ensure_data(load_config(demo.DEFAULT_CONFIG, [f"data.synth_cache_dir={cache}", "data.synth_scenes=2"]),
+                       quiet=True)
+  return cache, config
+
+
+@pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
   cache, out = tmp_path_factory.mktemp("demo_cache"), tmp_path_factory.mktemp("demo") / "out"
-  assert mvlad(["demo", "--quick", "--no-progress", "--out", str(out),
-                f"--config.data.synth_cache_dir={cache}"]) == 0
+  # A subprocess sees the one CPU device a user's machine shows (the suite's 8 virtual devices compile slower).
+  env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "").replace(
+      "--xla_force_host_platform_device_count=8", "")}
+  subprocess.run([str(MVLAD), "demo", "--quick", "--no-progress", "--out", str(out),
+                  f"--config.data.synth_cache_dir={cache}"], check=True, env=env, timeout=900)
   return cache, out
 
 
+@pytest.mark.slow  # ~2 CPU minutes: 4 training and 5 decoder compilations
 def test_quick_demo_writes_metrics_and_report(quick_run):
   _, out = quick_run
   metrics = json.loads((out / "metrics.json").read_text())
@@ -81,6 +101,12 @@ def test_quick_demo_writes_metrics_and_report(quick_run):
     assert metrics[name]["num_scored"] == metrics["model"]["num_samples"] > 0
     assert all(np.isfinite(metrics[name][key]) for key in METRIC_KEYS), name
   assert set(metrics["improvement_at_3s"]) == {"vision_blind", "constant_velocity"}
+  for name in ("model", "vision_blind", "constant_velocity"):  # every entry is what `mvlad score` gives
+    rescored = out / f"rescored_{name}.json"
+    assert mvlad(["score", "--predictions", str(out / "predictions" / f"{name}.json"),
+                  "--ground-truth", str(out / "predictions" / "ground_truth.json"), "--out", str(rescored)]) == 0
+    assert json.loads(rescored.read_text()) == pytest.approx(metrics[name]), name
+    rescored.unlink()
   text = (out / "report.md").read_text()
   links = re.findall(r"\]\(([^)]+\.png)\)", text)
   assert {"figures/loss_curves.png", "figures/codebook/centroids.png"} <= set(links)
@@ -93,13 +119,9 @@ def test_quick_demo_writes_metrics_and_report(quick_run):
   assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no temp folder left beside it
 
 
-def test_constant_velocity_entry_matches_numpy(quick_run):
-  from mvlad_jax.config import load_config
+def test_constant_velocity_entry_matches_numpy(small_world):
   from mvlad_jax.data.store import Store
-  from mvlad_jax.train.setup_data import ensure_data
-  cache, _ = quick_run
-  config = ensure_data(load_config(demo.DEFAULT_CONFIG, [f"data.synth_cache_dir={cache}",
-                                                         f"data.synth_scenes={demo.QUICK_SCENES}"]), quiet=True)
+  _, config = small_world
   predicted = demo.constant_velocity_predictions(config, "val")
   store = Store(Path(config.data.prepared_dir) / "val.store")
   past = store.column("past_waypoints")
@@ -109,15 +131,16 @@ def test_constant_velocity_entry_matches_numpy(quick_run):
     np.testing.assert_allclose(predicted[store.text("sample_token", row)], expected, atol=1e-9)
 
 
-def test_failure_leaves_no_output(quick_run, tmp_path, monkeypatch, capsys):
-  cache, _ = quick_run
+def test_failure_leaves_no_output(small_world, tmp_path, monkeypatch, capsys):
+  cache, _ = small_world
 
   def broken(*args, **kwargs):
     raise demo.ConfigError("embeddings failed on purpose")
 
   monkeypatch.setattr(demo, "action_embeddings", broken)
   out = tmp_path / "out"
-  code = mvlad(["demo", "--quick", "--no-progress", "--out", str(out), f"--config.data.synth_cache_dir={cache}"])
+  code = mvlad(["demo", "--quick", "--no-progress", "--out", str(out), f"--config.data.synth_cache_dir={cache}",
+                "--config.data.synth_scenes=2"])
   assert code == 2 and "embeddings failed on purpose" in capsys.readouterr().err
   assert list(tmp_path.iterdir()) == []
 
