@@ -9,7 +9,7 @@
    agreement of the decoded tokens (same decode, so ~100% up to float near-ties);
 5. samples/s against batch size (tiny config).
 
-Usage: .venv/bin/python benchmarks/bench_decode.py [--repeats 3] [--skip-torch]
+Usage: .venv/bin/python benchmarks/bench_decode.py [--repeats 3] [--skip-torch] [--only-step-cost]
 """
 
 from __future__ import annotations
@@ -192,23 +192,47 @@ def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--repeats", type=int, default=3)
   parser.add_argument("--skip-torch", action="store_true")
+  parser.add_argument("--only-step-cost", action="store_true", help="run only benchmark 1")
   args = parser.parse_args()
   torch.set_num_threads(os.cpu_count() or 1)
   print(f"{os.cpu_count()} CPU cores (shared with other work), jax {jax.__version__}, torch {torch.__version__}")
 
   mid = Bench(mid_setup())
   steps = 16
-  batch = make_batch(mid.setup, 4)
   full = DecodeConfig(policy="action_priority", steps=steps)
+  batch = make_batch(mid.setup, 4)
   tokens, mask = jnp.asarray(batch["token_ids"]), jnp.asarray(batch["attention_mask"])
-  times, results = best_times({"decode": lambda: mid.run(full, batch),
-                               "forward": lambda: jax.block_until_ready(mid.forward(mid.state, tokens, mask))},
-                              args.repeats + 2)
-  passes = int(results["decode"].total_steps.max())
+  graphdef, start = mid.graphdef, mid.setup.condition
+
+  @jax.jit
+  def looped_forward(state, tokens, mask):  # the bare forward inside a fori_loop: the loop's own cost
+    def body(i, total):
+      text, action = llada_forward(nnx.merge(graphdef, state, copy=True), mask, start)(tokens.at[:, -1].set(i))
+      return total + text.sum() + action.sum()  # every logit is used, so none of the head is dead code
+    return jax.lax.fori_loop(0, steps, body, 0.0)
+
+  def forwards():
+    for _ in range(steps):
+      out = mid.forward(mid.state, tokens, mask)
+    return jax.block_until_ready(out)
+
+  ratios, loop_ratios = [], []
+  for _ in range(args.repeats + 4):  # per-round ratios: the load of other work drifts between rounds
+    times, results = best_times({"decode": lambda: mid.run(full, batch), "forwards": forwards,
+                                 "looped": lambda: jax.block_until_ready(looped_forward(mid.state, tokens, mask))},
+                                1)
+    passes = int(results["decode"].total_steps.max())
+    ratios.append(times["decode"] / passes / (times["forwards"] / steps))
+    loop_ratios.append(times["looped"] / times["forwards"])
   print(f"\n[1] {mid.setup.name} (d {mid.setup.model.d_model}, {mid.setup.model.num_layers} layers, vocab "
         f"{mid.setup.model.vocab_size}+{mid.setup.model.extra_vocab_size}, T {mid.setup.length}), batch 4, "
-        f"{passes} steps: decode {times['decode'] * 1e3:.0f} ms = {times['decode'] / passes * 1e3:.1f} ms/step; bare "
-        f"forward {times['forward'] * 1e3:.1f} ms; per-step ratio {times['decode'] / passes / times['forward']:.3f}x")
+        f"{passes} steps; last round: decode {times['decode'] * 1e3:.0f} ms, {steps} bare forwards "
+        f"{times['forwards'] * 1e3:.0f} ms")
+  print(f"    per-step cost decoder / bare jitted forward: median {np.median(ratios):.3f}x over {len(ratios)} rounds "
+        f"(min {min(ratios):.3f}, max {max(ratios):.3f}); the bare forward inside a fori_loop alone: median "
+        f"{np.median(loop_ratios):.3f}x")
+  if args.only_step_cost:
+    return
 
   print(f"\n[2] forward passes until the trajectory is complete (batch 32, {steps} steps, 6 actions + 64 reasoning):")
   batch32 = make_batch(mid.setup, 32, seed=1)
