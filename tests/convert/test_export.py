@@ -3,6 +3,7 @@
 import dataclasses
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -18,7 +19,7 @@ from mvlad_jax.models.lora import LoRAParam
 from mvlad_jax.sharding import activate, make_mesh
 from mvlad_jax.train.loop import train
 
-sys.path.insert(0, "tests/train")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
 from train_helpers import SyntheticBatches, make_batch, tiny_config  # noqa: E402
 
 
