@@ -43,6 +43,9 @@ class DemoSettings:
   stage1_steps: int = 1000
   stage2_steps: int = 250
   embed_steps: int = 300
+  # Stage 2 restarts the schedule at this fraction of train.learning_rate. Stage 2 costs planning accuracy at 1.0 and
+  # at 0.1 alike (docs/benchmarks.md, "Demo"); 1.0 is what the measured default run used.
+  stage2_lr_scale: float = 1.0
   pictures: int = 4  # val keyframes drawn (camera + BEV)
   questions: int = 8  # val questions answered in the report
 
@@ -71,10 +74,12 @@ def settings_from_args(args: argparse.Namespace) -> DemoSettings:
   return settings
 
 
-def variant_config(config: Config, variant: str, stage: int, steps: int, init: str = "") -> Config:
-  """The config of one training run: stage, steps, images on or off (vision_blind), stage-1 init."""
+def variant_config(config: Config, variant: str, stage: int, steps: int, init: str = "",
+                   learning_rate: float | None = None) -> Config:
+  """The config of one training run: stage, steps, images on or off (vision_blind), stage-1 init, learning rate."""
   train = dataclasses.replace(config.train, stage=stage, steps=steps, init_checkpoint=init,
-                              warmup_steps=min(config.train.warmup_steps, max(steps // 5, 1)))
+                              warmup_steps=min(config.train.warmup_steps, max(steps // 5, 1)),
+                              learning_rate=config.train.learning_rate if learning_rate is None else learning_rate)
   out = dataclasses.replace(config, name=f"{config.name}-{variant}-stage{stage}", train=train)
   if variant == "vision_blind":
     out = dataclasses.replace(out, vision=dataclasses.replace(out.vision, enabled=False),
@@ -229,7 +234,8 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
       say(f"{variant}: stage 1, {settings.stage1_steps} steps")
       _train_run(stage1, workdir1, progress)
       tick = lap(f"{variant}_stage1", tick)
-      stage2 = variant_config(config, variant, 2, settings.stage2_steps, init=str(workdir1))
+      stage2 = variant_config(config, variant, 2, settings.stage2_steps, init=str(workdir1),
+                              learning_rate=config.train.learning_rate * settings.stage2_lr_scale)
       workdir2 = tmp / "runs" / variant / "stage2"
       say(f"{variant}: stage 2, {settings.stage2_steps} steps, initialised from stage 1")
       _train_run(stage2, workdir2, progress)

@@ -63,12 +63,14 @@ def test_pick_tokens_spreads_over_fully_valid_keyframes():
 def test_settings_and_variant_configs(tmp_path):
   from mvlad_jax.config import load_config
   config = load_config(demo.DEFAULT_CONFIG)
-  blind = demo.variant_config(config, "vision_blind", 2, 40, init=str(tmp_path))
+  blind = demo.variant_config(config, "vision_blind", 2, 40, init=str(tmp_path), learning_rate=1e-4)
+  assert blind.train.learning_rate == 1e-4
   assert not blind.vision.enabled and not blind.data.use_images and blind.train.stage == 2
   assert blind.train.init_checkpoint == str(tmp_path) and blind.train.steps == 40
   assert blind.train.warmup_steps <= 8
   seen = demo.variant_config(config, "model", 1, 300)
   assert seen.vision.enabled and seen.data.use_images and seen.train.warmup_steps == config.train.warmup_steps
+  assert seen.train.learning_rate == config.train.learning_rate
 
 
 @pytest.fixture(scope="module")
