@@ -48,16 +48,17 @@ def test_tiny_loss_falls_on_the_synthetic_world(cache_dir, tmp_path, capsys):
   workdir = tmp_path / "run"
   args = ["train", "--config", "configs/tiny.py", "--workdir", str(workdir), "--no-progress",
           *_overrides(cache_dir, "--config.vision.enabled=false", "--config.data.use_images=false",
-                      "--config.train.steps=100", "--config.train.checkpoint_every=50",
+                      "--config.train.steps=160", "--config.train.checkpoint_every=80",
                       "--config.train.log_every=1")]
   assert mvlad(args) == 0
   records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
-  assert [r["step"] for r in records] == list(range(1, 101))
+  assert [r["step"] for r in records] == list(range(1, 161))
+  # The per-batch loss is CE / p_mask: heavy-tailed over t, so compare means over windows of steps.
   losses = np.array([r["loss"] for r in records])
-  first, last = losses[:10].mean(), losses[-10:].mean()
+  first, last = losses[:10].mean(), losses[-30:].mean()
   assert last < 0.7 * first, (first, last)
   accuracy = np.array([r["action_accuracy"] for r in records])
-  assert accuracy[-10:].mean() > accuracy[:10].mean() + 0.1
+  assert accuracy[-30:].mean() > accuracy[:10].mean() + 0.1
   assert list((workdir / "tensorboard").glob("events.out.tfevents.*"))
   saved = json.loads((workdir / "config.json").read_text())
   assert saved["data"]["prepared_dir"].startswith(str(cache_dir))  # the resolved data paths, for evaluation
@@ -65,7 +66,7 @@ def test_tiny_loss_falls_on_the_synthetic_world(cache_dir, tmp_path, capsys):
   capsys.readouterr()
   assert mvlad(args) == 0
   assert "resuming" in capsys.readouterr().out
-  assert len((workdir / "metrics.jsonl").read_text().splitlines()) == 100
+  assert len((workdir / "metrics.jsonl").read_text().splitlines()) == 160
 
 
 def test_missing_data_without_synth_is_one_line_error(tmp_path, capsys):
