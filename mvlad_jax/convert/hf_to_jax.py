@@ -158,11 +158,12 @@ def convert(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Confi
   unfilled = sorted(set(arrays) - filled)
   if unfilled:
     raise CheckpointError(f"{hf_dir}: layout {layout} does not provide parameter {unfilled[0]!r}")
-  write_checkpoint_folder(out, config, _nest(arrays), kind="llada")
+  write_checkpoint_folder(out, config, nest_paths(arrays), kind="llada")
   return config
 
 
-def _nest(flat: dict[str, np.ndarray]) -> dict[str, Any]:
+def nest_paths(flat: dict[str, np.ndarray]) -> dict[str, Any]:
+  """{"a/b/c": x} -> {"a": {"b": {"c": x}}}: our "/"-joined parameter paths as the nested dict checkpoints hold."""
   tree: dict[str, Any] = {}
   for path, value in flat.items():
     node = tree

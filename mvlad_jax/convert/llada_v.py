@@ -29,7 +29,7 @@ from mvlad_jax import checkpoint
 from mvlad_jax.config import ActionConfig, Config, LoRAConfig, VisionConfig, save_config
 from mvlad_jax.convert import mapping, siglip, siglip_table
 from mvlad_jax.convert.hf_config import EXTRA_VOCAB_KEY, llada_config_from_hf, read_hf_config
-from mvlad_jax.convert.hf_to_jax import SAFETENSORS_DTYPES, tensor_table
+from mvlad_jax.convert.hf_to_jax import SAFETENSORS_DTYPES, nest_paths, tensor_table
 from mvlad_jax.convert.safetensors_io import DTYPES, read_header, read_tensor, write_safetensors
 from mvlad_jax.errors import CheckpointError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
@@ -117,7 +117,7 @@ def convert_llada_v(hf_dir: str | Path, out: str | Path, progress: bool = True) 
   with atomic_directory(out) as tmp:
     save_config(config, tmp / checkpoint.CONFIG_FILE)
     atomic_write_json(tmp / checkpoint.META_FILE, {"kind": "mvlad", "format": checkpoint.FORMAT_VERSION})
-    checkpoint.write_state(tmp / checkpoint.STATE_DIR, siglip._nest(arrays))
+    checkpoint.write_state(tmp / checkpoint.STATE_DIR, nest_paths(arrays))
     if passthrough:
       siglip._copy_tensors(tmp / siglip.PASSTHROUGH_FILE, tensors, {k: k for k in passthrough})
   return config

@@ -29,7 +29,7 @@ from mvlad_jax import checkpoint
 from mvlad_jax.config import Config, LoRAConfig, save_config
 from mvlad_jax.convert import mapping, siglip_table
 from mvlad_jax.convert.hf_config import read_hf_config
-from mvlad_jax.convert.hf_to_jax import SAFETENSORS_DTYPES, tensor_table
+from mvlad_jax.convert.hf_to_jax import SAFETENSORS_DTYPES, nest_paths, tensor_table
 from mvlad_jax.convert.safetensors_io import DTYPES, TensorInfo, read_header, read_tensor, write_safetensors
 from mvlad_jax.errors import CheckpointError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
@@ -112,17 +112,6 @@ def _abstract_params(config: Config, kind: str) -> dict[str, Any]:
   return {"/".join(map(str, p)): v for p, v in nnx.to_flat_state(nnx.state(model, nnx.Param))}
 
 
-def _nest(flat: dict[str, np.ndarray]) -> dict[str, Any]:
-  tree: dict[str, Any] = {}
-  for path, value in flat.items():
-    node = tree
-    *parents, leaf = path.split("/")
-    for part in parents:
-      node = node.setdefault(part, {})
-    node[leaf] = value
-  return tree
-
-
 def _key_order(key: str) -> tuple:
   """Sorts "layers.10" after "layers.9"."""
   return tuple((0, int(p), "") if p.isdigit() else (1, 0, p) for p in key.split("."))
@@ -181,7 +170,7 @@ def convert_siglip(hf_dir: str | Path, out: str | Path, progress: bool = True) -
   with atomic_directory(out) as tmp:
     save_config(config, tmp / checkpoint.CONFIG_FILE)
     atomic_write_json(tmp / checkpoint.META_FILE, {"kind": KIND, "format": checkpoint.FORMAT_VERSION})
-    checkpoint.write_state(tmp / checkpoint.STATE_DIR, _nest(arrays))
+    checkpoint.write_state(tmp / checkpoint.STATE_DIR, nest_paths(arrays))
     if passthrough:
       prefix = siglip_table.detect_tower_prefix(tensors)
       _copy_tensors(tmp / PASSTHROUGH_FILE, tensors, {k: k[len(prefix):] for k in passthrough})
