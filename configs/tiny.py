@@ -26,7 +26,7 @@ def get_config() -> C.Config:
           remat="none"),
       action=C.ActionConfig(num_codes=64, embed_steps=300, embed_batch_size=256),
       data=C.DataConfig(
-          version="v1.0-synth", max_instruction_tokens=112, max_reasoning_tokens=40, image_size=64,
+          version="v1.0-synth", max_instruction_tokens=136, max_reasoning_tokens=40, image_size=64,
           synth_if_missing=True, synth_scenes=40),
       mesh=C.MeshConfig(shape=(-1, 1, 1)),
       train=C.TrainConfig(

@@ -1,8 +1,9 @@
 """nuScenes-QA questions: ``NuScenes_{train,val}_questions.json`` = {"questions": [{question, answer, sample_token,
 num_hop, template_type, ...}]}.
 
-How a question becomes a sample (sequences.build_qa): the instruction slot holds ``"Question: <question>"``, the action
-slot the keyframe's ground-truth action tokens (planning stays a target), and the reasoning slot the answer text alone
+How a question becomes a sample (sequences.build_qa): the instruction slot holds the keyframe's drive instruction
+followed by ``"Question: <question>"``, the action slot the keyframe's ground-truth action tokens (planning stays a
+target, and stays predictable from the condition), and the reasoning slot the answer text alone
 followed by EOS padding; the batch's ``task`` field is 1 (0 = drive / explain). The answer is read back unambiguously
 as the decoded reasoning slot up to its first EOS, normalised by ``normalize_answer`` (lower case, single spaces, no
 trailing period) and compared by exact match with the normalised ground truth.

@@ -165,11 +165,15 @@ class SequenceBuilder:
     return {"token_ids": token_ids, "attention_mask": attention_mask, "condition_mask": condition_mask,
             "action_mask": action_mask, "reasoning_mask": reasoning_mask, "task": np.int32(task)}
 
+  @staticmethod
+  def drive_instruction(row: dict) -> str:
+    """The drive instruction of a keyframe store row: command, ego state, past waypoints."""
+    speed, acceleration, yaw_rate = (float(v) for v in row["ego_state"])
+    return instruction_text(row["command"], speed, acceleration, yaw_rate, row["past_waypoints"], row["past_valid"])
+
   def build_drive(self, row: dict) -> dict[str, np.ndarray]:
     """A drive / explain sample from a keyframe store row (reasoning from its Nu-X text)."""
-    speed, acceleration, yaw_rate = (float(v) for v in row["ego_state"])
-    instruction = instruction_text(row["command"], speed, acceleration, yaw_rate, row["past_waypoints"],
-                                   row["past_valid"])
+    instruction = self.drive_instruction(row)
     reasoning = nux.target_text(row["narration"], row["reasoning"]) if row.get("has_nux") else None
     if self.layout.reasoning_tokens and reasoning is None:
       raise DataError(f"keyframe {row.get('sample_token')}: stage 2 needs its Nu-X narration and reasoning")
@@ -177,10 +181,13 @@ class SequenceBuilder:
                       row.get("action_codes"))
 
   def build_qa(self, row: dict, question: str, answer: str) -> dict[str, np.ndarray]:
-    """A QA sample: the question as instruction, the keyframe's actions, the answer as the reasoning target."""
+    """A QA sample: the drive instruction followed by the question, the keyframe's actions, the answer as the
+    reasoning target. The drive instruction stays so that the actions, still targets, remain predictable: without it
+    a QA sample would train the plan on a condition that does not determine it."""
     if not self.layout.reasoning_tokens:
       raise DataError("QA samples need the stage-2 layout (a reasoning slot for the answer)")
-    return self.build(qa.question_text(question), row["future_waypoints"], row["future_valid"],
+    instruction = f"{self.drive_instruction(row)} {qa.question_text(question)}"
+    return self.build(instruction, row["future_waypoints"], row["future_valid"],
                       qa.normalize_answer(answer), TASK_QA, row.get("action_codes"))
 
   def decode_reasoning(self, token_ids: np.ndarray) -> str:

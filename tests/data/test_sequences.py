@@ -79,7 +79,8 @@ def test_qa_sample_answer_reads_back_by_exact_match(tokenizer):
   sample = builder.build_qa(_row(), "How many pedestrians are there?", " 2. ")
   assert int(sample["task"]) == 1
   prompt_text = tokenizer.decode(sample["token_ids"][sample["condition_mask"]])
-  assert "Question: How many pedestrians are there?" in prompt_text and "Command" not in prompt_text
+  # The drive instruction comes first (the actions stay targets and must stay predictable), then the question.
+  assert prompt_text.index("Command:") < prompt_text.index("Question: How many pedestrians are there?")
   assert builder.decode_reasoning(sample["token_ids"]) == "2" == qa.normalize_answer(" 2. ")
 
 
