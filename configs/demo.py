@@ -3,7 +3,7 @@
 Differences from tiny.py: a 100-scene world (tiny.py's 40 scenes are too few to learn what the images add), and,
 for the budget, only CAM_FRONT feeds the model (16 vision tokens instead of 96; the
 synthetic world's deciding cues, traffic lights, lead vehicles and crossing pedestrians, are ahead of the ego), and
-the step counts of the embedding pre-training and of both stages. Stage 2 mixes in at most one nuScenes-QA question
+the step counts of the embedding pre-training and of both stages, and one decoding step per action token. Stage 2 mixes in at most one nuScenes-QA question
 per keyframe so the drive samples keep most of the batch. The demo runs this config as stage 1, then as stage 2
 initialised from stage 1, and once more without images (vision.enabled=False) for the vision-blind baseline.
 """
@@ -29,5 +29,8 @@ def get_config() -> C.Config:
       data=dataclasses.replace(base.data, max_qa_per_keyframe=1, synth_scenes=100),
       train=dataclasses.replace(base.train, steps=300, warmup_steps=20, learning_rate=3e-3, checkpoint_every=1000,
                                 log_every=5, tensorboard=False),
-      decode=dataclasses.replace(base.decode, steps=8, batch_size=16),
+      # One action token per step (action_steps = N_a): each waypoint is decoded seeing the ones already fixed. The
+      # proportional share (8 steps x 6 / 46 targets = 1 step) unmasks all six at once, independently, and measured
+      # 3.98 m at 3 s against 3.48 m for the same weights (docs/benchmarks.md, "Demo").
+      decode=dataclasses.replace(base.decode, steps=8, action_steps=6, batch_size=16),
   )

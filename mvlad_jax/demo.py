@@ -278,9 +278,17 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
                   "prepared_dir": config.data.prepared_dir},
     }
     atomic_write_text(tmp / "report.md", report.markdown(metrics, figures, outputs["model"], answers))
+    relocate_run_configs(tmp, out)
     atomic_write_json(tmp / "metrics.json", metrics)  # last: its presence says the folder is complete
   say(f"wrote {out}/ in {timings['total']:.0f} s: " + report.summary_line(metrics))
   return metrics
+
+
+def relocate_run_configs(tmp: Path, out: Path) -> None:
+  """The runs' config.json files name the temp folder (embeddings, stage-1 init); point them at ``out``, where the
+  folder will be, so `mvlad evaluate` / `mvlad train` can use a run's own config after the demo."""
+  for path in sorted((tmp / "runs").glob("*/*/config.json")):
+    atomic_write_text(path, path.read_text().replace(str(tmp), str(out.absolute())))
 
 
 def main(args: argparse.Namespace) -> int:

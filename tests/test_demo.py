@@ -119,6 +119,10 @@ def test_quick_demo_writes_metrics_and_report(quick_run):
     for stage in (1, 2):
       assert report.read_metrics_log(out / "runs" / variant / f"stage{stage}"), (variant, stage)
   assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no temp folder left beside it
+  # The runs' configs point at files that exist after the rename (embeddings, the stage-1 run stage 2 started from).
+  stage2 = json.loads((out / "runs" / "model" / "stage2" / "config.json").read_text())
+  assert Path(stage2["action"]["embedding_path"]).is_file()
+  assert (Path(stage2["train"]["init_checkpoint"]) / "checkpoints").is_dir()
 
 
 def test_constant_velocity_entry_matches_numpy(small_world):
