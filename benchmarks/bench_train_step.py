@@ -13,14 +13,12 @@ against a measured matmul peak. Usage:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 

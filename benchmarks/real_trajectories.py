@@ -43,7 +43,7 @@ def instruction_text(past_positions: np.ndarray, past_actions: np.ndarray) -> st
   return f"Past waypoints: {points}. Past actions (speed, curvature): {actions}."
 
 
-def experiment_config(args, workdir: Path, tokenizer_dir: Path, codebook_path: Path, embedding_path: Path,
+def experiment_config(args, tokenizer_dir: Path, codebook_path: Path, embedding_path: Path,
                       instruction_tokens: int) -> C.Config:
   base = C.load_config(REPO / "configs" / "tiny.py")
   return dataclasses.replace(
@@ -144,7 +144,7 @@ def main() -> int:
   longest = max(len(tokenizer(PROMPT_PREFIX + t + PROMPT_SUFFIX, add_special_tokens=False)["input_ids"])
                 for t in train_text + test_text)
   workdir = out / "workdir"
-  config = experiment_config(args, workdir, tokenizer_dir, codebook_path, embedding_path, longest)
+  config = experiment_config(args, tokenizer_dir, codebook_path, embedding_path, longest)
   tokenizer = load_tokenizer(tokenizer_dir, config.model)
   builder = SequenceBuilder(tokenizer, SequenceLayout.from_config(config), CodebookEncoder(codebook))
 

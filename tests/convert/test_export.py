@@ -1,6 +1,5 @@
 """`mvlad convert export`: a training run's weights as a model checkpoint that computes what the run's model does."""
 
-import dataclasses
 import subprocess
 import sys
 from pathlib import Path
