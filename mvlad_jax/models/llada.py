@@ -28,6 +28,7 @@ from flax import nnx
 
 from mvlad_jax.config import LLaDAConfig, LoRAConfig
 from mvlad_jax.errors import ConfigError
+from mvlad_jax.models.attention import attention
 from mvlad_jax.models.lora import Projection, check_lora_config, merge_lora, sharding_context
 
 REMAT_POLICIES = {
@@ -78,27 +79,6 @@ def rope(x: jax.Array, positions: jax.Array, theta: float) -> jax.Array:
   half = head_dim // 2
   rotated = jnp.concatenate([-x32[..., half:], x32[..., :half]], axis=-1)
   return (x32 * jnp.cos(angles) + rotated * jnp.sin(angles)).astype(x.dtype)
-
-
-def attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: jax.Array, kind: str) -> jax.Array:
-  """Bidirectional attention. q [b, lq, h, d], k/v [b, lk, kv_h, d], key_mask bool [b, lk] -> [b, lq, h, d]."""
-  if kind == "cudnn":
-    return fused_attention(q, k, v, key_mask, implementation="cudnn")
-  b, lq, h, d = q.shape
-  kv_h = k.shape[2]
-  q = q.reshape(b, lq, kv_h, h // kv_h, d)
-  scores = jnp.einsum("bqhgd,bkhd->bhgqk", q, k, preferred_element_type=jnp.float32) * (d ** -0.5)
-  scores = jnp.where(key_mask[:, None, None, None, :], scores, jnp.finfo(jnp.float32).min)
-  probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
-  out = jnp.einsum("bhgqk,bkhd->bqhgd", probs, v)
-  return out.reshape(b, lq, h, d)
-
-
-def fused_attention(q, k, v, key_mask, implementation: str) -> jax.Array:
-  """jax.nn.dot_product_attention with the key padding mask ("cudnn" on GPU; "xla" runs anywhere)."""
-  b, lq, _, _ = q.shape
-  mask = jnp.broadcast_to(key_mask[:, None, None, :], (b, 1, lq, k.shape[1]))
-  return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=implementation)
 
 
 class Block(nnx.Module):

@@ -34,6 +34,7 @@ from flax import nnx
 
 from mvlad_jax.config import VisionConfig
 from mvlad_jax.errors import ConfigError, DataError
+from mvlad_jax.models.attention import attention
 
 _REMAT_POLICIES = {
     "full": None,
@@ -183,9 +184,7 @@ def encoder_block(w: dict, x: jax.Array, num_heads: int, eps: float, compute_dty
   q = dense(w["query"], h, compute_dtype).reshape(b, n, num_heads, head_dim)
   k = dense(w["key"], h, compute_dtype).reshape(b, n, num_heads, head_dim)
   v = dense(w["value"], h, compute_dtype).reshape(b, n, num_heads, head_dim)
-  scores = jnp.einsum("bqhc,bkhc->bhqk", q, k, preferred_element_type=jnp.float32) * head_dim ** -0.5
-  probs = jax.nn.softmax(scores, axis=-1).astype(compute_dtype)  # [b, heads, n, n]
-  attended = jnp.einsum("bhqk,bkhc->bqhc", probs, v, preferred_element_type=jnp.float32).astype(compute_dtype)
+  attended = attention(q, k, v)  # [b, n, heads, head_dim]
   x = x + dense(w["out"], attended.reshape(b, n, d), compute_dtype).astype(x.dtype)
   h = layer_norm(x, w["norm2"]["scale"], w["norm2"]["bias"], eps)
   h = jax.nn.gelu(dense(w["fc1"], h, compute_dtype), approximate=True)

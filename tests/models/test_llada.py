@@ -16,7 +16,8 @@ from transformers import LlamaConfig, LlamaForCausalLM
 
 from mvlad_jax import sharding
 from mvlad_jax.config import LLaDAConfig, LoRAConfig, MeshConfig
-from mvlad_jax.models.llada import LLaDA, attention, count_params, fused_attention
+from mvlad_jax.models.attention import attention, fused_attention
+from mvlad_jax.models.llada import LLaDA, count_params
 from mvlad_jax.models.lora import LoRAParam
 
 TINY = LLaDAConfig(vocab_size=96, d_model=32, num_layers=2, num_heads=4, num_kv_heads=4, mlp_hidden_size=48,
@@ -167,6 +168,11 @@ def test_fused_attention_path_agrees_with_einsum_attention():
   probs = np.exp(scores - scores.max(-1, keepdims=True))
   probs /= probs.sum(-1, keepdims=True)
   np.testing.assert_allclose(want, np.einsum("bhqk,bkhd->bqhd", probs, vn), atol=1e-5)
+  # No mask (the SigLIP tower's case) is every key attended, in both paths.
+  every = jnp.ones((2, 7), bool)
+  np.testing.assert_allclose(np.asarray(attention(q, k, v)), np.asarray(attention(q, k, v, every)), atol=1e-6)
+  np.testing.assert_allclose(np.asarray(fused_attention(q, k, v, None, "xla")), np.asarray(attention(q, k, v)),
+                             atol=1e-5)
 
 
 @pytest.mark.parametrize("remat,scan", [("full", True), ("dots_saveable", False)])
