@@ -8,6 +8,9 @@ mesh's data axis, then writes, each atomically:
   metrics.ground_truth.json   sample_token -> {"waypoints", "valid"}, the G.json format
   metrics.explanations.json   sample_token -> generated "Narration: ... Reasoning: ..." (stage 2)
 so `mvlad score --predictions metrics.predictions.json --ground-truth metrics.ground_truth.json` re-scores the run.
+
+Multi-host: start one process per host with the same arguments (Cloud TPU and SLURM are detected; elsewhere
+--coordinator-address/--num-processes/--process-id); each decodes its shard and process 0 writes the files.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--out", required=True, help="metrics JSON to write; the decoded outputs go beside it")
   parser.add_argument("--no-latency", action="store_true", help="skip the plan-only timing pass")
   parser.add_argument("--no-captions", action="store_true", help="skip the caption metrics (they need Java)")
+  from mvlad_jax.train.distributed import add_distributed_arguments
+  add_distributed_arguments(parser)
 
 
 def side_path(out: Path, what: str) -> Path:
@@ -34,6 +39,11 @@ def side_path(out: Path, what: str) -> Path:
 
 
 def main(args: argparse.Namespace) -> int:
+  from mvlad_jax.train.distributed import initialize_from_args
+  initialize_from_args(args)  # before anything touches a JAX backend
+
+  import jax
+
   from mvlad_jax.config import load_config
   from mvlad_jax.evaluate.model_loading import load_model
   from mvlad_jax.evaluate.runner import evaluate_split
@@ -47,6 +57,8 @@ def main(args: argparse.Namespace) -> int:
   metrics, outputs = evaluate_split(config, model, mesh, split, measure_latency=not args.no_latency,
                                     score_captions=not args.no_captions)
   metrics["checkpoint"] = str(args.checkpoint)
+  if jax.process_index() != 0:  # every process holds every sample (gathered); one writes
+    return 0
   out = Path(args.out)
   atomic_write_json(side_path(out, "predictions"), outputs.trajectories)
   atomic_write_json(side_path(out, "ground_truth"), outputs.ground_truth)

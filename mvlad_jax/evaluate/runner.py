@@ -10,7 +10,11 @@ lidar offset ahead of the planned point (ST-P3's 0.5 m is measured from the lida
 Latency, per batch of decode.batch_size samples after one warm-up (compile) pass on the first batch:
 time-to-trajectory = a plan-only decode (stops when every action is unmasked), time-to-full-output = the full
 decode; median and p90 over batches, and samples/s of the full decode. Step counts are the decoder's own.
-Single process only (the metrics need every sample in one place).
+
+Multi-host (jax.distributed started by the CLI): every process decodes its own shard of the split (the eval
+pipeline's, padded so every process has the same number of batches), and after each batch the decoded rows and the
+host fields the metrics read are gathered from every process (mvlad_jax.evaluate.decoding.gather_rows), so every
+process holds all samples; latency is each process's own wall clock. Caption metrics run on process 0 only.
 """
 
 from __future__ import annotations
@@ -27,10 +31,13 @@ from mvlad_jax.config import Config, to_dict
 from mvlad_jax.data.sequences import TASK_DRIVE, TASK_QA
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.evaluate import collision, planning
-from mvlad_jax.evaluate.decoding import BatchDecoder, latency_summary
+from mvlad_jax.evaluate.decoding import BatchDecoder, gather_rows, latency_summary
 
 LIDAR_FORWARD_OFFSET = 0.985793  # nuScenes LIDAR_TOP ahead of the ego origin (eval-conventions.md, BEV-Planner)
 EGO_FRAME_COLLISION = collision.CollisionConfig(ego_center_offset=0.5 + LIDAR_FORWARD_OFFSET)
+# The host fields of a batch that the metrics read (gathered from every process with the decoded rows).
+HOST_KEYS = ("is_padding", "task", "sample_index", "qa_index", "future_waypoints", "future_valid", "gt_boxes",
+             "gt_box_valid")
 
 
 @dataclasses.dataclass
@@ -75,15 +82,16 @@ def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict],
         decoder(batch, key, plan_only=True)
       warm = True
     full = decoder(batch, key, plan_only=False)
-    real = ~np.asarray(batch["is_padding"], bool)
     outputs.full_seconds.append(full.seconds)
-    outputs.samples_timed += int(real.sum())
     if measure_latency:
       outputs.trajectory_seconds.append(decoder(batch, key, plan_only=True).seconds)
-    waypoints = decode_trajectory(codebook, full.output["action_codes"])  # float32 [b, 6, 2]
+    batch, decoded = gather_rows(({k: np.asarray(batch[k]) for k in HOST_KEYS if k in batch}, full.output))
+    real = ~np.asarray(batch["is_padding"], bool)
+    outputs.samples_timed += int(real.sum())
+    waypoints = decode_trajectory(codebook, decoded["action_codes"])  # float32 [b, 6, 2]
     for row in np.flatnonzero(real):
       task, keyframe = int(batch["task"][row]), int(batch["sample_index"][row])
-      token_ids = full.output["token_ids"][row]
+      token_ids = decoded["token_ids"][row]
       if task == TASK_QA:
         outputs.qa_answers[int(batch["qa_index"][row])] = builder.decode_reasoning(token_ids)
         continue
@@ -95,8 +103,8 @@ def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict],
                                      "valid": np.asarray(batch["future_valid"][row]).astype(int).tolist()}
       if "gt_boxes" in batch:
         outputs.agent_boxes[token] = collision_boxes(batch["gt_boxes"][row], batch["gt_box_valid"][row])
-      outputs.steps_to_trajectory.append(int(full.output["steps_to_trajectory"][row]))
-      outputs.total_steps.append(int(full.output["total_steps"][row]))
+      outputs.steps_to_trajectory.append(int(decoded["steps_to_trajectory"][row]))
+      outputs.total_steps.append(int(decoded["total_steps"][row]))
       if stage == 2:
         outputs.explanations[token] = builder.decode_reasoning(token_ids)
         outputs.references[token] = {"narration": store.text("narration", keyframe),
@@ -140,8 +148,6 @@ def evaluate_split(config: Config, model, mesh, split: str, *, measure_latency: 
   from mvlad_jax.data.pipeline import builder_from_config, make_dataset
   from mvlad_jax.data.store import Store
 
-  if jax.process_count() > 1:
-    raise ConfigError("mvlad evaluate runs in one process (it gathers every sample for the metrics)")
   if not config.action.codebook_path:
     raise ConfigError("action.codebook_path is not set (CODEBOOK.npz the model was trained with)")
   stage = config.train.stage
@@ -160,10 +166,10 @@ def evaluate_split(config: Config, model, mesh, split: str, *, measure_latency: 
     qa_questions = {row: {"answer": qa_store.text("answer", row), "num_hop": int(hops[row]),
                           "template_type": qa_store.text("template_type", row)} for row in outputs.qa_answers}
   scorer = None
-  if score_captions and outputs.references:
+  if score_captions and outputs.references and jax.process_index() == 0:
     from mvlad_jax.evaluate.captions import CaptionScorer
     scorer = CaptionScorer()
   metrics = compute_metrics(outputs, qa_questions=qa_questions, caption_scorer=scorer)
   metrics = {"split": split, "stage": stage, **metrics, "decode": to_dict(config.decode),
-             "num_devices": int(np.prod(list(mesh.shape.values())))}
+             "num_devices": int(np.prod(list(mesh.shape.values()))), "num_processes": jax.process_count()}
   return metrics, outputs

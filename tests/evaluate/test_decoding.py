@@ -89,3 +89,16 @@ def test_batch_size_must_split_over_the_data_axis(tiny):
   odd = dataclasses.replace(config, decode=dataclasses.replace(config.decode, batch_size=6))
   with pytest.raises(Exception, match="decode.batch_size 6 is not a multiple"):
     decoding.BatchDecoder(odd, model, make_mesh(MeshConfig(shape=(8, 1, 1))))
+
+
+def test_batch_follows_the_logical_batch_rule(tiny):
+  """With "batch" mapped to "fsdp" (the 8B configs' FSDP mesh) the batch is split over fsdp, not replicated."""
+  config, model = tiny
+  rules = tuple((name, "fsdp" if name == "batch" else axis) for name, axis in config.mesh.logical_axis_rules)
+  fsdp = dataclasses.replace(config, mesh=dataclasses.replace(config.mesh, shape=(1, 8, 1), logical_axis_rules=rules))
+  decoder = decoding.BatchDecoder(fsdp, model, make_mesh(fsdp.mesh))
+  assert tuple(decoder.spec) == ("fsdp",)
+  arrays = decoder.put(_batch(config, 8, seed=2))
+  assert {s.data.shape[0] for s in arrays["token_ids"].addressable_shards} == {1}
+  out = decoder(_batch(config, 8, seed=2), jax.random.key(0), plan_only=True)
+  assert out.output["action_codes"].shape == (8, 6)

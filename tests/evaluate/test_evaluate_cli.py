@@ -98,3 +98,45 @@ def test_evaluate_reports_a_missing_checkpoint_in_one_line(setup, capsys):
   error = capsys.readouterr().err.strip()
   assert error == f"mvlad evaluate: error: checkpoint not found: {tmp / 'nope'}"
   assert not (tmp / "m.json").exists()
+
+
+@pytest.mark.multiprocess
+@pytest.mark.slow
+def test_two_processes_on_loopback_equal_one(setup, tmp_path):
+  """`mvlad evaluate` in two processes (4 CPU devices each) on 127.0.0.1 decodes the same plans and metrics as one
+  process with 8 devices; only process 0 writes."""
+  import os
+  import socket
+  import subprocess
+  import sys
+
+  _, common = setup
+  args = ["evaluate", *common, "--split", "val", "--no-latency", "--no-captions"]
+  assert cli.main([*args, "--out", str(tmp_path / "one" / "metrics.json")]) == 0
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    address = f"127.0.0.1:{s.getsockname()[1]}"
+  env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+  out = tmp_path / "two" / "metrics.json"
+  procs = [subprocess.Popen([sys.executable, "-m", "mvlad_jax.cli", *args, "--out", str(out), "--coordinator-address",
+                             address, "--num-processes", "2", "--process-id", str(i)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
+  results = [p.communicate(timeout=600) for p in procs]
+  for p, (_, err) in zip(procs, results):
+    assert p.returncode == 0, err[-3000:]
+  assert "l2_at_1s" in results[0][0] and "l2_at_1s" not in results[1][0]  # process 1 writes and prints nothing
+  one, two = (json.loads(p.read_text()) for p in (tmp_path / "one" / "metrics.json", out))
+  assert (two["num_processes"], two["num_devices"], one["num_processes"]) == (2, 8, 1)
+  for key in ("num_samples", "qa_num_all", "failure_rate"):
+    assert two[key] == one[key], key
+  for key in ("l2_at_1s", "l2_at_3s", "l2_cumulative_avg", "collision_cumulative_3s", "qa_accuracy_all",
+              "mean_steps_to_trajectory", "mean_total_steps"):
+    assert two[key] == pytest.approx(one[key], rel=1e-5, abs=1e-7), key
+  plans = [json.loads(p.with_name("metrics.predictions.json").read_text()) for p in (tmp_path / "one" / "metrics.json",
+                                                                                      out)]
+  assert set(plans[0]) == set(plans[1]) and len(plans[0]) > 0
+  for token, waypoints in plans[0].items():
+    np.testing.assert_allclose(plans[1][token], waypoints, atol=1e-6)
+  explanations = [json.loads(p.with_name("metrics.explanations.json").read_text())
+                  for p in (tmp_path / "one" / "metrics.json", out)]
+  assert explanations[0] == explanations[1]
