@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
-# Cloud TPU VM, multi-host: create a slice, install mvlad_jax on every worker, train, stop, delete.
+# Cloud TPU VM, multi-host: create a slice, install mvlad_jax on every worker, mount a bucket, train, evaluate, stop.
 #
 #   export PROJECT=my-project ZONE=us-east5-a TPU_NAME=mvlad ACCELERATOR_TYPE=v5p-32 RUNTIME_VERSION=v2-alpha-tpuv5
-#   export CONFIG=configs/llada8b_stage1.py WORKDIR=gs://my-bucket/mvlad/stage1
-#   export EXTRA_ARGS="--config.data.prepared_dir=gs://my-bucket/nuscenes_prepared --config.train.init_checkpoint=gs://my-bucket/llada8b"
-#   launch/tpu_vm.sh create && launch/tpu_vm.sh install && launch/tpu_vm.sh run
+#   export BUCKET=my-bucket   # mounted at /gcs/my-bucket on every worker by `mount` (gcsfuse)
+#   export CONFIG=configs/llada8b_stage1.py WORKDIR=/gcs/my-bucket/mvlad/stage1
+#   export EXTRA_ARGS="--config.data.prepared_dir=/gcs/my-bucket/nuscenes_prepared --config.train.init_checkpoint=/gcs/my-bucket/llada8b"
+#   launch/tpu_vm.sh create && launch/tpu_vm.sh install && launch/tpu_vm.sh mount && launch/tpu_vm.sh run
+#   CHECKPOINT=$WORKDIR OUT=/gcs/my-bucket/mvlad/stage1/eval/metrics.json launch/tpu_vm.sh evaluate
 #   launch/tpu_vm.sh stop      # or delete
 #
-# jax.distributed is auto-detected on every worker (mvlad_jax/train/distributed.py); checkpoints (orbax) go to
-# WORKDIR on GCS; `run` is re-runnable: `mvlad train` resumes from the latest checkpoint in WORKDIR.
+# jax.distributed is auto-detected on every worker (mvlad_jax/train/distributed.py). mvlad_jax reads and writes
+# local paths (it refuses gs:// URLs), so every path is one that all workers see: the gcsfuse mount or a Filestore
+# share. `run` is re-runnable: `mvlad train` resumes from the latest checkpoint in WORKDIR.
 set -euo pipefail
 source "$(dirname "$0")/common.sh"
 
@@ -31,13 +34,27 @@ case "$action" in
       cd $remote_dir; python3 -m venv .venv; .venv/bin/pip install -q -e '.[tpu]' 'jax[tpu]==0.10.2'; \
       .venv/bin/pip install -q --no-deps nuscenes-devkit==1.2.0"
     rm -f "$tarball" ;;
+  mount)
+    need_var BUCKET
+    "${tpu[@]}" ssh "$TPU_NAME" --worker=all --command "set -e; command -v gcsfuse >/dev/null || \
+      { echo 'error: gcsfuse is not installed on this worker (see cloud.google.com/storage/docs/gcsfuse-install)' >&2; exit 2; }; \
+      sudo mkdir -p /gcs/$BUCKET; sudo chown \$(id -u):\$(id -g) /gcs/$BUCKET; \
+      mountpoint -q /gcs/$BUCKET || gcsfuse --implicit-dirs $BUCKET /gcs/$BUCKET" ;;
   run)
     need_var CONFIG WORKDIR
     need_config "$CONFIG"
-    case "$WORKDIR" in gs://*) ;; *) die "WORKDIR must be a gs:// path that every worker can reach (got $WORKDIR)";; esac
+    need_shared_path WORKDIR "$WORKDIR"
     "${tpu[@]}" ssh "$TPU_NAME" --worker=all --command \
       "cd $remote_dir && .venv/bin/mvlad train --config $CONFIG --workdir $WORKDIR ${EXTRA_ARGS:-}" ;;
+  evaluate)
+    # Every worker decodes its shard of the split; worker 0 writes OUT (and the predictions beside it).
+    need_var CONFIG CHECKPOINT OUT
+    need_config "$CONFIG"
+    need_shared_path CHECKPOINT "$CHECKPOINT"
+    need_shared_path OUT "$OUT"
+    "${tpu[@]}" ssh "$TPU_NAME" --worker=all --command \
+      "cd $remote_dir && .venv/bin/mvlad evaluate --config $CONFIG --checkpoint $CHECKPOINT --out $OUT ${EXTRA_ARGS:-}" ;;
   stop) "${tpu[@]}" stop "$TPU_NAME" ;;
   delete) "${tpu[@]}" delete "$TPU_NAME" --quiet ;;
-  *) die "usage: $0 create|install|run|stop|delete" ;;
+  *) die "usage: $0 create|install|mount|run|evaluate|stop|delete" ;;
 esac

@@ -57,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.error(f"unrecognized arguments: {' '.join(rest)}")
   args.config_overrides = overrides
   try:
+    from mvlad_jax.fileio import require_local
+    for name, value in vars(args).items():
+      require_local(value, f"--{name.replace('_', '-')}")
     return int(args._main(args) or 0)
   except MvladError as e:
     print(f"mvlad {args.command}: error: {e}", file=sys.stderr)

@@ -252,7 +252,21 @@ def load_config(path: str | Path, overrides: typing.Sequence[str] = ()) -> Confi
   config = module.get_config()
   if not isinstance(config, Config):
     raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, not mvlad_jax.config.Config")
-  return apply_overrides(config, overrides)
+  config = apply_overrides(config, overrides)
+  check_local_paths(config)
+  return config
+
+
+def check_local_paths(obj: Any, prefix: str = "") -> None:
+  """Every path field (``*_dir``, ``*_path``, ``*_root``, ``*checkpoint``) must be a local or mounted path, not a URL."""
+  from mvlad_jax.fileio import require_local
+
+  for field in dataclasses.fields(obj):
+    value = getattr(obj, field.name)
+    if dataclasses.is_dataclass(value):
+      check_local_paths(value, f"{prefix}{field.name}.")
+    elif field.name.endswith(("_dir", "_path", "_root", "checkpoint")):
+      require_local(value, prefix + field.name)
 
 
 def apply_overrides(config: Config, overrides: typing.Sequence[str]) -> Config:

@@ -7,12 +7,24 @@ import io
 import json
 import os
 import pickle
+import re
 import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
-from mvlad_jax.errors import DataError, MvladError
+from mvlad_jax.errors import ConfigError, DataError, MvladError
+
+
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+
+
+def require_local(value: str, what: str) -> None:
+  """Raises ConfigError for a URL (gs://, s3://, hf://...): every path here is read and written with the local file
+  system (atomic renames included), which would otherwise silently turn 'gs://b/x' into a local folder 'gs:/b/x'."""
+  if isinstance(value, str) and _URL.match(value.strip()):
+    raise ConfigError(f"{what}: {value!r} is a URL; mvlad_jax reads and writes local paths: mount the bucket on every "
+                      "host (e.g. gcsfuse, or a shared filesystem) and pass the mounted path")
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:

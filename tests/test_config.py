@@ -60,3 +60,20 @@ def test_stage_configs():
 def test_missing_config_file():
   with pytest.raises(ConfigError, match="not found"):
     C.load_config("configs/does_not_exist.py")
+
+
+@pytest.mark.parametrize("override, key", [("data.prepared_dir=gs://bucket/prepared", "data.prepared_dir"),
+                                           ("train.init_checkpoint=s3://b/llada", "train.init_checkpoint"),
+                                           ("action.codebook_path=hf://org/cb", "action.codebook_path")])
+def test_url_paths_are_refused_naming_the_key(override, key):
+  """Paths go through the local file system; a URL would become a local folder named 'gs:'."""
+  with pytest.raises(ConfigError, match=f"^{key}: .* is a URL"):
+    C.load_config("configs/tiny.py", [override])
+  C.load_config("configs/tiny.py", ["data.prepared_dir=/gcs/bucket/prepared"])
+
+
+def test_cli_refuses_a_url_flag_with_one_line(capsys):
+  from mvlad_jax import cli
+  assert cli.main(["train", "--config", "configs/tiny.py", "--workdir", "gs://b/w"]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and err[0].startswith("mvlad train: error: --workdir: 'gs://b/w' is a URL")

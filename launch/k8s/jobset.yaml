@@ -18,7 +18,11 @@ spec:
           completions: ${NUM_HOSTS}
           backoffLimit: 0
           template:
+            metadata:
+              annotations:
+                gke-gcsfuse/volumes: "true"  # the GCS FUSE CSI sidecar mounts BUCKET at /gcs/BUCKET
             spec:
+              serviceAccountName: ${SERVICE_ACCOUNT}
               restartPolicy: Never
               subdomain: ${JOB_NAME}
               nodeSelector:
@@ -39,6 +43,16 @@ spec:
                       value: "${NUM_HOSTS}"
                   ports:
                     - containerPort: 8476
+                  volumeMounts:
+                    - name: bucket
+                      mountPath: /gcs/${BUCKET}
                   resources:
                     limits:
                       ${ACCELERATOR_RESOURCE}: ${ACCELERATORS_PER_HOST}
+              volumes:
+                - name: bucket
+                  csi:
+                    driver: gcsfuse.csi.storage.gke.io
+                    volumeAttributes:
+                      bucketName: ${BUCKET}
+                      mountOptions: implicit-dirs
