@@ -7,12 +7,30 @@ import jax
 import jax.numpy as jnp
 
 
+QUERY_CHUNK = 256
+
+
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: jax.Array | None = None,
-              kind: str = "xla") -> jax.Array:
+              kind: str = "xla", query_chunk: int = QUERY_CHUNK) -> jax.Array:
   """Bidirectional attention. q [b, lq, h, d], k/v [b, lk, kv_h, d], key_mask bool [b, lk] (None: every key)
-  -> [b, lq, h, d] in v's dtype; scores, softmax and the weighted sum in float32."""
+  -> [b, lq, h, d] in v's dtype; scores, softmax and the weighted sum in float32.
+
+  With more than ``query_chunk`` queries (> 0) the queries run in blocks of that many under lax.map: each query row's
+  math is unchanged, but one block's scores fit in cache and only one block's are live at a time.
+  """
   if kind == "cudnn":
     return fused_attention(q, k, v, key_mask, implementation="cudnn")
+  lq = q.shape[1]
+  if 0 < query_chunk < lq:
+    blocks = -(-lq // query_chunk)
+    padded = jnp.pad(q, ((0, 0), (0, blocks * query_chunk - lq), (0, 0), (0, 0)))  # padded rows are dropped below
+    chunks = jnp.moveaxis(padded.reshape(q.shape[0], blocks, query_chunk, *q.shape[2:]), 1, 0)
+    out = jax.lax.map(lambda chunk: _attention(chunk, k, v, key_mask), chunks)  # [blocks, b, chunk, h, d]
+    return jnp.moveaxis(out, 0, 1).reshape(q.shape[0], blocks * query_chunk, *q.shape[2:])[:, :lq]
+  return _attention(q, k, v, key_mask)
+
+
+def _attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: jax.Array | None) -> jax.Array:
   # Written for XLA:CPU as much as for accelerators (benchmarks/bench_decode.py, docs/benchmarks.md "Decoding"):
   # heads-major operands so both products are plain batched matmuls, the key mask as an additive bias (a select
   # over the scores' layout cost a transposed copy of them), and the softmax normalised after the value product

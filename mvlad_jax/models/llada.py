@@ -69,16 +69,27 @@ class RMSNorm(nnx.Module):
     return normed.astype(x.dtype).astype(self.out_dtype) * self.scale[...].astype(self.out_dtype)
 
 
-def rope(x: jax.Array, positions: jax.Array, theta: float) -> jax.Array:
-  """NeoX half-split rotary embedding in float32. x [b, l, heads, head_dim], positions int32 [b, l]."""
-  head_dim = x.shape[-1]
+class RopeTables(NamedTuple):
+  """cos and sin of the rotary angles, float32 [b, l, 1, head_dim]: computed once per forward, used by every layer."""
+
+  cos: jax.Array
+  sin: jax.Array
+
+
+def rope_tables(positions: jax.Array, head_dim: int, theta: float) -> RopeTables:
+  """NeoX half-split rotary tables for int32 positions [b, l]."""
   inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))  # [head_dim / 2]
   angles = positions.astype(jnp.float32)[..., None] * inv_freq  # [b, l, head_dim / 2]
   angles = jnp.concatenate([angles, angles], axis=-1)[:, :, None, :]  # [b, l, 1, head_dim]
+  return RopeTables(jnp.cos(angles), jnp.sin(angles))
+
+
+def rope(x: jax.Array, tables: RopeTables) -> jax.Array:
+  """NeoX half-split rotary embedding in float32. x [b, l, heads, head_dim]."""
   x32 = x.astype(jnp.float32)
-  half = head_dim // 2
+  half = x.shape[-1] // 2
   rotated = jnp.concatenate([-x32[..., half:], x32[..., :half]], axis=-1)
-  return (x32 * jnp.cos(angles) + rotated * jnp.sin(angles)).astype(x.dtype)
+  return (x32 * tables.cos + rotated * tables.sin).astype(x.dtype)
 
 
 class Block(nnx.Module):
@@ -107,20 +118,21 @@ class Block(nnx.Module):
     self.up_proj = proj("up_proj", (d,), (m,), ("embed",), ("mlp",))
     self.ff_out = proj("ff_out", (m,), (d,), ("mlp",), ("embed",))
 
-  def __call__(self, x, key_mask, positions, prefix_k=None, prefix_v=None):
-    """x [b, l, d]; key_mask bool [b, prefix + l]; positions int32 [b, l]; prefix_k/v [b, prefix, kv_h, hd].
+  def __call__(self, x, key_mask, tables: RopeTables, prefix_k=None, prefix_v=None):
+    """x [b, l, d]; key_mask bool [b, prefix + l]; tables of x's positions; prefix_k/v [b, prefix, kv_h, hd].
 
     Returns the block output [b, l, d] and this call's keys/values [b, l, kv_h, hd].
     """
     h = self.attn_norm(x)
-    q = rope(self.q_proj(h), positions, self.config.rope_theta)
-    k = rope(self.k_proj(h), positions, self.config.rope_theta)
+    q = rope(self.q_proj(h), tables)
+    k = rope(self.k_proj(h), tables)
     v = self.v_proj(h)
     all_k, all_v = k, v
     if prefix_k is not None:
       all_k = jnp.concatenate([prefix_k.astype(k.dtype), k], axis=1)
       all_v = jnp.concatenate([prefix_v.astype(v.dtype), v], axis=1)
-    x = x + self.attn_out(attention(q, all_k, all_v, key_mask, self.config.attention))
+    attended = attention(q, all_k, all_v, key_mask, self.config.attention, self.config.attention_query_chunk)
+    x = x + self.attn_out(attended)
     h = self.ff_norm(x)
     x = x + self.ff_out(jax.nn.silu(self.ff_proj(h)) * self.up_proj(h))
     return x, (k, v)
@@ -197,10 +209,11 @@ class LLaDA(nnx.Module):
       positions = jnp.broadcast_to(offset + jnp.arange(length, dtype=jnp.int32), (b, length))
     key_mask = mask if prefix_kv is None else jnp.concatenate([prefix_kv.mask.astype(bool), mask], axis=1)
     prefix = None if prefix_kv is None else (prefix_kv.keys, prefix_kv.values)
+    tables = rope_tables(positions, self.config.head_dim, self.config.rope_theta)
 
     def layer(block: Block, carry, layer_prefix):
       pk, pv = (None, None) if layer_prefix is None else layer_prefix
-      return block(carry, key_mask, positions, pk, pv)
+      return block(carry, key_mask, tables, pk, pv)
 
     if self.config.remat != "none":
       layer = nnx.remat(layer, policy=REMAT_POLICIES[self.config.remat])

@@ -78,9 +78,9 @@ def random_ids(shape, vocab, seed=0):
   return np.random.default_rng(seed).integers(0, vocab, size=shape).astype(np.int32)
 
 
-@pytest.mark.parametrize("num_kv_heads", [4, 2])
-def test_fp32_logits_match_transformers_llama(num_kv_heads):
-  config = dataclasses.replace(TINY, num_kv_heads=num_kv_heads)
+@pytest.mark.parametrize("num_kv_heads, query_chunk", [(4, 256), (2, 256), (2, 4)])
+def test_fp32_logits_match_transformers_llama(num_kv_heads, query_chunk):
+  config = dataclasses.replace(TINY, num_kv_heads=num_kv_heads, attention_query_chunk=query_chunk)
   ref = torch_llama(config)
   model = LLaDA(config, NO_LORA, rngs=nnx.Rngs(0))
   copy_into(model, ref)
@@ -216,3 +216,15 @@ def test_sharded_build_follows_logical_axes_and_matches_unsharded():
   assert tuple(spec) + (None,) * (4 - len(spec)) == (None, "fsdp", "tensor", None)
   assert tuple(model.lm_head[...].sharding.spec) == ("fsdp", "tensor")
   np.testing.assert_allclose(np.asarray(out), np.asarray(plain(ids)), atol=1e-5)
+
+
+def test_query_blocks_compute_the_same_attention_and_gradients():
+  """Blocks of 4 queries (the last one padded) against all 11 at once, with a key mask and grouped key/value heads."""
+  rng = np.random.default_rng(7)
+  q, k, v = (jnp.asarray(rng.standard_normal((2, 11, h, 8)), jnp.float32) for h in (4, 2, 2))
+  mask = jnp.asarray(np.arange(11)[None] < np.array([[6], [11]]))
+  whole = attention(q, k, v, mask, query_chunk=0)
+  np.testing.assert_allclose(np.asarray(attention(q, k, v, mask, query_chunk=4)), np.asarray(whole), atol=1e-6)
+  loss = lambda chunk: lambda q, k, v: jnp.sum(jnp.sin(attention(q, k, v, mask, query_chunk=chunk)))
+  for got, want in zip(jax.grad(loss(4), argnums=(0, 1, 2))(q, k, v), jax.grad(loss(0), argnums=(0, 1, 2))(q, k, v)):
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
