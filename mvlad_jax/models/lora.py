@@ -46,6 +46,37 @@ def check_lora_config(lora: LoRAConfig) -> None:
     raise ConfigError(f"lora.rank must be positive, got {lora.rank}")
 
 
+@jax.custom_vjp
+def _low_rank(x: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+  """(x @ a) @ b for x [n, k], a [k, r], b [r, m]."""
+  return (x @ a) @ b
+
+
+def _low_rank_fwd(x, a, b):
+  low = x @ a
+  return low @ b, (x, a, b, low)
+
+
+def _low_rank_bwd(residuals, g):
+  # The same gradients autodiff gives, with the transposes written on the operands: XLA:CPU otherwise transposes the
+  # [n, m] cotangent inside a slow strided loop fusion before the dB product (about a third of a LoRA train step on
+  # the CPU, benchmarks/bench_train_step.py; docs/benchmarks.md "Training").
+  x, a, b, low = residuals
+  g_low = g @ b.T  # [n, r]
+  return g_low @ a.T, x.T @ g_low, low.T @ g
+
+
+_low_rank.defvjp(_low_rank_fwd, _low_rank_bwd)
+
+
+def low_rank_delta(x: jax.Array, a: jax.Array, b: jax.Array, n_in: int) -> jax.Array:
+  """(x @ a) @ b contracted over x's last ``n_in`` dims: x [..., *in], a [*in, r], b [r, *out] -> [..., *out]."""
+  lead, inner = x.shape[:x.ndim - n_in], math.prod(x.shape[x.ndim - n_in:])
+  out = b.shape[1:]
+  flat = _low_rank(x.reshape(-1, inner), a.reshape(inner, -1), b.reshape(b.shape[0], -1))
+  return flat.reshape(lead + out)
+
+
 class Projection(nnx.Module):
   """A bias-free linear map over several input/output dims, with an optional LoRA adapter.
 
@@ -89,8 +120,8 @@ class Projection(nnx.Module):
     x = x.astype(self.compute_dtype)
     y = jnp.tensordot(x, self.kernel[...].astype(self.compute_dtype), axes=n_in)
     if self.lora_a is not None:
-      low = jnp.tensordot(x, self.lora_a[...].astype(self.compute_dtype), axes=n_in)  # [..., rank]
-      delta = jnp.tensordot(low, self.lora_b[...].astype(self.compute_dtype), axes=1)
+      delta = low_rank_delta(x, self.lora_a[...].astype(self.compute_dtype),
+                             self.lora_b[...].astype(self.compute_dtype), n_in)
       y = y + (self.lora_scale * delta).astype(y.dtype)
     return y
 

@@ -51,6 +51,32 @@ def test_projection_matches_numpy_formula():
   assert np.abs(a).max() <= 1 / np.sqrt(6)
 
 
+def test_projection_gradients_match_numpy_formula():
+  """The adapter's hand-written backward (lora.low_rank_delta) against the numpy derivatives of the formula, for a
+  two-dim input (attn_out's [heads, head_dim]) and batch dims in front."""
+  proj = Projection((2, 3), (4,), ("heads", "kv"), ("embed",), param_dtype=jnp.float32, compute_dtype=jnp.float32,
+                    lora_rank=2, lora_alpha=6.0, rngs=nnx.Rngs(3))
+  rng = np.random.default_rng(2)
+  proj.lora_b[...] = jnp.asarray(rng.standard_normal((2, 4)), jnp.float32)
+  x = rng.standard_normal((3, 5, 2, 3)).astype(np.float32)
+  cot = rng.standard_normal((3, 5, 4)).astype(np.float32)
+  graphdef, params = nnx.split(proj)
+
+  def loss(params, x):
+    return jnp.sum(nnx.merge(graphdef, params)(x) * cot)
+
+  grads, grad_x = jax.grad(loss, argnums=(0, 1))(params, jnp.asarray(x))
+  w, a, b = (np.asarray(v[...], np.float64) for v in (proj.kernel, proj.lora_a, proj.lora_b))
+  x2, g2, s = x.reshape(15, 6).astype(np.float64), cot.reshape(15, 4).astype(np.float64), 3.0
+  a2 = a.reshape(6, 2)
+  np.testing.assert_allclose(np.asarray(grads["lora_b"][...]), s * (x2 @ a2).T @ g2, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(grads["lora_a"][...]).reshape(6, 2), s * x2.T @ (g2 @ b.T), rtol=1e-5,
+                             atol=1e-5)
+  np.testing.assert_allclose(np.asarray(grads["kernel"][...]).reshape(6, 4), x2.T @ g2, rtol=1e-5, atol=1e-5)
+  want_x = g2 @ w.reshape(6, 4).T + s * (g2 @ b.T) @ a2.T
+  np.testing.assert_allclose(np.asarray(grad_x).reshape(15, 6), want_x, rtol=1e-5, atol=1e-5)
+
+
 def test_merged_equals_unmerged_and_leaves_plain_weights():
   model = LLaDA(TINY, dataclasses.replace(LORA, targets=("q_proj", "attn_out", "ff_out")), rngs=nnx.Rngs(2))
   randomise_lora_b(model)
