@@ -269,23 +269,25 @@ def main() -> None:
           f"token agreement with the exact decode {same.mean():.1%} (actions {same_actions.mean():.1%})")
 
   if not args.skip_torch:
-    print("\n[4] whole decode (action_priority, fixed, greedy) against a PyTorch LLaDA-style loop, same weights "
-          "(torch at its faster thread count: 2 threads oversubscribe the shared cores for the tiny model):")
-    for bench, steps_, size, repeats, thread_counts in ((tiny, 8, 4, args.repeats, (1, 2)), (mid, 16, 4, 1, (2,))):
+    print("\n[4] whole decode (action_priority, fixed, greedy) against a PyTorch LLaDA-style loop, same weights; "
+          "torch at 1 and 2 threads, the speed-up against the faster:")
+    for bench, steps_, size, repeats in ((tiny, 8, 1, args.repeats), (tiny, 8, 4, args.repeats),
+                                         (tiny, 8, 16, args.repeats), (tiny, 8, 64, args.repeats), (mid, 16, 4, 2)):
       ref = bench.torch_model()
       batch = make_batch(bench.setup, size, seed=4)
       config = DecodeConfig(policy="action_priority", steps=steps_)
       fns = {"ours": lambda: bench.run(config, batch)}
-      for threads in thread_counts:
+      for threads in (1, 2):
         fns[f"torch x{threads}"] = (lambda t: lambda: (torch.set_num_threads(t),
                                                        torch_decode(ref, bench.setup, batch, steps_))[1])(threads)
       times, results = best_times(fns, repeats)
       torch_name = min((k for k in times if k != "ours"), key=times.get)
       theirs, passes = results[torch_name]
       agreement = np.mean(np.asarray(results["ours"].token_ids) == theirs)
-      print(f"  {bench.setup.name:8s} batch {size}, {passes} passes: ours {times['ours'] * 1e3:7.0f} ms, {torch_name} "
-            f"{times[torch_name] * 1e3:7.0f} ms, speed-up {times[torch_name] / times['ours']:.2f}x; token agreement "
-            f"{agreement:.1%}")
+      print(f"  {bench.setup.name:8s} batch {size:2d}, {passes} passes: ours {times['ours'] * 1e3:7.1f} ms, torch x1 "
+            f"{times['torch x1'] * 1e3:7.1f} ms, torch x2 {times['torch x2'] * 1e3:7.1f} ms, speed-up "
+            f"{times[torch_name] / times['ours']:.2f}x; token agreement {agreement:.1%}")
+    torch.set_num_threads(os.cpu_count() or 1)
 
   print("\n[5] samples/s against batch size (tiny, action_priority, 8 steps, full output):")
   config = DecodeConfig(policy="action_priority", steps=8)
