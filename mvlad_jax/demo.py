@@ -37,9 +37,10 @@ VARIANTS = ("model", "vision_blind")
 
 @dataclasses.dataclass(frozen=True)
 class DemoSettings:
-  # Sized for 15 minutes on 2 idle CPU cores: ~0.25 s (images) / ~0.18 s (no images) CPU per stage-1 step of 16,
-  # ~1.3x that in stage 2; see docs/benchmarks.md "Demo".
-  stage1_steps: int = 1000
+  # Sized for 15 minutes on 2 idle CPU cores (10.5-11.5 min measured with the world cached): ~0.25 s (images) /
+  # ~0.18 s (no images) CPU per stage-1 step of 16, ~1.3x that in stage 2. At 1000 stage-1 steps whether the model
+  # beat constant velocity depended on float rounding; at 2000 it did for both seeds tried (docs/benchmarks.md "Demo").
+  stage1_steps: int = 2000
   stage2_steps: int = 250
   embed_steps: int = 300
   # Stage 2 restarts the schedule at this fraction of train.learning_rate. Stage 2 costs planning accuracy at 1.0 and
