@@ -9,7 +9,7 @@
    agreement of the decoded tokens (same decode, so ~100% up to float near-ties);
 5. samples/s against batch size (tiny config).
 
-Usage: .venv/bin/python benchmarks/bench_decode.py [--repeats 3] [--skip-torch] [--only-step-cost]
+Usage: .venv/bin/python benchmarks/bench_decode.py [--repeats 3] [--skip-torch] [--only N [N ...]]
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import time
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -33,6 +32,7 @@ from mvlad_jax.config import DecodeConfig, LLaDAConfig, LoRAConfig, load_config 
 from mvlad_jax.diffusion.decode import TokenLayout, make_decoder  # noqa: E402
 from mvlad_jax.diffusion.forwards import llada_build_forward, llada_forward  # noqa: E402
 from mvlad_jax.models.llada import LLaDA  # noqa: E402
+from timing import best_times  # noqa: E402  (benchmarks/timing.py)
 
 REPO = Path(__file__).resolve().parents[1]
 NUM_ACTIONS = 6
@@ -77,19 +77,6 @@ def make_batch(setup: Setup, batch: int, seed: int = 0) -> dict[str, np.ndarray]
               attention_mask=np.ones((batch, setup.length), bool),
               action_mask=np.broadcast_to(action, (batch, setup.length)).copy(),
               reasoning_mask=np.broadcast_to(positions >= setup.condition + NUM_ACTIONS, (batch, setup.length)).copy())
-
-
-def best_times(fns: dict, repeats: int) -> tuple[dict[str, float], dict]:
-  """Best wall time of each function over ``repeats`` timed calls, run in turn (load from other work hits all of
-  them alike) after an untimed warm-up (compilation); also the results of the warm-up calls."""
-  results = {name: fn() for name, fn in fns.items()}
-  best = {name: float("inf") for name in fns}
-  for _ in range(repeats):
-    for name, fn in fns.items():
-      start = time.perf_counter()
-      fn()
-      best[name] = min(best[name], time.perf_counter() - start)
-  return best, results
 
 
 class Bench:
@@ -192,83 +179,87 @@ def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--repeats", type=int, default=3)
   parser.add_argument("--skip-torch", action="store_true")
-  parser.add_argument("--only-step-cost", action="store_true", help="run only benchmark 1")
+  parser.add_argument("--only", type=int, nargs="+", choices=range(1, 6), metavar="N",
+                      help="run only these sections (1 step cost, 2 passes, 3 prefix cache, 4 torch, 5 samples/s)")
   args = parser.parse_args()
   torch.set_num_threads(os.cpu_count() or 1)
   print(f"{os.cpu_count()} CPU cores (shared with other work), jax {jax.__version__}, torch {torch.__version__}")
 
-  mid = Bench(mid_setup())
+  sections = set(args.only or range(1, 6)) - ({4} if args.skip_torch else set())
   steps = 16
   full = DecodeConfig(policy="action_priority", steps=steps)
-  batch = make_batch(mid.setup, 4)
-  tokens, mask = jnp.asarray(batch["token_ids"]), jnp.asarray(batch["attention_mask"])
-  graphdef, start = mid.graphdef, mid.setup.condition
+  mid = Bench(mid_setup()) if sections & {1, 2, 4} else None
+  tiny = Bench(tiny_setup()) if sections & {3, 4, 5} else None
 
-  @jax.jit
-  def looped_forward(state, tokens, mask):  # the bare forward inside a fori_loop: the loop's own cost
-    def body(i, total):
-      text, action = llada_forward(nnx.merge(graphdef, state, copy=True), mask, start)(tokens.at[:, -1].set(i))
-      return total + text.sum() + action.sum()  # every logit is used, so none of the head is dead code
-    return jax.lax.fori_loop(0, steps, body, 0.0)
+  if 1 in sections:
+    batch = make_batch(mid.setup, 4)
+    tokens, mask = jnp.asarray(batch["token_ids"]), jnp.asarray(batch["attention_mask"])
+    graphdef, start = mid.graphdef, mid.setup.condition
 
-  def forwards():
-    for _ in range(steps):
-      out = mid.forward(mid.state, tokens, mask)
-    return jax.block_until_ready(out)
+    @jax.jit
+    def looped_forward(state, tokens, mask):  # the bare forward inside a fori_loop: the loop's own cost
+      def body(i, total):
+        text, action = llada_forward(nnx.merge(graphdef, state, copy=True), mask, start)(tokens.at[:, -1].set(i))
+        return total + text.sum() + action.sum()  # every logit is used, so none of the head is dead code
+      return jax.lax.fori_loop(0, steps, body, 0.0)
 
-  ratios, loop_ratios = [], []
-  for _ in range(args.repeats + 4):  # per-round ratios: the load of other work drifts between rounds
-    times, results = best_times({"decode": lambda: mid.run(full, batch), "forwards": forwards,
-                                 "looped": lambda: jax.block_until_ready(looped_forward(mid.state, tokens, mask))},
-                                1)
-    passes = int(results["decode"].total_steps.max())
-    ratios.append(times["decode"] / passes / (times["forwards"] / steps))
-    loop_ratios.append(times["looped"] / times["forwards"])
-  print(f"\n[1] {mid.setup.name} (d {mid.setup.model.d_model}, {mid.setup.model.num_layers} layers, vocab "
-        f"{mid.setup.model.vocab_size}+{mid.setup.model.extra_vocab_size}, T {mid.setup.length}), batch 4, "
-        f"{passes} steps; last round: decode {times['decode'] * 1e3:.0f} ms, {steps} bare forwards "
-        f"{times['forwards'] * 1e3:.0f} ms")
-  print(f"    per-step cost decoder / bare jitted forward: median {np.median(ratios):.3f}x over {len(ratios)} rounds "
-        f"(min {min(ratios):.3f}, max {max(ratios):.3f}); the bare forward inside a fori_loop alone: median "
-        f"{np.median(loop_ratios):.3f}x")
-  if args.only_step_cost:
-    return
+    def forwards():
+      for _ in range(steps):
+        out = mid.forward(mid.state, tokens, mask)
+      return jax.block_until_ready(out)
 
-  print(f"\n[2] forward passes until the trajectory is complete (batch 32, {steps} steps, 6 actions + 64 reasoning):")
-  batch32 = make_batch(mid.setup, 32, seed=1)
-  for bench, label in ((mid, "random weights"), (Bench(mid_setup(), text_head_scale=4.0), "text head x4")):
-    for name, config in (("action_priority (proportional)", full),
-                         ("action_priority (action_steps=3)", dataclasses.replace(full, action_steps=3)),
-                         ("global_confidence", DecodeConfig(policy="global_confidence", steps=steps)),
-                         ("semi_ar (block 32)", DecodeConfig(policy="semi_ar", steps=steps, block_length=32))):
-      out = bench.run(config, batch32)
-      to_plan = np.asarray(out.steps_to_trajectory)
-      print(f"  {label:15s} {name:34s} mean {to_plan.mean():5.2f}  min {to_plan.min():2d}  max {to_plan.max():2d}"
-            f"  of {int(np.asarray(out.total_steps).max())} total")
+    ratios, loop_ratios = [], []
+    for _ in range(args.repeats + 4):  # per-round ratios: the load of other work drifts between rounds
+      times, results = best_times({"decode": lambda: mid.run(full, batch), "forwards": forwards,
+                                   "looped": lambda: jax.block_until_ready(looped_forward(mid.state, tokens, mask))},
+                                  1)
+      passes = int(results["decode"].total_steps.max())
+      ratios.append(times["decode"] / passes / (times["forwards"] / steps))
+      loop_ratios.append(times["looped"] / times["forwards"])
+    print(f"\n[1] {mid.setup.name} (d {mid.setup.model.d_model}, {mid.setup.model.num_layers} layers, vocab "
+          f"{mid.setup.model.vocab_size}+{mid.setup.model.extra_vocab_size}, T {mid.setup.length}), batch 4, "
+          f"{passes} steps; last round: decode {times['decode'] * 1e3:.0f} ms, {steps} bare forwards "
+          f"{times['forwards'] * 1e3:.0f} ms")
+    print(f"    per-step cost decoder / bare jitted forward: median {np.median(ratios):.3f}x over {len(ratios)} rounds "
+          f"(min {min(ratios):.3f}, max {max(ratios):.3f}); the bare forward inside a fori_loop alone: median "
+          f"{np.median(loop_ratios):.3f}x")
 
-  long = Bench(mid_setup(condition=1000))
-  batch = make_batch(long.setup, 2, seed=2)
-  plan = DecodeConfig(policy="action_priority", steps=64, action_steps=6, plan_only=True)
-  cached_plan = dataclasses.replace(plan, prefix_cache=True)
-  times, results = best_times({"exact": lambda: long.run(plan, batch), "cached": lambda: long.run(cached_plan, batch)},
-                              args.repeats)
-  agree = float(np.mean(np.asarray(results["exact"].action_codes) == np.asarray(results["cached"].action_codes)))
-  print(f"\n[3] prefix cache, {long.setup.name} (T {long.setup.length}), batch 2, plan-only, 6 action steps: "
-        f"time-to-trajectory exact {times['exact'] * 1e3:.0f} ms, cached {times['cached'] * 1e3:.0f} ms, ratio "
-        f"{times['cached'] / times['exact']:.3f}x; action-token agreement {agree:.1%}")
-  tiny = Bench(tiny_setup())
-  tiny_batch = make_batch(tiny.setup, 64, seed=3)
-  exact_cfg = DecodeConfig(policy="action_priority", steps=16)
-  exact_out = tiny.run(exact_cfg, tiny_batch)
-  target = tiny_batch["action_mask"] | tiny_batch["reasoning_mask"]
-  for refresh in (False, True):
-    cached_out = tiny.run(dataclasses.replace(exact_cfg, prefix_cache=True, prefix_cache_refresh=refresh), tiny_batch)
-    same = np.asarray(exact_out.token_ids)[target] == np.asarray(cached_out.token_ids)[target]
-    same_actions = np.asarray(exact_out.action_codes) == np.asarray(cached_out.action_codes)
-    print(f"    full decode, {tiny.setup.name} (I {tiny.setup.condition}), batch 64, 16 steps, refresh {refresh}: "
-          f"token agreement with the exact decode {same.mean():.1%} (actions {same_actions.mean():.1%})")
+  if 2 in sections:
+    print(f"\n[2] forward passes until the trajectory is complete (batch 32, {steps} steps, 6 actions + 64 reasoning):")
+    batch32 = make_batch(mid.setup, 32, seed=1)
+    for bench, label in ((mid, "random weights"), (Bench(mid_setup(), text_head_scale=4.0), "text head x4")):
+      for name, config in (("action_priority (proportional)", full),
+                           ("action_priority (action_steps=3)", dataclasses.replace(full, action_steps=3)),
+                           ("global_confidence", DecodeConfig(policy="global_confidence", steps=steps)),
+                           ("semi_ar (block 32)", DecodeConfig(policy="semi_ar", steps=steps, block_length=32))):
+        out = bench.run(config, batch32)
+        to_plan = np.asarray(out.steps_to_trajectory)
+        print(f"  {label:15s} {name:34s} mean {to_plan.mean():5.2f}  min {to_plan.min():2d}  max {to_plan.max():2d}"
+              f"  of {int(np.asarray(out.total_steps).max())} total")
 
-  if not args.skip_torch:
+  if 3 in sections:
+    long = Bench(mid_setup(condition=1000))
+    batch = make_batch(long.setup, 2, seed=2)
+    plan = DecodeConfig(policy="action_priority", steps=64, action_steps=6, plan_only=True)
+    cached_plan = dataclasses.replace(plan, prefix_cache=True)
+    times, results = best_times({"exact": lambda: long.run(plan, batch),
+                                 "cached": lambda: long.run(cached_plan, batch)}, args.repeats)
+    agree = float(np.mean(np.asarray(results["exact"].action_codes) == np.asarray(results["cached"].action_codes)))
+    print(f"\n[3] prefix cache, {long.setup.name} (T {long.setup.length}), batch 2, plan-only, 6 action steps: "
+          f"time-to-trajectory exact {times['exact'] * 1e3:.0f} ms, cached {times['cached'] * 1e3:.0f} ms, ratio "
+          f"{times['cached'] / times['exact']:.3f}x; action-token agreement {agree:.1%}")
+    tiny_batch = make_batch(tiny.setup, 64, seed=3)
+    exact_cfg = DecodeConfig(policy="action_priority", steps=16)
+    exact_out = tiny.run(exact_cfg, tiny_batch)
+    target = tiny_batch["action_mask"] | tiny_batch["reasoning_mask"]
+    for refresh in (False, True):
+      cached_out = tiny.run(dataclasses.replace(exact_cfg, prefix_cache=True, prefix_cache_refresh=refresh), tiny_batch)
+      same = np.asarray(exact_out.token_ids)[target] == np.asarray(cached_out.token_ids)[target]
+      same_actions = np.asarray(exact_out.action_codes) == np.asarray(cached_out.action_codes)
+      print(f"    full decode, {tiny.setup.name} (I {tiny.setup.condition}), batch 64, 16 steps, refresh {refresh}: "
+            f"token agreement with the exact decode {same.mean():.1%} (actions {same_actions.mean():.1%})")
+
+  if 4 in sections:
     print("\n[4] whole decode (action_priority, fixed, greedy) against a PyTorch LLaDA-style loop, same weights; "
           "torch at 1 and 2 threads, the speed-up against the faster:")
     for bench, steps_, size, repeats in ((tiny, 8, 1, args.repeats), (tiny, 8, 4, args.repeats),
@@ -289,12 +280,13 @@ def main() -> None:
             f"{times[torch_name] / times['ours']:.2f}x; token agreement {agreement:.1%}")
     torch.set_num_threads(os.cpu_count() or 1)
 
-  print("\n[5] samples/s against batch size (tiny, action_priority, 8 steps, full output):")
-  config = DecodeConfig(policy="action_priority", steps=8)
-  for size in (1, 4, 16, 32, 64):
-    batch = make_batch(tiny.setup, size, seed=5)
-    seconds = best_times({"decode": lambda: tiny.run(config, batch)}, args.repeats)[0]["decode"]
-    print(f"  batch {size:3d}: {seconds * 1e3:7.1f} ms/decode, {size / seconds:8.1f} samples/s")
+  if 5 in sections:
+    print("\n[5] samples/s against batch size (tiny, action_priority, 8 steps, full output):")
+    config = DecodeConfig(policy="action_priority", steps=8)
+    for size in (1, 4, 16, 32, 64):
+      batch = make_batch(tiny.setup, size, seed=5)
+      seconds = best_times({"decode": lambda: tiny.run(config, batch)}, args.repeats)[0]["decode"]
+      print(f"  batch {size:3d}: {seconds * 1e3:7.1f} ms/decode, {size / seconds:8.1f} samples/s")
 
 
 if __name__ == "__main__":

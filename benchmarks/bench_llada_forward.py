@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -25,19 +24,7 @@ from flax import nnx  # noqa: E402
 
 from mvlad_jax.config import LLaDAConfig, LoRAConfig  # noqa: E402
 from mvlad_jax.models.llada import LLaDA  # noqa: E402
-
-
-def interleaved_best_times(fns: dict, repeats: int) -> dict[str, float]:
-  """Best wall time of each function, run in turn ``repeats`` times (so load from other work hits all alike)."""
-  for fn in fns.values():
-    fn()  # warm-up (compilation)
-  best = {name: float("inf") for name in fns}
-  for _ in range(repeats):
-    for name, fn in fns.items():
-      start = time.perf_counter()
-      fn()
-      best[name] = min(best[name], time.perf_counter() - start)
-  return best
+from timing import best_times  # noqa: E402  (benchmarks/timing.py)
 
 
 def forward_flops(c: LLaDAConfig, batch: int, seq: int) -> float:
@@ -88,8 +75,8 @@ def main() -> None:
       return ref(input_ids=torch_ids, attention_mask=zeros).logits
 
   peak_fn, peak_flops = matmul()
-  times = interleaved_best_times({"ours": lambda: forward(state, jax_ids).block_until_ready(),
-                                  "torch": torch_forward, "peak": peak_fn}, args.repeats)
+  times, _ = best_times({"ours": lambda: forward(state, jax_ids).block_until_ready(),
+                          "torch": torch_forward, "peak": peak_fn}, args.repeats)
   ours, theirs, peak = times["ours"], times["torch"], peak_flops / times["peak"]
   want = torch_forward().numpy()
   diff = float(np.abs(np.asarray(forward(state, jax_ids)) - want).max())
