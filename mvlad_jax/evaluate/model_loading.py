@@ -42,7 +42,7 @@ def _load_training_step(workdir: Path, step: int | None, config: Config, mesh: j
   from mvlad_jax.models.mvlad import MVLAD
   from mvlad_jax.train.checkpoint import RunCheckpoints
   from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
-  from mvlad_jax.train.state import abstract_train_state
+  from mvlad_jax.train.state import abstract_model, abstract_train_state, pure, to_declared
 
   checkpoints = RunCheckpoints(workdir, keep=1, async_save=False)
   try:
@@ -56,4 +56,7 @@ def _load_training_step(workdir: Path, step: int | None, config: Config, mesh: j
     state, _, _ = checkpoints.restore(step, abstract)
   finally:
     checkpoints.close()
-  return nnx.merge(graphdef, state.params, state.frozen)
+  # The state holds fp32 masters of the trainable parameters: the model gets them in its declared dtypes.
+  declared = nnx.split(abstract_model(lambda rngs: MVLAD(config, rngs=rngs), mesh, config.mesh.logical_axis_rules),
+                       trainable_filter(config), ...)[1]
+  return nnx.merge(graphdef, to_declared(state.params, pure(declared)), state.frozen)

@@ -2,7 +2,9 @@
 
 LoRA factors (mvlad_jax.models.lora.LoRAParam) train when LoRA is enabled; TrainConfig.trainable adds groups
 (action_rows, projector, camera_embed, vision, backbone; see mvlad_jax.models.lora.trainable_filter). Everything else
-is frozen: neither differentiated nor held in the optimiser state.
+is frozen: neither differentiated nor held in the optimiser state. The train state holds every trainable parameter
+as a float32 master copy (mvlad_jax.train.state.to_master), so AdamW's moments, kept in the parameter dtype, are
+float32 as well, whatever the model's param_dtype.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ def learning_rate_schedule(config: TrainConfig, total_steps: int) -> optax.Sched
 
 
 def make_optimizer(config: TrainConfig, total_steps: int) -> optax.GradientTransformation:
-  """Global-norm clipping then AdamW (fp32 moments) on the trainable parameters only."""
+  """Global-norm clipping then AdamW on the trainable parameters only (fp32 moments of the fp32 masters)."""
   parts = []
   if config.grad_clip_norm > 0:
     parts.append(optax.clip_by_global_norm(config.grad_clip_norm))

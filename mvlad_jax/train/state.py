@@ -1,5 +1,10 @@
 """The train state (step, trainable parameters, frozen parameters, optimiser state) and its sharded creation.
 
+Mixed precision rule: every trainable parameter is held in the state as a float32 master copy (so the optimiser's
+moments, which optax keeps in the parameter dtype, are float32 too), whatever its ``param_dtype``; the model casts
+each weight to its compute dtype where it multiplies. Frozen parameters stay in their ``param_dtype``. (A bf16
+master would round away any update below half a unit in the last place: 2e-5 on a weight of 0.03 is lost.)
+
 Creation follows the abstract-init recipe: eval_shape the model under the mesh, read every Variable's logical axis
 names, map them to NamedShardings by MeshConfig's rules, then run the initialiser under jit with those out_shardings,
 so no unsharded copy of the weights ever exists on one device.
@@ -35,6 +40,27 @@ def pure(tree: Any) -> Any:
   """Replaces every nnx Variable in ``tree`` by its value."""
   return jax.tree.map(lambda v: v.get_value() if isinstance(v, nnx.Variable) else v, tree,
                       is_leaf=lambda x: isinstance(x, nnx.Variable))
+
+
+MASTER_DTYPE = jnp.float32
+
+
+def to_master(params: Any) -> Any:
+  """Trainable parameters (pure arrays or ShapeDtypeStructs) as float32 master copies; non-float leaves unchanged."""
+
+  def one(x):
+    if not jnp.issubdtype(x.dtype, jnp.floating) or x.dtype == MASTER_DTYPE:
+      return x
+    if isinstance(x, jax.ShapeDtypeStruct):
+      return jax.ShapeDtypeStruct(x.shape, MASTER_DTYPE, sharding=x.sharding)
+    return x.astype(MASTER_DTYPE)
+
+  return jax.tree.map(one, params)
+
+
+def to_declared(params: Any, declared: Any) -> Any:
+  """Master copies cast back to the dtypes the model declares (``declared``: the same tree, arrays or structs)."""
+  return jax.tree.map(lambda x, d: x.astype(d.dtype) if x.dtype != d.dtype else x, params, declared)
 
 
 def variable_axes(variable: nnx.Variable) -> tuple[str | None, ...] | None:
@@ -79,16 +105,17 @@ def abstract_train_state(model_factory, trainable, tx: optax.GradientTransformat
   model = abstract_model(model_factory, mesh, rules)
   graphdef, params, frozen = nnx.split(model, trainable, ...)
   param_shardings = tree_shardings(params, mesh, rules)
+  master = to_master(pure(params))
   with activate(mesh, rules):
-    opt_state = jax.eval_shape(tx.init, pure(params))
+    opt_state = jax.eval_shape(tx.init, master)
   # Optimiser moments mirror the params' tree: shard them like the parameters they track; scalars are replicated.
   replicated = NamedSharding(mesh, PartitionSpec())
-  params_def = jax.tree.structure(pure(params))
+  params_def = jax.tree.structure(master)
   opt_shardings = jax.tree.map(
       lambda sub: param_shardings if jax.tree.structure(sub) == params_def else jax.tree.map(lambda _: replicated, sub),
       opt_state, is_leaf=lambda x: jax.tree.structure(x) == params_def or not jax.tree.leaves(x) or
       isinstance(x, jax.ShapeDtypeStruct))
-  abstract = TrainState(step=jax.ShapeDtypeStruct((), jnp.int32), params=pure(params), frozen=pure(frozen),
+  abstract = TrainState(step=jax.ShapeDtypeStruct((), jnp.int32), params=master, frozen=pure(frozen),
                         opt_state=opt_state)
   shardings = TrainState(step=replicated, params=param_shardings, frozen=tree_shardings(frozen, mesh, rules),
                          opt_state=opt_shardings)
@@ -104,7 +131,7 @@ def init_train_state(model_factory, trainable, tx: optax.GradientTransformation,
   def init() -> TrainState:
     model = model_factory(nnx.Rngs(seed))
     _, params, frozen = nnx.split(model, trainable, ...)
-    params, frozen = pure(params), pure(frozen)
+    params, frozen = to_master(pure(params)), pure(frozen)
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, frozen=frozen, opt_state=tx.init(params))
 
   with activate(mesh, rules):
