@@ -228,7 +228,7 @@ def main() -> None:
     print(f"\n[2] forward passes until the trajectory is complete (batch 32, {steps} steps, 6 actions + 64 reasoning):")
     batch32 = make_batch(mid.setup, 32, seed=1)
     for bench, label in ((mid, "random weights"), (Bench(mid_setup(), text_head_scale=4.0), "text head x4")):
-      for name, config in (("action_priority (proportional)", full),
+      for name, config in (("action_priority (proportional)", dataclasses.replace(full, action_steps=-1)),
                            ("action_priority (action_steps=3)", dataclasses.replace(full, action_steps=3)),
                            ("global_confidence", DecodeConfig(policy="global_confidence", steps=steps)),
                            ("semi_ar (block 32)", DecodeConfig(policy="semi_ar", steps=steps, block_length=32))):

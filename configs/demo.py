@@ -32,5 +32,5 @@ def get_config() -> C.Config:
       # One action token per step (action_steps = N_a): each waypoint is decoded seeing the ones already fixed. The
       # proportional share (8 steps x 6 / 46 targets = 1 step) unmasks all six at once, independently, and measured
       # 3.98 m at 3 s against 3.48 m for the same weights (docs/benchmarks.md, "Demo").
-      decode=dataclasses.replace(base.decode, steps=8, action_steps=6, batch_size=16),
+      decode=dataclasses.replace(base.decode, steps=8, action_steps=6, batch_size=16),  # 6 = the default now (0)
   )

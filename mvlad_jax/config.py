@@ -207,7 +207,10 @@ class TrainConfig:
 class DecodeConfig:
   policy: str = "action_priority"  # action_priority | global_confidence | semi_ar
   steps: int = 16  # denoising steps over all target positions
-  action_steps: int = 0  # steps reserved for the actions under action_priority (0 = proportional share)
+  # Steps reserved for the actions under action_priority: 0 = one per action token (the default, every stage: the
+  # most confident action is fixed first, each seeing those already fixed); -1 = a share of `steps` proportional to
+  # the actions' share of the targets (with stage 2's 6 + 128 targets and 32 steps: 1 step, all six at once).
+  action_steps: int = 0
   block_length: int = 32  # semi_ar only
   schedule: str = "fixed"  # fixed (tokens per step from LLaDA's schedule) | threshold (Fast-dLLM)
   threshold: float = 0.9

@@ -136,8 +136,9 @@ def validate_config(config: DecodeConfig) -> None:
     raise ConfigError(f"decode.schedule must be one of {', '.join(SCHEDULES)}, got {config.schedule!r}")
   if config.steps < 1:
     raise ConfigError(f"decode.steps must be >= 1, got {config.steps}")
-  if config.action_steps < 0:
-    raise ConfigError(f"decode.action_steps must be >= 0, got {config.action_steps}")
+  if config.action_steps < -1:
+    raise ConfigError(f"decode.action_steps must be >= -1 (-1 proportional share, 0 one step per action token), got "
+                      f"{config.action_steps}")
   if config.block_length < 1:
     raise ConfigError(f"decode.block_length must be >= 1, got {config.block_length}")
   if not 0.0 <= config.threshold <= 1.0:
@@ -158,7 +159,9 @@ def make_plan(action_mask: jax.Array, reasoning_mask: jax.Array, config: DecodeC
     has_reasoning = num_targets > num_actions
     if config.action_steps > 0:
       first = jnp.full_like(num_actions, config.action_steps)
-    else:  # proportional share of the steps, rounded half up, leaving the reasoning at least one
+    elif config.action_steps == 0:  # the default: one step per action token, most confident first (the paper)
+      first = jnp.maximum(num_actions, 1)
+    else:  # -1: proportional share of the steps, rounded half up, leaving the reasoning at least one
       first = (steps * num_actions + num_targets // 2) // jnp.maximum(num_targets, 1)
       first = jnp.where(has_reasoning, jnp.clip(first, 1, jnp.maximum(steps - 1, 1)), steps)
     later = jnp.maximum(steps - first, 1)
@@ -172,6 +175,21 @@ def make_plan(action_mask: jax.Array, reasoning_mask: jax.Array, config: DecodeC
     first = later = jnp.maximum(steps // jnp.maximum(num_blocks, 1), 1)
   return DecodePlan(target_mask=target_mask, action_mask=action_mask, stage_of_position=stage,
                     first_stage_steps=first.astype(jnp.int32), later_stage_steps=later.astype(jnp.int32))
+
+
+def action_step_budget(config: DecodeConfig, num_actions: int, num_reasoning: int) -> int:
+  """Forward passes the fixed schedule gives the action tokens of one sample with ``num_actions`` action and
+  ``num_reasoning`` reasoning targets: make_plan's budget of the stage(s) holding the actions, capped as decode_step
+  caps it (no step is empty). Under global_confidence the actions share every step with the reasoning."""
+  action_mask = jnp.zeros((1, num_actions + num_reasoning), bool).at[0, :num_actions].set(True)
+  plan = make_plan(action_mask, ~action_mask, config)
+  stages = [int(g) for g in jnp.unique(plan.stage_of_position[0][action_mask[0]])]
+  total = 0
+  for g in stages:
+    size = int(jnp.sum(plan.target_mask[0] & (plan.stage_of_position[0] == g)))
+    budget = int(plan.first_stage_steps[0] if g == 0 else plan.later_stage_steps[0])
+    total += min(max(budget, 1), max(size, 1))
+  return total
 
 
 def _first_argmax(x: jax.Array, top: jax.Array) -> jax.Array:

@@ -48,6 +48,8 @@ def _stage_budgets(stages: dict[int, int], action: np.ndarray, config) -> dict[i
     num_actions = sum(1 for p in stages if action[p])
     if config.action_steps > 0:
       first = config.action_steps
+    elif config.action_steps == 0:
+      first = max(num_actions, 1)
     elif num_targets == num_actions:
       first = config.steps
     else:
