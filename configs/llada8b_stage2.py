@@ -15,4 +15,7 @@ def get_config() -> C.Config:
   stage1 = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(stage1)
   base = stage1.get_config()
-  return dataclasses.replace(base, name="llada8b_stage2", train=dataclasses.replace(base.train, stage=2))
+  # The stage-2 mix, explicit: one nuScenes-QA question per drive keyframe (config.py, DataConfig), so about half
+  # of each batch plans and explains (Nu-X) and half answers; 8 epochs count over the ~28k drive keyframes.
+  data = dataclasses.replace(base.data, use_qa=True, max_qa_per_keyframe=1)
+  return dataclasses.replace(base, name="llada8b_stage2", data=data, train=dataclasses.replace(base.train, stage=2))

@@ -142,7 +142,11 @@ class DataConfig:
   # Training uses only keyframes with all future steps valid (the rest are counted); evaluation may keep them all.
   require_full_future: bool = True
   use_qa: bool = True  # stage 2 mixes nuScenes-QA samples (task 1) in when the prepared split has them
-  max_qa_per_keyframe: int = 0  # 0 = every matched question; real nuScenes-QA has ~13 per keyframe (QA would dominate)
+  # The stage-2 mix: nuScenes-QA questions per drive keyframe (the first ones of each keyframe, in file order);
+  # 0 = every matched question. Default 1, about one question per drive sample: real nuScenes-QA has ~13 a
+  # keyframe, so 0 makes stage 2 ~93% QA (~377k questions against ~28k keyframes) and starves the planning and
+  # Nu-X targets the paper's stage 2 is for. Epochs count over drive keyframes either way (train.loop.total_steps).
+  max_qa_per_keyframe: int = 1
   # Synthetic world used when prepared_dir is missing (tiny configs, demo, tests).
   synth_if_missing: bool = False
   synth_scenes: int = 40
@@ -182,7 +186,7 @@ class MeshConfig:
 class TrainConfig:
   stage: int = 1  # 1: action-centric warm-up (no reasoning); 2: joint VLA
   steps: int = 1000
-  epochs: int = 0  # > 0 overrides steps with epochs * (dataset size // global batch)
+  epochs: int = 0  # > 0 overrides steps with epochs * (drive keyframes // global batch); QA shares those steps
   global_batch_size: int = 32
   grad_accum_steps: int = 1
   learning_rate: float = 2e-4

@@ -88,17 +88,11 @@ def variant_config(config: Config, variant: str, stage: int, steps: int, init: s
 
 
 def _train_run(config: Config, workdir: Path, progress: bool) -> float:
-  from mvlad_jax.data.pipeline import PreparedSource, builder_from_config, make_dataset
-  from mvlad_jax.train.cli import PipelineBatches
-  from mvlad_jax.train.loop import train
+  """One run through train_from_config, the function `mvlad train` runs (the same config counts the same steps)."""
+  from mvlad_jax.train.cli import train_from_config
 
-  data = config.data
-  source = PreparedSource(data.prepared_dir, data.train_split, stage=config.train.stage,
-                          require_full_future=data.require_full_future, use_qa=data.use_qa,
-                          max_qa_per_keyframe=data.max_qa_per_keyframe)
-  dataset = make_dataset(config, data.train_split, builder_from_config(config), train=True)
   start = time.perf_counter()
-  train(config, workdir, PipelineBatches(dataset), dataset_size=len(source), progress=progress)
+  train_from_config(config, workdir, progress=progress)
   return time.perf_counter() - start
 
 

@@ -53,16 +53,20 @@ class RunResult:
   last_metrics: dict[str, float]
 
 
-def total_steps(config: Config, dataset_size: int | None) -> int:
-  """train.steps, or train.epochs * (dataset_size // global_batch_size) when epochs > 0."""
+def total_steps(config: Config, drive_keyframes: int | None) -> int:
+  """train.steps, or train.epochs * (drive_keyframes // global_batch_size) when epochs > 0.
+
+  An epoch counts over the drive keyframes the stage trains on (in stage 2, those with Nu-X text), not over every
+  sample: the stage-2 QA questions (data.max_qa_per_keyframe) share those steps' batches rather than lengthening
+  the epoch, so an 8-epoch stage 2 takes as many steps as an 8-epoch stage 1 (the paper: ~9 h each)."""
   if config.train.epochs <= 0:
     return config.train.steps
-  if not dataset_size:
-    raise ConfigError("train.epochs > 0 needs the dataset size, which the data pipeline did not report")
-  per_epoch = dataset_size // config.train.global_batch_size
+  if not drive_keyframes:
+    raise ConfigError("train.epochs > 0 needs the number of drive keyframes, which the data pipeline did not report")
+  per_epoch = drive_keyframes // config.train.global_batch_size
   if per_epoch == 0:
     raise ConfigError(f"train.global_batch_size {config.train.global_batch_size} exceeds the dataset "
-                      f"({dataset_size} samples)")
+                      f"({drive_keyframes} drive keyframes)")
   return config.train.epochs * per_epoch
 
 
@@ -111,7 +115,8 @@ class MetricsLog:
 def train(config: Config, workdir: str | Path, batches: BatchIterator, *, dataset_size: int | None = None,
           token_region_length: int | None = None, progress: bool = True,
           model_factory: Callable | None = None) -> RunResult:
-  """Trains ``config`` in ``workdir`` on ``batches`` (local rows of each global batch), resuming if possible."""
+  """Trains ``config`` in ``workdir`` on ``batches`` (local rows of each global batch), resuming if possible.
+  ``dataset_size`` is the number of drive keyframes (what train.epochs counts, see total_steps)."""
   workdir = Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   steps = total_steps(config, dataset_size)
