@@ -101,6 +101,14 @@ class ActionConfig:
   mode: str = "waypoint"  # waypoint | displacement (the paper's ablation)
   codebook_path: str = ""  # CODEBOOK.npz from `mvlad codebook build`
   embedding_path: str = ""  # E.npz from `mvlad codebook embed`; "" = random init of the action rows
+  # How E's rows are scaled when they replace the fresh action rows (after init and init_checkpoint, before step 1):
+  # text_rows = shifted and scaled so their entries have the mean and std of the (frozen) text embedding rows, which
+  # the backbone was trained to read; none = as trained (E's scale is arbitrary: its losses are scale-free or
+  # set by the decoder, so raw rows can be orders of magnitude off the text rows).
+  embedding_scale: str = "text_rows"
+  # Also start the output rows (the action head's columns) from E, scaled to the text head's statistics; False = the
+  # head's random init.
+  output_rows_from_embeddings: bool = False
   # Geometry-aware embedding pre-training.
   embed_dim: int = 0  # 0 = d_model
   embed_steps: int = 2000
@@ -264,7 +272,25 @@ def load_config(path: str | Path, overrides: typing.Sequence[str] = ()) -> Confi
     raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, not mvlad_jax.config.Config")
   config = apply_overrides(config, overrides)
   check_local_paths(config)
+  check_values(config)
   return config
+
+
+EMBEDDING_SCALES = ("text_rows", "none")
+
+
+def check_values(config: Config) -> None:
+  """The cross-field checks a config file must pass at load time (ConfigError naming the field)."""
+  if config.model.extra_vocab_size > config.action.num_codes:
+    raise ConfigError(f"model.extra_vocab_size {config.model.extra_vocab_size} exceeds action.num_codes "
+                      f"{config.action.num_codes}: the rows past the codebook have no code (the decoder could choose "
+                      "one, and dequantize would clip it silently); set them equal")
+  if config.action.embedding_scale not in EMBEDDING_SCALES:
+    raise ConfigError(f"action.embedding_scale must be one of {', '.join(EMBEDDING_SCALES)}, got "
+                      f"{config.action.embedding_scale!r}")
+  if config.data.max_qa_per_keyframe < 0:
+    raise ConfigError(f"data.max_qa_per_keyframe must be >= 0 (0 = every question), got "
+                      f"{config.data.max_qa_per_keyframe}")
 
 
 def check_local_paths(obj: Any, prefix: str = "") -> None:

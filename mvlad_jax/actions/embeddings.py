@@ -223,3 +223,20 @@ def load_action_embeddings(path: str | Path, d_model: int, *, num_codes: int | N
   if target_std is not None:
     table = table * (target_std / max(float(table.std()), 1e-12))
   return table.astype(np.float32)
+
+
+def match_statistics(rows: np.ndarray, mean: float, std: float) -> np.ndarray:
+  """``rows`` shifted and scaled (one scalar each, so distances keep their ratios) to entries of this mean and std."""
+  rows = np.asarray(rows, np.float64)
+  return ((rows - rows.mean()) * (std / max(float(rows.std()), 1e-12)) + mean).astype(np.float32)
+
+
+def initial_action_rows(action, d_model: int, text_stats: tuple[float, float] | None) -> np.ndarray:
+  """The action rows float32 [num_codes, d_model] that E.npz (``action.embedding_path``) gives: as trained, or
+  (``action.embedding_scale`` = text_rows) matched to ``text_stats`` = (mean, std) of the rows they sit beside."""
+  rows = load_action_embeddings(action.embedding_path, d_model, num_codes=action.num_codes)
+  if action.embedding_scale == "text_rows":
+    if text_stats is None:
+      raise DataError(f"{action.embedding_path}: action.embedding_scale=text_rows needs the text rows' statistics")
+    rows = match_statistics(rows, *text_stats)
+  return rows

@@ -4,7 +4,8 @@ The full sequence is [vision (cameras * tokens_per_camera); token region], where
 mvlad_jax.data.sequences (instruction slot, action tokens, reasoning tokens). Vision tokens are projected embeddings
 prepended inside ``hidden`` and always attended; the token region follows its attention_mask. Action tokens are
 ids vocab_size + code: their embedding rows (``backbone.extra_embed``) start from the geometry-aware embeddings
-E.npz when ``action.embedding_path`` is set, and their logits come from the action rows of the output head
+E.npz when ``action.embedding_path`` is set (overlaid after init by the training loop), and their logits come from
+the action rows of the output head
 (``backbone.extra_head``). With ``vision.enabled`` False the model is vision-blind: the token region alone.
 """
 
@@ -14,7 +15,6 @@ from typing import Mapping
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx
 
 from mvlad_jax.config import Config
@@ -26,9 +26,10 @@ from mvlad_jax.models.vision import MultiCameraEncoder, tokens_per_camera
 
 def check_config(config: Config) -> None:
   """The model-level consistency checks that no single section can make."""
-  if config.model.extra_vocab_size < config.action.num_codes:
-    raise ConfigError(f"model.extra_vocab_size {config.model.extra_vocab_size} is smaller than action.num_codes "
-                      f"{config.action.num_codes}: every action code needs an embedding row")
+  if config.model.extra_vocab_size != config.action.num_codes:
+    raise ConfigError(f"model.extra_vocab_size {config.model.extra_vocab_size} differs from action.num_codes "
+                      f"{config.action.num_codes}: every action code needs an embedding row, and a row without a code "
+                      "could be decoded and silently clipped")
 
 
 def num_vision_tokens(config: Config) -> int:
@@ -46,17 +47,8 @@ class MVLAD(nnx.Module):
     self.config = config
     self.vision = MultiCameraEncoder(config.vision, config.model.d_model, rngs=rngs) if config.vision.enabled else None
     self.backbone = LLaDA(config.model, config.lora, rngs=rngs)
-    if config.action.embedding_path:
-      self._init_action_rows(config)
-
-  def _init_action_rows(self, config: Config) -> None:
-    from mvlad_jax.actions.embeddings import load_action_embeddings
-    rows = np.asarray(load_action_embeddings(config.action.embedding_path, config.model.d_model), np.float32)
-    if rows.shape != (config.action.num_codes, config.model.d_model):
-      raise ConfigError(f"{config.action.embedding_path}: action embeddings have shape {rows.shape}, expected "
-                        f"({config.action.num_codes}, {config.model.d_model}) (action.num_codes, model.d_model)")
-    table = self.backbone.extra_embed[...]  # [extra_vocab_size, d]; rows past num_codes keep their random init
-    self.backbone.extra_embed[...] = table.at[:rows.shape[0]].set(jnp.asarray(rows, table.dtype))
+    # E.npz (action.embedding_path) is not read here: construction runs under nnx.eval_shape and jit. The training
+    # loop overlays it after init (mvlad_jax.train.state.overlay_action_embeddings), as init_checkpoint's weights are.
 
   def hidden(self, batch: Mapping[str, jax.Array]) -> jax.Array:
     """float32 hidden states over the token region [b, T, d].

@@ -30,7 +30,8 @@ from mvlad_jax.train import flops
 from mvlad_jax.train.checkpoint import RunCheckpoints
 from mvlad_jax.train.init_from import init_from
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
-from mvlad_jax.train.state import abstract_train_state, count_parameters, init_train_state
+from mvlad_jax.train.state import (abstract_train_state, action_row_arrays, count_parameters, init_train_state,
+                                   overlay_action_embeddings)
 from mvlad_jax.train.step import global_batch, make_train_step
 
 
@@ -130,9 +131,11 @@ def train(config: Config, workdir: str | Path, batches: BatchIterator, *, datase
   latest = checkpoints.latest_step()
   if latest is None:
     graphdef, state, shardings = init_train_state(factory, trainable, tx, mesh, rules, config.train.seed)
+    fresh_rows = action_row_arrays(state)
     if config.train.init_checkpoint:
       _, abstract, _ = abstract_train_state(factory, trainable, tx, mesh, rules)
       state = init_from(config.train.init_checkpoint, state, abstract, tx, mesh)
+    state = overlay_action_embeddings(config, state, fresh_rows)  # E.npz after the weights it is scaled to
     start = 0
     if jax.process_index() == 0:
       atomic_write_text(metrics_path, "")

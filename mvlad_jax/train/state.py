@@ -22,6 +22,7 @@ import optax
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from mvlad_jax.errors import ConfigError
 from mvlad_jax.sharding import activate, logical_to_spec
 
 
@@ -137,6 +138,58 @@ def init_train_state(model_factory, trainable, tx: optax.GradientTransformation,
   with activate(mesh, rules):
     state = jax.jit(init, out_shardings=shardings)()
   return graphdef, state, shardings
+
+
+def _named_leaves(state: TrainState) -> dict[str, tuple[str, Any]]:
+  """'backbone/extra_embed' -> ('params' | 'frozen', array) for every parameter of the state."""
+  out = {}
+  for part in ("params", "frozen"):
+    for path, leaf in jax.tree_util.tree_flatten_with_path(getattr(state, part))[0]:
+      out["/".join(str(getattr(k, "key", getattr(k, "name", k))) for k in path)] = (part, leaf)
+  return out
+
+
+ACTION_ROWS = {"backbone/extra_embed": "backbone/text_embed", "backbone/extra_head": "backbone/lm_head"}
+
+
+def action_row_arrays(state: TrainState) -> dict[str, Any]:
+  """The action-row arrays of a state (to tell, after init_from, whether a checkpoint replaced them)."""
+  leaves = _named_leaves(state)
+  return {name: leaves[name][1] for name in ACTION_ROWS if name in leaves}
+
+
+def overlay_action_embeddings(config, state: TrainState, fresh: dict[str, Any] | None = None) -> TrainState:
+  """``state`` with the action rows started from E.npz (action.embedding_path): the input rows always, the output
+  rows (the action head's columns, transposed) when action.output_rows_from_embeddings; each scaled to its text
+  neighbour's statistics under action.embedding_scale = text_rows. Rows that are no longer the ``fresh`` arrays
+  (a checkpoint replaced them, e.g. stage 1 for stage 2) are kept. Runs after init, outside any trace."""
+  from mvlad_jax.actions.embeddings import initial_action_rows
+
+  if not config.action.embedding_path:
+    return state
+  leaves = _named_leaves(state)
+  targets = ["backbone/extra_embed"] + (["backbone/extra_head"] if config.action.output_rows_from_embeddings else [])
+  replaced = {"params": {}, "frozen": {}}
+  for name in targets:
+    part, leaf = leaves[name]
+    if fresh is not None and leaf is not fresh.get(name):
+      print(f"mvlad train: {name} comes from train.init_checkpoint; {config.action.embedding_path} not applied to it")
+      continue
+    text = leaves[ACTION_ROWS[name]][1]
+    stats = (float(jnp.mean(text.astype(jnp.float32))), float(jnp.std(text.astype(jnp.float32))))
+    rows = initial_action_rows(config.action, config.model.d_model, stats)  # [codes, d]
+    table = rows if name.endswith("extra_embed") else rows.T  # extra_head is [d, codes]
+    if table.shape != leaf.shape:
+      raise ConfigError(f"{config.action.embedding_path}: action rows {table.shape} do not fit {name} {leaf.shape}")
+    replaced[part][name] = jax.device_put(jnp.asarray(table, leaf.dtype), leaf.sharding)
+
+  def swap(part):
+    def one(path, leaf):
+      name = "/".join(str(getattr(k, "key", getattr(k, "name", k))) for k in path)
+      return replaced[part].get(name, leaf)
+    return jax.tree_util.tree_map_with_path(one, getattr(state, part))
+
+  return state.replace(params=swap("params"), frozen=swap("frozen"))
 
 
 def count_parameters(state: TrainState) -> tuple[int, int]:

@@ -78,13 +78,26 @@ def test_missing_images_is_a_data_error(config, model):
 
 @pytest.mark.parametrize("dim", [64, 16])
 def test_action_rows_start_from_geometry_aware_embeddings(config, tmp_path, dim):
+  import jax
+
   from mvlad_jax.actions.embeddings import save_action_embeddings
+  from mvlad_jax.sharding import make_mesh
+  from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
+  from mvlad_jax.train.state import init_train_state, overlay_action_embeddings
+
   rng = np.random.default_rng(4)
   rows = rng.normal(size=(config.action.num_codes, dim)).astype(np.float32)
   projection = None if dim == config.model.d_model else rng.normal(size=(dim, config.model.d_model)).astype(np.float32)
   path = tmp_path / "E.npz"
   save_action_embeddings(path, rows, projection, {"test": True})
-  seeded = _build(dataclasses.replace(config, action=dataclasses.replace(config.action, embedding_path=str(path))))
+  seeded_config = dataclasses.replace(config, action=dataclasses.replace(config.action, embedding_path=str(path),
+                                                                         embedding_scale="none"))
+  mesh = make_mesh(seeded_config.mesh, jax.devices()[:1])
+  graphdef, state, _ = init_train_state(lambda rngs: MVLAD(seeded_config, rngs=rngs), trainable_filter(seeded_config),
+                                        make_optimizer(seeded_config.train, 10), mesh,
+                                        seeded_config.mesh.logical_axis_rules, seed=0)
+  state = overlay_action_embeddings(seeded_config, state)
+  seeded = nnx.merge(graphdef, state.params, state.frozen)
   expected = rows if projection is None else rows @ projection
   np.testing.assert_allclose(np.asarray(seeded.backbone.extra_embed[...]), expected, rtol=1e-5, atol=1e-5)
   # The action ids read those rows.
