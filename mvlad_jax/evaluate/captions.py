@@ -2,7 +2,10 @@
 
 The COCO caption protocol (Hint-AD / Nu-X): both sides are tokenised by the Stanford PTBTokenizer (lower case,
 punctuation removed), then Bleu(4) ("closest" reference length), Meteor 1.5, Rouge-L and CIDEr-D score the corpus.
-Narration and reasoning are scored separately, each against its single Nu-X reference. Scores are pycocoevalcap's raw
+Narration and reasoning are scored separately, each against its single Nu-X reference, and together: the
+``explanation_*`` keys score the whole explanation (narration and reasoning joined by a space, without the
+"Narration:" / "Reasoning:" headers, which would match for free) against the joined reference: the one CIDEr /
+BLEU-4 / METEOR / ROUGE-L set the paper reports for Nu-X (docs/reproducing.md). Scores are pycocoevalcap's raw
 values (fractions in [0, 1]; CIDEr on its own scale); papers usually print them x100.
 
 pycocoevalcap's Bleu prints its statistics to stdout and Meteor starts a Java process (~7 s); ``CaptionScorer`` keeps
@@ -28,6 +31,11 @@ _EXPLANATION = re.compile(r"^\s*narration\s*:\s*(?P<narration>.*?)\s*(?:reasonin
 def format_explanation(narration: str, reasoning: str) -> str:
   """The Nu-X target text: "Narration: ... Reasoning: ..."."""
   return f"Narration: {narration.strip()} Reasoning: {reasoning.strip()}"
+
+
+def joined_explanation(narration: str, reasoning: str) -> str:
+  """The whole explanation as one caption (what the combined Nu-X score compares): narration, space, reasoning."""
+  return " ".join(part.strip() for part in (narration, reasoning) if part.strip())
 
 
 def split_explanation(text: str) -> tuple[str, str]:
@@ -104,12 +112,18 @@ class CaptionScorer:
     """Nu-X scores: references token -> {"narration", "reasoning"}, explanations token -> generated text.
 
     The generated text is split by ``split_explanation``; tokens without an explanation are an error. Returns
-    {narration_bleu_4, ..., reasoning_cider, num_explanations}.
+    {narration_bleu_4, ..., reasoning_cider, explanation_bleu_1, ..., explanation_cider, num_explanations}.
     """
     out: dict[str, Any] = {}
-    for part_index, part in enumerate(NUX_PARTS):
-      part_references = {token: entry[part] for token, entry in references.items()}
-      part_candidates = {token: split_explanation(text)[part_index] for token, text in explanations.items()}
+    split = {token: split_explanation(text) for token, text in explanations.items()}
+    for part in NUX_PARTS + ("explanation",):
+      if part == "explanation":
+        part_references = {token: joined_explanation(entry["narration"], entry["reasoning"])
+                           for token, entry in references.items()}
+        part_candidates = {token: joined_explanation(*parts) for token, parts in split.items()}
+      else:
+        part_references = {token: entry[part] for token, entry in references.items()}
+        part_candidates = {token: parts[NUX_PARTS.index(part)] for token, parts in split.items()}
       for name, value in self.score(part_references, part_candidates).items():
         if name != "num_captions":
           out[f"{part}_{name}"] = value

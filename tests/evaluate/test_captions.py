@@ -65,8 +65,15 @@ def scores(shared_data):
   parts = {"narration": {"t1": NUX_REFERENCES["t1"]["narration"], "t2": "the car stops behind a truck.",
                          "t3": "the ego car turns right"},
            "reasoning": {"t1": NUX_REFERENCES["t1"]["reasoning"], "t2": "since the light is red.", "t3": ""}}
+  # The combined score: the whole explanation, hand-joined (no headers), against the joined reference.
+  parts["explanation"] = {"t1": NUX_REFERENCES["t1"]["narration"] + " " + NUX_REFERENCES["t1"]["reasoning"],
+                          "t2": "the car stops behind a truck. since the light is red.",
+                          "t3": "the ego car turns right"}
   for part, part_candidates in parts.items():
-    part_references = {token: entry[part] for token, entry in NUX_REFERENCES.items()}
+    if part == "explanation":
+      part_references = {token: f"{entry['narration']} {entry['reasoning']}" for token, entry in NUX_REFERENCES.items()}
+    else:
+      part_references = {token: entry[part] for token, entry in NUX_REFERENCES.items()}
     for name, value in _coco_reference(meteor, part_references, part_candidates).items():
       nux_reference[f"{part}_{name}"] = value
   result = {"drivelm": ours, "drivelm_reference": _coco_reference(meteor, references, candidates), "nux": nux,
@@ -88,6 +95,14 @@ def test_nux_narration_and_reasoning_scored_separately(scores):
     assert scores["nux"][name] == pytest.approx(value, rel=1e-9, abs=1e-12), name
   assert scores["nux"]["num_explanations"] == 3
   assert scores["nux"]["narration_bleu_1"] > scores["nux"]["reasoning_bleu_1"]  # t3 has no reasoning at all
+
+
+def test_nux_combined_score_over_the_whole_explanation(scores):
+  """The paper's one Nu-X set: explanation_* (checked against pycocoevalcap above) differs from either part."""
+  nux = scores["nux"]
+  for name in ("bleu_4", "meteor", "rouge_l", "cider"):
+    assert nux[f"explanation_{name}"] == pytest.approx(scores["nux_reference"][f"explanation_{name}"], rel=1e-9)
+    assert nux[f"explanation_{name}"] not in (nux[f"narration_{name}"], nux[f"reasoning_{name}"]), name
 
 
 def test_identical_captions_score_full_marks(scores):
