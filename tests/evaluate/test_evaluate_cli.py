@@ -61,8 +61,9 @@ def test_evaluate_writes_every_metric_and_rescoring_agrees(setup, capsys):
   centroids = np.stack(np.meshgrid(np.linspace(0, 30, 8), np.linspace(-6, 6, 8), indexing="ij"), -1).reshape(-1, 2)
   points = np.asarray(list(predictions.values())).reshape(-1, 2)
   assert np.min(np.linalg.norm(points[:, None] - centroids[None], axis=-1), axis=1).max() < 1e-5
-  for key in ("collision_cumulative_3s", "narration_bleu_4", "reasoning_cider", "qa_accuracy_all", "qa_accuracy_h0",
-              "time_to_trajectory_median_s", "time_to_full_output_p90_s", "samples_per_second"):
+  for key in ("collision_cumulative_3s", "narration_bleu_4", "reasoning_cider", "explanation_cider",
+              "qa_accuracy_all", "qa_accuracy_h0", "time_to_trajectory_median_s", "time_to_full_output_p90_s",
+              "samples_per_second"):
     assert metrics[key] is not None, key
   assert metrics["qa_num_all"] == len(Store(tmp / "prepared" / "val.qa.store")) == 6
   assert 0 < metrics["mean_steps_to_trajectory"] < metrics["mean_total_steps"]
