@@ -43,6 +43,26 @@ _REQUIRED_LLADA = {
 _REQUIRED_LLAMA = {"hidden_act": "silu", "tie_word_embeddings": False, "attention_bias": False, "mlp_bias": False,
                    "rope_scaling": None}
 
+# Fields a config.json must state because LLaDA-8B's value (what we would assume) differs from the default of the
+# code that would otherwise read the file: LLaDA's configuration_llada.py (OLMo's ModelConfig) for the original
+# layout, transformers' LlamaConfig for the llama layout. Field -> (LLaDA-8B's value, that code's default).
+_MUST_STATE_LLADA = {
+    "rope_theta": (500000.0, 10000.0), "layer_norm_type": ("rms", "default (LayerNorm)"),
+    "weight_tying": (False, True), "include_bias": (False, True), "block_type": ("llama", "sequential"),
+    "activation_type": ("silu", "swiglu"), "rope": (True, False),
+}
+_MUST_STATE_LLAMA = {"rope_theta": (500000.0, 10000.0), "rms_norm_eps": (1e-5, 1e-6)}
+
+
+def check_stated(hf: dict[str, Any], layout: str, where: str) -> None:
+  """A config.json that leaves out a field whose default differs between LLaDA-8B and the official code is refused:
+  filling in LLaDA-8B's value would silently build another model than the official code builds from the same file."""
+  rope = hf.get("rope_parameters") or {}
+  for key, (ours, official) in (_MUST_STATE_LLADA if layout == "llada" else _MUST_STATE_LLAMA).items():
+    if hf.get(key) is None and not (key == "rope_theta" and rope.get("rope_theta") is not None):
+      raise CheckpointError(f"{where}: config.json has no {key!r}, whose default differs between LLaDA-8B ({ours!r}) "
+                            f"and the official modeling code ({official!r}); add it to config.json")
+
 
 def read_hf_config(hf_dir: Path) -> dict[str, Any]:
   path = Path(hf_dir) / "config.json"
@@ -56,6 +76,7 @@ def read_hf_config(hf_dir: Path) -> dict[str, Any]:
 
 def llada_config_from_hf(hf: dict[str, Any], layout: str, where: str) -> tuple[LLaDAConfig, int]:
   """Returns (LLaDAConfig, extra_vocab_size); ``vocab_size`` is the text rows (embedding rows minus extra rows)."""
+  check_stated(hf, layout, where)
   required = _REQUIRED_LLADA if layout == "llada" else _REQUIRED_LLAMA
   for key, want in required.items():
     if key in hf and hf[key] != want and not (want in (False, None) and not hf[key]):
