@@ -81,3 +81,84 @@ def measure_matmul_peak(size: int = 1024, dtype=jnp.float32, seconds: float = 0.
     elapsed = time.perf_counter() - start
     if elapsed >= seconds:
       return 2.0 * size ** 3 * count / elapsed
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The compiled step's own cost (XLA cost analysis) and the time it implies on a target. `mvlad plan-memory` and
+# `mvlad train --dry-run` both report these (mvlad_jax.train.memory_plan.plan).
+
+# Per-chip peak dense bf16 FLOP/s and HBM bandwidth (bytes/s) of each plan-memory target (vendor figures). The cpu
+# target plans for GPUs (memory_plan's docstring), so it is costed on the paper's GPU, the H100 SXM.
+TARGET_PEAKS = {
+    "cpu": ("NVIDIA H100 SXM (the paper's GPU; the cpu target plans for GPUs)", 989e12, 3.35e12),
+    "tpu-v5p": ("TPU v5p", 459e12, 2.765e12),
+    "tpu-v5e": ("TPU v5e", 197e12, 0.819e12),
+    "tpu-v6e": ("TPU v6e", 918e12, 1.64e12),
+}
+# The share of peak a well-tuned LoRA step reaches (an assumption, stated with every estimate; MFU of 30-50% is what
+# large dense training steps reach on these chips).
+ESTIMATE_FRACTION = 0.4
+
+
+def compiled_cost(compiled) -> dict[str, float]:
+  """{"flops", "bytes_accessed"} of one device's program from XLA's cost analysis of a compiled step."""
+  analysis = compiled.cost_analysis()
+  if isinstance(analysis, (list, tuple)):
+    analysis = analysis[0] if analysis else {}
+  analysis = analysis or {}
+  return {"flops": float(analysis.get("flops", 0.0)), "bytes_accessed": float(analysis.get("bytes accessed", 0.0))}
+
+
+def _unrolled_variant(config: Config, backbone_layers: int, vision_layers: int) -> Config:
+  """``config`` with so few layers that every layer is compiled out (no loop), for the cost analysis."""
+  import dataclasses
+
+  model = dataclasses.replace(config.model, num_layers=backbone_layers, scan_layers=False, attention_query_chunk=0)
+  vision = config.vision
+  if vision.enabled:
+    vision = dataclasses.replace(vision, num_layers=vision_layers,
+                                 feature_layer=-1 if vision.feature_layer == -1 else vision_layers)
+  return dataclasses.replace(config, model=model, vision=vision)
+
+
+def step_cost(config: Config, compile_step) -> dict[str, float]:
+  """Per-device FLOPs and bytes accessed of one train step of ``config``, from XLA's cost analysis.
+
+  XLA's cost analysis counts a while loop's body once, whatever its trip count, so a step whose 32 backbone and 26
+  vision layers run under lax.scan would be costed as one layer of each. Instead the step is compiled with every
+  loop unrolled at 1 and 2 layers (backbone and vision tower apart) and the per-layer cost extrapolated linearly:
+  cost = c(1, 1) + (L_backbone - 1) * [c(2, 1) - c(1, 1)] + (L_vision - 1) * [c(1, 2) - c(1, 1)]. The figures
+  include what the compiled program really does (remat recomputation, the optimiser update); ``compile_step(config)``
+  returns the compiled step for the plan's devices.
+  """
+  import jax
+
+  backbone = config.model.num_layers
+  vision = (config.vision.num_layers if config.vision.feature_layer == -1 else config.vision.feature_layer) \
+      if config.vision.enabled else 1
+  scan = jax.lax.scan
+
+  def unrolled_scan(*args, **kwargs):
+    kwargs["unroll"] = True
+    return scan(*args, **kwargs)
+
+  jax.lax.scan = unrolled_scan  # the vision tower's jax.lax.scan, compiled out for these small variants only
+  try:
+    base = compiled_cost(compile_step(_unrolled_variant(config, 1, 1)))
+    more_backbone = compiled_cost(compile_step(_unrolled_variant(config, 2, 1)))
+    more_vision = compiled_cost(compile_step(_unrolled_variant(config, 1, 2))) if config.vision.enabled else base
+  finally:
+    jax.lax.scan = scan
+  return {key: base[key] + (backbone - 1) * (more_backbone[key] - base[key])
+          + (vision - 1) * (more_vision[key] - base[key]) for key in base}
+
+
+def step_time_estimate(per_device_flops: float, per_device_bytes: float, target: str,
+                       fraction: float = ESTIMATE_FRACTION) -> dict[str, object]:
+  """Seconds per step on ``target`` at ``fraction`` of its peak: the larger of the compute time and the memory
+  traffic time (roofline), each at that fraction of the chip's peak FLOP/s and HBM bandwidth."""
+  name, peak, bandwidth = TARGET_PEAKS[target]
+  compute = per_device_flops / (fraction * peak)
+  memory = per_device_bytes / (fraction * bandwidth)
+  return {"estimated_step_seconds": max(compute, memory), "compute_seconds": compute, "memory_seconds": memory,
+          "peak": name, "peak_flops": peak, "peak_bandwidth": bandwidth, "peak_fraction": fraction}

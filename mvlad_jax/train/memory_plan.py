@@ -6,6 +6,11 @@ batch), temporaries, outputs, aliased (donated) bytes and their total. TPU targe
 libtpu's topology description (`pip install ".[tpu]"`), so their figures are the chip's own; the cpu target compiles
 for N virtual CPU devices and is an estimate for GPUs (XLA:CPU keeps some bf16 temporaries in fp32 and schedules for
 latency, not memory, so it tends to over-estimate).
+
+It also reports the step's FLOPs and bytes accessed from XLA's cost analysis of the compiled program
+(mvlad_jax.train.flops.step_cost, which corrects for loops) and the time per step they imply at a stated fraction
+of the target chip's peak (flops.step_time_estimate; the cpu target is costed on an H100). `mvlad train --dry-run`
+reports the same figures through ``plan``.
 """
 
 from __future__ import annotations
@@ -73,13 +78,13 @@ def abstract_batch(config: Config, mesh) -> dict:
           for key, sharding in batch_shardings(config, mesh).items()}
 
 
-def plan(config: Config, devices: list) -> dict:
-  """Compiles the train step for ``devices`` and returns XLA's per-device memory figures (bytes)."""
-  from mvlad_jax.data.sequences import SequenceLayout
-  from mvlad_jax.models.mvlad import MVLAD, num_vision_tokens
+def compile_step(config: Config, devices: list):
+  """(compiled train step, abstract TrainState, mesh) for ``devices``, with abstract state and batch: nothing is
+  materialised."""
   from mvlad_jax.sharding import activate, make_mesh
   from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
-  from mvlad_jax.train.state import abstract_train_state, count_parameters
+  from mvlad_jax.train.state import abstract_train_state
+  from mvlad_jax.models.mvlad import MVLAD
   from mvlad_jax.train.step import make_train_step
 
   mesh = make_mesh(config.mesh, devices)
@@ -87,12 +92,25 @@ def plan(config: Config, devices: list) -> dict:
   steps = max(config.train.steps, 1)
   tx = make_optimizer(config.train, steps)
   trainable = trainable_filter(config)
-  started = time.perf_counter()
   graphdef, abstract, shardings = abstract_train_state(lambda rngs: MVLAD(config, rngs=rngs), trainable, tx, mesh,
                                                        rules)
   step = make_train_step(config, graphdef, trainable, tx, mesh, shardings, steps)
   with activate(mesh, rules):
     compiled = step.lower(abstract, abstract_batch(config, mesh)).compile()
+  return compiled, abstract, mesh
+
+
+def plan(config: Config, devices: list, target: str = "cpu", *, cost: bool = True) -> dict:
+  """Compiles the train step for ``devices`` and returns XLA's per-device memory figures (bytes) and, with
+  ``cost``, the step's FLOPs and bytes accessed from XLA's cost analysis (flops.step_cost) and the time they imply
+  on ``target`` at flops.ESTIMATE_FRACTION of its peak (flops.step_time_estimate)."""
+  from mvlad_jax.data.sequences import SequenceLayout
+  from mvlad_jax.models.mvlad import num_vision_tokens
+  from mvlad_jax.train import flops
+  from mvlad_jax.train.state import count_parameters
+
+  started = time.perf_counter()
+  compiled, abstract, mesh = compile_step(config, devices)
   seconds = time.perf_counter() - started
   memory = compiled.memory_analysis()
   if memory is None:
@@ -101,7 +119,7 @@ def plan(config: Config, devices: list) -> dict:
   outputs, aliased = int(memory.output_size_in_bytes), int(memory.alias_size_in_bytes)
   n_trainable, n_frozen = count_parameters(abstract)
   token_region = SequenceLayout.from_config(config).length
-  return {
+  result = {
       "config": config.name, "devices": len(devices), "device_kind": devices[0].device_kind,
       "mesh": {k: int(v) for k, v in mesh.shape.items()},
       "global_batch_size": config.train.global_batch_size, "grad_accum_steps": config.train.grad_accum_steps,
@@ -113,6 +131,17 @@ def plan(config: Config, devices: list) -> dict:
       "per_device_bytes": arguments + temporaries + outputs - aliased,
       "compile_seconds": round(seconds, 1),
   }
+  if cost:
+    started = time.perf_counter()
+    per_device = flops.step_cost(config, lambda variant: compile_step(variant, devices)[0])
+    result.update({
+        "per_device_step_flops": per_device["flops"], "step_flops": per_device["flops"] * len(devices),
+        "per_device_bytes_accessed": per_device["bytes_accessed"],
+        "model_step_flops": flops.step_flops(config, token_region),
+        **flops.step_time_estimate(per_device["flops"], per_device["bytes_accessed"], target),
+        "cost_compile_seconds": round(time.perf_counter() - started, 1),
+    })
+  return result
 
 
 def format_plan(result: dict, target: str) -> str:
@@ -131,6 +160,16 @@ def format_plan(result: dict, target: str) -> str:
   if target in HBM_BYTES:
     share = result["per_device_bytes"] / HBM_BYTES[target]
     lines.append(f"  {100 * share:.0f}% of the chip's {HBM_BYTES[target] / 2 ** 30:.0f} GiB HBM")
+  if "step_flops" in result:
+    lines += [
+        f"  FLOPs/step  {result['step_flops']:.3e}   (XLA cost analysis, all devices; model FLOPs "
+        f"{result['model_step_flops']:.3e} without remat), {result['per_device_bytes_accessed'] / 1e9:.1f} GB "
+        "accessed per device",
+        f"  time/step   {result['estimated_step_seconds']:.2f} s   at {100 * result['peak_fraction']:.0f}% of the peak of "
+        f"{result['peak']} ({result['peak_flops'] / 1e12:.0f} TFLOP/s bf16, "
+        f"{result['peak_bandwidth'] / 1e12:.2f} TB/s HBM): compute {result['compute_seconds']:.2f} s, memory "
+        f"{result['memory_seconds']:.2f} s",
+    ]
   return "\n".join(lines)
 
 
@@ -141,7 +180,7 @@ def main(args: argparse.Namespace) -> int:
     import jax
     jax.config.update("jax_num_cpu_devices", max(args.devices, 1))
   config = load_config(args.config, args.config_overrides)
-  result = plan(config, target_devices(args.target, args.devices))
+  result = plan(config, target_devices(args.target, args.devices), args.target)
   result["target"] = args.target
   if args.target in HBM_BYTES:
     result["hbm_bytes"] = HBM_BYTES[args.target]
