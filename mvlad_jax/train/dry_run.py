@@ -159,7 +159,8 @@ def format_dry_run(r: dict[str, Any]) -> str:
                  f"{mix['max_qa_per_keyframe']}); excluded {mix['excluded']}")
   epochs = f" = {r['epochs']} epochs x {r['steps_per_epoch']:,} (over drive keyframes)" \
       if r.get("epochs") and r["steps_per_epoch"] is not None else ""
-  total = "unknown" if r["total_steps"] is None else f"{r['total_steps']:,}"
+  total = f"unknown ({r['epochs']} epochs over the drive keyframes)" if r["total_steps"] is None \
+      else f"{r['total_steps']:,}"
   lines.append(f"  steps: {total}{epochs}, global batch {r['global_batch_size']}")
   t = r["tokens_per_step"]
   lines.append(f"  tokens/step: {t['total']:,} (vision {t['vision']:,}, instruction {t['instruction']:,}, action "

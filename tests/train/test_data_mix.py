@@ -65,3 +65,21 @@ def test_train_cli_and_demo_count_the_same_run(world, monkeypatch, tmp_path):
   demo._train_run(config, tmp_path / "b", progress=False)
   drive = sample_mix(train_source(config))["drive"]
   assert seen == [3 * (drive // 4)] * 2
+
+
+def test_dry_run_counts_the_synthetic_world(world, monkeypatch):
+  """The dry run on the tiny config with its synthetic world reports the real counts and steps."""
+  from mvlad_jax.train import flops
+  from mvlad_jax.train.cli import sample_mix, train_source
+  from mvlad_jax.train.dry_run import dry_run
+
+  _, config = world
+  monkeypatch.setattr(flops, "step_cost", lambda config, compile_step: {"flops": 1e12, "bytes_accessed": 1e9})
+  small = load_config("configs/tiny.py", list(world[0]) + [
+      "model.num_layers=1", "data.max_instruction_tokens=24", "data.max_reasoning_tokens=8"])
+  result = dry_run(small, devices=2)
+  mix = sample_mix(train_source(config))
+  assert result["sample_mix"] == mix and result["steps_per_epoch"] == mix["drive"] // 4
+  assert result["total_steps"] == 3 * (mix["drive"] // 4)
+  assert result["estimated_total_hours"] == pytest.approx(result["total_steps"] * result["estimated_step_seconds"]
+                                                          / 3600)
