@@ -49,6 +49,11 @@ def test_cpu_plan_matches_the_shards_of_its_arguments(capsys):
   # The donated state comes back in place: outputs alias (almost) all of the state's bytes.
   assert result["alias_bytes"] == pytest.approx(state_bytes, rel=0.01)
   assert result["trainable_parameters"] > 0 and result["frozen_parameters"] > 0
+  # The step's cost from XLA's cost analysis and the time it implies (train/flops.py), stated with its peak.
+  assert result["step_flops"] == pytest.approx(4 * result["per_device_step_flops"]) and result["step_flops"] > 0
+  assert result["estimated_step_seconds"] == max(result["compute_seconds"], result["memory_seconds"]) > 0
+  assert "H100" in result["peak"] and result["peak_fraction"] == 0.4
+  assert "FLOPs/step" in "\n".join(out[:-1]) and "time/step" in "\n".join(out[:-1])
 
 
 @pytest.mark.skipif(importlib.util.find_spec("libtpu") is not None, reason="libtpu is installed")
