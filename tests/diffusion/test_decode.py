@@ -149,7 +149,8 @@ def test_stage_one_layout_without_reasoning(sharp_model):
                          condition_length=LAYOUT.condition_length)
   np.testing.assert_array_equal(out.token_ids, ref.tokens)
   assert out.reasoning_ids.shape == (3, 0)
-  assert (out.steps_to_trajectory == 4).all() and (out.total_steps == 4).all()  # 6 actions over 4 steps
+  # decode.action_steps=0 (the default): one step per action token even when decode.steps (4) is smaller
+  assert (out.steps_to_trajectory == 6).all() and (out.total_steps == 6).all()
 
 
 def check_valid(out, batch: dict, policy: str) -> None:
@@ -190,9 +191,9 @@ def test_thousand_decodes_are_valid():
 
 def test_action_priority_against_global_confidence(sharp_model):
   batch = make_batch(5, 16)
-  priority = run_decoder(sharp_model, batch, DecodeConfig(policy="action_priority", steps=11))
+  priority = run_decoder(sharp_model, batch, DecodeConfig(policy="action_priority", steps=11, action_steps=-1))
   global_ = run_decoder(sharp_model, batch, DecodeConfig(policy="global_confidence", steps=11))
-  # 6 of 22 targets take a proportional 3 of the 11 steps (rounded half up).
+  # action_steps=-1: 6 of 22 targets take a proportional 3 of the 11 steps (rounded half up).
   assert (priority.steps_to_trajectory == 3).all()
   assert (priority.total_steps == 11).all() and (global_.total_steps == 11).all()
   # The global schedule mixes the modalities: some sample unmasks reasoning before its last action.
@@ -201,7 +202,8 @@ def test_action_priority_against_global_confidence(sharp_model):
   first_reasoning = np.where(reasoning, global_.unmask_step, 99).min(axis=1)
   assert (first_reasoning < last_action).any()
   np.testing.assert_array_equal(global_.steps_to_trajectory, last_action + 1)
-  plan = run_decoder(sharp_model, batch, DecodeConfig(policy="action_priority", steps=11, plan_only=True))
+  plan = run_decoder(sharp_model, batch, DecodeConfig(policy="action_priority", steps=11, action_steps=-1,
+                                                      plan_only=True))
   np.testing.assert_array_equal(plan.action_codes, priority.action_codes)
   assert (plan.total_steps == 3).all() and (plan.reasoning_ids == MODEL.mask_token_id).all()
 
@@ -243,7 +245,8 @@ def test_prefix_cache_decode_is_valid_and_keeps_the_schedule(sharp_model, refres
 
 
 @pytest.mark.parametrize("field,value", [("policy", "beam"), ("schedule", "cosine"), ("steps", 0),
-                                         ("threshold", 1.5), ("temperature", -1.0), ("block_length", 0)])
+                                         ("threshold", 1.5), ("temperature", -1.0), ("block_length", 0),
+                                         ("action_steps", -2)])
 def test_bad_decode_config_names_the_field(field, value):
   with pytest.raises(ConfigError, match=f"decode.{field}"):
     validate_config(dataclasses.replace(DecodeConfig(), **{field: value}))
