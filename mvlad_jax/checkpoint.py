@@ -1,9 +1,11 @@
 """Model checkpoints: a folder with ``config.json`` (our Config), ``checkpoint.json`` (what model it holds) and
-``state/`` (the model's parameters as a nested dict of arrays keyed by nnx path, in orbax checkpoints of at most
-256 MiB each, listed in ``state/parts.json``).
+``state/`` (the model's parameters keyed by their "/"-joined nnx path, in safetensors files ``part-NNNNN.safetensors``
+of at most 256 MiB each (or one larger array), listed in ``state/parts.json``).
 
-``save_checkpoint`` writes atomically (nothing is left at ``path`` if it fails); ``load_checkpoint(path)`` builds the
-model abstractly (nnx.eval_shape) and restores the arrays straight into it, optionally into a mesh's shardings.
+``save_checkpoint`` writes atomically (nothing is left at ``path`` if it fails); ``StateWriter`` writes the parts as
+arrays (or single layers of stacked arrays) arrive, so a converter holds one tensor at a time; ``load_checkpoint(path)``
+builds the model abstractly (nnx.eval_shape) and reads each array (each device's slice, from a memory map, when it
+is sharded) straight into its sharding; ``open_state`` gives every stored array's place, for reading one at a time.
 Kinds: "llada" (a converted backbone; models.llada.LLaDA(config.model, config.lora)), "siglip" (a vision tower;
 models.vision.SiglipVisionTower(config.vision)) and "mvlad" (the assembled
 planner, models.mvlad.MVLAD(config)).
@@ -11,16 +13,19 @@ planner, models.mvlad.MVLAD(config)).
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 from flax import nnx
 
 from mvlad_jax.config import Config, read_config_json, save_config
+from mvlad_jax.convert.safetensors_io import (DTYPES, TensorInfo, group_by_size, header_bytes, pwrite_all,
+                                              read_header, read_tensor)
 from mvlad_jax.errors import CheckpointError, ConfigError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
@@ -28,9 +33,9 @@ CONFIG_FILE = "config.json"
 META_FILE = "checkpoint.json"
 STATE_DIR = "state"
 PARTS_FILE = "parts.json"
-PART_NAME = "part-{:05d}"
+PART_NAME = "part-{:05d}.safetensors"
 PART_BYTES = 256 * 1024 ** 2
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 1: orbax parts (before the streaming converter); not read any more
 
 
 def _build_llada(config: Config, rngs: nnx.Rngs) -> nnx.Module:
@@ -55,43 +60,144 @@ BUILDERS: dict[str, Callable[[Config, nnx.Rngs], nnx.Module]] = {
     "llada": _build_llada, "mvlad": _build_mvlad, "siglip": _build_siglip}
 
 
-def write_state(directory: Path, tree: dict[str, Any], part_bytes: int | None = None) -> None:
-  """Writes a nested dict of arrays (numpy or jax) at ``directory`` (must not exist), in parts.
+class StateWriter:
+  """Writes ``state/`` at ``directory`` (must not exist) for arrays ``specs`` [(path, shape, dtype)], in any order.
 
-  Each part is its own orbax checkpoint of at most ``part_bytes`` (or one larger array), written one after the
-  other, because orbax's write holds a copy of everything it is given: in parts, a save holds the model plus one part.
-  ``parts.json`` lists each part's "/"-joined parameter paths.
+  Every part's header is written first (all shapes are known), then ``write(path, value, layer)`` puts an array, or
+  one layer (index on axis 0) of a stacked one, at its place in its part; nothing is held in memory. ``close()``
+  checks that every array was written in full, fsyncs and lists the parts; use it as a context manager.
   """
+
+  def __init__(self, directory: Path, specs: list[tuple[str, tuple[int, ...], np.dtype]],
+               part_bytes: int | None = None):
+    self.directory = Path(directory).absolute()
+    self.directory.mkdir(parents=True)
+    self.parts = group_by_size(specs, PART_BYTES if part_bytes is None else part_bytes)
+    self.fds: list[int] = []
+    self.where: dict[str, tuple[int, int, tuple[int, ...], np.dtype]] = {}
+    self.written: dict[str, set] = {path: set() for path, _, _ in specs}
+    for i, part in enumerate(self.parts):
+      path = self.directory / PART_NAME.format(i)
+      fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+      self.fds.append(fd)
+      head, offsets = header_bytes(part, {"format": "mvlad"})
+      self._io(path, pwrite_all, fd, np.frombuffer(head, np.uint8), 0)
+      for (key, shape, dtype), offset in zip(part, offsets):
+        self.where[key] = (fd, offset, tuple(shape), np.dtype(dtype))
+
+  def _io(self, path, fn, *args):
+    try:
+      return fn(*args)
+    except OSError as e:
+      raise CheckpointError(f"{path}: write failed ({e.strerror or e})") from None
+
+  def write(self, path: str, value: np.ndarray, layer: int | None = None) -> None:
+    fd, offset, shape, dtype = self.where[path]
+    want = shape if layer is None else shape[1:]
+    if tuple(value.shape) != want:
+      raise CheckpointError(f"parameter {path!r}{'' if layer is None else f' layer {layer}'}: shape "
+                            f"{tuple(value.shape)}, expected {want}")
+    value = np.ascontiguousarray(value).astype(dtype, copy=False)
+    self._io(self.directory, pwrite_all, fd, value, offset + (0 if layer is None else layer * value.nbytes))
+    self.written[path].add(layer)
+
+  def close(self) -> None:
+    for path, layers in self.written.items():
+      if None not in layers and len(layers) != (self.where[path][2] or (1,))[0]:
+        raise CheckpointError(f"{self.directory}: parameter {path!r} was not written")
+    for fd in self.fds:
+      self._io(self.directory, os.fsync, fd)
+    self._close_fds()
+    atomic_write_json(self.directory / PARTS_FILE, {"parts": [[key for key, _, _ in part] for part in self.parts]})
+
+  def _close_fds(self) -> None:
+    while self.fds:
+      os.close(self.fds.pop())
+
+  def __enter__(self) -> "StateWriter":
+    return self
+
+  def __exit__(self, kind, *_) -> None:
+    if kind is None:
+      self.close()
+    else:
+      self._close_fds()
+
+
+def write_state(directory: Path, tree: dict[str, Any], part_bytes: int | None = None) -> None:
+  """Writes a nested dict of arrays (numpy or jax, fully addressable) at ``directory`` (must not exist), in parts."""
+  leaves = [("/".join(map(str, keys)), leaf) for keys, leaf in _leaves(tree)]
+  specs = [(path, tuple(np.shape(leaf)), np.dtype(leaf.dtype)) for path, leaf in leaves]
+  with StateWriter(directory, specs, part_bytes) as writer:
+    for path, leaf in leaves:
+      writer.write(path, np.asarray(jax.device_get(leaf)))
+
+
+def open_state(directory: Path) -> dict[str, TensorInfo]:
+  """Every stored array's place ("/"-joined path -> TensorInfo), from ``parts.json`` and the parts' headers."""
   directory = Path(directory).absolute()
-  directory.mkdir(parents=True)
-  part_bytes = PART_BYTES if part_bytes is None else part_bytes
-  parts: list[list[tuple[tuple, Any]]] = [[]]
-  size = 0
-  for keys, leaf in _leaves(tree):
-    nbytes = int(np.prod(np.shape(leaf))) * np.dtype(leaf.dtype).itemsize
-    if parts[-1] and size + nbytes > part_bytes:
-      parts.append([])
-      size = 0
-    parts[-1].append((keys, leaf))
-    size += nbytes
-  parts = [part for part in parts if part]
-  checkpointer = ocp.StandardCheckpointer()
   try:
-    for i, part in enumerate(parts):
-      checkpointer.save(directory / PART_NAME.format(i), _nest(part))
-      checkpointer.wait_until_finished()
+    parts = json.loads((directory / PARTS_FILE).read_text())["parts"]
+    if not isinstance(parts, list):
+      raise TypeError("parts is not a list")
+  except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+    raise CheckpointError(f"{directory}: unreadable {PARTS_FILE} ({type(e).__name__}: {e})") from None
+  stored: dict[str, TensorInfo] = {}
+  for i, paths in enumerate(parts):
+    header = read_header(directory / PART_NAME.format(i))
+    listed = set(map(str, paths)) if isinstance(paths, list) else set()
+    if set(header) != listed:
+      raise CheckpointError(f"{directory / PART_NAME.format(i)}: holds other arrays than {PARTS_FILE} lists")
+    stored.update(header)
+  return stored
+
+
+def stored_shapes(stored: dict[str, TensorInfo]) -> dict[str, jax.ShapeDtypeStruct]:
+  """Shape and dtype of every stored array (for ``check_tree_matches``); an unknown dtype is refused by name."""
+  out = {}
+  for path, info in stored.items():
+    if info.dtype not in DTYPES:
+      raise CheckpointError(f"{info.file}: parameter {path!r} has unsupported dtype {info.dtype}")
+    out[path] = jax.ShapeDtypeStruct(info.shape, DTYPES[info.dtype])
+  return out
+
+
+def _read_into_sharding(info: TensorInfo, target: jax.ShapeDtypeStruct) -> jax.Array:
+  """One stored array as a jax.Array in ``target.sharding``; each device reads only its slice when sharded."""
+  if target.sharding is None or target.sharding.is_fully_replicated or not info.shape:
+    return jax.device_put(read_tensor(info), target.sharding)
+  mapped = np.memmap(info.file, DTYPES[info.dtype], "r", offset=info.begin, shape=info.shape)
+  try:
+    return jax.make_array_from_callback(info.shape, target.sharding, lambda index: np.array(mapped[index]))
   finally:
-    checkpointer.close()
-  atomic_write_json(directory / PARTS_FILE, {"parts": [["/".join(map(str, k)) for k, _ in part] for part in parts]})
+    mapped._mmap.close()  # unmaps now: its pages leave this process's resident set
 
 
-def write_checkpoint_folder(path: str | Path, config: Config, tree: dict[str, Any], kind: str = "llada") -> None:
-  """Atomically writes ``path`` = config.json + checkpoint.json + state/ from a nested dict of arrays."""
+def restore_state(directory: Path, target: dict[str, Any]) -> dict[str, Any]:
+  """Restores ``write_state``'s arrays into ``target`` (nested dict of ShapeDtypeStruct with shardings), one array
+  at a time; a missing, unexpected or differently shaped parameter is a CheckpointError naming it."""
+  directory = Path(directory).absolute()
+  wanted = {"/".join(map(str, keys)): (keys, leaf) for keys, leaf in _leaves(target)}
+  stored = open_state(directory)
+  check_tree_matches(stored_shapes(stored), {path: leaf for path, (_, leaf) in wanted.items()}, str(directory))
+  return _nest([(keys, _read_into_sharding(stored[path], leaf)) for path, (keys, leaf) in wanted.items()])
+
+
+@contextlib.contextmanager
+def checkpoint_folder(path: str | Path, config: Config, kind: str) -> Iterator[Path]:
+  """Yields a temp folder holding config.json + checkpoint.json, for the caller to add ``STATE_DIR``; it becomes
+  ``path`` (atomically) only if the block succeeds."""
   if kind not in BUILDERS:
     raise CheckpointError(f"unknown checkpoint kind {kind!r} ({', '.join(BUILDERS)})")
   with atomic_directory(path) as tmp:
     save_config(config, tmp / CONFIG_FILE)
     atomic_write_json(tmp / META_FILE, {"kind": kind, "format": FORMAT_VERSION})
+    yield tmp
+
+
+def write_checkpoint_folder(path: str | Path, config: Config, tree: dict[str, Any], kind: str = "llada") -> None:
+  """Atomically writes ``path`` = config.json + checkpoint.json + state/ from a nested dict of arrays."""
+  with checkpoint_folder(path, config, kind) as tmp:
     write_state(tmp / STATE_DIR, tree)
 
 
@@ -113,6 +219,9 @@ def read_meta(path: Path) -> tuple[Config, str]:
   kind = meta.get("kind") if isinstance(meta, dict) else None
   if kind not in BUILDERS:
     raise CheckpointError(f"{path / META_FILE}: unknown kind {kind!r} ({', '.join(BUILDERS)})")
+  if meta.get("format") != FORMAT_VERSION:
+    raise CheckpointError(f"{path / META_FILE}: checkpoint format {meta.get('format')!r}, this version reads "
+                          f"{FORMAT_VERSION} (format 1 was orbax parts: convert the source again)")
   try:
     config = read_config_json(path / CONFIG_FILE)
   except ConfigError as e:
@@ -123,32 +232,6 @@ def read_meta(path: Path) -> tuple[Config, str]:
 def abstract_model(config: Config, kind: str = "llada") -> nnx.Module:
   """The model for ``config`` with ShapeDtypeStruct leaves (no memory allocated)."""
   return nnx.eval_shape(lambda: BUILDERS[kind](config, nnx.Rngs(0)))
-
-
-def restore_state(directory: Path, target: dict[str, Any]) -> dict[str, Any]:
-  """Restores ``write_state``'s arrays into ``target`` (nested dict of ShapeDtypeStruct with shardings), part by
-  part; a missing, unexpected or differently shaped parameter is a CheckpointError naming it."""
-  directory = Path(directory).absolute()
-  wanted = {"/".join(map(str, keys)): (keys, leaf) for keys, leaf in _leaves(target)}
-  try:
-    parts = json.loads((directory / PARTS_FILE).read_text())["parts"]
-  except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
-    raise CheckpointError(f"{directory}: unreadable {PARTS_FILE} ({type(e).__name__}: {e})") from None
-  checkpointer = ocp.StandardCheckpointer()
-  try:
-    stored: dict[str, Any] = {}
-    for i, _ in enumerate(parts):
-      meta = checkpointer.metadata(directory / PART_NAME.format(i))
-      meta = getattr(getattr(meta, "item_metadata", meta), "tree", getattr(meta, "item_metadata", meta))
-      stored.update({"/".join(map(str, k)): leaf for k, leaf in _leaves(meta)})
-    check_tree_matches(stored, {path: leaf for path, (_, leaf) in wanted.items()}, str(directory))
-    restored = []
-    for i, paths in enumerate(parts):
-      sub_target = _nest([wanted[path] for path in paths])
-      restored += _leaves(checkpointer.restore(directory / PART_NAME.format(i), sub_target))
-  finally:
-    checkpointer.close()
-  return _nest(restored)
 
 
 def load_checkpoint(path: str | Path, *, mesh: jax.sharding.Mesh | None = None,

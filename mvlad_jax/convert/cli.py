@@ -1,8 +1,8 @@
 """`mvlad convert hf-to-jax --hf-dir DIR --out CKPT`, `mvlad convert jax-to-hf --checkpoint CKPT --out DIR` and
 `mvlad convert export --workdir W --out CKPT` (a training run -> a model checkpoint, mvlad_jax.convert.export).
 
-Vision folders and checkpoints (SigLIP, LLaDA-V, assembled MVLAD) are handled by mvlad_jax.convert.siglip's
-``hf_to_jax`` / ``jax_to_hf``, asked first; they return None / False for a plain LLaDA folder or checkpoint.
+Both directions go through mvlad_jax.convert.dispatch, which picks the converter (llada, siglip, llada_v) by the
+folder's keys or the checkpoint's kind.
 """
 
 from __future__ import annotations
@@ -29,30 +29,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-  from mvlad_jax.convert import siglip
-
   if args.direction == "export":
     from mvlad_jax.convert.export import export_workdir
 
     step = export_workdir(args.workdir, args.out, step=args.step, merge_lora=args.merge_lora)
     print(f"wrote {args.out}: step {step} of {args.workdir}")
     return 0
+  from mvlad_jax.convert import dispatch
+
   if args.direction == "hf-to-jax":
-    config = siglip.hf_to_jax(args.hf_dir, args.out, progress=not args.quiet)
-    if config is not None:
-      print(f"wrote {args.out}: {config.name}")
-      return 0
-    from mvlad_jax.convert import hf_to_jax
-
-    config = hf_to_jax.convert(args.hf_dir, args.out, progress=not args.quiet)
-    m = config.model
-    print(f"wrote {args.out}: {m.num_layers} layers, d_model {m.d_model}, vocab {m.vocab_size}"
-          f"{f' + {m.extra_vocab_size} extra' if m.extra_vocab_size else ''}, {m.param_dtype}")
+    kind, config = dispatch.hf_to_jax(args.hf_dir, args.out, progress=not args.quiet)
+    print(f"wrote {args.out}: {dispatch.summary(kind, config)}")
   else:
-    max_shard_bytes = args.max_shard_mb * 1024 * 1024
-    if not siglip.jax_to_hf(args.checkpoint, args.out, max_shard_bytes=max_shard_bytes, progress=not args.quiet):
-      from mvlad_jax.convert import jax_to_hf
-
-      jax_to_hf.convert(args.checkpoint, args.out, max_shard_bytes=max_shard_bytes, progress=not args.quiet)
+    dispatch.jax_to_hf(args.checkpoint, args.out, max_shard_bytes=args.max_shard_mb * 1024 * 1024,
+                       progress=not args.quiet)
     print(f"wrote {args.out}")
   return 0

@@ -1,16 +1,16 @@
 """LLaDA-V folder <-> one MVLAD checkpoint (kind "mvlad"): llama-style backbone + SigLIP tower + mlp2x_gelu projector.
 
-Import (``convert_llada_v``): the backbone follows mapping.LLAMA_BACKBONE (under our ``backbone/``), the tower
+Import (``hf_to_jax``): the backbone follows mapping.LLAMA_BACKBONE (under our ``backbone/``), the tower
 ``model.vision_tower.vision_tower.vision_model.*`` and projector ``model.mm_projector.{0,2}.*`` follow
 siglip_table (under ``vision/tower`` and ``vision/projector``). The vision config comes from the tensor shapes plus
 config.json's ``vision_config`` when present (our exports write one), else SigLIP-so400m's heads / image size.
 ``vision.feature_layer`` = the number of tower layers stored: LLaDA-V drops SigLIP's last layer and feeds the output
 of the remaining last one, before the post-layernorm, to the projector. The per-camera embedding is ours: read from
 ``model.mvlad_camera_embed`` when present (our exports), else initialised N(0, 0.02) with seed 0. Tensors of LLaDA-V
-our model does not use (``model.image_newline`` for anyres tiling) are kept byte for byte in
-``hf_passthrough.safetensors`` and written back on export.
+our model does not use (``model.image_newline`` for anyres tiling) are carried byte for byte (engine.PASSTHROUGH_FILE)
+and written back on export.
 
-Export (``export_llada_v``): LoRA merged, every tensor in the backbone's dtype, extra (action) rows appended to
+Export (``jax_to_hf``): LoRA merged, every tensor in the backbone's dtype, extra (action) rows appended to
 embed_tokens / lm_head and counted by hf_config.EXTRA_VOCAB_KEY as the backbone's exporter does; llama-style
 config.json with LLaDA-V's mm_* fields, our vision_config, camera order and feature layer (``mvlad_cameras``,
 ``mvlad_feature_layer``; import reads them back, LLaDA-V's own files lack them). HF -> ours -> HF is bit-identical.
@@ -19,39 +19,47 @@ config.json with LLaDA-V's mm_* fields, our vision_config, camera order and feat
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from mvlad_jax import checkpoint
-from mvlad_jax.config import ActionConfig, Config, LoRAConfig, VisionConfig, save_config
-from mvlad_jax.convert import mapping, siglip, siglip_table
+from mvlad_jax.config import ActionConfig, Config, LoRAConfig, VisionConfig
+from mvlad_jax.convert import engine, mapping, siglip_table
 from mvlad_jax.convert.hf_config import EXTRA_VOCAB_KEY, llada_config_from_hf, read_hf_config
-from mvlad_jax.convert.hf_to_jax import SAFETENSORS_DTYPES, nest_paths, tensor_table
-from mvlad_jax.convert.safetensors_io import DTYPES, read_header, read_tensor, write_safetensors
+from mvlad_jax.convert.mapping import Entry, Table
 from mvlad_jax.errors import CheckpointError
-from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
+KIND = "mvlad"
 CAMERA_EMBED_KEY = "model.mvlad_camera_embed"
 CAMERAS_KEY = "mvlad_cameras"
 FEATURE_LAYER_KEY = "mvlad_feature_layer"  # our VisionConfig.feature_layer; absent in LLaDA-V's own files
 PASSTHROUGH = ("model.image_newline",)
 BACKBONE = dataclasses.replace(mapping.LLAMA_BACKBONE, prefix="backbone")
-EXTRA_PATHS = {"backbone/text_embed": "backbone/extra_embed", "backbone/lm_head": "backbone/extra_head"}
+CAMERAS = Table(name="mvlad_cameras", detect=CAMERA_EMBED_KEY, prefix="vision",
+                entries=(Entry("camera_embed", CAMERA_EMBED_KEY, "same"),))
 
 
-def tables(vision: VisionConfig, num_layers: int) -> list[tuple[mapping.Table, int]]:
+def extra_rows(config: Config) -> dict[str, str]:
+  if not config.model.extra_vocab_size:
+    return {}
+  return {f"backbone/{path}": f"backbone/{extra}" for path, extra in mapping.EXTRA_ROWS.items()}
+
+
+def tables(config: Config, cameras: bool = True) -> list[tuple[Table, int]]:
   tower, projector = siglip_table.llada_v_vision_tables()
-  return [(BACKBONE, num_layers), (tower, vision.num_layers), (projector, 0)]
+  return [(BACKBONE, config.model.num_layers), (tower, config.vision.num_layers), (projector, 0)] + (
+      [(CAMERAS, 0)] if cameras else [])
 
 
-def plan(hf_dir: Path):
-  """Checks a LLaDA-V folder; returns (config, steps, tensors, our abstract params, passthrough keys)."""
-  hf = read_hf_config(hf_dir)
+def camera_init(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+  return np.random.default_rng(0).normal(0.0, 0.02, shape).astype(dtype)
+
+
+def plan(hf_dir: Path) -> engine.ImportPlan:
+  """Checks a LLaDA-V folder; returns what to write."""
+  hf = read_hf_config(engine.hf_folder(hf_dir))
   where = str(hf_dir / "config.json")
-  tensors = tensor_table(hf_dir)
+  tensors = engine.tensor_table(hf_dir)
   prefix = siglip_table.LLADA_V_TOWER_PREFIX
   if prefix + siglip_table.PATCH_KEY not in tensors:
     raise CheckpointError(f"{hf_dir}: not a LLaDA-V folder (no {prefix + siglip_table.PATCH_KEY!r})")
@@ -72,55 +80,25 @@ def plan(hf_dir: Path):
   action = dataclasses.replace(ActionConfig(), num_codes=min(extra, ActionConfig().num_codes))
   config = Config(name=f"llada-v-{hf_dir.name}", model=model_config, lora=LoRAConfig(enabled=False), vision=vision,
                   action=action)
-  ours = siglip._abstract_params(config, "mvlad")
-  table_list = tables(vision, model_config.num_layers)
+  has_cameras = CAMERA_EMBED_KEY in tensors
+  table_list = tables(config, has_cameras)
   expected = {key for table, n in table_list for _, _, key in table.hf_keys(n)}
   passthrough = [k for k in PASSTHROUGH if k in tensors]
   passthrough += siglip_table.tower_passthrough_keys(tensors, prefix, vision.num_layers)
-  known = expected | set(passthrough) | {CAMERA_EMBED_KEY}
-  unexpected = sorted(set(tensors) - known, key=siglip._key_order)
-  if unexpected:
-    raise CheckpointError(f"{hf_dir}: unexpected tensor {unexpected[0]!r} ({len(unexpected)} unexpected; the tower "
-                          f"has {vision.num_layers} layers, config.json says {model_config.num_layers} backbone layers)")
-  for key in sorted(expected | ({CAMERA_EMBED_KEY} & set(tensors))):
-    if key in tensors and SAFETENSORS_DTYPES.get(tensors[key].dtype) != model_config.param_dtype:
-      raise CheckpointError(f"{tensors[key].file.name}: tensor {key!r} has dtype {tensors[key].dtype}, config.json "
-                            f"says {model_config.param_dtype}")
-  hf_rows = {path: extra for path in EXTRA_PATHS} if extra else {}
-  steps = siglip.plan_steps(table_list, tensors, ours, str(hf_dir), hf_rows)
-  if CAMERA_EMBED_KEY in tensors:
-    want = tuple(ours["vision/camera_embed"].shape)
-    if tensors[CAMERA_EMBED_KEY].shape != want:
-      raise CheckpointError(f"{hf_dir}: tensor {CAMERA_EMBED_KEY!r} has shape {tensors[CAMERA_EMBED_KEY].shape}, "
-                            f"expected {want} ({CAMERAS_KEY} x hidden_size)")
-    steps.append(siglip.Step("vision/camera_embed", None, CAMERA_EMBED_KEY, mapping.SAME, want))
-  return config, steps, tensors, ours, passthrough
+  engine.check_keys(tensors, expected, str(hf_dir), known=set(passthrough),
+                    note=f"; the tower has {vision.num_layers} layers, config.json says {model_config.num_layers} "
+                         "backbone layers")
+  engine.check_dtypes(tensors, expected, model_config.param_dtype)
+  ours = engine.abstract_params(config, KIND)
+  steps = engine.plan(table_list, ours, str(hf_dir), tensors, extra_rows(config))
+  return engine.ImportPlan(config, KIND, steps, tensors, ours,
+                           generated={} if has_cameras else {"vision/camera_embed": camera_init},
+                           passthrough={k: k for k in passthrough})
 
 
-def convert_llada_v(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Config:
+def hf_to_jax(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Config:
   """A LLaDA-V folder -> one "mvlad" checkpoint at ``out`` (atomically); returns its config."""
-  hf_dir = Path(hf_dir)
-  if not hf_dir.is_dir():
-    raise CheckpointError(f"Hugging Face folder not found: {hf_dir}")
-  config, steps, tensors, ours, passthrough = plan(hf_dir)
-  arrays = {path: np.empty(tuple(v.shape), np.dtype(v.dtype)) for path, v in ours.items()}
-  split = {p: (e, config.model.vocab_size) for p, e in EXTRA_PATHS.items()} if config.model.extra_vocab_size else {}
-  siglip.fill(steps, tensors, arrays, progress, split)
-  filled = {s.path for s in steps} | ({e for e, _ in split.values()})
-  if "vision/camera_embed" not in filled:
-    shape = arrays["vision/camera_embed"].shape
-    arrays["vision/camera_embed"][...] = np.random.default_rng(0).normal(0.0, 0.02, shape)
-    filled.add("vision/camera_embed")
-  unfilled = sorted(set(arrays) - filled)
-  if unfilled:
-    raise CheckpointError(f"{hf_dir}: the LLaDA-V layout does not provide parameter {unfilled[0]!r}")
-  with atomic_directory(out) as tmp:
-    save_config(config, tmp / checkpoint.CONFIG_FILE)
-    atomic_write_json(tmp / checkpoint.META_FILE, {"kind": "mvlad", "format": checkpoint.FORMAT_VERSION})
-    checkpoint.write_state(tmp / checkpoint.STATE_DIR, nest_paths(arrays))
-    if passthrough:
-      siglip._copy_tensors(tmp / siglip.PASSTHROUGH_FILE, tensors, {k: k for k in passthrough})
-  return config
+  return engine.import_folder(plan(Path(hf_dir)), out, str(hf_dir), progress)
 
 
 def hf_config_llada_v(config: Config) -> dict:
@@ -144,64 +122,13 @@ def hf_config_llada_v(config: Config) -> dict:
   return dict(sorted(out.items()))
 
 
-def export_llada_v(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes: int = 5 * 1024 ** 3,
-                   progress: bool = True) -> None:
+def jax_to_hf(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes: int = engine.DEFAULT_SHARD_BYTES,
+              progress: bool = True) -> None:
   """An "mvlad" checkpoint with vision -> a LLaDA-V folder (safetensors, index when sharded, config.json)."""
-  import jax
-  from flax import nnx
-
-  from mvlad_jax.convert.jax_to_hf import shard
-
-  checkpoint_dir = Path(checkpoint_dir)
-  _, kind = checkpoint.read_meta(checkpoint_dir)
-  config, model = checkpoint.load_checkpoint(checkpoint_dir)
-  if kind != "mvlad" or getattr(model, "vision", None) is None:
-    raise CheckpointError(f"{checkpoint_dir}: not an MVLAD checkpoint with vision (kind {kind!r})")
-  model.backbone.merge_lora()
-  params = {"/".join(map(str, p)): v for p, v in nnx.to_flat_state(nnx.state(model, nnx.Param))}
-  dtype = np.dtype(config.model.param_dtype)
-  extra = config.model.extra_vocab_size
-  sources, specs = {}, []
-  for table, num_layers in tables(config.vision, config.model.num_layers):
-    for entry, layer, key in table.hf_keys(num_layers):
-      path = table.our_path(entry)
-      shape = tuple(params[path].shape)[0 if layer is None else 1:]
-      if extra and path in EXTRA_PATHS:
-        shape = (shape[0] + extra, shape[1]) if path.endswith("embed") else (shape[0], shape[1] + extra)
-      transform = mapping.TRANSFORMS[entry.transform]
-      sources[key] = (path, layer, transform, shape)
-      specs.append((key, tuple(transform.hf_shape(shape)), dtype))
-  sources[CAMERA_EMBED_KEY] = ("vision/camera_embed", None, mapping.SAME, tuple(params["vision/camera_embed"].shape))
-  specs.append((CAMERA_EMBED_KEY, sources[CAMERA_EMBED_KEY][3], dtype))
-  passthrough_path = checkpoint_dir / siglip.PASSTHROUGH_FILE
-  kept = read_header(passthrough_path) if passthrough_path.is_file() else {}
-  specs += [(k, info.shape, DTYPES[info.dtype]) for k, info in sorted(kept.items())]
-
-  def produce(key: str) -> np.ndarray:
-    bar.update(1)
-    if key in kept:
-      return read_tensor(kept[key])
-    path, layer, transform, shape = sources[key]
-    value = np.asarray(jax.device_get(params[path][...]))
-    value = value if layer is None else value[layer]
-    if extra and path in EXTRA_PATHS:
-      rows = np.asarray(jax.device_get(params[EXTRA_PATHS[path]][...])).astype(value.dtype)
-      value = np.concatenate([value, rows], axis=0 if path.endswith("embed") else 1)
-    return transform.to_hf(value, shape).astype(dtype, copy=False)
-
-  groups = shard(specs, max_shard_bytes)
-  names = ([f"model-{i + 1:05d}-of-{len(groups):05d}.safetensors" for i in range(len(groups))]
-           if len(groups) > 1 else ["model.safetensors"])
-  bar = tqdm(total=len(specs), desc="jax-to-hf", unit="tensor", disable=not progress)
-  try:
-    with atomic_directory(out) as tmp:
-      for name, group in zip(names, groups):
-        write_safetensors(tmp / name, group, produce)
-      atomic_write_json(tmp / "config.json", hf_config_llada_v(config))
-      if len(groups) > 1:
-        total = sum(math.prod(s[1]) * np.dtype(s[2]).itemsize for s in specs)
-        weight_map = {spec[0]: name for name, group in zip(names, groups) for spec in group}
-        atomic_write_json(tmp / "model.safetensors.index.json",
-                          {"metadata": {"total_size": total}, "weight_map": dict(sorted(weight_map.items()))})
-  finally:
-    bar.close()
+  source = engine.open_checkpoint(checkpoint_dir, KIND)
+  config = source.config
+  if not config.vision.enabled:
+    raise CheckpointError(f"{checkpoint_dir}: not an MVLAD checkpoint with vision (kind {KIND!r})")
+  steps = engine.plan(tables(config), source.params, str(checkpoint_dir), extra=extra_rows(config))
+  engine.export_checkpoint(source, out, steps, hf_config_llada_v(config), config.model.param_dtype,
+                           max_shard_bytes, progress)

@@ -1,15 +1,15 @@
 """The conversion mapping, as data: our parameter paths <-> Hugging Face keys, read by both directions.
 
-A ``Table`` is one component of a checkpoint layout (the LLaDA backbone today; a vision tower or projector can be
-added as another table). Each ``Entry`` says:
+A ``Table`` is one component of a checkpoint layout (the LLaDA backbone here; the SigLIP tower and LLaDA-V projector
+are in siglip_table). Each ``Entry`` says:
 
   ours       our nnx state path, "/"-joined, relative to the table's ``prefix`` (e.g. "layers/q_proj/kernel");
   hf         the HF key; "{layer}" marks a per-layer key whose tensors stack on our leading "layers" axis;
   transform  the name of a reversible ``Transform`` in TRANSFORMS (HF array <-> our array, given the target shape).
 
-A layout is a list of tables (``LAYOUTS[name]``); a layout is recognised by its tables' ``detect`` keys. To extend:
-``register_table("llada_v", Table(...))`` and, for a new array layout, ``register_transform(name, Transform(...))``.
-hf_to_jax reads each table's keys one tensor at a time; jax_to_hf writes the same keys back from our arrays.
+TRANSFORMS is closed: every array layout any table uses is listed here, none is added at import time. A layout is a
+list of tables (``LAYOUTS[name]``), recognised by its first table's ``detect`` key. mvlad_jax.convert.engine reads
+and writes a list of tables one tensor at a time.
 """
 
 from __future__ import annotations
@@ -21,19 +21,32 @@ from typing import Callable, Iterator
 import numpy as np
 
 LAYER = "{layer}"
+_BLOCK = 256  # rows/columns per tile of a 2-D transpose: a tile pair stays in cache (3-5x np.ascontiguousarray(w.T))
+
+
+def transpose(w: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+  """``w.T`` of a 2-D array as a C-contiguous array (into ``out`` when given), copied tile by tile."""
+  rows, cols = w.shape
+  out = np.empty((cols, rows), w.dtype) if out is None else out
+  for i in range(0, rows, _BLOCK):
+    for j in range(0, cols, _BLOCK):
+      out[j:j + _BLOCK, i:i + _BLOCK] = w[i:i + _BLOCK, j:j + _BLOCK].T
+  return out
 
 
 @dataclasses.dataclass(frozen=True)
 class Transform:
   """A reversible array transform, given our (per-layer) shape.
 
-  hf_shape(our_shape) is the HF tensor shape we expect; to_ours(hf_array, our_shape) and to_hf(our_array,
-  our_shape) convert; to_hf(to_ours(w)) == w exactly (pure data movement, no arithmetic).
+  hf_shape(our_shape) is the HF tensor shape we expect; to_ours(hf_array, our_shape, out) and to_hf(our_array,
+  our_shape, out) convert, into ``out`` (a C-contiguous scratch array of the result's size and dtype) or a fresh
+  array when it is None, or return the input itself when no data moves; to_hf(to_ours(w)) == w exactly (pure data
+  movement, no arithmetic).
   """
 
   hf_shape: Callable[[tuple[int, ...]], tuple[int, ...]]
-  to_ours: Callable[[np.ndarray, tuple[int, ...]], np.ndarray]
-  to_hf: Callable[[np.ndarray, tuple[int, ...]], np.ndarray]
+  to_ours: Callable[[np.ndarray, tuple[int, ...], np.ndarray | None], np.ndarray]
+  to_hf: Callable[[np.ndarray, tuple[int, ...], np.ndarray | None], np.ndarray]
 
 
 def linear(num_in_dims: int) -> Transform:
@@ -42,17 +55,30 @@ def linear(num_in_dims: int) -> Transform:
   def hf_shape(shape):
     return (math.prod(shape[num_in_dims:]), math.prod(shape[:num_in_dims]))
 
-  return Transform(
-      hf_shape=hf_shape,
-      to_ours=lambda w, shape: np.ascontiguousarray(w.T).reshape(shape),
-      to_hf=lambda w, shape: np.ascontiguousarray(w.reshape(hf_shape(shape)[::-1]).T))
+  def to_ours(w, shape, out=None):
+    return transpose(w, None if out is None else out.reshape(w.shape[::-1])).reshape(shape)
+
+  def to_hf(w, shape, out=None):
+    flat = w.reshape(hf_shape(shape)[::-1])
+    return transpose(flat, None if out is None else out.reshape(flat.shape[::-1]))
+
+  return Transform(hf_shape=hf_shape, to_ours=to_ours, to_hf=to_hf)
 
 
-SAME = Transform(  # same shape and element order (norm scales, embedding rows)
-    hf_shape=tuple, to_ours=lambda w, shape: np.ascontiguousarray(w).reshape(shape),
-    to_hf=lambda w, shape: np.ascontiguousarray(w))
+def _reshaped(w, shape, out=None):
+  return np.ascontiguousarray(w).reshape(shape)
 
-TRANSFORMS: dict[str, Transform] = {"linear": linear(1), "linear_in2": linear(2), "same": SAME}
+
+SAME = Transform(hf_shape=tuple, to_ours=_reshaped, to_hf=lambda w, shape, out=None: np.ascontiguousarray(w))
+
+# torch Conv2d weight [out, channels, patch, patch] <-> our patch kernel [patch, patch, channels, out].
+CONV_HWIO = Transform(
+    hf_shape=lambda shape: (shape[3], shape[2], shape[0], shape[1]),
+    to_ours=lambda w, shape, out=None: np.ascontiguousarray(w.transpose(2, 3, 1, 0)),
+    to_hf=lambda w, shape, out=None: np.ascontiguousarray(w.transpose(3, 2, 0, 1)))
+
+TRANSFORMS: dict[str, Transform] = {"linear": linear(1), "linear_in2": linear(2), "same": SAME,
+                                    "conv_hwio": CONV_HWIO}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,17 +161,11 @@ LLAMA_BACKBONE = _backbone(
     },
     "model.norm.weight", "lm_head.weight", "llama")
 
-# layout name -> its component tables. jax_to_hf writes the "llada" layout (loadable by LLaDA's own code).
-LAYOUTS: dict[str, list[Table]] = {"llada": [LLADA_BACKBONE], "llama": [LLAMA_BACKBONE]}
+# layout name -> its component tables. llada.jax_to_hf writes the "llada" layout (loadable by LLaDA's own code).
+LAYOUTS: dict[str, tuple[Table, ...]] = {"llada": (LLADA_BACKBONE,), "llama": (LLAMA_BACKBONE,)}
 
-
-def register_table(layout: str, table: Table) -> None:
-  """Adds a component table to a layout (a new layout name starts a new list)."""
-  LAYOUTS.setdefault(layout, []).append(table)
-
-
-def register_transform(name: str, transform: Transform) -> None:
-  TRANSFORMS[name] = transform
+# Our parameters that hold extra (action) rows HF stores appended to another tensor's rows (HF axis 0).
+EXTRA_ROWS = {"text_embed": "extra_embed", "lm_head": "extra_head"}
 
 
 def detect_layout(keys: set[str]) -> str | None:
@@ -154,4 +174,3 @@ def detect_layout(keys: set[str]) -> str | None:
     if tables and tables[0].detect in keys:
       return name
   return None
-

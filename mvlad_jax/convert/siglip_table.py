@@ -18,11 +18,8 @@ from __future__ import annotations
 
 from typing import Iterable
 
-import numpy as np
-
 from mvlad_jax.config import VisionConfig
-from mvlad_jax.convert import mapping
-from mvlad_jax.convert.mapping import Entry, Table, Transform
+from mvlad_jax.convert.mapping import Entry, Table
 from mvlad_jax.errors import CheckpointError
 
 LLADA_V_TOWER_PREFIX = "model.vision_tower.vision_tower.vision_model."
@@ -31,16 +28,9 @@ SIGLIP_MODEL_PREFIX = "vision_model."
 TOWER_PREFIXES = (LLADA_V_TOWER_PREFIX, SIGLIP_MODEL_PREFIX, "")
 PATCH_KEY = "embeddings.patch_embedding.weight"
 
-# torch Conv2d weight [out, channels, patch, patch] <-> our patch kernel [patch, patch, channels, out].
-CONV = Transform(
-    hf_shape=lambda shape: (shape[3], shape[2], shape[0], shape[1]),
-    to_ours=lambda w, shape: np.ascontiguousarray(w.transpose(2, 3, 1, 0)),
-    to_hf=lambda w, shape: np.ascontiguousarray(w.transpose(3, 2, 0, 1)))
-mapping.register_transform("conv_hwio", CONV)
-
 # (our path in SiglipVisionTower, HF key suffix, transform)
 TOWER_ROWS: tuple[tuple[str, str, str], ...] = (
-    ("patch_kernel", "embeddings.patch_embedding.weight", "conv_hwio"),
+    ("patch_kernel", "embeddings.patch_embedding.weight", "conv_hwio"),  # mapping.CONV_HWIO
     ("patch_bias", "embeddings.patch_embedding.bias", "same"),
     ("position_embed", "embeddings.position_embedding.weight", "same"),
     ("encoder/norm1/scale", "encoder.layers.{layer}.layer_norm1.weight", "same"),

@@ -11,7 +11,8 @@ import mvlad_jax
 from mvlad_jax import cli
 from mvlad_jax.checkpoint import save_checkpoint
 from mvlad_jax.config import Config, LLaDAConfig, LoRAConfig
-from mvlad_jax.convert import hf_to_jax, jax_to_hf, mapping
+from mvlad_jax.convert import mapping
+from mvlad_jax.convert.llada import hf_to_jax, jax_to_hf
 from mvlad_jax.convert.hf_config import llada_config_from_hf
 from mvlad_jax.models.llada import LLaDA
 
@@ -46,22 +47,22 @@ def test_converted_fp32_logits_match_transformers(tmp_path, reference, ids, layo
 
 def test_bf16_checkpoint_converts_exactly_and_stays_close(tmp_path, reference, ids):
   hf = write_hf_folder(reference, tmp_path / "hf", "llada", "bfloat16", shards=2)
-  hf_to_jax.convert(hf, tmp_path / "ck", progress=False)
+  hf_to_jax(hf, tmp_path / "ck", progress=False)
   config, model = mvlad_jax.load_checkpoint(tmp_path / "ck")
   assert config.model.param_dtype == "bfloat16" and model.layers.q_proj.kernel[...].dtype == jnp.bfloat16
   want = reference_logits(reference, ids)
   ours = np.asarray(model(jnp.asarray(ids)))
   assert np.abs(ours - want).max() < 0.05 * np.abs(want).max()
   # HF -> ours -> HF is bit-identical.
-  jax_to_hf.convert(tmp_path / "ck", tmp_path / "back", max_shard_bytes=40_000, progress=False)
+  jax_to_hf(tmp_path / "ck", tmp_path / "back", max_shard_bytes=40_000, progress=False)
   assert (tmp_path / "back" / "model.safetensors.index.json").exists()
   assert_same_tensors(read_tensors(hf), read_tensors(tmp_path / "back"))
 
 
 def test_round_trips_are_bit_identical_and_llama_layout_exports_as_llada(tmp_path, reference):
   llada = write_hf_folder(reference, tmp_path / "a", "llada", "float32")
-  hf_to_jax.convert(llada, tmp_path / "ck", progress=False)
-  jax_to_hf.convert(tmp_path / "ck", tmp_path / "a2", progress=False)
+  hf_to_jax(llada, tmp_path / "ck", progress=False)
+  jax_to_hf(tmp_path / "ck", tmp_path / "a2", progress=False)
   assert_same_tensors(read_tensors(llada), read_tensors(tmp_path / "a2"))
   exported = json.loads((tmp_path / "a2" / "config.json").read_text())
   original = json.loads((llada / "config.json").read_text())
@@ -71,8 +72,8 @@ def test_round_trips_are_bit_identical_and_llama_layout_exports_as_llada(tmp_pat
   assert exported["auto_map"]["AutoModel"] == "modeling_llada.LLaDAModelLM"
   # The llama-style layout reads into the same parameters and exports under the original names.
   llama = write_hf_folder(reference, tmp_path / "b", "llama", "float32", shards=2)
-  hf_to_jax.convert(llama, tmp_path / "ck2", progress=False)
-  jax_to_hf.convert(tmp_path / "ck2", tmp_path / "b2", progress=False)
+  hf_to_jax(llama, tmp_path / "ck2", progress=False)
+  jax_to_hf(tmp_path / "ck2", tmp_path / "b2", progress=False)
   renamed = {llada_key(k): v for k, v in read_tensors(llama).items()}
   assert_same_tensors(renamed, read_tensors(tmp_path / "b2"))
 
@@ -88,10 +89,10 @@ def test_export_merges_lora_and_keeps_extra_rows(tmp_path):
   ids = jnp.array([[5, 64, 69, 2, 7]], jnp.int32)
   want = np.asarray(model(ids))
   save_checkpoint(tmp_path / "ck", config, model)
-  jax_to_hf.convert(tmp_path / "ck", tmp_path / "hf", progress=False)
+  jax_to_hf(tmp_path / "ck", tmp_path / "hf", progress=False)
   hf_config = json.loads((tmp_path / "hf" / "config.json").read_text())
   assert hf_config["embedding_size"] == 70
-  hf_to_jax.convert(tmp_path / "hf", tmp_path / "ck2", progress=False)
+  hf_to_jax(tmp_path / "hf", tmp_path / "ck2", progress=False)
   back_config, back = mvlad_jax.load_checkpoint(tmp_path / "ck2")
   assert back_config.model.vocab_size == 64 and back_config.model.extra_vocab_size == 6
   assert not back_config.lora.enabled

@@ -1,0 +1,49 @@
+"""The one dispatcher `mvlad convert` calls: a Hugging Face folder or our checkpoint -> the converter of its kind.
+
+HF folders are told apart by their keys (``detect``): a SigLIP tower under LLaDA-V's prefix is "llada_v", under any
+other known prefix "siglip", otherwise a LLaDA backbone layout (mapping.LAYOUTS) is "llada". Checkpoints are told
+apart by the kind checkpoint.json records ("llada", "siglip", "mvlad" = LLaDA-V).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mvlad_jax.config import Config
+from mvlad_jax.convert import engine, llada, llada_v, mapping, siglip, siglip_table
+from mvlad_jax.errors import CheckpointError
+
+HF_KINDS = {"llada": llada, "siglip": siglip, "llada_v": llada_v}
+CHECKPOINT_KINDS = {llada.KIND: llada, siglip.KIND: siglip, llada_v.KIND: llada_v}
+
+
+def detect(hf_dir: str | Path) -> str | None:
+  """"llada_v", "siglip" or "llada" for the weights in ``hf_dir``, or None when no known key is there."""
+  keys = set(engine.tensor_table(Path(hf_dir)))
+  prefix = siglip_table.detect_tower_prefix(keys)
+  if prefix is not None:
+    return "llada_v" if prefix == siglip_table.LLADA_V_TOWER_PREFIX else "siglip"
+  return "llada" if mapping.detect_layout(keys) else None
+
+
+def hf_to_jax(hf_dir: str | Path, out: str | Path, progress: bool = True) -> tuple[str, Config]:
+  """Converts ``hf_dir`` with the converter of its kind; returns (the kind, the checkpoint's config)."""
+  kind = detect(hf_dir) or "llada"  # an unknown folder: the LLaDA converter's error lists the keys it looks for
+  return kind, HF_KINDS[kind].hf_to_jax(hf_dir, out, progress)
+
+
+def jax_to_hf(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes: int = engine.DEFAULT_SHARD_BYTES,
+              progress: bool = True) -> None:
+  kind = engine.checkpoint_kind(checkpoint_dir)
+  if kind not in CHECKPOINT_KINDS:
+    raise CheckpointError(f"{checkpoint_dir}: no Hugging Face export for a {kind!r} checkpoint")
+  CHECKPOINT_KINDS[kind].jax_to_hf(checkpoint_dir, out, max_shard_bytes, progress)
+
+
+def summary(kind: str, config: Config) -> str:
+  """What `mvlad convert hf-to-jax` prints about the checkpoint it wrote."""
+  m = config.model
+  if kind != "llada":
+    return config.name
+  return (f"{m.num_layers} layers, d_model {m.d_model}, vocab {m.vocab_size}"
+          f"{f' + {m.extra_vocab_size} extra' if m.extra_vocab_size else ''}, {m.param_dtype}")
