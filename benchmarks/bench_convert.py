@@ -1,10 +1,15 @@
-"""Conversion of a synthetic LLaDA-layout checkpoint of at least 1 GB: throughput and peak RSS, both directions.
+"""Conversion of a synthetic LLaDA-layout checkpoint: throughput against the disk's raw read speed, and peak RSS.
 
-Writes random bf16 tensors (original LLaDA key names, sharded with an index) to a scratch folder, then runs
-`mvlad convert hf-to-jax` and `mvlad convert jax-to-hf` each in a fresh child process and reports wall time, MB/s and
-the child's peak RSS (resource.getrusage(RUSAGE_CHILDREN).ru_maxrss). Usage:
+Writes a random bf16 folder of about ``--size-gb`` GB (original LLaDA key names, d_model 2048, mlp 5632, vocab
+32000, the number of layers that gives the size; 400 MB shards with an index), then for each direction:
 
-  .venv/bin/python benchmarks/bench_convert.py [--scratch /tmp/bench_convert] [--keep]
+1. drops the input files from the page cache (posix_fadvise DONTNEED) and times a raw read of them (positioned reads
+   into one reused 64 MiB buffer, i.e. what `cat files > /dev/null` does): the disk's figure for these files;
+2. drops them again and runs `mvlad convert hf-to-jax` (then `jax-to-hf` on its output) in a fresh child process,
+   reporting wall time, MB/s of tensor bytes, the ratio to step 1, and the child's peak RSS (getrusage) against the
+   streaming bound 1 GB + 2 x the largest tensor.
+
+  .venv/bin/python benchmarks/bench_convert.py [--size-gb 2] [--scratch /tmp/bench_convert] [--keep]
 """
 
 from __future__ import annotations
@@ -25,16 +30,21 @@ import numpy as np
 from mvlad_jax.config import LLaDAConfig
 from mvlad_jax.convert import mapping
 from mvlad_jax.convert.hf_config import hf_config_from_llada
-from mvlad_jax.convert.jax_to_hf import shard
-from mvlad_jax.convert.safetensors_io import write_safetensors
+from mvlad_jax.convert.safetensors_io import group_by_size, write_safetensors
 
-# ~0.65 G parameters = 1.29 GB in bf16.
-CONFIG = LLaDAConfig(vocab_size=32000, d_model=2048, num_layers=10, num_heads=16, num_kv_heads=16,
-                     mlp_hidden_size=5632, param_dtype="bfloat16")
+D_MODEL, MLP, VOCAB = 2048, 5632, 32000
+BF16 = np.dtype(ml_dtypes.bfloat16)
 
 
-def synthetic_folder(out: Path, config: LLaDAConfig, shard_bytes: int = 400 * 1024 ** 2) -> int:
-  """Writes a random original-layout HF folder tensor by tensor; returns its tensor bytes."""
+def config_for(size_gb: float) -> LLaDAConfig:
+  per_layer = (4 * D_MODEL * D_MODEL + 3 * MLP * D_MODEL) * 2
+  layers = max(1, round((size_gb * 1e9 - 2 * VOCAB * D_MODEL * 2) / per_layer))
+  return LLaDAConfig(vocab_size=VOCAB, d_model=D_MODEL, num_layers=layers, num_heads=16, num_kv_heads=16,
+                     mlp_hidden_size=MLP, param_dtype="bfloat16")
+
+
+def synthetic_folder(out: Path, config: LLaDAConfig, shard_bytes: int = 400 * 1024 ** 2) -> tuple[int, int]:
+  """Writes a random original-layout HF folder tensor by tensor; returns (tensor bytes, largest tensor bytes)."""
   out.mkdir(parents=True)
   d, m, v = config.d_model, config.mlp_hidden_size, config.vocab_size
   shapes = {"wte": (v, d), "ff_out": (v, d), "ln_f": (d,), "attn_norm": (d,), "ff_norm": (d,), "q_proj": (d, d),
@@ -43,26 +53,53 @@ def synthetic_folder(out: Path, config: LLaDAConfig, shard_bytes: int = 400 * 10
 
   def shape_of(key: str) -> tuple[int, ...]:
     parts = key.split(".")
-    name = parts[-2]
-    if name == "ff_out" and "blocks" in parts:
-      name = "ff_out_block"
-    return shapes[name]
+    return shapes["ff_out_block" if parts[-2] == "ff_out" and "blocks" in parts else parts[-2]]
 
+  # Finite bf16 values of random sign and mantissa, magnitude ~1e-2, from one pool (generating fresh normals for
+  # gigabytes would dominate the run).
+  pool = ((np.random.default_rng(0).integers(0, 2 ** 16, v * d, dtype=np.uint16) & 0x807F) | 0x3C00).view(BF16)
   keys = [key for table in mapping.LAYOUTS["llada"] for _, _, key in table.hf_keys(config.num_layers)]
-  specs = [(key, shape_of(key), np.dtype(ml_dtypes.bfloat16)) for key in keys]
-  rng = np.random.default_rng(0)
-  groups = shard(specs, shard_bytes)
+  specs = [(key, shape_of(key), BF16) for key in keys]
+  groups = group_by_size(specs, shard_bytes)
   weight_map = {}
   for i, group in enumerate(groups):
     name = f"model-{i + 1:05d}-of-{len(groups):05d}.safetensors"
-    write_safetensors(out / name, group, lambda key: (0.02 * rng.standard_normal(
-        shape_of(key), np.float32)).astype(ml_dtypes.bfloat16))
+    write_safetensors(out / name, group, lambda key: pool[:math.prod(shape_of(key))].reshape(shape_of(key)))
     weight_map.update({spec[0]: name for spec in group})
-  total = sum(math.prod(s[1]) * 2 for s in specs)
+  sizes = [math.prod(s[1]) * 2 for s in specs]
   (out / "model.safetensors.index.json").write_text(
-      json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map}))
+      json.dumps({"metadata": {"total_size": sum(sizes)}, "weight_map": weight_map}))
   (out / "config.json").write_text(json.dumps(hf_config_from_llada(config, "bfloat16")))
-  return total
+  return sum(sizes), max(sizes)
+
+
+def files_under(folder: Path) -> list[Path]:
+  return sorted(p for p in folder.rglob("*") if p.is_file())
+
+
+def drop_cache(folder: Path) -> None:
+  """Asks the kernel to drop these files' clean pages from the page cache (no root needed)."""
+  for path in files_under(folder):
+    fd = os.open(path, os.O_RDONLY)
+    try:
+      os.fsync(fd)
+      os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    finally:
+      os.close(fd)
+
+
+def raw_read(folder: Path) -> tuple[float, int]:
+  """(seconds, bytes) to read every file under ``folder`` once, as cat would."""
+  buffer = memoryview(np.empty(64 * 1024 ** 2, np.uint8))
+  total, start = 0, time.perf_counter()
+  for path in files_under(folder):
+    fd = os.open(path, os.O_RDONLY)
+    try:
+      while n := os.readv(fd, [buffer]):
+        total += n
+    finally:
+      os.close(fd)
+  return time.perf_counter() - start, total
 
 
 CHILD = ("import resource, sys; from mvlad_jax import cli; rc = cli.main(sys.argv[1:]); "
@@ -79,26 +116,41 @@ def run_child(args: list[str]) -> tuple[float, float]:
   return seconds, int(line.split()[1]) / 1024
 
 
+def direction(name: str, source: Path, args: list[str], total: int, largest: int) -> None:
+  drop_cache(source)
+  read_s, read_bytes = raw_read(source)
+  drop_cache(source)
+  seconds, rss = run_child(args)
+  raw, ours = read_bytes / 1e6 / read_s, total / 1e6 / seconds
+  bound = 1024 + 2 * largest / 1024 ** 2
+  print(f"{name}: {seconds:.1f} s, {ours:.0f} MB/s = {ours / raw:.2f}x the raw read of its input "
+        f"({raw:.0f} MB/s, {read_bytes / 1e9:.2f} GB in {read_s:.1f} s); peak RSS {rss:.0f} MiB "
+        f"({rss * 1024 ** 2 / total:.2f}x the checkpoint; bound 1 GiB + 2 x largest = {bound:.0f} MiB)")
+
+
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--size-gb", type=float, default=2.0, help="tensor bytes of the synthetic checkpoint, GB")
   parser.add_argument("--scratch", default="/tmp/bench_convert")
   parser.add_argument("--keep", action="store_true")
   args = parser.parse_args()
   scratch = Path(args.scratch)
   shutil.rmtree(scratch, ignore_errors=True)
+  config = config_for(args.size_gb)
   start = time.perf_counter()
-  total = synthetic_folder(scratch / "hf", CONFIG)
-  print(f"synthetic checkpoint: {total / 1e9:.2f} GB bf16, {CONFIG.num_layers} layers, d_model {CONFIG.d_model}, "
-        f"written in {time.perf_counter() - start:.1f} s")
-  seconds, rss = run_child(["convert", "hf-to-jax", "--hf-dir", str(scratch / "hf"), "--out", str(scratch / "ck")])
-  print(f"hf-to-jax: {seconds:.1f} s, {total / 1e6 / seconds:.0f} MB/s, peak RSS {rss:.0f} MiB "
-        f"({rss * 1024 ** 2 / total:.2f}x the checkpoint)")
-  seconds, rss2 = run_child(["convert", "jax-to-hf", "--checkpoint", str(scratch / "ck"), "--out",
-                             str(scratch / "back"), "--max-shard-mb", "400"])
-  print(f"jax-to-hf: {seconds:.1f} s, {total / 1e6 / seconds:.0f} MB/s, peak RSS {rss2:.0f} MiB "
-        f"({rss2 * 1024 ** 2 / total:.2f}x the checkpoint)")
-  if not args.keep:
-    shutil.rmtree(scratch, ignore_errors=True)
+  total, largest = synthetic_folder(scratch / "hf", config)
+  print(f"synthetic checkpoint: {total / 1e9:.2f} GB bf16, {config.num_layers} layers, d_model {config.d_model}, "
+        f"largest tensor {largest / 1e6:.0f} MB, written in {time.perf_counter() - start:.1f} s; "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+  try:
+    direction("hf-to-jax", scratch / "hf", ["convert", "hf-to-jax", "--hf-dir", str(scratch / "hf"), "--out",
+                                           str(scratch / "ck")], total, largest)
+    direction("jax-to-hf", scratch / "ck", ["convert", "jax-to-hf", "--checkpoint", str(scratch / "ck"), "--out",
+                                           str(scratch / "back"), "--max-shard-mb", "400"], total, largest)
+    print(f"load average after: {os.getloadavg()[0]:.1f}")
+  finally:
+    if not args.keep:
+      shutil.rmtree(scratch, ignore_errors=True)
 
 
 if __name__ == "__main__":

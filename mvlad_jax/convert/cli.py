@@ -38,7 +38,8 @@ def main(args: argparse.Namespace) -> int:
   from mvlad_jax.convert import dispatch
 
   if args.direction == "hf-to-jax":
-    kind, config = dispatch.hf_to_jax(args.hf_dir, args.out, progress=not args.quiet)
+    kind = dispatch.detect(args.hf_dir) or "llada"
+    config = dispatch.hf_to_jax(args.hf_dir, args.out, progress=not args.quiet, kind=kind)
     print(f"wrote {args.out}: {dispatch.summary(kind, config)}")
   else:
     dispatch.jax_to_hf(args.checkpoint, args.out, max_shard_bytes=args.max_shard_mb * 1024 * 1024,

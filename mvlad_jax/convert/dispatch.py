@@ -1,5 +1,7 @@
-"""The one dispatcher `mvlad convert` calls: a Hugging Face folder or our checkpoint -> the converter of its kind.
+"""The one driver `mvlad convert` calls: a Hugging Face folder or our checkpoint -> the converter of its kind.
 
+A converter module (llada, siglip, llada_v) is its mapping tables plus ``KIND``, ``plan(hf_dir)`` (checks a folder,
+returns an engine.ImportPlan) and ``export_plan(source)`` (steps, config.json, dtype); the engine runs either.
 HF folders are told apart by their keys (``detect``): a SigLIP tower under LLaDA-V's prefix is "llada_v", under any
 other known prefix "siglip", otherwise a LLaDA backbone layout (mapping.LAYOUTS) is "llada". Checkpoints are told
 apart by the kind checkpoint.json records ("llada", "siglip", "mvlad" = LLaDA-V).
@@ -26,18 +28,23 @@ def detect(hf_dir: str | Path) -> str | None:
   return "llada" if mapping.detect_layout(keys) else None
 
 
-def hf_to_jax(hf_dir: str | Path, out: str | Path, progress: bool = True) -> tuple[str, Config]:
-  """Converts ``hf_dir`` with the converter of its kind; returns (the kind, the checkpoint's config)."""
-  kind = detect(hf_dir) or "llada"  # an unknown folder: the LLaDA converter's error lists the keys it looks for
-  return kind, HF_KINDS[kind].hf_to_jax(hf_dir, out, progress)
+def hf_to_jax(hf_dir: str | Path, out: str | Path, progress: bool = True, kind: str | None = None) -> Config:
+  """Converts ``hf_dir`` (as ``kind``, default: detected) to our checkpoint at ``out``; returns its config.
+  An unknown folder goes to the LLaDA converter, whose error lists the keys it looks for."""
+  hf_dir = engine.hf_folder(hf_dir)
+  converter = HF_KINDS[kind or detect(hf_dir) or "llada"]
+  return engine.import_folder(converter.plan(hf_dir), out, str(hf_dir), progress)
 
 
 def jax_to_hf(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes: int = engine.DEFAULT_SHARD_BYTES,
               progress: bool = True) -> None:
+  """Writes our checkpoint as the Hugging Face folder of its kind at ``out``."""
   kind = engine.checkpoint_kind(checkpoint_dir)
   if kind not in CHECKPOINT_KINDS:
     raise CheckpointError(f"{checkpoint_dir}: no Hugging Face export for a {kind!r} checkpoint")
-  CHECKPOINT_KINDS[kind].jax_to_hf(checkpoint_dir, out, max_shard_bytes, progress)
+  source = engine.open_checkpoint(checkpoint_dir, kind)
+  steps, hf_config, dtype = CHECKPOINT_KINDS[kind].export_plan(source)
+  engine.export_checkpoint(source, out, steps, hf_config, dtype, max_shard_bytes, progress)
 
 
 def summary(kind: str, config: Config) -> str:

@@ -49,17 +49,9 @@ def plan(hf_dir: Path) -> engine.ImportPlan:
   return engine.ImportPlan(config, KIND, steps, tensors, ours)
 
 
-def hf_to_jax(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Config:
-  """Converts LLaDA folder ``hf_dir`` to our checkpoint at ``out`` (atomically); returns its config."""
-  return engine.import_folder(plan(Path(hf_dir)), out, str(hf_dir), progress)
-
-
-def jax_to_hf(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes: int = engine.DEFAULT_SHARD_BYTES,
-              progress: bool = True) -> None:
-  """Writes ``out`` (atomically): config.json + safetensors (+ index when sharded) in the original LLaDA layout."""
-  source = engine.open_checkpoint(checkpoint_dir, KIND)
+def export_plan(source: engine.Source) -> tuple[list[engine.Step], dict, str]:
+  """(steps, config.json, dtype) of the original LLaDA layout for a "llada" checkpoint."""
   model = source.config.model
   steps = engine.plan([(t, model.num_layers) for t in mapping.LAYOUTS[EXPORT_LAYOUT]], source.params,
-                      str(checkpoint_dir), extra=extra_rows(model))
-  engine.export_checkpoint(source, out, steps, hf_config_from_llada(model, model.param_dtype), model.param_dtype,
-                           max_shard_bytes, progress)
+                      str(source.dir), extra=extra_rows(model))
+  return steps, hf_config_from_llada(model, model.param_dtype), model.param_dtype

@@ -1,6 +1,6 @@
 """LLaDA-V folder <-> one MVLAD checkpoint (kind "mvlad"): llama-style backbone + SigLIP tower + mlp2x_gelu projector.
 
-Import (``hf_to_jax``): the backbone follows mapping.LLAMA_BACKBONE (under our ``backbone/``), the tower
+Import (``plan``): the backbone follows mapping.LLAMA_BACKBONE (under our ``backbone/``), the tower
 ``model.vision_tower.vision_tower.vision_model.*`` and projector ``model.mm_projector.{0,2}.*`` follow
 siglip_table (under ``vision/tower`` and ``vision/projector``). The vision config comes from the tensor shapes plus
 config.json's ``vision_config`` when present (our exports write one), else SigLIP-so400m's heads / image size.
@@ -10,7 +10,7 @@ of the remaining last one, before the post-layernorm, to the projector. The per-
 our model does not use (``model.image_newline`` for anyres tiling) are carried byte for byte (engine.PASSTHROUGH_FILE)
 and written back on export.
 
-Export (``jax_to_hf``): LoRA merged, every tensor in the backbone's dtype, extra (action) rows appended to
+Export (``export_plan``): LoRA merged, every tensor in the backbone's dtype, extra (action) rows appended to
 embed_tokens / lm_head and counted by hf_config.EXTRA_VOCAB_KEY as the backbone's exporter does; llama-style
 config.json with LLaDA-V's mm_* fields, our vision_config, camera order and feature layer (``mvlad_cameras``,
 ``mvlad_feature_layer``; import reads them back, LLaDA-V's own files lack them). HF -> ours -> HF is bit-identical.
@@ -96,11 +96,6 @@ def plan(hf_dir: Path) -> engine.ImportPlan:
                            passthrough={k: k for k in passthrough})
 
 
-def hf_to_jax(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Config:
-  """A LLaDA-V folder -> one "mvlad" checkpoint at ``out`` (atomically); returns its config."""
-  return engine.import_folder(plan(Path(hf_dir)), out, str(hf_dir), progress)
-
-
 def hf_config_llada_v(config: Config) -> dict:
   """LLaDA-V's llama-style config.json for ``config`` (+ mm_* fields, our vision_config and camera order)."""
   m, v = config.model, config.vision
@@ -122,13 +117,10 @@ def hf_config_llada_v(config: Config) -> dict:
   return dict(sorted(out.items()))
 
 
-def jax_to_hf(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes: int = engine.DEFAULT_SHARD_BYTES,
-              progress: bool = True) -> None:
-  """An "mvlad" checkpoint with vision -> a LLaDA-V folder (safetensors, index when sharded, config.json)."""
-  source = engine.open_checkpoint(checkpoint_dir, KIND)
+def export_plan(source: engine.Source) -> tuple[list[engine.Step], dict, str]:
+  """(steps, config.json, dtype) of a LLaDA-V folder for an "mvlad" checkpoint with vision."""
   config = source.config
   if not config.vision.enabled:
-    raise CheckpointError(f"{checkpoint_dir}: not an MVLAD checkpoint with vision (kind {KIND!r})")
-  steps = engine.plan(tables(config), source.params, str(checkpoint_dir), extra=extra_rows(config))
-  engine.export_checkpoint(source, out, steps, hf_config_llada_v(config), config.model.param_dtype,
-                           max_shard_bytes, progress)
+    raise CheckpointError(f"{source.dir}: not an MVLAD checkpoint with vision (kind {KIND!r})")
+  steps = engine.plan(tables(config), source.params, str(source.dir), extra=extra_rows(config))
+  return steps, hf_config_llada_v(config), config.model.param_dtype

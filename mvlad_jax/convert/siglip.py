@@ -4,7 +4,7 @@ A SiglipVisionModel / SiglipModel folder (config.json + safetensors, single or s
 kind "siglip": ``mvlad_jax.load_checkpoint(path)`` gives a SiglipVisionTower whose call on NHWC float32 pixels in
 [-1, 1] returns HF's ``last_hidden_state`` (feature_layer -1). Only the vision tower is converted (a SiglipModel's
 text tower is left out); the tower's tensors our model does not hold (the attention-pooling ``head.*``) are kept
-byte for byte in the checkpoint (engine.PASSTHROUGH_FILE) and written back by ``jax_to_hf``, which writes a
+byte for byte in the checkpoint (engine.PASSTHROUGH_FILE) and written back by ``export_plan``, which describes a
 transformers-5 SiglipVisionModel folder (keys without prefix). HF -> ours -> HF is bit-identical. Every check (keys,
 shapes, dtypes) happens before anything is written.
 
@@ -67,25 +67,18 @@ def plan(hf_dir: Path) -> engine.ImportPlan:
                            passthrough={k: k[len(prefix):] for k in passthrough})
 
 
-def hf_to_jax(hf_dir: str | Path, out: str | Path, progress: bool = True) -> Config:
-  """A SigLIP folder -> a "siglip" checkpoint at ``out`` (atomically); returns its config."""
-  return engine.import_folder(plan(Path(hf_dir)), out, str(hf_dir), progress)
-
-
-def jax_to_hf(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes: int = engine.DEFAULT_SHARD_BYTES,
-              progress: bool = True) -> None:
-  """A "siglip" checkpoint -> a SiglipVisionModel folder (config.json + safetensors), atomically."""
-  source = engine.open_checkpoint(checkpoint_dir, KIND)
+def export_plan(source: engine.Source) -> tuple[list[engine.Step], dict, str]:
+  """(steps, config.json, dtype) of a transformers-5 SiglipVisionModel folder for a "siglip" checkpoint."""
   vision = source.config.vision
-  steps = engine.plan([(siglip_table.tower_table(""), vision.num_layers)], source.params, str(checkpoint_dir))
+  steps = engine.plan([(siglip_table.tower_table(""), vision.num_layers)], source.params, str(source.dir))
   hf = siglip_table.hf_vision_config(vision, vision.param_dtype,
                                      use_head=any(k.startswith("head.") for k in source.kept))
-  engine.export_checkpoint(source, out, steps, hf, vision.param_dtype, max_shard_bytes, progress)
+  return steps, hf, vision.param_dtype
 
 
 def load_hf_tensors(tower: Any, tensors: dict[str, np.ndarray], hf_prefix: str | None = None) -> None:
   """Copies in-memory HF SigLIP tensors (e.g. a torch state_dict as numpy) into a built SiglipVisionTower, through
-  the same table as the converter (for tests, benchmarks and notebooks; folders go through ``hf_to_jax``)."""
+  the same table as the converter (for tests, benchmarks and notebooks; folders go through dispatch.hf_to_jax)."""
   import jax.numpy as jnp
   from flax import nnx
 

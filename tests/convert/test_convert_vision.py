@@ -52,7 +52,7 @@ def siglip_folder(tmp_path_factory):
 
 def test_siglip_folder_converts_loads_and_round_trips(siglip_folder, tmp_path):
   folder, model = siglip_folder
-  config = siglip.hf_to_jax(folder, tmp_path / "ckpt", progress=False)
+  config = dispatch.hf_to_jax(folder, tmp_path / "ckpt", progress=False, kind="siglip")
   assert (config.vision.num_layers, config.vision.feature_layer, config.vision.param_dtype) == (2, -1, "float32")
   loaded_config, tower = mvlad_jax.load_checkpoint(tmp_path / "ckpt")
   assert loaded_config.vision == config.vision
@@ -70,7 +70,7 @@ def test_siglip_folder_converts_loads_and_round_trips(siglip_folder, tmp_path):
                   str(tmp_path / "fresh.npy")], check=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
   np.testing.assert_array_equal(np.load(tmp_path / "fresh.npy"), got)
 
-  siglip.jax_to_hf(tmp_path / "ckpt", tmp_path / "back", progress=False)
+  dispatch.jax_to_hf(tmp_path / "ckpt", tmp_path / "back", progress=False)
   original, back = all_tensors(folder), all_tensors(tmp_path / "back")
   assert sorted(back) == sorted(original)  # the pooling head is carried through
   for key, value in original.items():
@@ -92,13 +92,13 @@ def test_siglip_model_folder_keeps_the_vision_tower_only(tmp_path):
   model = perturbed(model, seed=3)
   model.save_pretrained(tmp_path / "hf")
   assert any(k.startswith("text_model.") for k in all_tensors(tmp_path / "hf"))
-  siglip.hf_to_jax(tmp_path / "hf", tmp_path / "ckpt", progress=False)
+  dispatch.hf_to_jax(tmp_path / "hf", tmp_path / "ckpt", progress=False, kind="siglip")
   _, tower = mvlad_jax.load_checkpoint(tmp_path / "ckpt")
   pixels = np.random.default_rng(1).uniform(-1, 1, (1, 30, 30, 3)).astype(np.float32)
   with torch.no_grad():
     want = model.vision_model(torch.from_numpy(pixels).permute(0, 3, 1, 2)).last_hidden_state.numpy()
   assert np.abs(np.asarray(tower(pixels)) - want).max() < 1e-4
-  siglip.jax_to_hf(tmp_path / "ckpt", tmp_path / "back", progress=False)
+  dispatch.jax_to_hf(tmp_path / "ckpt", tmp_path / "back", progress=False)
   original = all_tensors(tmp_path / "hf")
   back = all_tensors(tmp_path / "back")
   assert sorted("vision_model." + k for k in back) == sorted(k for k in original if k.startswith("vision_model."))
@@ -110,9 +110,9 @@ def test_bfloat16_folder_round_trips_bit_identical(tmp_path):
   torch.manual_seed(4)
   model = perturbed(SiglipVisionModel(SiglipVisionConfig(**VISION, vision_use_head=False)), 5).to(torch.bfloat16)
   model.save_pretrained(tmp_path / "hf")
-  config = siglip.hf_to_jax(tmp_path / "hf", tmp_path / "ckpt", progress=False)
+  config = dispatch.hf_to_jax(tmp_path / "hf", tmp_path / "ckpt", progress=False, kind="siglip")
   assert (config.vision.param_dtype, config.vision.compute_dtype) == ("bfloat16", "bfloat16")
-  siglip.jax_to_hf(tmp_path / "ckpt", tmp_path / "back", progress=False)
+  dispatch.jax_to_hf(tmp_path / "ckpt", tmp_path / "back", progress=False)
   original, back = all_tensors(tmp_path / "hf"), all_tensors(tmp_path / "back")
   assert sorted(back) == sorted(original)
   for key, value in original.items():
@@ -147,15 +147,14 @@ def test_bad_folders_are_refused_without_output(tmp_path, damage, message):
     (folder / "config.json").write_text(json.dumps(dict(config, num_hidden_layers=3)))
   save_file(tensors, folder / "model.safetensors")
   with pytest.raises(CheckpointError, match=message.replace("(", r"\(")):
-    siglip.hf_to_jax(folder, tmp_path / "ckpt", progress=False)
+    dispatch.hf_to_jax(folder, tmp_path / "ckpt", progress=False, kind="siglip")
   assert not (tmp_path / "ckpt").exists()
   assert not [p for p in tmp_path.iterdir() if p.name.startswith(".ckpt")]
 
 
 def test_dispatch_converts_vision_folders_and_leaves_others(tmp_path, siglip_folder):
   assert dispatch.detect(siglip_folder[0]) == "siglip"
-  kind, config = dispatch.hf_to_jax(siglip_folder[0], tmp_path / "ckpt", progress=False)
-  assert kind == "siglip" and config.vision.num_layers == 2
+  assert dispatch.hf_to_jax(siglip_folder[0], tmp_path / "ckpt", progress=False).vision.num_layers == 2
   dispatch.jax_to_hf(tmp_path / "ckpt", tmp_path / "back", progress=False)
   assert (tmp_path / "back" / "model.safetensors").is_file()
   folder = tmp_path / "llada_like"
@@ -206,7 +205,7 @@ def test_llada_v_folder_converts_to_one_mvlad_checkpoint(llada_v_folder, tmp_pat
 
   folder, tower, projector, tensors = llada_v_folder
   assert dispatch.detect(folder) == "llada_v"
-  config = llada_v.hf_to_jax(folder, tmp_path / "ckpt", progress=False)
+  config = dispatch.hf_to_jax(folder, tmp_path / "ckpt", progress=False, kind="llada_v")
   assert (config.vision.num_layers, config.vision.feature_layer, config.model.num_layers) == (2, 2, 2)
   assert (config.vision.projector_hidden_size, config.model.d_model) == (20, 16)
   _, model = mvlad_jax.load_checkpoint(tmp_path / "ckpt")
@@ -224,14 +223,14 @@ def test_llada_v_folder_converts_to_one_mvlad_checkpoint(llada_v_folder, tmp_pat
   assert got.shape == (1, cams * 4, 16)
   assert np.abs(got[0] - want.reshape(cams * 4, 16)).max() < 1e-4
 
-  llada_v.jax_to_hf(tmp_path / "ckpt", tmp_path / "back", max_shard_bytes=20_000, progress=False)
+  dispatch.jax_to_hf(tmp_path / "ckpt", tmp_path / "back", max_shard_bytes=20_000, progress=False)
   assert (tmp_path / "back" / "model.safetensors.index.json").is_file()
   back = all_tensors(tmp_path / "back")
   assert sorted(set(back) - set(tensors)) == [llada_v.CAMERA_EMBED_KEY]
   for key, value in tensors.items():
     assert back[key].tobytes() == value.tobytes(), key
   # Our export converts again to the same checkpoint (camera rows included).
-  again = llada_v.hf_to_jax(tmp_path / "back", tmp_path / "again", progress=False)
+  again = dispatch.hf_to_jax(tmp_path / "back", tmp_path / "again", progress=False, kind="llada_v")
   assert again.vision == config.vision and again.model == config.model
   _, model2 = mvlad_jax.load_checkpoint(tmp_path / "again")
   np.testing.assert_array_equal(np.asarray(model2.vision.camera_embed[...]), np.asarray(model.vision.camera_embed[...]))
@@ -247,7 +246,7 @@ def test_llada_v_missing_tensor_is_refused(llada_v_folder, tmp_path):
   save_file(bad, tmp_path / "hf" / "model.safetensors")
   (tmp_path / "hf" / "config.json").write_text((folder / "config.json").read_text())
   with pytest.raises(CheckpointError, match="model.layers.1.mlp.up_proj.weight"):
-    llada_v.hf_to_jax(tmp_path / "hf", tmp_path / "ckpt", progress=False)
+    dispatch.hf_to_jax(tmp_path / "hf", tmp_path / "ckpt", progress=False, kind="llada_v")
   assert not (tmp_path / "ckpt").exists()
 
 
@@ -290,10 +289,10 @@ def test_trained_mvlad_with_lora_and_action_rows_exports_as_llada_v(tmp_path):
   for variable in lora_b:  # adapters away from their zero init, so merging matters
     variable[...] = 0.05 * jax.random.normal(jax.random.key(1), variable[...].shape, variable[...].dtype)
   save_checkpoint(tmp_path / "ckpt", config, model, kind="mvlad")
-  llada_v.jax_to_hf(tmp_path / "ckpt", tmp_path / "hf", progress=False)
+  dispatch.jax_to_hf(tmp_path / "ckpt", tmp_path / "hf", progress=False)
   hf = json.loads((tmp_path / "hf" / "config.json").read_text())
   assert hf["mvlad_extra_vocab_size"] == 64 and hf["vocab_size"] == 512 + 64
-  again = llada_v.hf_to_jax(tmp_path / "hf", tmp_path / "again", progress=False)
+  again = dispatch.hf_to_jax(tmp_path / "hf", tmp_path / "again", progress=False, kind="llada_v")
   assert again.vision.cameras == config.vision.cameras and again.model.extra_vocab_size == 64
   _, restored = mvlad_jax.load_checkpoint(tmp_path / "again")
   images = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (1, 6, 64, 64, 3)).astype(np.float32))

@@ -12,7 +12,7 @@ from mvlad_jax import cli
 from mvlad_jax.checkpoint import save_checkpoint
 from mvlad_jax.config import Config, LLaDAConfig, LoRAConfig
 from mvlad_jax.convert import mapping
-from mvlad_jax.convert.llada import hf_to_jax, jax_to_hf
+from mvlad_jax.convert.dispatch import hf_to_jax, jax_to_hf
 from mvlad_jax.convert.hf_config import llada_config_from_hf
 from mvlad_jax.models.llada import LLaDA
 
