@@ -6,8 +6,8 @@ Writes a random bf16 folder of about ``--size-gb`` GB (original LLaDA key names,
 1. drops the input files from the page cache (posix_fadvise DONTNEED) and times a raw read of them (positioned reads
    into one reused 64 MiB buffer, i.e. what `cat files > /dev/null` does): the disk's figure for these files;
 2. drops them again and runs `mvlad convert hf-to-jax` (then `jax-to-hf` on its output) in a fresh child process,
-   reporting wall time, MB/s of tensor bytes, the ratio to step 1, and the child's peak RSS (getrusage) against the
-   streaming bound 1 GB + 2 x the largest tensor.
+   reporting wall time, MB/s of tensor bytes, the ratio to step 1, the child's CPU time (what a machine shared with
+   other jobs still measures) and its peak RSS (getrusage) against the streaming bound 1 GB + 2 x the largest tensor.
 
   .venv/bin/python benchmarks/bench_convert.py [--size-gb 2] [--scratch /tmp/bench_convert] [--keep]
 """
@@ -103,28 +103,30 @@ def raw_read(folder: Path) -> tuple[float, int]:
 
 
 CHILD = ("import resource, sys; from mvlad_jax import cli; rc = cli.main(sys.argv[1:]); "
-         "print('peak_rss_kib', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
+         "r = resource.getrusage(resource.RUSAGE_SELF); print('peak_rss_kib', r.ru_maxrss, r.ru_utime + r.ru_stime); "
+         "sys.exit(rc)")
 
 
-def run_child(args: list[str]) -> tuple[float, float]:
-  """Runs `mvlad ARGS` in a fresh process; returns (seconds, that process's peak RSS in MiB)."""
+def run_child(args: list[str]) -> tuple[float, float, float]:
+  """Runs `mvlad ARGS` in a fresh process; returns (seconds, its CPU seconds, its peak RSS in MiB)."""
   start = time.perf_counter()
   done = subprocess.run([sys.executable, "-c", CHILD, *args, "--quiet"], check=True, capture_output=True, text=True,
                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
   seconds = time.perf_counter() - start
-  line = next(l for l in done.stdout.splitlines() if l.startswith("peak_rss_kib"))
-  return seconds, int(line.split()[1]) / 1024
+  _, rss, cpu = next(l for l in done.stdout.splitlines() if l.startswith("peak_rss_kib")).split()
+  return seconds, float(cpu), int(rss) / 1024
 
 
 def direction(name: str, source: Path, args: list[str], total: int, largest: int) -> None:
   drop_cache(source)
   read_s, read_bytes = raw_read(source)
   drop_cache(source)
-  seconds, rss = run_child(args)
+  seconds, cpu, rss = run_child(args)
   raw, ours = read_bytes / 1e6 / read_s, total / 1e6 / seconds
   bound = 1024 + 2 * largest / 1024 ** 2
   print(f"{name}: {seconds:.1f} s, {ours:.0f} MB/s = {ours / raw:.2f}x the raw read of its input "
-        f"({raw:.0f} MB/s, {read_bytes / 1e9:.2f} GB in {read_s:.1f} s); peak RSS {rss:.0f} MiB "
+        f"({raw:.0f} MB/s, {read_bytes / 1e9:.2f} GB in {read_s:.1f} s); the child's CPU time {cpu:.1f} s "
+        f"({total / 1e6 / cpu:.0f} MB per CPU second, start-up included); peak RSS {rss:.0f} MiB "
         f"({rss * 1024 ** 2 / total:.2f}x the checkpoint; bound 1 GiB + 2 x largest = {bound:.0f} MiB)")
 
 

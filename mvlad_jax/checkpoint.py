@@ -189,10 +189,13 @@ def checkpoint_folder(path: str | Path, config: Config, kind: str) -> Iterator[P
   ``path`` (atomically) only if the block succeeds."""
   if kind not in BUILDERS:
     raise CheckpointError(f"unknown checkpoint kind {kind!r} ({', '.join(BUILDERS)})")
-  with atomic_directory(path) as tmp:
-    save_config(config, tmp / CONFIG_FILE)
-    atomic_write_json(tmp / META_FILE, {"kind": kind, "format": FORMAT_VERSION})
-    yield tmp
+  try:
+    with atomic_directory(path) as tmp:
+      save_config(config, tmp / CONFIG_FILE)
+      atomic_write_json(tmp / META_FILE, {"kind": kind, "format": FORMAT_VERSION})
+      yield tmp
+  except OSError as e:  # e.g. a full disk: one line, and atomic_directory has removed the temp folder
+    raise CheckpointError(f"{path}: write failed ({e.strerror or e})") from None
 
 
 def write_checkpoint_folder(path: str | Path, config: Config, tree: dict[str, Any], kind: str = "llada") -> None:

@@ -302,15 +302,18 @@ def export_folder(out: str | Path, specs: list[Spec], produce: Callable[[str], A
   groups = group_by_size(specs, max_shard_bytes)
   names = ([f"model-{i + 1:05d}-of-{len(groups):05d}.safetensors" for i in range(len(groups))]
            if len(groups) > 1 else [SINGLE_FILE])
-  with atomic_directory(out) as tmp:
-    for name, group in zip(names, groups):
-      write_safetensors(tmp / name, group, produce)
-    atomic_write_json(tmp / "config.json", hf_config)
-    if len(groups) > 1:
-      total = sum(math.prod(s[1]) * np.dtype(s[2]).itemsize for s in specs)
-      weight_map = {spec[0]: name for name, group in zip(names, groups) for spec in group}
-      atomic_write_json(tmp / INDEX_FILE, {"metadata": {"total_size": total},
-                                           "weight_map": dict(sorted(weight_map.items()))})
+  try:
+    with atomic_directory(out) as tmp:
+      for name, group in zip(names, groups):
+        write_safetensors(tmp / name, group, produce)
+      atomic_write_json(tmp / "config.json", hf_config)
+      if len(groups) > 1:
+        total = sum(math.prod(s[1]) * np.dtype(s[2]).itemsize for s in specs)
+        weight_map = {spec[0]: name for name, group in zip(names, groups) for spec in group}
+        atomic_write_json(tmp / INDEX_FILE, {"metadata": {"total_size": total},
+                                             "weight_map": dict(sorted(weight_map.items()))})
+  except OSError as e:  # e.g. a full disk: one line, and atomic_directory has removed the temp folder
+    raise CheckpointError(f"{out}: write failed ({e.strerror or e})") from None
 
 
 def export_checkpoint(source: Source, out: str | Path, steps: list[Step], hf_config: dict, dtype: str,

@@ -21,7 +21,7 @@ def export_workdir(workdir: str | Path, out: str | Path, *, step: int | None = N
 
   from mvlad_jax.checkpoint import save_checkpoint
   from mvlad_jax.config import MeshConfig
-  from mvlad_jax.evaluate.model_loading import _load_training_step
+  from mvlad_jax.evaluate.model_loading import load_training_step
   from mvlad_jax.models.lora import merge_lora as merge
   from mvlad_jax.sharding import activate, make_mesh
   from mvlad_jax.train.checkpoint import RunCheckpoints
@@ -42,7 +42,7 @@ def export_workdir(workdir: str | Path, out: str | Path, *, step: int | None = N
     raise CheckpointError(f"{workdir}/checkpoints has no step {step}")
   mesh = make_mesh(MeshConfig(shape=(1, 1, 1)), jax.local_devices()[:1])
   with activate(mesh, config.mesh.logical_axis_rules):
-    model = _load_training_step(workdir, step, config, mesh)
+    model = load_training_step(workdir, step, config, mesh)
     if merge_lora:
       merge(model)
       config = dataclasses.replace(config, lora=dataclasses.replace(config.lora, enabled=False))

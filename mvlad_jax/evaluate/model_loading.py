@@ -32,13 +32,13 @@ def load_model(checkpoint: str | Path, config: Config, mesh: jax.sharding.Mesh) 
     _, model = load_checkpoint(path, mesh=mesh, config=config)
     return model
   if (path / "checkpoints").is_dir():
-    return _load_training_step(path, None, config, mesh)
+    return load_training_step(path, None, config, mesh)
   if path.parent.name == "checkpoints" and path.name.isdigit():
-    return _load_training_step(path.parent.parent, int(path.name), config, mesh)
+    return load_training_step(path.parent.parent, int(path.name), config, mesh)
   raise CheckpointError(f"{path}: neither a model checkpoint (checkpoint.json) nor a training workdir (checkpoints/)")
 
 
-def _load_training_step(workdir: Path, step: int | None, config: Config, mesh: jax.sharding.Mesh) -> nnx.Module:
+def load_training_step(workdir: Path, step: int | None, config: Config, mesh: jax.sharding.Mesh) -> nnx.Module:
   from mvlad_jax.models.mvlad import MVLAD
   from mvlad_jax.train.checkpoint import RunCheckpoints
   from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
