@@ -24,8 +24,8 @@ import numpy as np
 from flax import nnx
 
 from mvlad_jax.config import Config, read_config_json, save_config
-from mvlad_jax.convert.safetensors_io import (DTYPES, TensorInfo, group_by_size, header_bytes, pwrite_all,
-                                              read_header, read_tensor)
+from mvlad_jax.convert.safetensors_io import (DTYPES, TensorInfo, allocate, group_by_size, header_bytes,
+                                              pwrite_all, read_header, read_tensor)
 from mvlad_jax.errors import CheckpointError, ConfigError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
@@ -81,6 +81,8 @@ class StateWriter:
       fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
       self.fds.append(fd)
       head, offsets = header_bytes(part, {"format": "mvlad"})
+      key, shape, dtype = part[-1]
+      self._io(path, allocate, fd, offsets[-1] + int(np.prod(shape)) * np.dtype(dtype).itemsize)
       self._io(path, pwrite_all, fd, np.frombuffer(head, np.uint8), 0)
       for (key, shape, dtype), offset in zip(part, offsets):
         self.where[key] = (fd, offset, tuple(shape), np.dtype(dtype))

@@ -70,7 +70,8 @@ tiny, big, work = sys.argv[1:4]
 run("hf-to-jax", "--hf-dir", tiny, "--out", f"{work}/tiny-ck")  # imports and traces everything once
 run("jax-to-hf", "--checkpoint", f"{work}/tiny-ck", "--out", f"{work}/tiny-hf")
 for name, args in (("hf-to-jax", ("--hf-dir", big, "--out", f"{work}/big-ck")),
-                   ("jax-to-hf", ("--checkpoint", f"{work}/big-ck", "--out", f"{work}/big-hf", "--max-shard-mb", "100"))):
+                   ("jax-to-hf", ("--checkpoint", f"{work}/big-ck", "--out", f"{work}/big-hf",
+                                  "--max-shard-mb", "100"))):
   open("/proc/self/clear_refs", "w").write("5")  # resets the peak (VmHWM) to the current RSS
   before = kib("VmRSS")
   run(name, *args)
