@@ -9,8 +9,14 @@ geometry-aware action embeddings (mvlad_jax.actions.embed_train), an in-process 
 (mvlad_jax.data.sequences), the training loop (mvlad_jax.train.loop), action-priority decoding
 (mvlad_jax.evaluate.decoding) and the planning scorer (mvlad_jax.evaluate.planning). Baselines on the same held-out
 frames: constant velocity, and a ridge regression from the same inputs (last 5 positions, 6 actions) to the 12
-future coordinates. Writes OUT/metrics.json with `test_scenes`, `model`, `constant_velocity`, `ridge`
-(each in the L2 keys of `mvlad score`), and the run folders (tokenizer, codebook, embeddings, workdir) beside it.
+future coordinates. Writes OUT/metrics.json with `test_scenes`, `model` (the paper's readout: each code's centroid),
+`model_centroid` (decode.action_readout="centroid", beyond the paper), `constant_velocity`, `ridge` (each in the L2
+keys of `mvlad score`), and the run folders (tokenizer, codebook, embeddings, workdir) beside it.
+
+--ego-state text: the history as decimal text in the instruction (issue 8's setting). --ego-state embed (the
+default, beyond the paper): the same 22 numbers ridge reads, standardised with the training frames' mean and spread,
+through the ego encoder (mvlad_jax/models/ego_encoder.py) into 4 instruction positions; the instruction text is
+empty. --soft-tau: geometry-aware soft targets over the codes (train.action_soft_tau, metres; 0 = one-hot).
 """
 
 from __future__ import annotations
@@ -43,8 +49,11 @@ def instruction_text(past_positions: np.ndarray, past_actions: np.ndarray) -> st
   return f"Past waypoints: {points}. Past actions (speed, curvature): {actions}."
 
 
+EGO_SLOTS = 4
+
+
 def experiment_config(args, tokenizer_dir: Path, codebook_path: Path, embedding_path: Path,
-                      instruction_tokens: int) -> C.Config:
+                      instruction_tokens: int, ego_features: int = 0) -> C.Config:
   base = C.load_config(REPO / "configs" / "tiny.py")
   return dataclasses.replace(
       base, name="real_trajectories",
@@ -56,11 +65,13 @@ def experiment_config(args, tokenizer_dir: Path, codebook_path: Path, embedding_
                                  embedding_path=str(embedding_path)),
       data=dataclasses.replace(base.data, use_images=False, tokenizer_dir=str(tokenizer_dir),
                                max_instruction_tokens=instruction_tokens, max_reasoning_tokens=0,
-                               synth_if_missing=False),
+                               synth_if_missing=False, ego_state=args.ego_state, ego_slots=EGO_SLOTS,
+                               ego_features=ego_features, ego_hidden=args.ego_hidden, ego_dropout=args.dropout),
       train=dataclasses.replace(base.train, stage=1, steps=args.steps, global_batch_size=args.batch_size,
                                 learning_rate=args.lr, warmup_steps=min(100, args.steps // 10),
-                                trainable=("backbone", "action_rows"), checkpoint_every=args.steps, log_every=25,
-                                seed=args.seed, tensorboard=False),
+                                trainable=("backbone", "action_rows", "ego_encoder"), checkpoint_every=args.steps,
+                                log_every=25, seed=args.seed, tensorboard=False, action_soft_tau=args.soft_tau,
+                                action_min_mask=args.min_mask, weight_decay=args.weight_decay),
       decode=dataclasses.replace(base.decode, policy="action_priority", steps=6, temperature=0.0,
                                  batch_size=args.eval_batch_size),
   )
@@ -89,20 +100,26 @@ def main() -> int:
   parser.add_argument("--test-scenes", type=int, default=30)
   parser.add_argument("--split-seed", type=int, default=0)
   parser.add_argument("--num-codes", type=int, default=256)
-  parser.add_argument("--steps", type=int, default=3000)
+  parser.add_argument("--steps", type=int, default=1500)
   parser.add_argument("--batch-size", type=int, default=64)
   parser.add_argument("--eval-batch-size", type=int, default=64)
   parser.add_argument("--lr", type=float, default=1e-3)
-  parser.add_argument("--d-model", type=int, default=128)
-  parser.add_argument("--layers", type=int, default=4)
-  parser.add_argument("--embed-steps", type=int, default=1500)
+  parser.add_argument("--d-model", type=int, default=64)
+  parser.add_argument("--layers", type=int, default=2)
+  parser.add_argument("--embed-steps", type=int, default=800)
+  parser.add_argument("--ego-state", choices=("text", "embed"), default="embed")
+  parser.add_argument("--ego-hidden", type=int, default=128)
+  parser.add_argument("--soft-tau", type=float, default=1.0, help="soft targets over codes, metres; 0 = one-hot")
+  parser.add_argument("--min-mask", type=float, default=0.0, help="train.action_min_mask")
+  parser.add_argument("--weight-decay", type=float, default=0.0)
+  parser.add_argument("--dropout", type=float, default=0.0, help="data.ego_dropout (the ego encoder's hidden units)")
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args()
 
   import grain
   import jax
 
-  from mvlad_jax.actions.codebook import Codebook, decode_trajectory, save_codebook
+  from mvlad_jax.actions.codebook import Codebook, decode_trajectory, read_trajectory, save_codebook
   from mvlad_jax.actions.embed_train import EmbedSettings, train_action_embeddings
   from mvlad_jax.actions.embeddings import save_action_embeddings
   from mvlad_jax.actions.kmeans import fit_kmeans
@@ -137,27 +154,39 @@ def main() -> int:
   save_action_embeddings(embedding_path, embedded.embeddings, embedded.projection, embedded.report)
 
   # Tokenizer on the training instructions; the instruction slot sized to the longest one.
-  train_text = [instruction_text(p, a) for p, a in zip(train_part.past_positions, train_part.past_actions)]
-  test_text = [instruction_text(p, a) for p, a in zip(test_part.past_positions, test_part.past_actions)]
-  tokenizer_dir = train_tokenizer(train_text, 512, out / "tokenizer")
+  embed = args.ego_state == "embed"
+  if embed:  # the ridge's 22 numbers, standardised by the training frames
+    train_x = baselines.history_features(train_part.past_positions, train_part.past_actions)
+    mean, std = train_x.mean(axis=0), train_x.std(axis=0) + 1e-6
+    ego = {name: ((baselines.history_features(part.past_positions, part.past_actions) - mean) / std
+                  ).astype(np.float32) for name, part in (("train", train_part), ("test", test_part))}
+    train_text, test_text = [""] * len(train_part), [""] * len(test_part)
+  else:
+    train_text = [instruction_text(p, a) for p, a in zip(train_part.past_positions, train_part.past_actions)]
+    test_text = [instruction_text(p, a) for p, a in zip(test_part.past_positions, test_part.past_actions)]
+  tokenizer_dir = train_tokenizer(train_text if not embed else ["Past waypoints and actions."], 512,
+                                  out / "tokenizer")
   tokenizer = load_tokenizer(tokenizer_dir)
   longest = max(len(tokenizer(PROMPT_PREFIX + t + PROMPT_SUFFIX, add_special_tokens=False)["input_ids"])
-                for t in train_text + test_text)
+                for t in train_text + test_text) + (EGO_SLOTS if embed else 0)
   workdir = out / "workdir"
-  config = experiment_config(args, tokenizer_dir, codebook_path, embedding_path, longest)
+  config = experiment_config(args, tokenizer_dir, codebook_path, embedding_path, longest,
+                             ego["train"].shape[1] if embed else 0)
   tokenizer = load_tokenizer(tokenizer_dir, config.model)
   builder = SequenceBuilder(tokenizer, SequenceLayout.from_config(config), CodebookEncoder(codebook))
 
-  def samples(part, texts):
+  def samples(part, texts, name):
     rows = []
     for i, text in enumerate(texts):
       sample = builder.build(text, part.future_positions[i].astype(np.float32), np.ones(6, np.int32), None,
                              TASK_DRIVE)
       sample["sample_index"] = np.int32(i)
+      if embed:  # LightEMMA frames all have 8 past poses and 6 actions: every entry is valid
+        sample["ego_features"], sample["ego_valid"] = ego[name][i], np.ones_like(ego[name][i])
       rows.append(sample)
     return rows
 
-  train_samples, test_samples = samples(train_part, train_text), samples(test_part, test_text)
+  train_samples, test_samples = samples(train_part, train_text, "train"), samples(test_part, test_text, "test")
   if builder.truncations:
     raise SystemExit(f"instructions were cut: {dict(builder.truncations)}")
   dataset = (grain.MapDataset.source(ListSource(train_samples, "lightemma-train")).shuffle(seed=args.seed)
@@ -169,7 +198,7 @@ def main() -> int:
   with activate(mesh, config.mesh.logical_axis_rules):
     model = load_model(workdir, config, mesh)
   decoder = BatchDecoder(config, model, mesh)
-  codes = []
+  codes, probs = [], []
   batch_size = args.eval_batch_size
   for start in range(0, len(test_samples), batch_size):
     chunk = test_samples[start:start + batch_size]
@@ -177,14 +206,18 @@ def main() -> int:
     batch = {k: np.stack([s[k] for s in chunk]) for k in chunk[0]}
     decoded = decoder(batch, jax.random.key(args.seed), plan_only=True)
     codes.append(decoded.output["action_codes"])
+    probs.append(decoded.output["action_probs"])
   codes = np.concatenate(codes)[:len(test_samples)]
+  probs = np.concatenate(probs)[:len(test_samples)]
   predicted = np.asarray(decode_trajectory(codebook, codes), np.float64)  # [N, 6, 2]
+  centroid = np.asarray(read_trajectory(codebook, codes, probs, "centroid"), np.float64)
 
   ridge = baselines.RidgeBaseline(1.0).fit(baselines.history_features(train_part.past_positions,
                                                                       train_part.past_actions),
                                            train_part.future_positions)
   planners = {
       "model": predicted,
+      "model_centroid": centroid,
       "constant_velocity": baselines.constant_velocity(test_part.past_positions),
       "ridge": ridge.predict(baselines.history_features(test_part.past_positions, test_part.past_actions)),
   }
@@ -201,7 +234,8 @@ def main() -> int:
   metrics["embedding_report"] = embedded.report
   metrics["wall_seconds"] = round(time.time() - started, 1)
   atomic_write_json(out / "metrics.json", metrics)
-  print(json.dumps({k: metrics[k] for k in ("model", "constant_velocity", "ridge", "codebook_oracle")}, indent=2))
+  print(json.dumps({k: metrics[k] for k in ("model", "model_centroid", "constant_velocity", "ridge",
+                                            "codebook_oracle")}, indent=2))
   return 0
 
 

@@ -26,9 +26,16 @@ def get_config() -> C.Config:
       action=dataclasses.replace(base.action, embed_steps=300),
       # 100 scenes (~40 s CPU to synthesise): from about 100 scenes on, a model can learn what the front camera
       # adds to the ego history (docs/benchmarks.md, "Synthetic world"); a separate cache folder from tiny.py's.
-      data=dataclasses.replace(base.data, max_qa_per_keyframe=1, synth_scenes=100),
+      # The ego state as numbers through the ego encoder (data.ego_state="embed", beyond the paper): the tiny
+      # random-init backbone needs >1000 steps to learn to read BPE digits (docs/benchmarks.md, "Demo"); the
+      # instruction is then the command (+ the QA question), 60 tokens instead of 136.
+      data=dataclasses.replace(base.data, max_qa_per_keyframe=1, synth_scenes=100, ego_state="embed", ego_slots=4,
+                               max_instruction_tokens=60),
+      # per_modality: the action loss keeps its stage-1 weight in stage 2 (with "joint" it gets N_a / (N_a + R)
+      # of each sample's weight and stage 2 cost the plan 21-26%; docs/benchmarks.md "Demo").
       train=dataclasses.replace(base.train, steps=300, warmup_steps=20, learning_rate=3e-3, checkpoint_every=1000,
-                                log_every=5, tensorboard=False),
+                                log_every=5, tensorboard=False, loss_balance="per_modality", action_soft_tau=1.0,
+                                trainable=base.train.trainable + ("ego_encoder",)),
       # One action token per step (action_steps = N_a): each waypoint is decoded seeing the ones already fixed. The
       # proportional share (8 steps x 6 / 46 targets = 1 step) unmasks all six at once, independently, and measured
       # 3.98 m at 3 s against 3.48 m for the same weights (docs/benchmarks.md, "Demo").

@@ -148,6 +148,24 @@ class DataConfig:
   synth_scenes: int = 40
   synth_seed: int = 0
   synth_cache_dir: str = ""  # "" = $MVLAD_CACHE or ~/.cache/mvlad_jax
+  # How the ego state (command, speed, acceleration, yaw rate, past waypoints) reaches the model: "text" (decimal
+  # text cut by the tokenizer: the paper's), "digits" (one token per digit, sign and point: the in-process tokenizer
+  # is trained with digit splitting) or "embed" (beyond the paper: a float vector with a validity mask through
+  # models/ego_encoder.py into the last ego_slots positions of the instruction slot).
+  ego_state: str = "text"
+  ego_slots: int = 4  # embed: instruction positions the encoder writes
+  ego_features: int = 0  # embed: length of the ego vector; 0 = sequences.ego_vector's (6 + 2 * past_steps)
+  ego_hidden: int = 128  # embed: the encoder MLP's width
+  ego_dropout: float = 0.0  # embed: dropout on the encoder's hidden units in training
+
+  def __post_init__(self):
+    if self.ego_state not in EGO_STATES:
+      raise ConfigError(f"data.ego_state must be one of {', '.join(EGO_STATES)}, got {self.ego_state!r}")
+    if self.ego_state == "embed" and not 1 <= self.ego_slots < self.max_instruction_tokens:
+      raise ConfigError(f"data.ego_slots must be in [1, data.max_instruction_tokens), got {self.ego_slots}")
+
+
+EGO_STATES = ("text", "digits", "embed")
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -175,6 +193,8 @@ class MeshConfig:
       ("vision_mlp", "tensor"),
       ("vision_heads", "tensor"),
       ("cameras", None),
+      ("ego_features", None),  # the ego encoder (models/ego_encoder.py): small, replicated
+      ("ego_hidden", None),
   )
 
 
@@ -201,6 +221,15 @@ class TrainConfig:
   log_every: int = 10
   seed: int = 0
   tensorboard: bool = True
+  # Training signal on the action slot (beyond the paper; docs/benchmarks.md "Real trajectories" measures them).
+  # action_soft_tau > 0: geometry-aware soft targets, q_j proportional to exp(-|c_j - c_true| / tau) over the codes
+  # (tau in metres, distances between codebook centroids) instead of the one-hot code; 0 = one-hot (the paper).
+  action_soft_tau: float = 0.0
+  # Stage 1: p_mask of each sample at least this (more action tokens masked per sample; the 1/p_mask weight follows).
+  action_min_mask: float = 0.0
+  # "joint" (LLaDA: one normalisation over all N_a + R targets of a sample) or "per_modality" (the action and the
+  # reasoning losses are each normalised over their own targets and summed: the plan keeps its weight in stage 2).
+  loss_balance: str = "joint"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,6 +245,10 @@ class DecodeConfig:
   prefix_cache: bool = False  # reuse the condition's keys/values across steps (approximate)
   prefix_cache_refresh: bool = True  # recompute the cached keys/values when a stage (block) begins (Fast-dLLM)
   batch_size: int = 8
+  # How a committed action position becomes a waypoint: "code" (its code's centroid: the paper) or "centroid"
+  # (beyond the paper: the probability-weighted mean of the centroids under the code distribution it was committed
+  # with; waypoint and residual codebooks only).
+  action_readout: str = "code"
 
 
 # ----------------------------------------------------------------------------------------------------------------------

@@ -169,3 +169,26 @@ def decode_trajectory(codebook: Codebook, codes):
   """Codes int [..., T] -> waypoints float32 [..., T, 2]; numpy in, numpy out."""
   waypoints = _decode(codebook.centroids, jnp.asarray(codes, jnp.int32), codebook.mode)
   return np.asarray(waypoints) if isinstance(codes, np.ndarray) else waypoints
+
+
+def read_trajectory(codebook: Codebook, codes: np.ndarray, probs: np.ndarray | None = None,
+                    readout: str = "code") -> np.ndarray:
+  """The waypoints float32 [..., T, 2] of decoded actions.
+
+  readout "code": the codes' centroids (decode_trajectory; the paper). "centroid" (beyond the paper): each step is
+  the probability-weighted mean of the centroids, sum_j p_j c_j, under the code distribution ``probs`` [..., T, V]
+  (V >= N; rows past N, extra vocabulary rows no code uses, are dropped and the rest renormalised) it was committed
+  with; then summed along the horizon in displacement mode, as decode_trajectory does.
+  """
+  if readout == "code":
+    return np.asarray(decode_trajectory(codebook, np.asarray(codes)), np.float32)
+  if readout != "centroid":
+    raise DataError(f"action readout {readout!r} is not one of code, centroid")
+  if probs is None:
+    raise DataError("action readout 'centroid' needs the decoder's action_probs")
+  p = np.asarray(probs, np.float64)[..., :codebook.num_codes]
+  p = p / np.maximum(p.sum(axis=-1, keepdims=True), 1e-12)
+  steps = p @ codebook.centroids.astype(np.float64)  # [..., T, 2]
+  if codebook.mode == "displacement":
+    steps = np.cumsum(steps, axis=-2)
+  return steps.astype(np.float32)

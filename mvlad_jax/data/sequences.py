@@ -4,6 +4,9 @@ Glossary (interfaces.md section 4): I = data.max_instruction_tokens, N_a = actio
 data.max_reasoning_tokens in stage 2 and 0 in stage 1, T = I + N_a + R.
 - Instruction slot: LLaDA's chat template around the instruction text, right-padded with EOS that are NOT attended.
   Too long: content tokens are cut from the end (the template's closing tokens stay) and counted in ``truncations``.
+- With ``data.ego_state`` "embed" the instruction text carries only the command and the last ``data.ego_slots`` positions
+of the instruction slot are reserved for the ego encoder (models/ego_encoder.py: attended condition positions holding
+EOS, whose embeddings the model replaces); the sample also carries ego_features / ego_valid float32 [F] (ego_vector).
 - Action slot at I .. I+N_a-1: ``text_vocab_size + code``. A future step that is not valid (only when a caller builds
   samples without a full future, e.g. evaluation) holds the mask token: never a made-up code.
 - Reasoning slot at I+N_a ..: drive samples "Narration: ... Reasoning: ..." (nux.target_text), QA samples the answer
@@ -54,13 +57,17 @@ class SequenceLayout:
   reasoning_tokens: int  # 0 = stage 1 (no reasoning slot)
   text_vocab_size: int
   num_codes: int
+  ego_state: str = "text"  # data.ego_state
+  ego_slots: int = 0  # instruction positions reserved for the ego encoder ("embed" only)
 
   @classmethod
   def from_config(cls, config, stage: Optional[int] = None) -> "SequenceLayout":
     stage = config.train.stage if stage is None else stage
     return cls(instruction_tokens=config.data.max_instruction_tokens, num_actions=config.action.num_waypoints,
                reasoning_tokens=config.data.max_reasoning_tokens if stage == 2 else 0,
-               text_vocab_size=config.model.vocab_size, num_codes=config.action.num_codes)
+               text_vocab_size=config.model.vocab_size, num_codes=config.action.num_codes,
+               ego_state=config.data.ego_state,
+               ego_slots=config.data.ego_slots if config.data.ego_state == "embed" else 0)
 
   @property
   def length(self) -> int:
@@ -83,6 +90,37 @@ def instruction_text(command: int, speed: float, acceleration: float, yaw_rate: 
           f"Yaw rate: {yaw_rate:.3f} rad/s. Past waypoints: {points or 'none'}.")
 
 
+# ego_vector's scales: every entry O(1) for driving (m/s, m/s^2, rad/s, metres).
+EGO_SCALES = {"speed": 10.0, "acceleration": 3.0, "yaw_rate": 0.5, "position": 10.0}
+
+
+def ego_vector_size(past_steps: int) -> int:
+  """F of ego_vector: speed, acceleration, yaw rate, the command one-hot (3), and 2 per past waypoint."""
+  return 6 + 2 * past_steps
+
+
+def ego_vector(command: int, ego_state: np.ndarray, past_waypoints: np.ndarray, past_valid: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+  """The ego state as numbers for the ego encoder: (features, valid) float32 [6 + 2P] each, scaled by EGO_SCALES.
+
+  Order: speed, acceleration, yaw rate, command one-hot (left, right, straight), then x, y of each past waypoint
+  (oldest first). valid is 0 where a value is unknown (a non-finite ego state, i.e. no CAN bus / pose history; a
+  past pose before the scene start): its feature is 0 and the encoder sees the 0 in valid, not a made-up value.
+  """
+  state = np.asarray(ego_state, np.float64).reshape(3)
+  state_ok = np.isfinite(state)
+  scaled = np.where(state_ok, state, 0.0) / np.array([EGO_SCALES["speed"], EGO_SCALES["acceleration"],
+                                                       EGO_SCALES["yaw_rate"]])
+  onehot = np.zeros(3)
+  onehot[int(command)] = 1.0
+  past = np.asarray(past_waypoints, np.float64).reshape(-1, 2)
+  past_ok = np.asarray(past_valid, bool).reshape(-1) & np.all(np.isfinite(past), axis=1)
+  points = np.where(past_ok[:, None], past, 0.0) / EGO_SCALES["position"]
+  features = np.concatenate([scaled, onehot, points.reshape(-1)])
+  valid = np.concatenate([state_ok, np.ones(3, bool), np.repeat(past_ok, 2)])
+  return features.astype(np.float32), valid.astype(np.float32)
+
+
 class SequenceBuilder:
   """Builds the token/mask arrays of one sample; counts truncations (``truncations``, a Counter)."""
 
@@ -94,6 +132,8 @@ class SequenceBuilder:
     self.ids = special_ids(tokenizer)
     self.suffix_ids = self._encode(PROMPT_SUFFIX)
     self.truncations: collections.Counter = collections.Counter()
+    # ego_state "embed": samples whose ego vector had unknown entries, by kind (no ego state, short past).
+    self.ego_incomplete: collections.Counter = collections.Counter()
 
   def __getstate__(self) -> dict:
     # Data workers get only the Rust tokenizer (``tokenizers``): they need not import transformers to start.
@@ -107,7 +147,7 @@ class SequenceBuilder:
   def prompt_ids(self, instruction: str) -> list[int]:
     """The chat-templated instruction, cut to the instruction slot if needed (the template's end is kept)."""
     ids = self._encode(PROMPT_PREFIX + instruction.strip() + PROMPT_SUFFIX)
-    limit = self.layout.instruction_tokens
+    limit = self.layout.instruction_tokens - self.layout.ego_slots
     if len(ids) > limit:
       self._truncated("instruction", len(ids), limit)
       ids = ids[:limit - len(self.suffix_ids)] + self.suffix_ids
@@ -154,6 +194,10 @@ class SequenceBuilder:
     token_ids[:len(prompt)] = prompt
     condition_mask[:len(prompt)] = True
     attention_mask[len(prompt):layout.instruction_tokens] = False
+    if layout.ego_slots:  # the ego encoder's positions: attended condition (their EOS embedding is replaced)
+      ego = slice(layout.instruction_tokens - layout.ego_slots, layout.instruction_tokens)
+      attention_mask[ego] = True
+      condition_mask[ego] = True
     token_ids[layout.action_start:layout.reasoning_start] = self.action_ids(future_waypoints, future_valid, codes)
     action_mask[layout.action_start:layout.reasoning_start] = True
     if layout.reasoning_tokens:
@@ -165,11 +209,25 @@ class SequenceBuilder:
     return {"token_ids": token_ids, "attention_mask": attention_mask, "condition_mask": condition_mask,
             "action_mask": action_mask, "reasoning_mask": reasoning_mask, "task": np.int32(task)}
 
-  @staticmethod
-  def drive_instruction(row: dict) -> str:
-    """The drive instruction of a keyframe store row: command, ego state, past waypoints."""
+  def drive_instruction(self, row: dict) -> str:
+    """The drive instruction of a keyframe store row: command, ego state, past waypoints (only the command with
+    ego_state "embed": the numbers go through the ego encoder)."""
+    if self.layout.ego_state == "embed":
+      return f"Command: {COMMAND_TEXT[int(row['command'])]}."
     speed, acceleration, yaw_rate = (float(v) for v in row["ego_state"])
     return instruction_text(row["command"], speed, acceleration, yaw_rate, row["past_waypoints"], row["past_valid"])
+
+  def add_ego(self, sample: dict, row: dict) -> dict:
+    """ego_features / ego_valid of a keyframe row into ``sample`` ("embed" only); incomplete ones are counted."""
+    if self.layout.ego_state != "embed":
+      return sample
+    features, valid = ego_vector(row["command"], row["ego_state"], row["past_waypoints"], row["past_valid"])
+    if not valid[:3].all():
+      self.ego_incomplete["no_ego_state"] += 1
+    if not valid[6:].all():
+      self.ego_incomplete["short_past"] += 1
+    sample["ego_features"], sample["ego_valid"] = features, valid
+    return sample
 
   def build_drive(self, row: dict) -> dict[str, np.ndarray]:
     """A drive / explain sample from a keyframe store row (reasoning from its Nu-X text)."""
@@ -177,8 +235,8 @@ class SequenceBuilder:
     reasoning = nux.target_text(row["narration"], row["reasoning"]) if row.get("has_nux") else None
     if self.layout.reasoning_tokens and reasoning is None:
       raise DataError(f"keyframe {row.get('sample_token')}: stage 2 needs its Nu-X narration and reasoning")
-    return self.build(instruction, row["future_waypoints"], row["future_valid"], reasoning, TASK_DRIVE,
-                      row.get("action_codes"))
+    return self.add_ego(self.build(instruction, row["future_waypoints"], row["future_valid"], reasoning, TASK_DRIVE,
+                                   row.get("action_codes")), row)
 
   def build_qa(self, row: dict, question: str, answer: str) -> dict[str, np.ndarray]:
     """A QA sample: the drive instruction followed by the question, the keyframe's actions, the answer as the
@@ -187,8 +245,8 @@ class SequenceBuilder:
     if not self.layout.reasoning_tokens:
       raise DataError("QA samples need the stage-2 layout (a reasoning slot for the answer)")
     instruction = f"{self.drive_instruction(row)} {qa.question_text(question)}"
-    return self.build(instruction, row["future_waypoints"], row["future_valid"],
-                      qa.normalize_answer(answer), TASK_QA, row.get("action_codes"))
+    return self.add_ego(self.build(instruction, row["future_waypoints"], row["future_valid"],
+                                   qa.normalize_answer(answer), TASK_QA, row.get("action_codes")), row)
 
   def decode_reasoning(self, token_ids: np.ndarray) -> str:
     """The text of a (decoded) sequence's reasoning slot up to its first EOS."""

@@ -45,10 +45,14 @@ class SpecialIds:
   eot: int
 
 
-def train_tokenizer(texts: Iterable[str], vocab_size: int, out_dir: str | Path) -> Path:
+def train_tokenizer(texts: Iterable[str], vocab_size: int, out_dir: str | Path, split_digits: bool = False) -> Path:
   """Trains a byte-level BPE on ``texts`` and saves it as a Hugging Face tokenizer folder at ``out_dir``.
 
   The special tokens take ids 0..6 in SPECIAL_TOKENS order; every byte is in the alphabet, so any text encodes.
+  ``split_digits`` (data.ego_state="digits"): every digit, and every punctuation character (the sign, the decimal
+  point), is a pre-token of its own, so BPE never merges them: a number is written one token per character, and
+  each of those tokens is a byte of the alphabet, whose id does not depend on the training texts (the usual digit
+  splitting of LLM tokenizers).
   """
   from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
   from transformers import PreTrainedTokenizerFast
@@ -57,7 +61,10 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int, out_dir: str | Path) 
   if vocab_size < min_size:
     raise DataError(f"tokenizer vocab_size {vocab_size} is below the byte alphabet plus specials ({min_size})")
   bpe = Tokenizer(models.BPE(unk_token=None))
-  bpe.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+  byte_level = pre_tokenizers.ByteLevel(add_prefix_space=False)
+  bpe.pre_tokenizer = (pre_tokenizers.Sequence([pre_tokenizers.Punctuation("isolated"),
+                                                pre_tokenizers.Digits(individual_digits=True), byte_level])
+                       if split_digits else byte_level)
   bpe.decoder = decoders.ByteLevel()
   trainer = trainers.BpeTrainer(
       vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS), show_progress=False,

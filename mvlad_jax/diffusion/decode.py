@@ -43,6 +43,7 @@ from mvlad_jax.errors import ConfigError
 
 POLICIES = ("action_priority", "global_confidence", "semi_ar")
 SCHEDULES = ("fixed", "threshold")
+READOUTS = ("code", "centroid")  # decode.action_readout (actions.codebook.read_trajectory)
 
 # forward(tokens int32 [b, T]) -> (text_logits float32 [b, T, V_text], action_logits float32 [b, T, V_action]); the
 # logits may also cover only the suffix [condition_length, T) (length T - I), which saves the head on the condition.
@@ -91,11 +92,12 @@ class DecodeState:
   unmask_step: jax.Array  # int32 [b, T - I] step at which a position was unmasked; -1 if never
   steps_to_trajectory: jax.Array  # int32 [b] forward passes until every action was unmasked (0 = not yet)
   total_steps: jax.Array  # int32 [b] forward passes until done (0 = not yet)
+  action_probs: jax.Array  # float32 [b, N_a, V_action] code distribution each action position was committed with
   cache: Any = None  # prefix keys/values (prefix_cache only)
 
   @classmethod
   def make(cls, tokens: jax.Array, target_mask: jax.Array, action_mask: jax.Array, rng: jax.Array,
-           mask_token_id: int, plan_only: bool) -> "DecodeState":
+           mask_token_id: int, plan_only: bool, num_actions: int = 0, num_codes: int = 0) -> "DecodeState":
     batch = tokens.shape[0]
     tokens = jnp.where(target_mask, mask_token_id, tokens).astype(jnp.int32)
     done_mask = action_mask if plan_only else target_mask
@@ -103,7 +105,8 @@ class DecodeState:
         tokens=tokens, step=jnp.zeros((), jnp.int32), rng=rng, done=~jnp.any(done_mask, axis=1),
         stage=jnp.full((batch,), -1, jnp.int32), stage_step=jnp.zeros((batch,), jnp.int32),
         unmask_step=jnp.full(tokens.shape, -1, jnp.int32), steps_to_trajectory=jnp.zeros((batch,), jnp.int32),
-        total_steps=jnp.zeros((batch,), jnp.int32))
+        total_steps=jnp.zeros((batch,), jnp.int32),
+        action_probs=jnp.zeros((batch, num_actions, num_codes), jnp.float32))
 
 
 @struct.dataclass
@@ -126,6 +129,9 @@ class DecodeOutput:
   steps_to_trajectory: jax.Array  # int32 [b] forward passes until the trajectory was complete
   total_steps: jax.Array  # int32 [b] forward passes until the sample was done
   unmask_step: jax.Array  # int32 [b, T] step at which each position was unmasked (-1: not a target / not yet)
+  # float32 [b, N_a, V_action]: softmax of the action head at the step each action position was committed (the
+  # input of decode.action_readout="centroid"; zeros where never committed).
+  action_probs: jax.Array
 
 
 def validate_config(config: DecodeConfig) -> None:
@@ -144,6 +150,8 @@ def validate_config(config: DecodeConfig) -> None:
     raise ConfigError(f"decode.threshold must be in [0, 1], got {config.threshold}")
   if config.temperature < 0.0:
     raise ConfigError(f"decode.temperature must be >= 0, got {config.temperature}")
+  if config.action_readout not in READOUTS:
+    raise ConfigError(f"decode.action_readout must be one of {', '.join(READOUTS)}, got {config.action_readout!r}")
 
 
 def make_plan(action_mask: jax.Array, reasoning_mask: jax.Array, config: DecodeConfig) -> DecodePlan:
@@ -232,6 +240,10 @@ def decode_step(state: DecodeState, text_logits: jax.Array, action_logits: jax.A
   selected = selected & active[:, None]
 
   tokens = jnp.where(selected, proposal, state.tokens)
+  n_a = state.action_probs.shape[1]
+  committed = selected[:, :n_a, None]  # action positions lead the suffix (the sequence layout)
+  action_probs = jnp.where(committed, jax.nn.softmax(action_logits[:, :n_a].astype(jnp.float32), axis=-1),
+                           state.action_probs)
   unmask_step = jnp.where(selected, state.step, state.unmask_step)
   still_masked = tokens == layout.mask_token_id
   actions_complete = ~jnp.any(plan.action_mask & still_masked, axis=1)
@@ -241,7 +253,7 @@ def decode_step(state: DecodeState, text_logits: jax.Array, action_logits: jax.A
   return state.replace(
       tokens=tokens, step=steps_done, done=state.done | finished,
       stage=jnp.where(active, stage, state.stage), stage_step=jnp.where(active, stage_step + 1, state.stage_step),
-      unmask_step=unmask_step,
+      unmask_step=unmask_step, action_probs=action_probs,
       steps_to_trajectory=jnp.where(active & actions_complete & (state.steps_to_trajectory == 0), steps_done,
                                     state.steps_to_trajectory),
       total_steps=jnp.where(active & finished, steps_done, state.total_steps))
@@ -264,7 +276,7 @@ def decode(forward: Union[ForwardFn, CachedForward], token_ids: jax.Array, actio
   condition = token_ids[:, :start].astype(jnp.int32)  # [b, I] never changes
   plan = make_plan(action_mask[:, start:], reasoning_mask[:, start:], config)  # all over the suffix [b, T - I]
   state = DecodeState.make(token_ids[:, start:], plan.target_mask, plan.action_mask, rng, layout.mask_token_id,
-                           config.plan_only)
+                           config.plan_only, layout.num_actions, layout.num_codes)
   max_steps = state.tokens.shape[1] + 1  # every step unmasks >= 1 token per unfinished sample
 
   def suffix_logits(logits: jax.Array) -> jax.Array:
@@ -313,7 +325,8 @@ def decode(forward: Union[ForwardFn, CachedForward], token_ids: jax.Array, actio
       token_ids=jnp.concatenate([condition, state.tokens], axis=1),
       action_codes=state.tokens[:, :layout.num_actions] - layout.vocab_size,
       reasoning_ids=state.tokens[:, layout.num_actions:], steps_to_trajectory=state.steps_to_trajectory,
-      total_steps=state.total_steps, unmask_step=jnp.concatenate([never, state.unmask_step], axis=1))
+      total_steps=state.total_steps, unmask_step=jnp.concatenate([never, state.unmask_step], axis=1),
+      action_probs=state.action_probs)
 
 
 def make_decoder(build_forward: Callable[[Any, dict], Union[ForwardFn, CachedForward]], config: DecodeConfig,

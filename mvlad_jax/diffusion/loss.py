@@ -12,7 +12,12 @@ Glossary of the masks (all bool [batch, T] over the token region, interfaces ite
 Objective (LLaDA, ../shared/reference/llada.md): per sample t ~ U(0, 1), p_mask = (1 - eps) t + eps, every target
 position masked independently with probability p_mask;
   loss = mean_b [ sum_{i masked} CE_i / p_mask_b ] / n_target_b
-where n_target_b counts the sample's target positions. Logits are computed only at the (statically many) target
+where n_target_b counts the sample's target positions (``balance="joint"``). Options beyond the paper (measured in
+docs/benchmarks.md, "Real trajectories" and "Demo"): ``balance="per_modality"`` normalises the action and the
+reasoning sums each over its own targets (n_action_b, n_reasoning_b) and adds them, so that in stage 2 the plan keeps
+the weight it had in stage 1 instead of N_a / (N_a + R) of it; ``action_soft_targets`` replaces the one-hot action
+label by a row of a fixed distribution over codes (soft_target_matrix: geometry-aware, by centroid distance);
+``min_p_mask`` raises each sample's p_mask to at least that value. Logits are computed only at the (statically many) target
 positions: hidden states are gathered there first, then action positions go through the action head (action
 vocabulary) and reasoning positions through the text head (text vocabulary), as the decoder reads them.
 """
@@ -26,17 +31,18 @@ import jax.numpy as jnp
 import optax
 
 Array = jax.Array
+BALANCES = ("joint", "per_modality")
 
 
-def sample_mask(rng: Array, target_mask: Array, eps: float) -> tuple[Array, Array]:
-  """Draws t per sample and masks each target position with probability p_mask = (1 - eps) t + eps.
+def sample_mask(rng: Array, target_mask: Array, eps: float, min_p_mask: float = 0.0) -> tuple[Array, Array]:
+  """Draws t per sample and masks each target position with probability p_mask = max((1 - eps) t + eps, min_p_mask).
 
   Returns masked bool [b, T] (a subset of target_mask) and p_mask float32 [b].
   """
   t_rng, mask_rng = jax.random.split(rng)
   batch = target_mask.shape[0]
   t = jax.random.uniform(t_rng, (batch,), jnp.float32)
-  p_mask = (1.0 - eps) * t + eps  # float32 [b]
+  p_mask = jnp.maximum((1.0 - eps) * t + eps, min_p_mask)  # float32 [b]
   draws = jax.random.uniform(mask_rng, target_mask.shape, jnp.float32)
   masked = (draws < p_mask[:, None]) & target_mask
   return masked, p_mask
@@ -74,6 +80,8 @@ def loss_from_hidden(
     text_vocab_size: int,
     num_action_targets: int,
     num_reasoning_targets: int,
+    balance: str = "joint",
+    action_soft_targets: Array | None = None,
 ) -> tuple[Array, dict[str, Array]]:
   """The loss given the hidden states of the noisy sequence. hidden float32 [b, T, d] over the token region.
 
@@ -86,23 +94,33 @@ def loss_from_hidden(
   # not a target.
   action_mask = batch["action_mask"] & (token_ids >= text_vocab_size)
   reasoning_mask = batch["reasoning_mask"]
-  n_target = jnp.sum(action_mask | reasoning_mask, axis=1).astype(jnp.float32)  # float32 [b]
-  # Each sample's weight on one masked token: 1 / (p_mask * n_target), then the batch mean.
-  weight = 1.0 / (p_mask * jnp.maximum(n_target, 1.0) * token_ids.shape[0])  # float32 [b]
+  if balance not in BALANCES:
+    raise ValueError(f"loss balance must be one of {BALANCES}, got {balance!r}")
 
-  def modality(mask, count, logits_fn, label_offset):
+  def sample_weight(mask):
+    """Each sample's weight on one masked token: 1 / (p_mask * n_b), then the batch mean. float32 [b]."""
+    n = jnp.sum(mask, axis=1).astype(jnp.float32)
+    return 1.0 / (p_mask * jnp.maximum(n, 1.0) * token_ids.shape[0])
+
+  joint = sample_weight(action_mask | reasoning_mask)
+
+  def modality(mask, count, logits_fn, label_offset, soft=None):
     indices, valid = target_indices(mask, count)  # int32 / bool [b, n]
-    logits = logits_fn(_gather(hidden, indices))  # float32 [b, n, V]
+    logits = logits_fn(_gather(hidden, indices)).astype(jnp.float32)  # float32 [b, n, V]
     labels = _gather(token_ids, indices) - label_offset  # int32 [b, n]
     labels = jnp.clip(labels, 0, logits.shape[-1] - 1)
-    ce = optax.softmax_cross_entropy_with_integer_labels(logits.astype(jnp.float32), labels)  # float32 [b, n]
+    if soft is None:
+      ce = optax.softmax_cross_entropy_with_integer_labels(logits, labels)  # float32 [b, n]
+    else:  # rows of the soft-target matrix [N, V]
+      ce = optax.softmax_cross_entropy(logits, jnp.take(soft, jnp.clip(labels, 0, soft.shape[0] - 1), axis=0))
     counted = valid & _gather(masked, indices)  # bool [b, n]
+    weight = joint if balance == "joint" else sample_weight(mask)
     loss = jnp.sum(jnp.where(counted, ce, 0.0) * weight[:, None])
     correct = jnp.sum(counted & (jnp.argmax(logits, axis=-1) == labels))
     return loss, correct, jnp.sum(counted)
 
   action_loss, action_correct, action_masked = modality(
-      action_mask, num_action_targets, action_logits_fn, text_vocab_size)
+      action_mask, num_action_targets, action_logits_fn, text_vocab_size, action_soft_targets)
   metrics = {
       "action_loss": action_loss,
       "action_correct": action_correct.astype(jnp.float32),
@@ -120,7 +138,8 @@ def loss_from_hidden(
 
 
 def diffusion_loss(model, batch: Mapping[str, Array], masked: Array, p_mask: Array, *, mask_token_id: int,
-                   text_vocab_size: int, num_action_targets: int, num_reasoning_targets: int
+                   text_vocab_size: int, num_action_targets: int, num_reasoning_targets: int,
+                   balance: str = "joint", action_soft_targets: Array | None = None
                    ) -> tuple[Array, dict[str, Array]]:
   """Replaces the ``masked`` targets of ``batch`` by the mask token, runs ``model.hidden`` on x_t, returns the loss.
 
@@ -134,7 +153,17 @@ def diffusion_loss(model, batch: Mapping[str, Array], masked: Array, p_mask: Arr
   return loss_from_hidden(
       hidden, model.backbone.text_logits, model.backbone.action_logits, batch, masked, p_mask,
       text_vocab_size=text_vocab_size, num_action_targets=num_action_targets,
-      num_reasoning_targets=num_reasoning_targets)
+      num_reasoning_targets=num_reasoning_targets, balance=balance, action_soft_targets=action_soft_targets)
+
+
+def soft_target_matrix(centroids, tau: float, width: int) -> Array:
+  """Geometry-aware soft targets: row i is q(j | code i) = exp(-|c_j - c_i| / tau) / Z over the N codes (tau in the
+  centroids' unit, metres), zero-padded to ``width`` >= N columns (the action head's rows past N). float32 [N, width].
+  """
+  c = jnp.asarray(centroids, jnp.float32)
+  distance = jnp.sqrt(jnp.maximum(jnp.sum((c[:, None] - c[None]) ** 2, axis=-1), 0.0))  # [N, N]
+  q = jax.nn.softmax(-distance / tau, axis=-1)
+  return jnp.pad(q, ((0, 0), (0, width - c.shape[0])))
 
 
 def summarize(metrics: Mapping[str, Array]) -> dict[str, Array]:

@@ -32,11 +32,12 @@ from mvlad_jax.config import Config
 from mvlad_jax.data.images import to_model_range
 from mvlad_jax.diffusion.decode import CachedForward, DecodeOutput, ForwardFn, TokenLayout, make_decoder
 from mvlad_jax.errors import ConfigError
+from mvlad_jax.models.ego_encoder import ego_vectors, insert_ego
 from mvlad_jax.models.llada import KVCache
 from mvlad_jax.sharding import logical_to_spec
 
 # The batch entries the decoder reads (the rest of a batch stays on the host).
-DECODE_KEYS = ("token_ids", "attention_mask", "action_mask", "reasoning_mask", "images")
+DECODE_KEYS = ("token_ids", "attention_mask", "action_mask", "reasoning_mask", "images", "ego_features", "ego_valid")
 
 
 def mvlad_build_forward(graphdef: nnx.GraphDef, *, cached: bool, condition_length: int
@@ -56,12 +57,13 @@ def mvlad_build_forward(graphdef: nnx.GraphDef, *, cached: bool, condition_lengt
       vision_tokens = jnp.zeros((batch_size, 0, model.config.model.d_model), jnp.float32)
     n_vision = vision_tokens.shape[1]
     mask = jnp.concatenate([jnp.ones((batch_size, n_vision), bool), token_mask], axis=1)  # [b, V + T]
+    ego = ego_vectors(model.ego_encoder, batch)  # [b, k, d] or None (data.ego_state="embed"), once per batch
 
     def current():  # re-merged per call so the backbone's scan traces at the caller's level (the loop body)
       return nnx.merge(graphdef, state, copy=True)
 
     def sequence(backbone, tokens: jax.Array) -> jax.Array:
-      x = backbone.embed(tokens)  # [b, T, d]
+      x = insert_ego(backbone.embed(tokens), ego, condition_length)  # [b, T, d]
       return jnp.concatenate([vision_tokens.astype(x.dtype), x], axis=1)
 
     def forward(tokens: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -69,7 +69,7 @@ def collision_boxes(gt_boxes: np.ndarray, gt_box_valid: np.ndarray) -> list[np.n
 def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict], store, builder, codebook,
                  *, stage: int, measure_latency: bool = True, num_batches: Optional[int] = None) -> EvalOutputs:
   """Runs the decoder over every batch and gathers its outputs (see the module docstring)."""
-  from mvlad_jax.actions.codebook import decode_trajectory
+  from mvlad_jax.actions.codebook import read_trajectory
 
   outputs = EvalOutputs()
   rng = jax.random.key(config.train.seed)
@@ -88,7 +88,8 @@ def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict],
     batch, decoded = gather_rows(({k: np.asarray(batch[k]) for k in HOST_KEYS if k in batch}, full.output))
     real = ~np.asarray(batch["is_padding"], bool)
     outputs.samples_timed += int(real.sum())
-    waypoints = decode_trajectory(codebook, decoded["action_codes"])  # float32 [b, 6, 2]
+    waypoints = read_trajectory(codebook, decoded["action_codes"], decoded.get("action_probs"),
+                                config.decode.action_readout)  # float32 [b, 6, 2]
     for row in np.flatnonzero(real):
       task, keyframe = int(batch["task"][row]), int(batch["sample_index"][row])
       token_ids = decoded["token_ids"][row]

@@ -24,7 +24,7 @@ from mvlad_jax.errors import ConfigError
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out")
 
 # What TrainConfig.trainable may name, besides LoRA (always trainable when enabled).
-TRAINABLE_GROUPS = ("action_rows", "backbone", "vision", "projector", "camera_embed")
+TRAINABLE_GROUPS = ("action_rows", "backbone", "vision", "projector", "camera_embed", "ego_encoder")
 
 
 def sharding_context():
@@ -152,7 +152,9 @@ def trainable_filter(trainable: Sequence[str], lora: LoRAConfig | None = None) -
 
   LoRA factors train whenever ``lora.enabled``. ``trainable`` (TrainConfig.trainable) adds groups:
     action_rows   the extra vocabulary rows (``extra_embed``, ``extra_head``);
-    backbone      every parameter outside the ``vision`` subtree (the whole LLaDA, extra rows included);
+    backbone      every parameter outside the ``vision`` and ``ego_encoder`` subtrees (the whole LLaDA, extra rows
+                  included);
+    ego_encoder   the numeric ego-state encoder (models/ego_encoder.py, data.ego_state="embed");
     vision        the vision subtree except its projector and camera embedding;
     projector     anything under a ``projector`` path; camera_embed: the ``camera_embed`` parameter.
   """
@@ -163,10 +165,11 @@ def trainable_filter(trainable: Sequence[str], lora: LoRAConfig | None = None) -
   head_parts = nnx.Any(nnx.PathContains("projector"), nnx.PathContains("camera_embed"))
   groups = {
       "action_rows": nnx.Any(nnx.PathContains("extra_embed"), nnx.PathContains("extra_head")),
-      "backbone": nnx.Not(vision),
+      "backbone": nnx.Not(nnx.Any(vision, nnx.PathContains("ego_encoder"))),
       "vision": nnx.All(vision, nnx.Not(head_parts)),
       "projector": nnx.PathContains("projector"),
       "camera_embed": nnx.PathContains("camera_embed"),
+      "ego_encoder": nnx.PathContains("ego_encoder"),
   }
   selected = [groups[g] for g in trainable]
   if lora is None or lora.enabled:

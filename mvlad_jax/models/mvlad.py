@@ -5,7 +5,9 @@ mvlad_jax.data.sequences (instruction slot, action tokens, reasoning tokens). Vi
 prepended inside ``hidden`` and always attended; the token region follows its attention_mask. Action tokens are
 ids vocab_size + code: their embedding rows (``backbone.extra_embed``) start from the geometry-aware embeddings
 E.npz when ``action.embedding_path`` is set, and their logits come from the action rows of the output head
-(``backbone.extra_head``). With ``vision.enabled`` False the model is vision-blind: the token region alone.
+(``backbone.extra_head``). With ``vision.enabled`` False the model is vision-blind: the token region alone. With ``data.ego_state`` "embed" an
+EgoEncoder (models/ego_encoder.py, beyond the paper) writes the ego state's vectors into the instruction slot's last
+``data.ego_slots`` positions.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from flax import nnx
 from mvlad_jax.config import Config
 from mvlad_jax.data.images import to_model_range
 from mvlad_jax.errors import ConfigError, DataError
+from mvlad_jax.models.ego_encoder import EgoEncoder, ego_vectors, insert_ego
 from mvlad_jax.models.llada import LLaDA
 from mvlad_jax.models.vision import MultiCameraEncoder, tokens_per_camera
 
@@ -29,6 +32,12 @@ def check_config(config: Config) -> None:
   if config.model.extra_vocab_size < config.action.num_codes:
     raise ConfigError(f"model.extra_vocab_size {config.model.extra_vocab_size} is smaller than action.num_codes "
                       f"{config.action.num_codes}: every action code needs an embedding row")
+
+
+def ego_feature_count(config: Config) -> int:
+  """F, the length of the ego vector (data.ego_features, or sequences.ego_vector's when 0)."""
+  from mvlad_jax.data.sequences import ego_vector_size
+  return config.data.ego_features or ego_vector_size(config.data.past_steps)
 
 
 def num_vision_tokens(config: Config) -> int:
@@ -46,6 +55,9 @@ class MVLAD(nnx.Module):
     self.config = config
     self.vision = MultiCameraEncoder(config.vision, config.model.d_model, rngs=rngs) if config.vision.enabled else None
     self.backbone = LLaDA(config.model, config.lora, rngs=rngs)
+    self.ego_encoder = (EgoEncoder(ego_feature_count(config), config.data.ego_hidden, config.data.ego_slots,
+                                   config.model.d_model, rngs=rngs, dropout=config.data.ego_dropout)
+                        if config.data.ego_state == "embed" else None)
     if config.action.embedding_path:
       self._init_action_rows(config)
 
@@ -67,6 +79,7 @@ class MVLAD(nnx.Module):
     token_ids = batch["token_ids"]
     attention_mask = batch["attention_mask"].astype(bool)
     x = self.backbone.embed(token_ids)  # [b, T, d] compute dtype
+    x = insert_ego(x, ego_vectors(self.ego_encoder, batch), self.config.data.max_instruction_tokens)
     if self.vision is None:
       return self.backbone.encode(x, attention_mask).astype(jnp.float32)
     if "images" not in batch:

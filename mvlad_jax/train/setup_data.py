@@ -86,7 +86,8 @@ def ensure_data(config: Config, *, quiet: bool = False) -> Config:
                       "data.synth_if_missing=true to train on the synthetic world")
   folder = synth_folder(config)
   world, prepared = folder / "world", folder / "prepared"
-  tokenizer_dir, codebook_path = folder / "tokenizer", folder / "CODEBOOK.npz"
+  digits = data.ego_state == "digits"  # the in-process tokenizer with digit splitting (its own folder)
+  tokenizer_dir, codebook_path = folder / ("tokenizer-digits" if digits else "tokenizer"), folder / "CODEBOOK.npz"
   version = data.version
   with _locked(folder):
     if not (world / version).is_dir():
@@ -107,7 +108,8 @@ def ensure_data(config: Config, *, quiet: bool = False) -> Config:
       from mvlad_jax.data.pipeline import corpus_from_prepared
       from mvlad_jax.data.tokenizer import train_tokenizer
       _say(f"training a {config.model.vocab_size}-token tokenizer on the world's texts into {tokenizer_dir}", quiet)
-      train_tokenizer(corpus_from_prepared(prepared, "train"), config.model.vocab_size, tokenizer_dir)
+      train_tokenizer(corpus_from_prepared(prepared, "train"), config.model.vocab_size, tokenizer_dir,
+                      split_digits=digits)
     if not codebook_path.is_file():
       _say(f"building the {config.action.num_codes}-code action codebook {codebook_path}", quiet)
       build_codebook(config, prepared, codebook_path)

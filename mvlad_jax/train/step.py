@@ -16,7 +16,7 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding
 
 from mvlad_jax.config import Config
-from mvlad_jax.diffusion.loss import diffusion_loss, sample_mask, summarize
+from mvlad_jax.diffusion.loss import BALANCES, diffusion_loss, sample_mask, soft_target_matrix, summarize
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.sharding import logical_to_spec
 from mvlad_jax.train.optimizer import learning_rate_schedule
@@ -27,7 +27,23 @@ STEP_KEYS = ("token_ids", "attention_mask", "action_mask", "reasoning_mask")
 
 
 def step_keys(config: Config) -> tuple[str, ...]:
-  return STEP_KEYS + (("images",) if config.vision.enabled and config.data.use_images else ())
+  from mvlad_jax.models.ego_encoder import EGO_KEYS
+  return (STEP_KEYS + (("images",) if config.vision.enabled and config.data.use_images else ())
+          + (EGO_KEYS if config.data.ego_state == "embed" else ()))
+
+
+def action_soft_targets(config: Config):
+  """The soft-target matrix of train.action_soft_tau over the codebook (None when 0: one-hot labels)."""
+  tau = config.train.action_soft_tau
+  if tau < 0:
+    raise ConfigError(f"train.action_soft_tau must be >= 0, got {tau}")
+  if tau == 0:
+    return None
+  from mvlad_jax.actions.codebook import load_codebook
+  if not config.action.codebook_path:
+    raise ConfigError("train.action_soft_tau > 0 needs action.codebook_path (the centroid distances)")
+  codebook = load_codebook(config.action.codebook_path)
+  return soft_target_matrix(codebook.centroids, tau, config.model.extra_vocab_size)
 
 
 def batch_shardings(config: Config, mesh: Mesh) -> dict[str, NamedSharding]:
@@ -47,11 +63,16 @@ def make_grad_fn(config: Config, graphdef: nnx.GraphDef, trainable) -> Callable:
   the params: nnx's scanned layers require all of a module's variables to live at one trace level.
   """
 
+  if config.train.loss_balance not in BALANCES:
+    raise ConfigError(f"train.loss_balance must be one of {', '.join(BALANCES)}, got {config.train.loss_balance!r}")
+  soft = action_soft_targets(config)
+
   def model_loss(model, batch, masked, p_mask):
     return diffusion_loss(
         model, batch, masked, p_mask, mask_token_id=config.model.mask_token_id,
         text_vocab_size=config.model.vocab_size, num_action_targets=config.action.num_waypoints,
-        num_reasoning_targets=num_reasoning_targets(config))
+        num_reasoning_targets=num_reasoning_targets(config), balance=config.train.loss_balance,
+        action_soft_targets=soft)
 
   model_grad = nnx.value_and_grad(model_loss, argnums=nnx.DiffState(0, trainable), has_aux=True)
 
@@ -88,7 +109,13 @@ def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax
 
   def step(state: TrainState, batch: Mapping[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
     rng = jax.random.fold_in(base_rng, state.step)
-    masked, p_mask = sample_mask(rng, batch["action_mask"] | batch["reasoning_mask"], config.train.mask_eps)
+    masked, p_mask = sample_mask(rng, batch["action_mask"] | batch["reasoning_mask"], config.train.mask_eps,
+                                 config.train.action_min_mask if config.train.stage == 1 else 0.0)
+    if config.data.ego_state == "embed" and config.data.ego_dropout > 0:
+      if accum > 1:
+        raise ConfigError("data.ego_dropout > 0 is not supported with train.grad_accum_steps > 1")
+      from mvlad_jax.models.ego_encoder import DROPOUT_KEY
+      batch = dict(batch, **{DROPOUT_KEY: jax.random.fold_in(rng, 1)})
     if accum == 1:
       (_, metrics), grads = grad_fn(state.params, state.frozen, batch, masked, p_mask)
     else:

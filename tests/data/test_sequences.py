@@ -123,3 +123,39 @@ def test_tokenizer_ids_are_checked_against_the_model_config(tiny_tokenizer_dir):
     load_tokenizer(tiny_tokenizer_dir, dataclasses.replace(TINY.model, mask_token_id=126336))
   with pytest.raises(DataError, match="tokenizer folder not found"):
     load_tokenizer(tiny_tokenizer_dir / "nope")
+
+
+def test_digit_tokenisation_round_trips_with_stable_ids(tmp_path):
+  """data.ego_state="digits": one token per digit, sign and decimal point; the same ids whatever the corpus."""
+  from mvlad_jax.data.tokenizer import train_tokenizer
+
+  corpus_a = [instruction_text(2, 12.34, -0.5, 0.031, np.array([[-4.0, 0.12]]), np.array([1]))] * 40
+  corpus_b = ["Past actions (speed, curvature): (3.25, -0.012) (10.50, 0.100)."] * 40 + ["turn left"] * 9
+  tokenizers = [load_tokenizer(train_tokenizer(c, 320, tmp_path / name, split_digits=True))
+                for name, c in (("a", corpus_a), ("b", corpus_b))]
+  text = "Speed: -12.34 m/s (7.05, -0.031) 1990"
+  numbers = ["-12.34", "7.05", "-0.031", "1990"]
+  ids = []
+  for tok in tokenizers:
+    assert tok.decode(tok(text, add_special_tokens=False)["input_ids"]) == text  # round trip
+    for number in numbers:
+      pieces = tok(number, add_special_tokens=False)["input_ids"]
+      assert [tok.decode([p]) for p in pieces] == list(number)  # one token per character
+    ids.append([tok.convert_tokens_to_ids(ch) for ch in "0123456789-."])
+  assert ids[0] == ids[1] and len(set(ids[0])) == 12  # stable, distinct
+  plain = load_tokenizer(train_tokenizer(corpus_a, 320, tmp_path / "plain"))
+  assert len(plain("-12.34", add_special_tokens=False)["input_ids"]) < 6  # without it BPE merges digits
+
+
+def test_embed_layout_reserves_the_ego_slots(tokenizer):
+  config = load_config("configs/tiny.py", ["data.ego_state=embed", "data.ego_slots=4"])
+  builder = SequenceBuilder(tokenizer, SequenceLayout.from_config(config, stage=2), NumpyCodebook(64))
+  row = _row()
+  sample = builder.build_drive(row)
+  I = config.data.max_instruction_tokens
+  assert sample["attention_mask"][I - 4:I].all() and sample["condition_mask"][I - 4:I].all()
+  text = builder.backend.decode([int(t) for t in sample["token_ids"][:I - 4]], skip_special_tokens=True)
+  assert "Command: turn left." in text and "Speed" not in text  # the numbers go through the encoder
+  assert sample["ego_features"].shape == sample["ego_valid"].shape == (14,)
+  assert sample["ego_valid"][6:8].tolist() == [0, 0]  # the first past pose is invalid in this row
+  assert builder.ego_incomplete["short_past"] == 1 and not builder.ego_incomplete["no_ego_state"]

@@ -7,7 +7,8 @@ import pytest
 from flax import nnx
 
 from mvlad_jax.config import load_config
-from mvlad_jax.diffusion.loss import diffusion_loss, noisy_tokens, sample_mask, summarize, target_indices
+from mvlad_jax.diffusion.loss import (diffusion_loss, noisy_tokens, sample_mask, soft_target_matrix, summarize,
+                                     target_indices)
 from mvlad_jax.models.mvlad import MVLAD
 
 V_TEXT, V_ACTION = 512, 64
@@ -116,3 +117,52 @@ def test_target_indices_in_order():
   indices, valid = target_indices(jnp.asarray(mask), 3)
   assert np.asarray(indices)[0].tolist() == [1, 3, 4]
   assert np.asarray(indices)[1, 0] == 0 and np.asarray(valid).tolist() == [[True] * 3, [True, False, False]]
+
+
+def test_soft_targets_and_per_modality_balance_equal_numpy():
+  """balance="per_modality" + geometry-aware soft targets against a numpy transcription of the formulas:
+  q(j | i) = exp(-|c_j - c_i| / tau) / sum_j' exp(-|c_j' - c_i| / tau); CE = -sum_j q_j log p_j; each modality's
+  sum over its masked targets weighted 1 / (p_mask_b n_modality_b), batch mean, the two added."""
+  config = _config(2)
+  rng = np.random.default_rng(7)
+  batch, (I, Na, R) = _batch(rng, config)
+  with nnx.use_eager_sharding(False):
+    model = MVLAD(config, rngs=nnx.Rngs(0))
+  centroids = rng.uniform([-2, -10], [40, 10], (V_ACTION, 2))
+  tau = 1.5
+  soft = soft_target_matrix(centroids, tau, V_ACTION)
+  distance = np.sqrt(((centroids[:, None] - centroids[None]) ** 2).sum(-1))
+  q = np.exp(-distance / tau)
+  q /= q.sum(1, keepdims=True)
+  np.testing.assert_allclose(np.asarray(soft), q, rtol=1e-5, atol=1e-7)
+  target = batch["action_mask"] | batch["reasoning_mask"]
+  masked = (rng.random(target.shape) < 0.5) & target
+  masked[:, I] = True
+  p_mask = np.array([0.3, 0.71, 0.05], np.float32)
+  loss, metrics = nnx.jit(lambda mdl, b, m, p, s: diffusion_loss(
+      mdl, b, m, p, mask_token_id=3, text_vocab_size=V_TEXT, num_action_targets=Na, num_reasoning_targets=R,
+      balance="per_modality", action_soft_targets=s))(model, batch, masked, p_mask, soft)
+
+  noisy = dict(batch, token_ids=np.where(masked, 3, batch["token_ids"]))
+  hidden = np.asarray(model.hidden(noisy), np.float64)
+  text_logp = _log_softmax(hidden @ np.asarray(model.backbone.lm_head[...], np.float64))
+  action_logp = _log_softmax(hidden @ np.asarray(model.backbone.extra_head[...], np.float64))
+  ids = batch["token_ids"]
+  is_action = batch["action_mask"] & (ids >= V_TEXT)
+  is_reasoning = batch["reasoning_mask"]
+  action_part = reasoning_part = 0.0
+  for b in range(3):
+    for i in np.flatnonzero(masked[b] & is_action[b]):
+      action_part += -(q[ids[b, i] - V_TEXT] * action_logp[b, i]).sum() / p_mask[b] / is_action[b].sum() / 3
+    for i in np.flatnonzero(masked[b] & is_reasoning[b]):
+      reasoning_part += -text_logp[b, i, ids[b, i]] / p_mask[b] / is_reasoning[b].sum() / 3
+  np.testing.assert_allclose(float(metrics["action_loss"]), action_part, rtol=5e-5)
+  np.testing.assert_allclose(float(metrics["reasoning_loss"]), reasoning_part, rtol=5e-5)
+  np.testing.assert_allclose(float(loss), action_part + reasoning_part, rtol=5e-5)
+
+
+def test_min_mask_ratio():
+  target = np.ones((512, 6), bool)
+  _, p_mask = sample_mask(jax.random.key(1), jnp.asarray(target), 1e-3, 0.5)
+  p_mask = np.asarray(p_mask)
+  assert p_mask.min() == pytest.approx(0.5) and (p_mask > 0.5).mean() == pytest.approx(0.5, abs=0.08)

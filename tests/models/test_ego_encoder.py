@@ -1,0 +1,130 @@
+"""The numeric ego-state encoder (data.ego_state="embed"): shapes, validity mask, the instruction slots it writes,
+gradients reaching it, its own trainable group, a checkpoint round trip, and the bad-input rules."""
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from mvlad_jax.checkpoint import load_checkpoint, save_checkpoint
+from mvlad_jax.data.sequences import ego_vector, ego_vector_size
+from mvlad_jax.errors import ConfigError, DataError
+from mvlad_jax.models.ego_encoder import EgoEncoder
+from mvlad_jax.models.mvlad import MVLAD, ego_feature_count
+from mvlad_jax.train.optimizer import trainable_filter
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
+from train_helpers import make_batch, tiny_config  # noqa: E402
+
+F = ego_vector_size(4)
+
+
+def _config(*extra):
+  return tiny_config("data.ego_state=embed", "data.ego_slots=3", "vision.enabled=false", "data.use_images=false", "lora.enabled=false",
+                     "train.trainable=backbone,action_rows,ego_encoder", *extra)
+
+
+def _batch(config, seed=0, b=2):
+  rng = np.random.default_rng(seed)
+  batch = make_batch(config, rng, batch_size=b)
+  I, k = config.data.max_instruction_tokens, config.data.ego_slots
+  batch["attention_mask"][:, I - k:I] = True
+  batch["condition_mask"][:, I - k:I] = True
+  batch["ego_features"] = rng.normal(size=(b, F)).astype(np.float32)
+  batch["ego_valid"] = np.ones((b, F), np.float32)
+  return batch
+
+
+@pytest.fixture(scope="module")
+def config():
+  return _config()
+
+
+@pytest.fixture(scope="module")
+def model(config):
+  with nnx.use_eager_sharding(False):
+    return MVLAD(config, rngs=nnx.Rngs(0))
+
+
+def test_ego_vector_layout_and_validity():
+  features, valid = ego_vector(2, np.array([5.0, -1.5, 0.25]), np.array([[-4.0, 0.2], [-2.0, 0.1], [9.9, 9.9],
+                                                                          [-0.5, 0.0]]),
+                               np.array([1, 1, 0, 1]))
+  assert features.shape == valid.shape == (F,)
+  np.testing.assert_allclose(features[:6], [0.5, -0.5, 0.5, 0, 0, 1])
+  np.testing.assert_allclose(features[6:], [-0.4, 0.02, -0.2, 0.01, 0, 0, -0.05, 0])  # the invalid pose reads 0
+  np.testing.assert_array_equal(valid, [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 1, 1])
+  _, valid = ego_vector(0, np.array([np.nan, np.nan, np.nan]), np.zeros((4, 2)), np.ones(4))
+  np.testing.assert_array_equal(valid[:3], 0)  # no CAN bus / pose history: marked, not "standing still"
+
+
+def test_encoder_shapes_and_mask():
+  encoder = EgoEncoder(F, 16, 3, 8, rngs=nnx.Rngs(0))
+  x = np.random.default_rng(0).normal(size=(2, F)).astype(np.float32)
+  ones = np.ones_like(x)
+  out = np.asarray(encoder(x, ones))
+  assert out.shape == (2, 3, 8) and out.dtype == np.float32
+  masked = ones.copy()
+  masked[:, 5] = 0
+  y = x.copy()
+  y[:, 5] = 123.0  # an invalid entry's value is never read ...
+  np.testing.assert_array_equal(np.asarray(encoder(x, masked)), np.asarray(encoder(y, masked)))
+  assert np.abs(np.asarray(encoder(x, masked)) - out).max() > 1e-4  # ... but its being invalid is
+  with pytest.raises(DataError, match="ego_features"):
+    encoder(x[:, :-1], ones[:, :-1])
+
+
+def test_model_writes_the_last_slots_and_gradients_reach_the_encoder(config, model):
+  batch = _batch(config)
+  hidden = nnx.jit(lambda m, b: m.hidden(b))
+  base = np.asarray(hidden(model, batch))
+  other = dict(batch, ego_features=batch["ego_features"].copy())
+  other["ego_features"][1] += 1.0
+  changed = np.asarray(hidden(model, other))
+  np.testing.assert_array_equal(base[0], changed[0])
+  assert np.abs(base[1] - changed[1]).max() > 1e-4  # the backbone sees the ego state
+  I, k = config.data.max_instruction_tokens, config.data.ego_slots
+  tokens = dict(batch, token_ids=batch["token_ids"].copy())
+  tokens["token_ids"][:, I - k:I] = 77  # the slots' token ids are replaced by the encoder's vectors
+  np.testing.assert_allclose(np.asarray(hidden(model, tokens)), base, atol=1e-6)
+  with pytest.raises(DataError, match="ego_features"):
+    model.hidden({key: v for key, v in batch.items() if key != "ego_features"})
+
+  def loss(m):
+    return jnp.sum(m.hidden(batch)[:, I:] ** 2)
+
+  grads = nnx.grad(loss, argnums=nnx.DiffState(0, trainable_filter(config)))(model)
+  ego_grads = nnx.to_pure_dict(grads)["ego_encoder"]
+  assert all(float(jnp.abs(g).max()) > 0 for g in jax.tree.leaves(ego_grads))
+
+
+def test_its_own_trainable_group(config, model):
+  def paths(filt):
+    return {"/".join(map(str, p)) for p, _ in nnx.to_flat_state(nnx.state(model, filt))}
+
+  ego = paths(trainable_filter(_config("train.trainable=ego_encoder")))
+  assert ego == {"ego_encoder/w1", "ego_encoder/b1", "ego_encoder/w2", "ego_encoder/b2"}
+  assert not ego & paths(trainable_filter(_config("train.trainable=backbone")))  # backbone excludes it
+  assert ego <= paths(trainable_filter(config))
+
+
+def test_checkpoint_round_trip(config, model, tmp_path):
+  save_checkpoint(tmp_path / "ckpt", config, model, kind="mvlad")
+  _, loaded = load_checkpoint(tmp_path / "ckpt")
+  for name in ("w1", "b1", "w2", "b2"):
+    np.testing.assert_array_equal(np.asarray(getattr(loaded.ego_encoder, name)[...]),
+                                  np.asarray(getattr(model.ego_encoder, name)[...]))
+  batch = _batch(config, seed=3)
+  np.testing.assert_allclose(np.asarray(loaded.hidden(batch)), np.asarray(model.hidden(batch)), atol=1e-6)
+
+
+def test_bad_config():
+  with pytest.raises(ConfigError, match=r"data\.ego_state.*text, digits, embed"):
+    tiny_config("data.ego_state=numbers")
+  with pytest.raises(ConfigError, match="data.ego_slots"):
+    tiny_config("data.ego_state=embed", "data.ego_slots=0")
+  assert ego_feature_count(tiny_config("data.ego_state=embed", "data.ego_features=22")) == 22
