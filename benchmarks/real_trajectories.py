@@ -39,7 +39,7 @@ sys.path.insert(0, str(REPO))
 from mvlad_jax import config as C  # noqa: E402
 from mvlad_jax.data import lightemma  # noqa: E402
 from mvlad_jax.evaluate import baselines, planning  # noqa: E402
-from mvlad_jax.fileio import atomic_write_json  # noqa: E402
+from mvlad_jax.fileio import atomic_file, atomic_write_json  # noqa: E402
 
 
 def instruction_text(past_positions: np.ndarray, past_actions: np.ndarray) -> str:
@@ -62,7 +62,8 @@ def experiment_config(args, tokenizer_dir: Path, codebook_path: Path, embedding_
       lora=dataclasses.replace(base.lora, enabled=False),
       vision=dataclasses.replace(base.vision, enabled=False),
       action=dataclasses.replace(base.action, num_codes=args.num_codes, codebook_path=str(codebook_path),
-                                 embedding_path=str(embedding_path)),
+                                 embedding_path=str(embedding_path) if embedding_path else "",
+                                 mode=args.codebook_mode),
       data=dataclasses.replace(base.data, use_images=False, tokenizer_dir=str(tokenizer_dir),
                                max_instruction_tokens=instruction_tokens, max_reasoning_tokens=0,
                                synth_if_missing=False, ego_state=args.ego_state, ego_slots=EGO_SLOTS,
@@ -72,7 +73,7 @@ def experiment_config(args, tokenizer_dir: Path, codebook_path: Path, embedding_
                                 trainable=("backbone", "action_rows", "ego_encoder"), checkpoint_every=args.steps,
                                 log_every=25, seed=args.seed, tensorboard=False, action_soft_tau=args.soft_tau,
                                 action_min_mask=args.min_mask, weight_decay=args.weight_decay),
-      decode=dataclasses.replace(base.decode, policy="action_priority", steps=6, temperature=0.0,
+      decode=dataclasses.replace(base.decode, policy=args.policy, steps=6, temperature=0.0,
                                  batch_size=args.eval_batch_size),
   )
 
@@ -113,13 +114,17 @@ def main() -> int:
   parser.add_argument("--min-mask", type=float, default=0.0, help="train.action_min_mask")
   parser.add_argument("--weight-decay", type=float, default=0.0)
   parser.add_argument("--dropout", type=float, default=0.0, help="data.ego_dropout (the ego encoder's hidden units)")
+  parser.add_argument("--codebook-mode", choices=("waypoint", "displacement"), default="waypoint")
+  parser.add_argument("--action-embeddings", choices=("geometry", "random"), default="geometry")
+  parser.add_argument("--policy", choices=("action_priority", "global_confidence"), default="action_priority")
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args()
 
   import grain
   import jax
 
-  from mvlad_jax.actions.codebook import Codebook, decode_trajectory, read_trajectory, save_codebook
+  from mvlad_jax.actions.codebook import (Codebook, decode_trajectory, read_trajectory, save_codebook,
+                                          trajectory_steps)
   from mvlad_jax.actions.embed_train import EmbedSettings, train_action_embeddings
   from mvlad_jax.actions.embeddings import save_action_embeddings
   from mvlad_jax.actions.kmeans import fit_kmeans
@@ -142,9 +147,9 @@ def main() -> int:
         "held-out scenes")
 
   # Codebook and geometry-aware embeddings from the training futures only.
-  train_points = train_part.future_positions.reshape(-1, 2).astype(np.float32)
+  train_points = trajectory_steps(train_part.future_positions.astype(np.float32), args.codebook_mode).reshape(-1, 2)
   fit = fit_kmeans(train_points, args.num_codes, seed=args.seed)
-  codebook = Codebook(np.asarray(fit.centroids, np.float32), "waypoint",
+  codebook = Codebook(np.asarray(fit.centroids, np.float32), args.codebook_mode,
                       {"source": "LightEMMA train scenes", "points": int(len(train_points))})
   codebook_path = out / "CODEBOOK.npz"
   save_codebook(codebook, codebook_path)
@@ -152,6 +157,8 @@ def main() -> int:
                                                                            seed=args.seed))
   embedding_path = out / "E.npz"
   save_action_embeddings(embedding_path, embedded.embeddings, embedded.projection, embedded.report)
+  if args.action_embeddings == "random":  # the ablation: the action rows keep their random init
+    embedding_path = None
 
   # Tokenizer on the training instructions; the instruction slot sized to the longest one.
   embed = args.ego_state == "embed"
@@ -211,6 +218,8 @@ def main() -> int:
   probs = np.concatenate(probs)[:len(test_samples)]
   predicted = np.asarray(decode_trajectory(codebook, codes), np.float64)  # [N, 6, 2]
   centroid = np.asarray(read_trajectory(codebook, codes, probs, "centroid"), np.float64)
+  with atomic_file(out / "test_decoded.npz") as f:  # the decoder's outputs on the held-out frames, for readouts
+    np.savez(f, codes=codes, probs=probs.astype(np.float32), truth=test_part.future_positions.astype(np.float32))
 
   ridge = baselines.RidgeBaseline(1.0).fit(baselines.history_features(train_part.past_positions,
                                                                       train_part.past_actions),

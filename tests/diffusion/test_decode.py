@@ -247,3 +247,30 @@ def test_prefix_cache_decode_is_valid_and_keeps_the_schedule(sharp_model, refres
 def test_bad_decode_config_names_the_field(field, value):
   with pytest.raises(ConfigError, match=f"decode.{field}"):
     validate_config(dataclasses.replace(DecodeConfig(), **{field: value}))
+
+
+def test_action_probs_are_the_distribution_each_action_was_committed_with(sharp_model):
+  """DecodeOutput.action_probs (the input of decode.action_readout="centroid") against a replay: the tokens as they
+  stood before each action's commit step, one forward, the softmax of the action head at that position."""
+  from mvlad_jax.actions.codebook import Codebook, read_trajectory
+
+  batch = make_batch(5, 2)
+  out = run_decoder(sharp_model, batch, CASES[0])
+  cond, n_a = LAYOUT.condition_length, LAYOUT.num_actions
+  forward = numpy_forward(sharp_model, batch["attention_mask"])
+  target = batch["action_mask"] | batch["reasoning_mask"]
+  for b in range(2):
+    for i in range(n_a):
+      step = out.unmask_step[b, cond + i]
+      before = np.where(target & ~((out.unmask_step >= 0) & (out.unmask_step < step)), MODEL.mask_token_id,
+                        out.token_ids)
+      _, action = forward(before)
+      logits = action[b, cond + i].astype(np.float64)
+      expected = np.exp(logits - logits.max())
+      np.testing.assert_allclose(out.action_probs[b, i], expected / expected.sum(), rtol=1e-4, atol=1e-6)
+  centroids = np.random.default_rng(0).normal(size=(LAYOUT.num_codes, 2)).astype(np.float32)
+  codebook = Codebook(centroids)
+  p = out.action_probs.astype(np.float64)
+  np.testing.assert_allclose(read_trajectory(codebook, out.action_codes, out.action_probs, "centroid"),
+                             (p / p.sum(-1, keepdims=True)) @ centroids, rtol=1e-5, atol=1e-5)
+  np.testing.assert_array_equal(read_trajectory(codebook, out.action_codes), centroids[out.action_codes])
