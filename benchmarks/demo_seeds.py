@@ -74,6 +74,7 @@ def main() -> int:
   parser.add_argument("--config", default=str(demo.DEFAULT_CONFIG))
   parser.add_argument("--stage1-steps", type=int, default=None)
   parser.add_argument("--stage2-steps", type=int, default=None)
+  parser.add_argument("--stage2-lr-scale", type=float, default=None, help="DemoSettings.stage2_lr_scale")
   args, overrides = parser.parse_known_args()  # the rest: --config.KEY=VALUE overrides, as `mvlad demo` takes
   bad = [o for o in overrides if not o.startswith("--config.") or "=" not in o]
   if bad:
@@ -83,7 +84,7 @@ def main() -> int:
   out = Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   settings = demo.DemoSettings()
-  for name in ("stage1_steps", "stage2_steps"):
+  for name in ("stage1_steps", "stage2_steps", "stage2_lr_scale"):
     if getattr(args, name) is not None:
       settings = dataclasses.replace(settings, **{name: getattr(args, name)})
   base = apply_overrides(load_config(args.config), [o.removeprefix("--config.") for o in args.overrides])

@@ -43,9 +43,10 @@ class DemoSettings:
   stage1_steps: int = 2000
   stage2_steps: int = 250
   embed_steps: int = 300
-  # Stage 2 restarts the schedule at this fraction of train.learning_rate. Stage 2 costs planning accuracy at 1.0 and
-  # at 0.1 alike (docs/benchmarks.md, "Demo"); 1.0 is what the measured default run used.
-  stage2_lr_scale: float = 1.0
+  # Stage 2 restarts the schedule at this fraction of train.learning_rate. With train.loss_balance="per_modality"
+  # (configs/demo.py) stage 2 at 0.3 keeps stage 1's plan (L2@3s -3.5% / -1.3% for seeds 0 / 1) where 1.0 moved it
+  # by +6.5% / -2.2% (docs/benchmarks.md, "Demo", issue 12).
+  stage2_lr_scale: float = 0.3
   pictures: int = 4  # val keyframes drawn (camera + BEV)
   questions: int = 8  # val questions answered in the report
 
