@@ -8,7 +8,8 @@ and held-out val keyframes for every seed; the seed draws the initialisation, th
 the stage-1 checkpoints of both variants evaluated on the same keyframes (is stage 2 keeping stage 1's plan?).
 Writes DIR/seeds.json atomically, rewritten after every seed: per seed `model`, `vision_blind`, `constant_velocity`
 (stage-2 models, the `mvlad score` L2 keys), `model_stage1`, `vision_blind_stage1`; and `summary` (the L2@3s of each,
-mean and spread over the seeds done, and the improvements). The checkpoints stay in DIR/seed{s}/runs/<variant>/stage{1,2}.
+mean and spread over the seeds done, and the improvements). The checkpoints stay in
+DIR/seed{s}/runs/<variant>/stage{1,2}.
 """
 
 from __future__ import annotations

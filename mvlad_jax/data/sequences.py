@@ -4,9 +4,10 @@ Glossary (interfaces.md section 4): I = data.max_instruction_tokens, N_a = actio
 data.max_reasoning_tokens in stage 2 and 0 in stage 1, T = I + N_a + R.
 - Instruction slot: LLaDA's chat template around the instruction text, right-padded with EOS that are NOT attended.
   Too long: content tokens are cut from the end (the template's closing tokens stay) and counted in ``truncations``.
-- With ``data.ego_state`` "embed" the instruction text carries only the command and the last ``data.ego_slots`` positions
-of the instruction slot are reserved for the ego encoder (models/ego_encoder.py: attended condition positions holding
-EOS, whose embeddings the model replaces); the sample also carries ego_features / ego_valid float32 [F] (ego_vector).
+- With ``data.ego_state`` "embed" the instruction text carries only the command and the last ``data.ego_slots``
+  positions of the instruction slot are reserved for the ego encoder (models/ego_encoder.py: attended condition
+  positions holding EOS, whose embeddings the model replaces); the sample also carries ego_features / ego_valid
+  float32 [F] (ego_vector).
 - Action slot at I .. I+N_a-1: ``text_vocab_size + code``. A future step that is not valid (only when a caller builds
   samples without a full future, e.g. evaluation) holds the mask token: never a made-up code.
 - Reasoning slot at I+N_a ..: drive samples "Narration: ... Reasoning: ..." (nux.target_text), QA samples the answer

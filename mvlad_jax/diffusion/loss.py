@@ -17,8 +17,8 @@ docs/benchmarks.md, "Real trajectories" and "Demo"): ``balance="per_modality"`` 
 reasoning sums each over its own targets (n_action_b, n_reasoning_b) and adds them, so that in stage 2 the plan keeps
 the weight it had in stage 1 instead of N_a / (N_a + R) of it; ``action_soft_targets`` replaces the one-hot action
 label by a row of a fixed distribution over codes (soft_target_matrix: geometry-aware, by centroid distance);
-``min_p_mask`` raises each sample's p_mask to at least that value. Logits are computed only at the (statically many) target
-positions: hidden states are gathered there first, then action positions go through the action head (action
+``min_p_mask`` raises each sample's p_mask to at least that value. Logits are computed only at the (statically many)
+target positions: hidden states are gathered there first, then action positions go through the action head (action
 vocabulary) and reasoning positions through the text head (text vocabulary), as the decoder reads them.
 """
 

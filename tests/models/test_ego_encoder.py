@@ -24,7 +24,8 @@ F = ego_vector_size(4)
 
 
 def _config(*extra):
-  return tiny_config("data.ego_state=embed", "data.ego_slots=3", "vision.enabled=false", "data.use_images=false", "lora.enabled=false",
+  return tiny_config("data.ego_state=embed", "data.ego_slots=3", "vision.enabled=false", "data.use_images=false",
+                     "lora.enabled=false",
                      "train.trainable=backbone,action_rows,ego_encoder", *extra)
 
 
