@@ -1,6 +1,7 @@
 """mvlad_jax: MVLAD-AD, a masked vision-language-action diffusion planner, in JAX / Flax NNX.
 
-Public API (docs/api.md): ``load_checkpoint(path) -> (config, model)`` and the assembled planner ``MVLAD``.
+Public API (docs/api.md): ``load_checkpoint(path) -> (config, model)``, the assembled planner ``MVLAD``, and
+``Planner`` / ``EgoState`` (mvlad_jax.planner): plan from raw camera images and the ego state.
 """
 
 __version__ = "0.1.0"
@@ -18,4 +19,8 @@ def __getattr__(name):
     from mvlad_jax.models.mvlad import MVLAD
 
     return MVLAD
+  if name in ("Planner", "EgoState"):
+    from mvlad_jax import planner
+
+    return getattr(planner, name)
   raise AttributeError(f"module 'mvlad_jax' has no attribute {name!r}")

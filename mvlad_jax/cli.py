@@ -22,6 +22,7 @@ COMMANDS = {
     "evaluate": ("mvlad_jax.evaluate.cli", "decode a split and compute planning, caption and QA metrics"),
     "score": ("mvlad_jax.evaluate.score_cli", "score any planner's predictions against ground truth (L2)"),
     "plan": ("mvlad_jax.evaluate.plan_cli", "plan one sample: print trajectory + explanation, save pictures"),
+    "drive": ("mvlad_jax.drive.cli", "closed-loop driving in the synthetic world: driving score and infractions"),
     "demo": ("mvlad_jax.demo", "the whole pipeline on a synthetic world, on the CPU"),
 }
 

@@ -1,0 +1,185 @@
+"""The closed loop: every 0.5 s each planner sees the world from the ego's actual pose, plans, and the tracker drives
+the plan for 0.5 s; all scenes step together (one decode batch per step).
+
+Per keyframe k (t = 0.5 k s, simulation step 10 k) and scene:
+- images: the configured cameras rendered from the ego's pose with the agents and lights of step 10 k
+  (world.SceneRenderer; other agents follow their scripted tracks: non-reactive);
+- ego state as `mvlad data prepare` computes it (nuscenes._pose_state: backward differences of the keyframe poses),
+  over the poses the ego has driven; at k = 0 the ego is at the log's first pose and gets the log's state (the
+  prepared keyframe's forward differences); with one driven pose before (k = 1) the acceleration is 0, since the
+  forward difference training uses there would read the future;
+- past waypoints: the driven keyframe poses of the last data.past_steps keyframes in the current ego frame (invalid
+  before the start, as in the log);
+- command: VAD's rule (nuscenes.command_of) on the point the expert's log reaches 3 s later, carried over to the ego:
+  the route point (expert's arc advance over those 3 s ahead of the ego's own arc, at the expert's lateral offset
+  then). At the log's own pose this is the log's command.
+Then the plan (ego frame) is tracked for 0.5 s (tracker.track). The loop runs ``keyframes`` steps (default: the
+whole log, keyframes - 1); decoding keys are jax.random.fold_in(key(seed), k), so a seed fixes the run.
+
+Planners: a Planner (the model; its vision-blind twin), constant velocity (the last driven 0.5 s step repeated;
+at k = 0 the log's speed straight ahead), and the expert (the log replayed: the scene's ceiling).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable, Optional
+
+import numpy as np
+
+from mvlad_jax.data.nuscenes import _pose_state, command_of
+from mvlad_jax.data.synth_cameras import yaw_quaternion
+from mvlad_jax.data.synth_drive import KEYFRAME_STEPS, SIM_DT
+from mvlad_jax.drive import infractions
+from mvlad_jax.drive.tracker import PLAN_DT, EgoKinematics, TrackerConfig, track
+from mvlad_jax.planner import EgoState
+
+COMMAND_HORIZON_STEPS = 6 * KEYFRAME_STEPS  # the log's command looks 3 s ahead (its last future waypoint)
+
+
+@dataclasses.dataclass
+class Drive:
+  """One planner's drive through one scene: the path at simulation resolution and the plan of each keyframe."""
+
+  xy: np.ndarray  # float64 [S + 1, 2] local frame
+  yaw: np.ndarray  # [S + 1]
+  speed: np.ndarray  # [S + 1]
+  plans: list[np.ndarray]  # per keyframe, ego-frame waypoints [N, 2]
+  commands: list[int]
+
+
+@dataclasses.dataclass
+class Observation:
+  """What a planner gets at one keyframe for each scene."""
+
+  images: list[Optional[dict[str, np.ndarray]]]
+  ego: list[EgoState]
+  command: list[int]
+  rng_index: int
+
+
+def _quaternion(yaw: float):
+  from pyquaternion import Quaternion
+  return Quaternion(yaw_quaternion(yaw))
+
+
+def ego_state(poses_xy: np.ndarray, poses_yaw: np.ndarray, past_steps: int, log_xy=None, log_yaw=None) -> EgoState:
+  """The EgoState at the last of the driven keyframe poses [k + 1, 2] / [k + 1] (see the module docstring)."""
+  k = len(poses_xy) - 1
+  times = np.arange(k + 1) * PLAN_DT
+  if k == 0:  # the log's first pose: the log's own (forward-difference) state
+    poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in zip(log_xy, log_yaw)]
+    state, _ = _pose_state(poses, np.arange(len(poses)) * PLAN_DT, 0)
+  else:
+    poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in zip(poses_xy, poses_yaw)]
+    state, _ = _pose_state(poses, times, k)
+  first = k - past_steps
+  past_idx = np.arange(first, k)
+  valid = (past_idx >= 0).astype(np.int32)
+  past_poses = np.stack([np.append(poses_xy[max(j, 0)], poses_yaw[max(j, 0)]) for j in past_idx])
+  ego = EgoState.from_poses(past_poses, np.append(poses_xy[k], poses_yaw[k]), *state, past_valid=valid)
+  return dataclasses.replace(ego, past_waypoints=np.where(valid[:, None] > 0, ego.past_waypoints, 0.0))
+
+
+def route_command(scene, step: int, ego_xy: np.ndarray, ego_yaw: float, ego_s: float) -> int:
+  """The navigation command at simulation step ``step`` for an ego at (xy, yaw, route arc s)."""
+  log = scene.ego
+  ahead = min(step + COMMAND_HORIZON_STEPS, len(log.xy) - 1)
+  advance = float(log.route_s[ahead] - log.route_s[step])
+  _, lateral = scene.route.project(log.xy[ahead], float(log.route_s[ahead]), window=6.0)
+  target = scene.route.point(ego_s + advance, lateral)
+  c, s = np.cos(ego_yaw), np.sin(ego_yaw)
+  rel = target - ego_xy
+  local = np.array([[c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]]])
+  return command_of(local, np.ones(1, np.int32)) if ahead > step else 2
+
+
+def constant_velocity_plans(obs: Observation, num_waypoints: int) -> np.ndarray:
+  """[b, N, 2]: the last driven step (the newest valid past waypoint to the origin) repeated; without a driven past
+  the ego's speed straight ahead."""
+  plans = []
+  k = np.arange(1, num_waypoints + 1, dtype=np.float64)[:, None]
+  for ego in obs.ego:
+    valid = np.asarray(ego.past_valid) > 0
+    if valid[-1]:
+      step = -np.asarray(ego.past_waypoints[-1], np.float64)
+    else:
+      step = np.array([ego.speed * PLAN_DT, 0.0])
+    plans.append(k * step)
+  return np.stack(plans)
+
+
+def model_plans(planner, seed: int, timings: dict) -> Callable[[Observation], np.ndarray]:
+  """A plan function over a Planner: builds training's samples from the observation, decodes plan-only."""
+  import jax
+
+  def plan(obs: Observation) -> np.ndarray:
+    start = time.perf_counter()
+    samples = [planner.sample(images, ego, command) for images, ego, command in zip(obs.images, obs.ego, obs.command)]
+    timings["build"].append(time.perf_counter() - start)
+    key = jax.random.fold_in(jax.random.key(seed), obs.rng_index)
+    result = planner.plan_samples(samples, rng=key)
+    timings["decode"].append(result.seconds)
+    return np.asarray(result.waypoints, np.float64)
+
+  return plan
+
+
+def run_closed_loop(scenes: list, renderers: list, plan_fn: Callable[[Observation], np.ndarray], *, keyframes: int,
+                    past_steps: int, tracker: TrackerConfig, needs_images: bool, timings: dict) -> list[Drive]:
+  """Drives every scene for ``keyframes`` planning steps with ``plan_fn``; all scenes step together."""
+  b = len(scenes)
+  start_xy = np.stack([s.ego.xy[0] for s in scenes])
+  state = EgoKinematics.make(start_xy, [s.ego.yaw[0] for s in scenes], [s.ego.speed[0] for s in scenes])
+  path = [state]
+  plans: list[list[np.ndarray]] = [[] for _ in range(b)]
+  commands: list[list[int]] = [[] for _ in range(b)]
+  arcs = np.array([s.ego.route_s[0] for s in scenes])
+  for k in range(keyframes):
+    step = k * KEYFRAME_STEPS
+    keyframe_states = path[::KEYFRAME_STEPS]
+    tick = time.perf_counter()
+    images = [renderers[i].images(step, state.xy[i], float(state.yaw[i])) if needs_images else None
+              for i in range(b)]
+    timings["render"].append(time.perf_counter() - tick)
+    tick = time.perf_counter()
+    egos, cmds = [], []
+    for i, scene in enumerate(scenes):
+      xy = np.stack([s.xy[i] for s in keyframe_states])
+      yaw = np.array([s.yaw[i] for s in keyframe_states])
+      egos.append(ego_state(xy, yaw, past_steps, scene.ego.xy[::KEYFRAME_STEPS], scene.ego.yaw[::KEYFRAME_STEPS]))
+      arcs[i], _ = scene.route.project(state.xy[i], arcs[i], window=8.0)
+      cmds.append(route_command(scene, step, state.xy[i], float(state.yaw[i]), float(arcs[i])))
+    timings["state"].append(time.perf_counter() - tick)
+    plan = plan_fn(Observation(images=images, ego=egos, command=cmds, rng_index=k))
+    tick = time.perf_counter()
+    for i in range(b):
+      plans[i].append(np.asarray(plan[i], np.float64))
+      commands[i].append(int(cmds[i]))
+    moved = track(state, plan, KEYFRAME_STEPS * SIM_DT, tracker)
+    timings["track"].append(time.perf_counter() - tick)
+    path += moved
+    state = moved[-1]
+  return [Drive(xy=np.stack([s.xy[i] for s in path]), yaw=np.array([s.yaw[i] for s in path]),
+                speed=np.array([s.speed[i] for s in path]), plans=plans[i], commands=commands[i]) for i in range(b)]
+
+
+def expert_drive(scene, keyframes: int) -> Drive:
+  """The log replayed for ``keyframes`` planning steps; its "plans" are the log's next 6 keyframes."""
+  log = scene.ego
+  end = keyframes * KEYFRAME_STEPS
+  plans, commands = [], []
+  for k in range(keyframes):
+    step = k * KEYFRAME_STEPS
+    future = log.xy[np.minimum(step + KEYFRAME_STEPS * np.arange(1, 7), len(log.xy) - 1)] - log.xy[step]
+    c, s = np.cos(log.yaw[step]), np.sin(log.yaw[step])
+    plans.append(np.stack([c * future[:, 0] + s * future[:, 1], -s * future[:, 0] + c * future[:, 1]], -1))
+    commands.append(route_command(scene, step, log.xy[step], float(log.yaw[step]), float(log.route_s[step])))
+  return Drive(xy=log.xy[:end + 1].copy(), yaw=log.yaw[:end + 1].copy(), speed=log.speed[:end + 1].copy(),
+               plans=plans, commands=commands)
+
+
+def score_drive(scene, drive: Drive) -> dict:
+  return infractions.evaluate_drive(scene, drive.xy, drive.yaw, drive.speed, scene.ego.route_s)
+
