@@ -11,6 +11,8 @@
                          evaluation of each model under "evaluation"), timings, settings
      predictions/        {model,vision_blind,constant_velocity,ground_truth}.json: `mvlad score` inputs
      report.md           the report: table, pictures, sample explanations and answers
+     closed_loop/        `mvlad drive` of both models on the val scenes (closed_loop.json, report.md, gifs/);
+                         metrics.json "closed_loop": driving score and infractions per planner
      figures/            camera_*.png, bev_*.png, loss_curves.png; codebook/ (centroids.png, usage.png, report.json)
      runs/<variant>/stage{1,2}/   the training workdirs (config.json, metrics.jsonl, checkpoints/)
      action_embeddings.npz
@@ -260,6 +262,11 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
     answers = answer_questions(final["model"][0], final["model"][1], settings.questions)
     tick = lap("questions", tick)
 
+    # Closed loop (mvlad_jax/drive/demo_section.py): the same models drive the val scenes; DIR/closed_loop/.
+    from mvlad_jax.drive.demo_section import demo_closed_loop
+    closed_loop = demo_closed_loop(final, tmp / "closed_loop", quick=settings == QUICK, progress=say)
+    tick = lap("closed_loop", tick)
+
     say("pictures and report")
     figures = report.draw_samples(tmp / "figures", config, outputs, cv, settings.pictures)
     report.loss_curves(tmp / "figures" / "loss_curves.png",
@@ -270,6 +277,7 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
     metrics = {
         **{name: json_safe(entry) for name, entry in entries.items()},
         "improvement_at_3s": report.improvements(entries, "l2_at_3s"),
+        "closed_loop": closed_loop,
         "evaluation": {variant: json_safe(evaluations[variant]) for variant in VARIANTS},
         "codebook": {k: v for k, v in codebook_report.items() if k != "usage"},
         "action_embeddings": embedding_report,

@@ -46,6 +46,11 @@ def check_checkpoint(path: str | Path, config, world: World, *, vision: bool) ->
   if not path.exists():
     raise CheckpointError(f"checkpoint not found: {path}")
   stored = _config_of(path)
+  for key, a, b in (("train.stage", stored.train.stage, config.train.stage),
+                    ("data.max_instruction_tokens", stored.data.max_instruction_tokens,
+                     config.data.max_instruction_tokens)):
+    if a != b:  # another token layout than the one the model was trained on
+      raise ConfigError(f"{path}: trained with {key}={a}, the config has {b}")
   if stored.vision.enabled != vision:
     raise ConfigError(f"{path}: vision.enabled is {stored.vision.enabled}, expected {vision} for this planner")
   if not vision:
