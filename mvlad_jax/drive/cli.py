@@ -49,8 +49,9 @@ def write_outputs(out: Path, result: dict, gifs: int) -> list[str]:
     names = []
     for i in range(min(gifs, len(result["scenes"]))):
       name = result["names"][i]
-      report.bev_gif(tmp / "gifs" / f"{name}.gif", result["world"], result["scenes"][i], result["renderers"][i],
-                     result["drives"]["model"][i], result["scenes"][i].ego, "model")
+      events = result["closed_loop"]["planners"]["model"]["scenes"][name]["events"]
+      report.bev_gif(tmp / "gifs" / f"{name}.gif", result["scenes"][i], result["renderers"][i],
+                     result["drives"]["model"][i], result["scenes"][i].ego, "model", events)
       names.append(f"gifs/{name}.gif")
     atomic_write_json(tmp / "timing.json", result["timing"])
     atomic_write_text(tmp / "report.md", report.markdown(result["closed_loop"], names))

@@ -122,9 +122,11 @@ def _cell(value) -> str:
   return "n/a" if value is None else f"{value:.2f}"
 
 
-def bev_gif(path: Path, world, scene, renderer, drive, log, label: str, *, size: int = 240, metres: float = 60.0
-            ) -> None:
-  """An animated bird's-eye view (ego-centred, heading up) of one drive, one frame per plan, with the front camera."""
+def bev_gif(path: Path, scene, renderer, drive, log, label: str, events: Sequence[Mapping[str, Any]] = (), *,
+            size: int = 300, metres: float = 60.0) -> None:
+  """An animated bird's-eye view (ego-centred, heading up) of one drive, one frame per plan, with the front camera:
+  road, lights (stop line in the signal's colour), agents, the ego (blue), the log's ego (white outline), the plan
+  (magenta) and the infractions of the last 0.5 s."""
   from PIL import Image, ImageDraw
 
   from mvlad_jax.data.synth_drive import KEYFRAME_STEPS
@@ -167,7 +169,10 @@ def bev_gif(path: Path, world, scene, renderer, drive, log, label: str, *, size:
     draw.line(points, fill=(255, 0, 200), width=2)
     for p in points[1:]:
       draw.ellipse([p[0] - 2, p[1] - 2, p[0] + 2, p[1] + 2], fill=(255, 0, 200))
-    draw.text((4, 4), f"{label} t={k * 0.5:4.1f}s v={drive.speed[step]:4.1f}", fill=(255, 255, 255))
+    draw.text((4, 4), f"{label} t={k * 0.5:4.1f}s v={drive.speed[step]:4.1f} m/s", fill=(255, 255, 255))
+    recent = sorted({e["kind"] for e in events if k * 0.5 - 0.5 < e["time"] <= k * 0.5})
+    if recent:
+      draw.text((4, 18), " ".join(recent).upper(), fill=(255, 40, 40))
     if renderer is not None:
       front = renderer.images(step, xy, yaw).get("CAM_FRONT")
       if front is not None:
