@@ -7,8 +7,8 @@ waypoints (metres) and, when asked, the explanation.
     result.waypoints  # float32 [1, N_a, 2], x forward, y left, 0.5 s apart
 
 The preprocessing is training's: images go through data.images.stack_cameras (bicubic resize to data.image_size, as
-load_image after the JPEG decode), the instruction is data.sequences.instruction_text of the same fields the
-prepared split stores, and the token region is SequenceBuilder.build with the future unknown (mask tokens). Decoding
+load_image after the JPEG decode), and the rest of the sample is SequenceBuilder.build_drive of a keyframe row with
+the fields the prepared split stores (float32, as its columns) and the future unknown (mask tokens). Decoding
 is evaluation's jitted BatchDecoder (plan-only when ``explain`` is False: it stops once the trajectory is complete),
 and waypoints are the codebook's decode_trajectory: no second copy of any of them. Lists of inputs plan a batch
 (padded to the mesh's batch shards with copies of the last row; the padding's outputs are dropped).
@@ -118,9 +118,7 @@ class Planner:
   def sample(self, images: Optional[Mapping[str, np.ndarray]], ego: EgoState, command: Union[int, str]
              ) -> dict[str, np.ndarray]:
     """The model input of one raw observation: the arrays a prepared drive sample has (future unknown)."""
-    from mvlad_jax.data import nux
     from mvlad_jax.data.images import stack_cameras
-    from mvlad_jax.data.sequences import TASK_DRIVE, instruction_text
 
     past = np.asarray(ego.past_waypoints, np.float64).reshape(-1, 2)
     past_steps = self.config.data.past_steps
@@ -129,13 +127,16 @@ class Planner:
     valid = np.ones(past_steps, np.int32) if ego.past_valid is None else np.asarray(ego.past_valid, np.int32)
     if valid.shape != (past_steps,):
       raise DataError(f"ego.past_valid: expected shape ({past_steps},), got {valid.shape}")
-    instruction = instruction_text(command_id(command), float(np.float32(ego.speed)),
-                                   float(np.float32(ego.acceleration)), float(np.float32(ego.yaw_rate)),
-                                   past.astype(np.float32), valid)
     num_actions = self.builder.layout.num_actions
-    reasoning = nux.target_text("", "") if self.builder.layout.reasoning_tokens else None
-    sample = self.builder.build(instruction, np.zeros((num_actions, 2), np.float32), np.zeros(num_actions, bool),
-                                reasoning, TASK_DRIVE, codes=np.zeros(num_actions, np.int64))
+    # A keyframe row as the prepared store holds it (float32 columns), the future unknown; training's build_drive
+    # turns it into the sample (instruction, token region, and whatever else the builder adds).
+    row = {"command": np.int32(command_id(command)),
+           "ego_state": np.asarray([ego.speed, ego.acceleration, ego.yaw_rate], np.float32),
+           "past_waypoints": past.astype(np.float32), "past_valid": valid,
+           "future_waypoints": np.zeros((num_actions, 2), np.float32), "future_valid": np.zeros(num_actions, np.int32),
+           "action_codes": np.zeros(num_actions, np.int64),
+           "has_nux": bool(self.builder.layout.reasoning_tokens), "narration": "", "reasoning": ""}
+    sample = self.builder.build_drive(row)
     if self.uses_images:
       if images is None:
         raise DataError(f"images: this model needs cameras {', '.join(self.cameras)}")
