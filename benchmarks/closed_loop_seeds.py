@@ -4,7 +4,7 @@ the driving score, route completion and red-light + crosswalk infractions per km
 do not depend on the seed (they are run once per seed all the same, as a check that they do not change).
 
 Usage: .venv/bin/python benchmarks/closed_loop_seeds.py --pair MODEL_CK:BLIND_CK [--pair ...] --out DIR
-       [--config configs/demo.py] [--scenes 20] [--seconds 0] [--config.x=y ...]
+       [--config configs/demo.py (default: each model's stored config)] [--scenes 20] [--seconds 0] [--config.x=y]
 Writes DIR/seed<i>/closed_loop.json and DIR/summary.json, prints the Markdown table.
 """
 
@@ -23,23 +23,26 @@ sys.path.insert(0, str(REPO))
 def main() -> None:
   parser = argparse.ArgumentParser()
   parser.add_argument("--pair", action="append", required=True, help="MODEL_CHECKPOINT:BLIND_CHECKPOINT")
-  parser.add_argument("--config", default=str(REPO / "configs" / "demo.py"))
+  parser.add_argument("--config", default="", help="config file (default: each model's own stored config)")
   parser.add_argument("--scenes", type=int, default=20)
   parser.add_argument("--seconds", type=float, default=0.0)
   parser.add_argument("--out", required=True)
   args, overrides = parser.parse_known_args()
   overrides = [o[len("--config."):] for o in overrides if o.startswith("--config.")]
 
-  from mvlad_jax.config import load_config
+  from mvlad_jax.config import apply_overrides, load_config
   from mvlad_jax.drive.run import DriveSettings, drive
   from mvlad_jax.fileio import atomic_write_json
+  from mvlad_jax.planner import _config_of
   from mvlad_jax.train.setup_data import ensure_data
 
-  config = ensure_data(load_config(args.config, overrides), quiet=True)
   settings = DriveSettings(scenes=args.scenes, seconds=args.seconds)
   per_seed = []
   for i, pair in enumerate(args.pair):
     model, blind = pair.split(":")
+    config = load_config(args.config, overrides) if args.config else apply_overrides(_config_of(Path(model)),
+                                                                                      overrides)
+    config = ensure_data(config, quiet=True)
     result = drive(config, model, blind, settings, progress=lambda m, i=i: print(f"seed {i}: {m}", flush=True))
     atomic_write_json(Path(args.out) / f"seed{i}" / "closed_loop.json", result["closed_loop"])
     per_seed.append({p: e["overall"] for p, e in result["closed_loop"]["planners"].items()})
