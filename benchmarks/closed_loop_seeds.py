@@ -5,12 +5,14 @@ do not depend on the seed (they are run once per seed all the same, as a check t
 
 Usage: .venv/bin/python benchmarks/closed_loop_seeds.py --pair MODEL_CK:BLIND_CK [--pair ...] --out DIR
        [--config configs/demo.py (default: each model's stored config)] [--scenes 20] [--seconds 0] [--config.x=y]
+       or --from-json DIR_i/closed_loop.json (repeatable) to aggregate runs made one seed at a time.
 Writes DIR/seed<i>/closed_loop.json and DIR/summary.json, prints the Markdown table.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -22,7 +24,9 @@ sys.path.insert(0, str(REPO))
 
 def main() -> None:
   parser = argparse.ArgumentParser()
-  parser.add_argument("--pair", action="append", required=True, help="MODEL_CHECKPOINT:BLIND_CHECKPOINT")
+  parser.add_argument("--pair", action="append", default=[], help="MODEL_CHECKPOINT:BLIND_CHECKPOINT")
+  parser.add_argument("--from-json", action="append", default=[],
+                      help="aggregate an earlier run's closed_loop.json instead (repeatable)")
   parser.add_argument("--config", default="", help="config file (default: each model's own stored config)")
   parser.add_argument("--scenes", type=int, default=20)
   parser.add_argument("--seconds", type=float, default=0.0)
@@ -37,7 +41,8 @@ def main() -> None:
   from mvlad_jax.train.setup_data import ensure_data
 
   settings = DriveSettings(scenes=args.scenes, seconds=args.seconds)
-  per_seed = []
+  per_seed = [{p: e["overall"] for p, e in json.loads(Path(f).read_text())["planners"].items()}
+              for f in args.from_json]
   for i, pair in enumerate(args.pair):
     model, blind = pair.split(":")
     config = load_config(args.config, overrides) if args.config else apply_overrides(_config_of(Path(model)),
