@@ -90,7 +90,8 @@ def project_many(line: road.Route, xy: np.ndarray, s_guess: np.ndarray, window: 
   j = idx[np.arange(len(xy)), np.argmin(np.einsum("nkc,nkc->nk", d, d), axis=1)]
   h = line.heading[j]
   rel = xy - line.xy[j]
-  return j * road.ROUTE_DS + rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h), -rel[:, 0] * np.sin(h) + rel[:, 1] * np.cos(h)
+  along = j * road.ROUTE_DS + rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h)
+  return along, -rel[:, 0] * np.sin(h) + rel[:, 1] * np.cos(h)
 
 
 def route_arcs(route: road.Route, xy: np.ndarray, start_s: float) -> np.ndarray:

@@ -85,7 +85,8 @@ def timing_record(timing: Mapping[str, Mapping[str, list[float]]], batch: int) -
 def markdown(record: Mapping[str, Any], gifs: Sequence[str]) -> str:
   s = record["settings"]
   lines = [f"# Closed-loop driving: {s['scenes']} held-out scenes x {s['seconds']:g} s", "",
-           f"World `{s['world']}`, split `{s['split']}`, seed {s['seed']}; cameras {', '.join(s['cameras']) or 'none'}.",
+           f"World `{s['world']}`, split `{s['split']}`, seed {s['seed']}; "
+           f"cameras {', '.join(s['cameras']) or 'none'}.",
            "Driving score = route completion (%) x product of penalties (" +
            ", ".join(f"{k} {v}" for k, v in record["penalties"].items()) + "). Non-reactive agents; the ego follows "
            "each plan for 0.5 s through the kinematic tracker.", "",
@@ -94,7 +95,8 @@ def markdown(record: Mapping[str, Any], gifs: Sequence[str]) -> str:
            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   for planner, entry in record["planners"].items():
     o, n = entry["overall"], entry["overall"]["infractions"]
-    lines.append(f"| {PLANNER_LABELS.get(planner, planner)} | {o['driving_score']:.1f} ± {o['driving_score_std']:.1f} | "
+    lines.append(f"| {PLANNER_LABELS.get(planner, planner)} | "
+                 f"{o['driving_score']:.1f} ± {o['driving_score_std']:.1f} | "
                  f"{o['route_completion']:.1f} | {o['infraction_penalty']:.3f} | {n['collision_pedestrian']} / "
                  f"{n['collision_vehicle']} | {n['red_light']} | {n['crosswalk']} | {n['speeding']} | "
                  f"{n['off_road']} | {_cell(o['red_light_and_crosswalk_per_km'])} | {o['distance_km']:.2f} | "

@@ -6,7 +6,8 @@ A plan is ego-frame waypoints [N, 2] (x forward, y left, metres) 0.5 s apart fro
 Per simulation step (synth_drive.SIM_DT) the tracker
 - longitudinally tracks the plan in time: the reference point r(t) runs along the waypoints at their own timing
   (piecewise linear, origin at t = 0); the acceleration is the constant one that reaches r(t + preview_time) at
-  t + preview_time, a = 2 (d - v T) / T^2 with d its distance ahead along the heading and T = preview_time; clipped to [-max_decel, max_accel] and the speed to [0, max_speed];
+  t + preview_time, a = 2 (d - v T) / T^2 with d its distance ahead along the heading and T = preview_time;
+  clipped to [-max_decel, max_accel] and the speed to [0, max_speed];
 - laterally runs pure pursuit on the plan polyline (extended straight beyond its end) with lookahead
   max(min_lookahead, lookahead_time * v); the steering angle is clipped to max_steer, its rate to steer_rate, and the
   curvature to max_lateral_accel / v^2.
