@@ -15,6 +15,7 @@ KEYS = ("sample_mix", "steps_per_epoch", "total_steps", "tokens_per_step", "trai
         "per_device_bytes", "step_flops", "estimated_step_seconds")
 
 
+@pytest.mark.slow  # four compiles of a 3-layer tiny step
 def test_step_cost_counts_every_layer():
   """XLA's cost analysis counts a scanned layer once; step_cost's extrapolation from 1- and 2-layer compiles equals
   the cost of the 3-layer step compiled with its layers written out."""
