@@ -170,7 +170,8 @@ class MeshConfig:
       ("heads", "tensor"),
       ("kv", None),
       ("layers", None),
-      ("lora", None),
+      ("lora", None),  # the rank of a LoRA factor that also has an "embed" dim (that dim takes "fsdp")
+      ("lora_rank", "fsdp"),  # the rank of one without (B of q/k/v/ff_proj/up_proj, A of attn_out/ff_out)
       ("vision_embed", "fsdp"),
       ("vision_mlp", "tensor"),
       ("vision_heads", "tensor"),

@@ -43,14 +43,20 @@ def make_mesh(config: MeshConfig, devices: Sequence[jax.Device] | None = None) -
   return Mesh(grid, config.axis_names, axis_types=(AxisType.Auto,) * len(shape))
 
 
-def logical_to_spec(logical_axes: Sequence[str | None], rules: Sequence[tuple[str, str | None]]) -> PartitionSpec:
-  """Maps logical axis names to a PartitionSpec by ``rules``; an unknown name is replicated; a mesh axis is used once."""
+def logical_to_spec(logical_axes: Sequence[str | None], rules: Sequence[tuple[str, str | None]],
+                    shape: Sequence[int] | None = None, mesh: Mesh | None = None) -> PartitionSpec:
+  """Maps logical axis names to a PartitionSpec by ``rules``; an unknown name is replicated; a mesh axis is used once.
+
+  With ``shape`` and ``mesh``, a dim the mesh axis does not divide stays replicated (jit refuses uneven shardings;
+  e.g. a LoRA rank of 6 on 4 FSDP devices).
+  """
   table = dict(rules)
+  sizes = dict(mesh.shape) if mesh is not None else {}
   used: set[str] = set()
   spec = []
-  for name in logical_axes:
+  for dim, name in enumerate(logical_axes):
     axis = table.get(name) if name is not None else None
-    if axis is not None and axis in used:
+    if axis is not None and (axis in used or (shape is not None and shape[dim] % sizes.get(axis, 1))):
       axis = None
     if axis is not None:
       used.add(axis)
@@ -70,7 +76,7 @@ def state_shardings(state: nnx.State, mesh: Mesh, rules) -> nnx.State:
     value = variable.get_value() if hasattr(variable, "get_value") else variable.value
     if not names or len(names) != np.ndim(value):
       return NamedSharding(mesh, PartitionSpec())
-    return NamedSharding(mesh, logical_to_spec(names, rules))
+    return NamedSharding(mesh, logical_to_spec(names, rules, np.shape(value), mesh))
 
   return jax.tree.map(one, state, is_leaf=lambda x: isinstance(x, nnx.Variable))
 

@@ -23,6 +23,9 @@ from mvlad_jax.errors import ConfigError
 # Names a LoRAConfig.targets entry may take (the backbone's projections, LLaDA's own names).
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out")
 
+# Logical axes that MeshConfig shards over "fsdp" (the model width of the backbone and of the vision tower).
+EMBED_AXES = ("embed", "vision_embed")
+
 # What TrainConfig.trainable may name, besides LoRA (always trainable when enabled).
 TRAINABLE_GROUPS = ("action_rows", "backbone", "vision", "projector", "camera_embed")
 
@@ -32,6 +35,17 @@ def sharding_context():
   if jax.sharding.get_abstract_mesh().empty:
     return nnx.use_eager_sharding(False)
   return contextlib.nullcontext()
+
+
+def rank_axis(other_names: Sequence[str]) -> str:
+  """The logical name of a LoRA factor's rank dim, given the factor's other dims.
+
+  A factor with a model-width dim ([embed, r] or [r, embed]) is sharded by that dim ("embed" -> "fsdp"): its rank
+  is "lora" (replicated by default). One without ([r, heads, head_dim], [r, mlp], [heads, head_dim, r]) would be
+  replicated whole on an FSDP mesh; its rank is "lora_rank", which MeshConfig maps to "fsdp". Two names because
+  flax maps each logical name on its own: a single "lora" -> "fsdp" would give [embed, r] the spec (fsdp, fsdp).
+  """
+  return "lora" if any(name in EMBED_AXES for name in other_names) else "lora_rank"
 
 
 class LoRAParam(nnx.Param):
@@ -106,8 +120,8 @@ class Projection(nnx.Module):
       def a_uniform(key, shape, dtype):
         return jax.random.uniform(key, shape, dtype, -bound, bound)
 
-      a_init = nnx.with_partitioning(a_uniform, tuple(in_names) + ("lora",))
-      b_init = nnx.with_partitioning(nnx.initializers.zeros, ("lora",) + tuple(out_names))
+      a_init = nnx.with_partitioning(a_uniform, tuple(in_names) + (rank_axis(in_names),))
+      b_init = nnx.with_partitioning(nnx.initializers.zeros, (rank_axis(out_names),) + tuple(out_names))
       self.lora_a = LoRAParam(a_init(rngs.params(), self.in_shape + (lora_rank,), lora_dtype))
       self.lora_b = LoRAParam(b_init(rngs.params(), (lora_rank,) + self.out_shape, lora_dtype))
     else:

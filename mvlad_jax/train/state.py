@@ -53,7 +53,7 @@ def tree_shardings(tree: Any, mesh: Mesh, rules) -> Any:
       names = variable_axes(leaf)
       value = leaf.get_value() if hasattr(leaf, "get_value") else leaf.value
       if names and len(names) == np.ndim(value):
-        return NamedSharding(mesh, logical_to_spec(names, rules))
+        return NamedSharding(mesh, logical_to_spec(names, rules, np.shape(value), mesh))
     return NamedSharding(mesh, PartitionSpec())
 
   return jax.tree.map(one, tree, is_leaf=lambda x: isinstance(x, nnx.Variable))
