@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 from typing import Iterator, Sequence
 
 import jax
@@ -81,8 +82,40 @@ def state_shardings(state: nnx.State, mesh: Mesh, rules) -> nnx.State:
   return jax.tree.map(one, state, is_leaf=lambda x: isinstance(x, nnx.Variable))
 
 
+_activation_context = threading.local()  # (mesh, rules) for constrain_batch, set by ``activate`` / ``activations``
+
+
+def constrain_batch(x: jax.Array) -> jax.Array:
+  """Pins the leading (batch) dim of an activation to the mesh axis the rules give "batch"; the other dims stay
+  unconstrained. A no-op outside ``activate`` / ``activations``, or when that axis does not divide the batch.
+
+  Why: under FSDP ("batch" and "embed" both on "fsdp") nothing else tells XLA's sharding propagation that
+  activations split by batch; from the weights alone it shards the activations' embed dim instead and keeps the
+  whole global batch on every device (the 8B plan held [32, 1470, 12288] fp32 MLP activations per device).
+  """
+  mesh, rules = getattr(_activation_context, "value", (None, None))
+  if mesh is None or x.ndim == 0:
+    return x
+  axis = logical_to_spec(("batch",), rules, x.shape[:1], mesh)[0]
+  if axis is None or mesh.shape[axis] == 1:
+    return x
+  spec = PartitionSpec(axis, *([PartitionSpec.UNCONSTRAINED] * (x.ndim - 1)))
+  return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+
+
+@contextlib.contextmanager
+def activations(mesh: Mesh, rules) -> Iterator[None]:
+  """The batch-sharded-activations context alone; unlike ``activate`` it may be entered inside jit (train step)."""
+  previous = getattr(_activation_context, "value", (None, None))
+  _activation_context.value = (mesh, tuple(rules))
+  try:
+    yield
+  finally:
+    _activation_context.value = previous
+
+
 @contextlib.contextmanager
 def activate(mesh: Mesh, rules) -> Iterator[None]:
   """The context in which sharded modules are built and run: the mesh and the logical axis rules."""
-  with jax.set_mesh(mesh), nnx.logical_axis_rules(tuple(rules)):
+  with jax.set_mesh(mesh), nnx.logical_axis_rules(tuple(rules)), activations(mesh, rules):
     yield

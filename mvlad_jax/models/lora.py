@@ -19,6 +19,7 @@ from flax import nnx
 
 from mvlad_jax.config import LoRAConfig
 from mvlad_jax.errors import ConfigError
+from mvlad_jax.sharding import constrain_batch
 
 # Names a LoRAConfig.targets entry may take (the backbone's projections, LLaDA's own names).
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out")
@@ -131,7 +132,7 @@ class Projection(nnx.Module):
   def __call__(self, x: jax.Array) -> jax.Array:
     """x [..., *in_shape] -> [..., *out_shape] in the compute dtype."""
     n_in = len(self.in_shape)
-    x = x.astype(self.compute_dtype)
+    x = constrain_batch(x.astype(self.compute_dtype))
     y = jnp.tensordot(x, self.kernel[...].astype(self.compute_dtype), axes=n_in)
     if self.lora_a is not None:
       delta = low_rank_delta(x, self.lora_a[...].astype(self.compute_dtype),

@@ -34,6 +34,7 @@ from flax import nnx
 
 from mvlad_jax.config import VisionConfig
 from mvlad_jax.errors import ConfigError, DataError
+from mvlad_jax.sharding import constrain_batch
 from mvlad_jax.models.attention import attention
 
 _REMAT_POLICIES = {
@@ -139,7 +140,7 @@ class Dense(nnx.Module):
 
 def dense(weights: dict, x: jax.Array, compute_dtype) -> jax.Array:
   """x @ kernel + bias with the matmul in ``compute_dtype`` and float32 accumulation; returns compute_dtype."""
-  y = jnp.einsum("...i,io->...o", x.astype(compute_dtype), weights["kernel"].astype(compute_dtype),
+  y = jnp.einsum("...i,io->...o", constrain_batch(x.astype(compute_dtype)), weights["kernel"].astype(compute_dtype),
                  preferred_element_type=jnp.float32)
   return (y + weights["bias"].astype(jnp.float32)).astype(compute_dtype)
 

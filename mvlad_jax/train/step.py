@@ -18,7 +18,7 @@ from jax.sharding import Mesh, NamedSharding
 from mvlad_jax.config import Config
 from mvlad_jax.diffusion.loss import diffusion_loss, sample_mask, summarize
 from mvlad_jax.errors import ConfigError, DataError
-from mvlad_jax.sharding import logical_to_spec
+from mvlad_jax.sharding import activations, logical_to_spec
 from mvlad_jax.train.optimizer import learning_rate_schedule
 from mvlad_jax.train.state import TrainState, pure
 
@@ -90,13 +90,15 @@ def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax
     rng = jax.random.fold_in(base_rng, state.step)
     masked, p_mask = sample_mask(rng, batch["action_mask"] | batch["reasoning_mask"], config.train.mask_eps)
     if accum == 1:
-      (_, metrics), grads = grad_fn(state.params, state.frozen, batch, masked, p_mask)
+      with activations(mesh, config.mesh.logical_axis_rules):  # batch-sharded activations (sharding.py)
+        (_, metrics), grads = grad_fn(state.params, state.frozen, batch, masked, p_mask)
     else:
       micro = _micro_batches((dict(batch), masked, p_mask), accum, mesh, spec)
 
       def body(carry, xs):
         grads_sum, metrics_sum = carry
-        (_, metrics), grads = grad_fn(state.params, state.frozen, *xs)
+        with activations(mesh, config.mesh.logical_axis_rules):
+          (_, metrics), grads = grad_fn(state.params, state.frozen, *xs)
         return (jax.tree.map(jnp.add, grads_sum, grads), jax.tree.map(jnp.add, metrics_sum, metrics)), None
 
       zero_grads = jax.tree.map(jnp.zeros_like, state.params)
