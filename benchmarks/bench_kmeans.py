@@ -5,7 +5,8 @@
 The points are real nuScenes waypoints (../shared/data/LightEMMA, 23k) resampled with 5 cm jitter to 1M (a synthetic
 driving-like cloud when the shared data is absent). In process: both Lloyds start from the same k-means++ centroids
 (sklearn.cluster.kmeans_plusplus), tol = 0, so both run exactly ``--iters`` updates; then each full fit with its own
-init. As processes: `mvlad codebook build` vs a python process running sklearn's KMeans().fit on the same .npy.
+init. As processes: `mvlad codebook build` (cold: an empty persistent compilation cache; warm: the
+same command again) vs a python process running sklearn's KMeans().fit on the same .npy.
 Inertia of every result is recomputed here in float64 numpy.
 """
 
@@ -137,13 +138,17 @@ def main() -> None:
                  f"km = KMeans({n}, n_init=1, max_iter={iters}, tol=0.0, random_state=0).fit(x); "
                  "np.savez(sys.argv[2], centroids=km.cluster_centers_.astype(np.float32))")
       sk_cmd = [sys.executable, "-c", sk_code, str(data), str(Path(tmp) / "sk.npz")]
-      env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # the CLI sets its own
+      env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
+      env["MVLAD_COMPILE_CACHE"] = str(Path(tmp) / "compile-cache")  # empty: the first run compiles (cold)
+      _, results["ours_process_cold_s"] = timed(lambda: subprocess.run(ours_cmd, check=True, cwd=REPO, env=env,
+                                                                       capture_output=True))
       _, results["ours_process_s"] = timed(lambda: subprocess.run(ours_cmd, check=True, cwd=REPO, env=env,
-                                                                  capture_output=True))
+                                                                  capture_output=True))  # warm: from the cache
       _, results["sklearn_process_s"] = timed(lambda: subprocess.run(sk_cmd, check=True, capture_output=True))
       results["ours_process_inertia"] = inertia(points, np.load(Path(tmp) / "ours.npz")["centroids"])
       results["sklearn_process_inertia"] = inertia(points, np.load(Path(tmp) / "sk.npz")["centroids"])
       results["speedup_process"] = results["sklearn_process_s"] / results["ours_process_s"]
+      results["speedup_process_cold"] = results["sklearn_process_s"] / results["ours_process_cold_s"]
   print(json.dumps(results, indent=1))
 
 

@@ -10,6 +10,7 @@ import argparse
 import importlib
 import sys
 
+from mvlad_jax import compile_cache
 from mvlad_jax.errors import MvladError
 
 # command -> (module, one-line help). Modules may define nested subcommands in add_arguments.
@@ -41,6 +42,7 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
   argv = sys.argv[1:] if argv is None else list(argv)
+  compile_cache.enable()  # before any command module imports jax (MVLAD_COMPILE_CACHE=off turns it off)
   parser = build_parser(argv)
   args, unknown = parser.parse_known_args(argv)
   if args.command is None:

@@ -10,6 +10,10 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
+from mvlad_jax import compile_cache  # noqa: E402  (before jax: the settings reach the spawned `mvlad` processes too)
+
+compile_cache.enable()  # JAX's persistent compilation cache; MVLAD_COMPILE_CACHE=off turns it off
+
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
