@@ -82,12 +82,13 @@ def state_shardings(state: nnx.State, mesh: Mesh, rules) -> nnx.State:
   return jax.tree.map(one, state, is_leaf=lambda x: isinstance(x, nnx.Variable))
 
 
-_activation_context = threading.local()  # (mesh, rules) for constrain_batch, set by ``activate`` / ``activations``
+_activation_context = threading.local()  # (mesh, rules) for constrain_batch, set by ``activations``
 
 
 def constrain_batch(x: jax.Array) -> jax.Array:
   """Pins the leading (batch) dim of an activation to the mesh axis the rules give "batch"; the other dims stay
-  unconstrained. A no-op outside ``activate`` / ``activations``, or when that axis does not divide the batch.
+  unconstrained. A no-op outside ``activations`` (entered by the train step only, so decoding is as before), or
+  when that axis does not divide the batch.
 
   Why: under FSDP ("batch" and "embed" both on "fsdp") nothing else tells XLA's sharding propagation that
   activations split by batch; from the weights alone it shards the activations' embed dim instead and keeps the
@@ -105,7 +106,7 @@ def constrain_batch(x: jax.Array) -> jax.Array:
 
 @contextlib.contextmanager
 def activations(mesh: Mesh, rules) -> Iterator[None]:
-  """The batch-sharded-activations context alone; unlike ``activate`` it may be entered inside jit (train step)."""
+  """Turns on ``constrain_batch`` for the code traced inside; unlike ``activate`` it may be entered inside jit."""
   previous = getattr(_activation_context, "value", (None, None))
   _activation_context.value = (mesh, tuple(rules))
   try:
@@ -117,5 +118,5 @@ def activations(mesh: Mesh, rules) -> Iterator[None]:
 @contextlib.contextmanager
 def activate(mesh: Mesh, rules) -> Iterator[None]:
   """The context in which sharded modules are built and run: the mesh and the logical axis rules."""
-  with jax.set_mesh(mesh), nnx.logical_axis_rules(tuple(rules)), activations(mesh, rules):
+  with jax.set_mesh(mesh), nnx.logical_axis_rules(tuple(rules)):
     yield
