@@ -139,6 +139,16 @@ def main() -> None:
     if "train" in jobs:
       cold_and_warm("train", lambda tag: mvlad_cmd(*train_args(tmp / f"run-{tag}")), cache, stats, results)
     if "evaluate" in jobs:
+      # `mvlad evaluate` does not build the world: point it at what the training run's world holds.
+      sys.path.insert(0, str(REPO))
+      from mvlad_jax.config import load_config
+      from mvlad_jax.train.setup_data import ensure_data
+
+      built = ensure_data(load_config("configs/tiny.py", [w.removeprefix("--config.") for w in world]), quiet=True)
+      world = world + [f"--config.data.prepared_dir={built.data.prepared_dir}",
+                       f"--config.data.nuscenes_root={built.data.nuscenes_root}",
+                       f"--config.data.tokenizer_dir={built.data.tokenizer_dir}",
+                       f"--config.action.codebook_path={built.action.codebook_path}"]
       cold_and_warm("evaluate", lambda tag: mvlad_cmd(
           "evaluate", "--config", "configs/tiny.py", "--checkpoint", str(tmp / "run-prep"), *world,
           "--out", str(tmp / f"eval-{tag}" / "metrics.json"), "--no-captions", "--no-latency"), cache, stats, results)
