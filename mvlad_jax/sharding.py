@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 from typing import Iterator, Sequence
 
 import jax
@@ -43,14 +44,20 @@ def make_mesh(config: MeshConfig, devices: Sequence[jax.Device] | None = None) -
   return Mesh(grid, config.axis_names, axis_types=(AxisType.Auto,) * len(shape))
 
 
-def logical_to_spec(logical_axes: Sequence[str | None], rules: Sequence[tuple[str, str | None]]) -> PartitionSpec:
-  """Maps logical axis names to a PartitionSpec by ``rules``; an unknown name is replicated; a mesh axis is used once."""
+def logical_to_spec(logical_axes: Sequence[str | None], rules: Sequence[tuple[str, str | None]],
+                    shape: Sequence[int] | None = None, mesh: Mesh | None = None) -> PartitionSpec:
+  """Maps logical axis names to a PartitionSpec by ``rules``; an unknown name is replicated; a mesh axis is used once.
+
+  With ``shape`` and ``mesh``, a dim the mesh axis does not divide stays replicated (jit refuses uneven shardings;
+  e.g. a LoRA rank of 6 on 4 FSDP devices).
+  """
   table = dict(rules)
+  sizes = dict(mesh.shape) if mesh is not None else {}
   used: set[str] = set()
   spec = []
-  for name in logical_axes:
+  for dim, name in enumerate(logical_axes):
     axis = table.get(name) if name is not None else None
-    if axis is not None and axis in used:
+    if axis is not None and (axis in used or (shape is not None and shape[dim] % sizes.get(axis, 1))):
       axis = None
     if axis is not None:
       used.add(axis)
@@ -70,9 +77,42 @@ def state_shardings(state: nnx.State, mesh: Mesh, rules) -> nnx.State:
     value = variable.get_value() if hasattr(variable, "get_value") else variable.value
     if not names or len(names) != np.ndim(value):
       return NamedSharding(mesh, PartitionSpec())
-    return NamedSharding(mesh, logical_to_spec(names, rules))
+    return NamedSharding(mesh, logical_to_spec(names, rules, np.shape(value), mesh))
 
   return jax.tree.map(one, state, is_leaf=lambda x: isinstance(x, nnx.Variable))
+
+
+_activation_context = threading.local()  # (mesh, rules) for constrain_batch, set by ``activations``
+
+
+def constrain_batch(x: jax.Array) -> jax.Array:
+  """Pins the leading (batch) dim of an activation to the mesh axis the rules give "batch"; the other dims stay
+  unconstrained. A no-op outside ``activations`` (entered by the train step only, so decoding is as before), or
+  when that axis does not divide the batch.
+
+  Why: under FSDP ("batch" and "embed" both on "fsdp") nothing else tells XLA's sharding propagation that
+  activations split by batch; from the weights alone it shards the activations' embed dim instead and keeps the
+  whole global batch on every device (the 8B plan held [32, 1470, 12288] fp32 MLP activations per device).
+  """
+  mesh, rules = getattr(_activation_context, "value", (None, None))
+  if mesh is None or x.ndim == 0:
+    return x
+  axis = logical_to_spec(("batch",), rules, x.shape[:1], mesh)[0]
+  if axis is None or mesh.shape[axis] == 1:
+    return x
+  spec = PartitionSpec(axis, *([PartitionSpec.UNCONSTRAINED] * (x.ndim - 1)))
+  return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+
+
+@contextlib.contextmanager
+def activations(mesh: Mesh, rules) -> Iterator[None]:
+  """Turns on ``constrain_batch`` for the code traced inside; unlike ``activate`` it may be entered inside jit."""
+  previous = getattr(_activation_context, "value", (None, None))
+  _activation_context.value = (mesh, tuple(rules))
+  try:
+    yield
+  finally:
+    _activation_context.value = previous
 
 
 @contextlib.contextmanager
