@@ -242,8 +242,12 @@ class Config:
 def load_config(path: str | Path, overrides: typing.Sequence[str] = ()) -> Config:
   """Loads ``get_config()`` from a Python config file and applies dotted ``key=value`` overrides."""
   path = Path(path)
+  if path.is_dir() and (path / "config.json").is_file():  # a run's or a checkpoint's folder: its recorded config
+    path = path / "config.json"
   if not path.is_file():
     raise ConfigError(f"config file not found: {path}")
+  if path.suffix == ".json":  # the config a run or a checkpoint recorded (save_config)
+    return _checked(apply_overrides(read_config_json(path), overrides), path)
   spec = importlib.util.spec_from_file_location(f"_mvlad_config_{path.stem}", path)
   module = importlib.util.module_from_spec(spec)
   try:
@@ -255,8 +259,13 @@ def load_config(path: str | Path, overrides: typing.Sequence[str] = ()) -> Confi
   config = module.get_config()
   if not isinstance(config, Config):
     raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, not mvlad_jax.config.Config")
-  config = apply_overrides(config, overrides)
+  return _checked(apply_overrides(config, overrides), path)
+
+
+def _checked(config: Config, path: Path) -> Config:
+  from mvlad_jax.config_checks import check_config
   check_local_paths(config)
+  check_config(config, str(path))
   return config
 
 

@@ -29,7 +29,8 @@ import numpy as np
 
 from mvlad_jax.config import Config, apply_overrides, load_config
 from mvlad_jax.errors import ConfigError
-from mvlad_jax.fileio import atomic_directory, atomic_write_json, atomic_write_text
+from mvlad_jax.fileio import (add_force_argument, atomic_directory, atomic_write_json, atomic_write_text,
+                              check_output, mark_output)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.py"
 VARIANTS = ("model", "vision_blind")
@@ -61,6 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--stage1-steps", type=int, default=None, help="override the stage-1 step count")
   parser.add_argument("--stage2-steps", type=int, default=None, help="override the stage-2 step count")
   parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+  add_force_argument(parser)
 
 
 def settings_from_args(args: argparse.Namespace) -> DemoSettings:
@@ -292,10 +294,12 @@ def relocate_run_configs(tmp: Path, out: Path) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+  check_output(args.out, "demo", inputs=(args.config,), force=args.force)
   config = load_config(args.config)
   if args.quick:  # before the overrides, which may set it
     config = dataclasses.replace(config, data=dataclasses.replace(config.data, synth_scenes=QUICK_SCENES))
   config = apply_overrides(config, args.config_overrides)
   settings = settings_from_args(args)
   run_demo(args.out, config, settings, progress=not args.no_progress)
+  mark_output(args.out, "demo")
   return 0

@@ -85,13 +85,34 @@ def atomic_directory(path: str | Path) -> Iterator[Path]:
     raise
 
 
-def read_json(path: str | Path, what: str = "file", error: type[MvladError] = DataError) -> Any:
-  """Reads a JSON file; a missing or malformed file is a one-line ``error`` naming it (``what`` says what it is)."""
+def atomic_write_files(contents: dict[str | Path, bytes]) -> None:
+  """Writes several files so that none is replaced unless all were written (temp files first, then the renames)."""
+  with contextlib.ExitStack() as stack:
+    for path, data in contents.items():
+      stack.enter_context(atomic_file(path, "wb")).write(data)
+
+
+def read_json(path: str | Path, what: str = "file", error: type[MvladError] = DataError,
+              unique_keys: bool = False) -> Any:
+  """Reads a JSON file; a missing or malformed file is a one-line ``error`` naming it (``what`` says what it is).
+
+  ``unique_keys``: an object with the same key twice is an error too (json keeps the last one silently)."""
   path = Path(path)
+
+  def pairs(items):
+    seen = set()
+    for key, _ in items:
+      if key in seen:
+        raise error(f"{path}: key {key!r} appears twice")
+      seen.add(key)
+    return dict(items)
+
   try:
-    return json.loads(path.read_text())
+    return json.loads(path.read_text(), object_pairs_hook=pairs if unique_keys else None)
   except FileNotFoundError:
     raise error(f"{what} not found: {path}") from None
+  except IsADirectoryError:
+    raise error(f"{path}: is a folder, expected a {what}") from None
   except (json.JSONDecodeError, UnicodeDecodeError) as e:
     raise error(f"{path}: malformed JSON ({e})") from None
 
@@ -126,3 +147,87 @@ def load_untrusted_pickle(path: str | Path) -> Any:
     raise DataError(f"file not found: {path}") from None
   except (pickle.UnpicklingError, EOFError, ValueError) as e:
     raise DataError(f"{path}: cannot load as a numpy-only pickle ({e})") from None
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Outputs: never replace what the user did not ask to replace
+
+OUTPUT_MARKER = ".mvlad-output"  # inside a folder a command wrote: {"command": "convert hf-to-jax"}
+FILE_MARKERS = ".mvlad-outputs.json"  # beside the files commands wrote: {"metrics.json": "evaluate", ...}
+
+
+def add_force_argument(parser) -> None:
+  """--force, the one spelling for every command with --out."""
+  parser.add_argument("--force", action="store_true",
+                      help="replace an earlier output of this same command at --out (never anything else)")
+
+
+def _written_by(out: Path) -> str | None:
+  """The command that wrote ``out`` (a folder or file), or None when no command of ours marked it."""
+  try:
+    if out.is_dir():
+      record = json.loads((out / OUTPUT_MARKER).read_text())
+      return record.get("command") if isinstance(record, dict) else None
+    record = json.loads((out.parent / FILE_MARKERS).read_text())
+    return record.get(out.name) if isinstance(record, dict) else None
+  except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+    return None
+
+
+def check_output(out: str | Path, command: str, *, inputs: tuple = (), force: bool = False, kind: str = "dir",
+                 adds: tuple[str, ...] | None = None, roots: tuple = ()) -> Path:
+  """Refuses (ConfigError, one line) an --out that would destroy something the user did not ask to replace.
+
+  Refused: ``out`` equal to one of ``inputs``, inside one or holding one; for ``kind="dir"`` an existing file or a
+  non-empty folder, and for ``kind="file"`` an existing file or folder, that no earlier ``mvlad COMMAND`` marked;
+  an earlier output of ``command`` unless ``force``. ``adds``: names a folder output adds to a folder it may share
+  with earlier runs of the same command (data prepare's SPLIT.*): only these are replaced, so --force is needed
+  only when one of them exists. ``roots``: input folders an output may lie inside (a nuScenes root, a training
+  workdir), refused only when ``out`` is one or holds one. Call it before any work; ``mark_output`` after success.
+  """
+  out = Path(out)
+  target = out.resolve()
+  for given, strict in [(g, True) for g in inputs] + [(g, False) for g in roots]:
+    if given in (None, ""):
+      continue
+    source = Path(given).resolve()
+    if target == source or (strict and source in target.parents):
+      raise ConfigError(f"--out {out} is the input {given}" + (" or lies inside it" if strict else "")
+                        + ": choose another place")
+    if target in source.parents:
+      raise ConfigError(f"--out {out} holds the input {given}, which replacing it would delete: choose another place")
+  if not out.exists() and not out.is_symlink():
+    return out
+  if kind == "dir":
+    if not out.is_dir():
+      raise ConfigError(f"refusing to replace {out}: it is a file, and `mvlad {command}` writes a folder there")
+    if not any(out.iterdir()):
+      return out
+  elif out.is_dir():
+    raise ConfigError(f"refusing to replace {out}: it is a folder, and `mvlad {command}` writes a file there")
+  previous = _written_by(out)
+  if previous != command:
+    was = f" (it was written by `mvlad {previous}`)" if previous else ""
+    raise ConfigError(f"refusing to replace {out}: it is not an earlier output of `mvlad {command}`{was}; "
+                      "remove it or choose another --out")
+  if adds is not None and not any((out / name).exists() for name in adds):
+    return out
+  if not force:
+    raise ConfigError(f"{out} holds an earlier output of `mvlad {command}`: pass --force to replace it")
+  return out
+
+
+def mark_output(out: str | Path, command: str) -> None:
+  """Records that ``mvlad COMMAND`` wrote ``out`` (so a later run may replace it with --force)."""
+  out = Path(out)
+  if out.is_dir():
+    atomic_write_json(out / OUTPUT_MARKER, {"command": command})
+    return
+  registry = out.parent / FILE_MARKERS
+  try:
+    record = json.loads(registry.read_text())
+  except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+    record = {}
+  record = record if isinstance(record, dict) else {}
+  record[out.name] = command
+  atomic_write_json(registry, record)

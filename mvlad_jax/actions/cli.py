@@ -57,11 +57,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   embed.add_argument("--seed", type=int, default=0)
   embed.add_argument("--out", required=True, help="E.npz")
   embed.set_defaults(_run=_embed)
+  from mvlad_jax.fileio import add_force_argument
+  for sub in (build, report, embed):
+    add_force_argument(sub)
   _use_all_cpu_cores()
 
 
 def main(args: argparse.Namespace) -> int:
-  return args._run(args)
+  from mvlad_jax.fileio import check_output, mark_output
+
+  command = f"codebook {args.codebook_command}"
+  inputs = (args.waypoints, getattr(args, "codebook", None), getattr(args, "config", None))
+  check_output(args.out, command, inputs=inputs, force=args.force,
+               kind="dir" if args.codebook_command == "report" else "file")
+  code = args._run(args)
+  mark_output(args.out, command)
+  return code
 
 
 def _points_for(data, mode: str):

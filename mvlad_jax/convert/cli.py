@@ -26,9 +26,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   export.add_argument("--merge-lora", action="store_true", help="fold the LoRA adapters into the kernels")
   for p in (to_jax, to_hf):
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+  from mvlad_jax.fileio import add_force_argument
+  for p in (to_jax, to_hf, export):
+    add_force_argument(p)
+
+
+_INPUTS = {"hf-to-jax": "hf_dir", "jax-to-hf": "checkpoint", "export": "workdir"}
 
 
 def main(args: argparse.Namespace) -> int:
+  from mvlad_jax.fileio import check_output, mark_output
+
+  command = f"convert {args.direction}"
+  check_output(args.out, command, inputs=(getattr(args, _INPUTS[args.direction]),), force=args.force)
+  code = _convert(args)
+  mark_output(args.out, command)
+  return code
+
+
+def _convert(args: argparse.Namespace) -> int:
   from mvlad_jax.convert import siglip
 
   if args.direction == "export":

@@ -19,6 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   prepare.add_argument("--qa-dir", default="", help="folder with NuScenes_{train,val}_questions.json (optional)")
   prepare.add_argument("--config", default="", help="config file whose data/vision sections set steps, cameras, boxes")
   prepare.add_argument("--no-image-check", action="store_true", help="do not require every camera image on disk")
+  from mvlad_jax.fileio import add_force_argument
+  add_force_argument(prepare)
   prepare.set_defaults(_data_main=_main_prepare)
   synth = subparsers.add_parser("synth", help="write a synthetic nuScenes-format world")
   synth.set_defaults(_data_main=_main_synth)
@@ -41,7 +43,13 @@ def _main_prepare(args: argparse.Namespace) -> int:
   from mvlad_jax.data.boxes import BoxOptions
   from mvlad_jax.data.nuscenes import ExtractOptions
   from mvlad_jax.data.prepare import format_summary, prepare
+  from mvlad_jax.fileio import check_output, mark_output
 
+  # The folder may hold other splits (earlier runs): only this split's files are replaced, with --force.
+  split_files = tuple(f"{args.split}{suffix}" for suffix in (".jsonl", ".store", ".qa.jsonl", ".qa.store",
+                                                              ".summary.json"))
+  check_output(args.out, "data prepare", inputs=(args.config,), force=args.force, adds=split_files,
+               roots=(args.nuscenes_root, args.nux_dir, args.qa_dir))
   options = ExtractOptions(check_images=not args.no_image_check)
   if args.config:
     from mvlad_jax.config import load_config
@@ -53,6 +61,7 @@ def _main_prepare(args: argparse.Namespace) -> int:
     raise ConfigError("--config.* overrides need --config FILE")
   summary = prepare(args.nuscenes_root, args.version, args.split, args.out, options,
                     nux_dir=args.nux_dir or None, qa_dir=args.qa_dir or None, progress=True)
+  mark_output(args.out, "data prepare")
   print(format_summary(summary))
   print(f"wrote {args.out}/{args.split}.jsonl and {args.split}.store")
   return 0

@@ -19,12 +19,15 @@ import argparse
 import json
 from pathlib import Path
 
-from mvlad_jax.fileio import atomic_write_json
+from mvlad_jax.fileio import atomic_write_files, mark_output
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--config", required=True, help="config file (configs/*.py); --config.x.y=v overrides")
+  parser.add_argument("--config", default=None, help="config file (configs/*.py, or a run's config.json; default: "
+                      "the config --checkpoint recorded); --config.x.y=v overrides")
   parser.add_argument("--checkpoint", required=True, help="model checkpoint folder or training workdir")
+  from mvlad_jax.fileio import add_force_argument
+  add_force_argument(parser)
   parser.add_argument("--split", default="", help="prepared split to evaluate (default: data.eval_split)")
   parser.add_argument("--out", required=True, help="metrics JSON to write; the decoded outputs go beside it")
   parser.add_argument("--no-latency", action="store_true", help="skip the plan-only timing pass")
@@ -38,18 +41,26 @@ def side_path(out: Path, what: str) -> Path:
   return out.with_name(f"{out.stem}.{what}.json")
 
 
+SIDES = ("predictions", "ground_truth", "explanations")
+
+
 def main(args: argparse.Namespace) -> int:
+  from mvlad_jax.fileio import check_output
+  out = Path(args.out)
+  for path in (out, *(side_path(out, what) for what in SIDES)):  # before any work: nothing foreign is replaced
+    check_output(path, "evaluate", inputs=(args.config,), roots=(args.checkpoint,), force=args.force, kind="file")
+
   from mvlad_jax.train.distributed import initialize_from_args
   initialize_from_args(args)  # before anything touches a JAX backend
 
   import jax
 
   from mvlad_jax.config import load_config
-  from mvlad_jax.evaluate.model_loading import load_model
+  from mvlad_jax.evaluate.model_loading import config_path, load_model
   from mvlad_jax.evaluate.runner import evaluate_split
   from mvlad_jax.sharding import activate, make_mesh
 
-  config = load_config(args.config, args.config_overrides)
+  config = load_config(config_path(args.config, args.checkpoint), args.config_overrides)
   split = args.split or config.data.eval_split
   mesh = make_mesh(config.mesh)
   with activate(mesh, config.mesh.logical_axis_rules):
@@ -59,11 +70,16 @@ def main(args: argparse.Namespace) -> int:
   metrics["checkpoint"] = str(args.checkpoint)
   if jax.process_index() != 0:  # every process holds every sample (gathered); one writes
     return 0
-  out = Path(args.out)
-  atomic_write_json(side_path(out, "predictions"), outputs.trajectories)
-  atomic_write_json(side_path(out, "ground_truth"), outputs.ground_truth)
+  # All files or none (a full disk or a SIGTERM while writing leaves the earlier output as it was).
+  files = {side_path(out, "predictions"): outputs.trajectories, side_path(out, "ground_truth"): outputs.ground_truth,
+           out: metrics}
   if outputs.explanations:
-    atomic_write_json(side_path(out, "explanations"), outputs.explanations)
-  atomic_write_json(out, metrics)
+    files[side_path(out, "explanations")] = outputs.explanations
+  stale = side_path(out, "explanations")
+  atomic_write_files({path: (json.dumps(obj, indent=2) + "\n").encode() for path, obj in files.items()})
+  if stale not in files and stale.exists():  # an earlier stage-2 run's explanations do not describe this run
+    stale.unlink()
+  for path in files:
+    mark_output(path, "evaluate")
   print(json.dumps({k: v for k, v in metrics.items() if k != "decode"}, indent=2))
   return 0

@@ -15,7 +15,18 @@ import jax
 from flax import nnx
 
 from mvlad_jax.config import Config
-from mvlad_jax.errors import CheckpointError
+from mvlad_jax.errors import CheckpointError, ConfigError
+
+
+def config_path(config: str | None, checkpoint: str | Path) -> str:
+  """--config, or the config a training workdir (or a model checkpoint folder) recorded when --config is not given."""
+  if config:
+    return config
+  path = Path(checkpoint)
+  for candidate in (path / "config.json", path.parent.parent / "config.json" if path.name.isdigit() else None):
+    if candidate is not None and candidate.is_file():
+      return str(candidate)
+  raise ConfigError(f"--config not given and {path} records no config.json (pass --config FILE)")
 
 
 def load_model(checkpoint: str | Path, config: Config, mesh: jax.sharding.Mesh) -> nnx.Module:

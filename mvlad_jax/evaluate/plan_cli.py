@@ -20,12 +20,15 @@ import jax
 import numpy as np
 
 from mvlad_jax.errors import DataError
-from mvlad_jax.fileio import atomic_write_json
+from mvlad_jax.fileio import atomic_write_json, check_output, mark_output
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--config", required=True, help="config file (configs/*.py); --config.x.y=v overrides")
+  parser.add_argument("--config", default=None, help="config file (configs/*.py, or a run's config.json; default: "
+                      "the config --checkpoint recorded); --config.x.y=v overrides")
   parser.add_argument("--checkpoint", required=True, help="model checkpoint folder or training workdir")
+  from mvlad_jax.fileio import add_force_argument
+  add_force_argument(parser)
   parser.add_argument("--sample-token", required=True, help="nuScenes sample token of the keyframe")
   parser.add_argument("--split", default="", help="prepared split holding it (default: data.eval_split)")
   parser.add_argument("--out", required=True, help="folder for plan.json and the pictures")
@@ -83,10 +86,11 @@ def main(args: argparse.Namespace) -> int:
   from mvlad_jax.data.pipeline import PreparedSource, SampleTransform, builder_from_config
   from mvlad_jax.evaluate import plots
   from mvlad_jax.evaluate.decoding import BatchDecoder
-  from mvlad_jax.evaluate.model_loading import load_model
+  from mvlad_jax.evaluate.model_loading import config_path, load_model
   from mvlad_jax.sharding import activate, make_mesh
 
-  config = load_config(args.config, args.config_overrides)
+  check_output(args.out, "plan", inputs=(args.config,), roots=(args.checkpoint,), force=args.force)
+  config = load_config(config_path(args.config, args.checkpoint), args.config_overrides)
   split = args.split or config.data.eval_split
   codebook = load_codebook(config.action.codebook_path)
   builder = builder_from_config(config)
@@ -132,6 +136,7 @@ def main(args: argparse.Namespace) -> int:
                                     args.sample_token)
   plots.save_camera_plot(out / "front_camera.png", image, calibration, trajectory, ground_truth[valid],
                          title=args.sample_token)
+  mark_output(out, "plan")
   print("trajectory (x forward, y left; m; 0.5 s apart):")
   for step, (x, y) in enumerate(trajectory, start=1):
     print(f"  t={step * 0.5:.1f}s  x={x:7.2f}  y={y:7.2f}")

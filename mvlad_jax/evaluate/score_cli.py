@@ -11,20 +11,33 @@ from __future__ import annotations
 import argparse
 import json
 
+from mvlad_jax.errors import DataError
 from mvlad_jax.evaluate import planning
-from mvlad_jax.fileio import atomic_write_json, read_json
+from mvlad_jax.fileio import add_force_argument, atomic_write_json, check_output, mark_output, read_json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--predictions", required=True, help="P.json: sample_token -> [[x, y] x 6]")
   parser.add_argument("--ground-truth", required=True, help='G.json: sample_token -> {"waypoints", "valid"}')
   parser.add_argument("--out", required=True, help="M.json to write (atomically)")
+  add_force_argument(parser)
 
 
 def main(args: argparse.Namespace) -> int:
-  predictions = planning.parse_predictions(read_json(args.predictions), str(args.predictions))
-  ground_truth = planning.parse_ground_truth(read_json(args.ground_truth), str(args.ground_truth))
+  check_output(args.out, "score", inputs=(args.predictions, args.ground_truth), force=args.force, kind="file")
+  predictions = planning.parse_predictions(read_json(args.predictions, "predictions file", unique_keys=True),
+                                          str(args.predictions))
+  ground_truth = planning.parse_ground_truth(read_json(args.ground_truth, "ground-truth file", unique_keys=True),
+                                            str(args.ground_truth))
+  counted = {token for token, entry in ground_truth.items() if entry["valid"].all()}
+  if not counted:
+    raise DataError(f"{args.ground_truth}: no sample with all {planning.NUM_FUTURE_STEPS} future steps valid "
+                    f"({len(ground_truth)} samples): nothing to score")
+  if not counted & set(predictions):
+    raise DataError(f"{args.predictions}: none of its {len(predictions)} sample tokens is a scored sample of "
+                    f"{args.ground_truth} (is it the same split?)")
   metrics = planning.json_safe(planning.score(predictions, ground_truth))
   atomic_write_json(args.out, metrics)
+  mark_output(args.out, "score")
   print(json.dumps(metrics, indent=2))
   return 0

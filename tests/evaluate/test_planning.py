@@ -98,7 +98,8 @@ def test_score_cli_writes_metrics_and_reports_bad_json(tmp_path, capsys):
   written = json.loads(m_path.read_text())
   assert written["num_samples"] == 2 and written["l2_cumulative_2s"] == pytest.approx(1.25)
   p_path.write_text("{not json")
-  assert cli.main(["score", "--predictions", str(p_path), "--ground-truth", str(g_path), "--out", str(m_path)]) == 2
+  assert cli.main(["score", "--predictions", str(p_path), "--ground-truth", str(g_path), "--out", str(m_path),
+                   "--force"]) == 2
   error = capsys.readouterr().err.strip()
   assert str(p_path) in error and "malformed JSON" in error and len(error.splitlines()) == 1
 
