@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-from mvlad_jax.errors import MvladError
+from mvlad_jax.errors import MvladError, Terminated, raise_on_sigterm
 
 # command -> (module, one-line help). Modules may define nested subcommands in add_arguments.
 COMMANDS = {
@@ -56,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
   if rest:
     parser.error(f"unrecognized arguments: {' '.join(rest)}")
   args.config_overrides = overrides
+  raise_on_sigterm()  # `mvlad train` saves a checkpoint instead once its loop runs (train.distributed)
   try:
     from mvlad_jax.fileio import require_local
     for name, value in vars(args).items():
@@ -67,6 +68,9 @@ def main(argv: list[str] | None = None) -> int:
   except KeyboardInterrupt:
     print(f"mvlad {args.command}: interrupted", file=sys.stderr)
     return 130
+  except Terminated:
+    print(f"mvlad {args.command}: terminated (SIGTERM); no partial output was written", file=sys.stderr)
+    return 143
 
 
 if __name__ == "__main__":

@@ -15,3 +15,20 @@ class DataError(MvladError):
 
 class CheckpointError(MvladError):
   """A checkpoint or Hugging Face folder is missing, incomplete or inconsistent."""
+
+
+class Terminated(BaseException):
+  """SIGTERM arrived (raised by the handler of ``raise_on_sigterm``): unwinds like Ctrl-C, so temp files go away."""
+
+
+def raise_on_sigterm() -> None:
+  """SIGTERM raises Terminated in the main thread (the CLI reports it and exits 143, writing nothing partial)."""
+  import signal
+
+  def handler(signum, frame):
+    raise Terminated()
+
+  try:
+    signal.signal(signal.SIGTERM, handler)
+  except ValueError:  # not the main thread: leave SIGTERM alone
+    pass

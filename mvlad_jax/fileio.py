@@ -85,6 +85,26 @@ def atomic_directory(path: str | Path) -> Iterator[Path]:
     raise
 
 
+def remove_stray_temporaries(folder: str | Path, recursive: bool = False) -> list[Path]:
+  """Removes what a killed atomic write left in ``folder`` (``.NAME.*.tmp`` files and folders, ``.NAME.old.PID``).
+
+  Only for a folder no live writer uses (a training workdir under its lock). Returns what was removed."""
+  folder = Path(folder)
+  if not folder.is_dir():
+    return []
+  candidates = folder.rglob(".*") if recursive else folder.glob(".*")
+  removed = []
+  for path in list(candidates):
+    if path.name.endswith(".tmp") or re.fullmatch(r"\..+\.old\.\d+", path.name):
+      if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+      else:
+        with contextlib.suppress(FileNotFoundError):
+          path.unlink()
+      removed.append(path)
+  return removed
+
+
 def atomic_write_files(contents: dict[str | Path, bytes]) -> None:
   """Writes several files so that none is replaced unless all were written (temp files first, then the renames)."""
   with contextlib.ExitStack() as stack:

@@ -52,6 +52,8 @@ def main(args: argparse.Namespace) -> int:
 
   from mvlad_jax.train.distributed import initialize_from_args
   initialize_from_args(args)  # before anything touches a JAX backend
+  from mvlad_jax.errors import raise_on_sigterm
+  raise_on_sigterm()  # again: jax.distributed's preemption service takes SIGTERM over when it starts
 
   import jax
 

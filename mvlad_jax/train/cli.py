@@ -56,6 +56,10 @@ def main(args: argparse.Namespace) -> int:
   result = train(config, args.workdir, PipelineBatches(dataset), dataset_size=len(source),
                  progress=not args.no_progress)
   metrics = result.last_metrics
+  if result.preempted:
+    print(f"mvlad train: SIGTERM: saved a checkpoint at step {result.final_step} in {args.workdir} and stopped; "
+          "the same command resumes it", flush=True)
+    return 0
   summary = f"loss {metrics['loss']:.4f}" if metrics else "nothing to do"
   print(f"mvlad train: step {result.final_step} in {args.workdir} ({summary})")
   return 0

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import signal
 from typing import Mapping
 
 from mvlad_jax.errors import ConfigError
@@ -84,3 +85,50 @@ def _int_env(env: Mapping[str, str], name: str) -> int | None:
     return int(raw)
   except ValueError:
     raise ConfigError(f"environment variable {name}={raw!r} is not an integer") from None
+
+
+class PreemptionWatch:
+  """SIGTERM (Cloud TPU, GKE, SLURM before they take a machine) -> stop at a step boundary, the same on every process.
+
+  Several processes: JAX's preemption sync point (jax.distributed starts a service whose own SIGTERM handler tells
+  every process; ``reached_preemption_sync_point(step)`` is then True on all of them at the same step). One process,
+  or a JAX without that service: a Python SIGTERM handler sets a flag, shared through an all-gather when there are
+  several processes. ``reached(step)`` must be called by every process at every step.
+  """
+
+  def __init__(self):
+    import jax
+
+    self.processes = jax.process_count()
+    self.signalled = False
+    self._previous = None
+    self._jax_sync = False
+    if self.processes > 1:
+      try:
+        from jax._src import distributed as jax_distributed
+        self._jax_sync = jax_distributed.global_state.preemption_sync_manager is not None
+      except (ImportError, AttributeError):
+        self._jax_sync = False
+    if not self._jax_sync:
+      try:
+        self._previous = signal.signal(signal.SIGTERM, self._on_sigterm)
+      except ValueError:  # not the main thread (an embedding application): SIGTERM keeps its meaning there
+        self._previous = None
+
+  def _on_sigterm(self, signum, frame) -> None:
+    self.signalled = True
+
+  def reached(self, step: int) -> bool:
+    if self._jax_sync:
+      from jax.experimental import multihost_utils
+      return bool(multihost_utils.reached_preemption_sync_point(step))
+    if self.processes == 1:
+      return self.signalled
+    import numpy as np
+    from jax.experimental import multihost_utils
+    return bool(np.any(multihost_utils.process_allgather(np.asarray([self.signalled]))))
+
+  def close(self) -> None:
+    if self._previous is not None:
+      signal.signal(signal.SIGTERM, self._previous)
+      self._previous = None

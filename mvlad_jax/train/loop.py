@@ -6,6 +6,10 @@ Outputs in WORKDIR: checkpoints/<step>/ (orbax, async, keep-N), metrics.jsonl (o
 one compiles). A resumed run first drops the metrics.jsonl lines past the restored step, so the file
 reads as if the run had never stopped. Losses are checked every step; a NaN or inf stops the run before anything of
 that step is saved, leaving the last good checkpoint as the latest.
+
+Faults (docs/reliability.md): one live run per workdir (WORKDIR/.lock); a damaged newest checkpoint is set aside and
+the newest intact one resumed (train.checkpoint); SIGTERM saves a checkpoint at the next step boundary (the same step
+on every process, train.distributed.PreemptionWatch) and returns with ``preempted`` set.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Protocol
@@ -23,11 +28,12 @@ from tqdm import tqdm
 
 from mvlad_jax.config import Config, save_config
 from mvlad_jax.errors import ConfigError, MvladError
-from mvlad_jax.fileio import atomic_write_text
+from mvlad_jax.fileio import atomic_write_text, remove_stray_temporaries
 from mvlad_jax.models.mvlad import MVLAD, num_vision_tokens
 from mvlad_jax.sharding import make_mesh
 from mvlad_jax.train import flops
-from mvlad_jax.train.checkpoint import RunCheckpoints
+from mvlad_jax.train.checkpoint import RunCheckpoints, WorkdirLock
+from mvlad_jax.train.distributed import PreemptionWatch
 from mvlad_jax.train.init_from import init_from
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
 from mvlad_jax.train.state import abstract_train_state, count_parameters, init_train_state
@@ -51,6 +57,7 @@ class RunResult:
   start_step: int
   final_step: int
   last_metrics: dict[str, float]
+  preempted: bool = False  # stopped by SIGTERM after saving final_step
 
 
 def total_steps(config: Config, dataset_size: int | None) -> int:
@@ -114,15 +121,40 @@ def train(config: Config, workdir: str | Path, batches: BatchIterator, *, datase
   """Trains ``config`` in ``workdir`` on ``batches`` (local rows of each global batch), resuming if possible."""
   workdir = Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
+  lock = WorkdirLock(workdir).acquire() if jax.process_index() == 0 else None
+  if lock is not None:  # what a killed run's atomic writes left (metrics.jsonl, checkpoint size records)
+    remove_stray_temporaries(workdir)
+    remove_stray_temporaries(workdir / "checkpoints", recursive=True)
+  try:
+    return _train(config, workdir, batches, dataset_size, token_region_length, progress, model_factory)
+  finally:
+    if lock is not None:
+      lock.release()
+
+
+def _sync(name: str) -> None:
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+    multihost_utils.sync_global_devices(name)
+
+
+def _train(config: Config, workdir: Path, batches: BatchIterator, dataset_size: int | None,
+           token_region_length: int | None, progress: bool, model_factory: Callable | None) -> RunResult:
   steps = total_steps(config, dataset_size)
   mesh = make_mesh(config.mesh)
   rules = config.mesh.logical_axis_rules
   tx = make_optimizer(config.train, steps)
   trainable = trainable_filter(config)
   factory = model_factory or (lambda rngs: MVLAD(config, rngs=rngs))
-  checkpoints = RunCheckpoints(workdir, keep=config.train.keep_checkpoints)
+  checkpoints = RunCheckpoints(workdir, keep=config.train.keep_checkpoints, primary=jax.process_index() == 0,
+                               cleanup=True)
   metrics_path = workdir / "metrics.jsonl"
-  latest = checkpoints.latest_step()
+  restored = None
+  if checkpoints.latest_step() is not None:
+    graphdef, abstract, shardings = abstract_train_state(factory, trainable, tx, mesh, rules)
+    say = (lambda line: print(line, file=sys.stderr, flush=True)) if jax.process_index() == 0 else (lambda line: None)
+    restored = checkpoints.restore_latest(abstract, warn=say, sync=_sync)
+  latest = restored[0] if restored is not None else None
   if latest is None:
     graphdef, state, shardings = init_train_state(factory, trainable, tx, mesh, rules, config.train.seed)
     if config.train.init_checkpoint:
@@ -132,8 +164,7 @@ def train(config: Config, workdir: str | Path, batches: BatchIterator, *, datase
     if jax.process_index() == 0:
       atomic_write_text(metrics_path, "")
   else:
-    graphdef, abstract, shardings = abstract_train_state(factory, trainable, tx, mesh, rules)
-    state, iterator_state, _ = checkpoints.restore(latest, abstract)
+    _, state, iterator_state, _ = restored
     batches.set_state(iterator_state)
     start = latest
     if jax.process_index() == 0:
@@ -152,6 +183,7 @@ def train(config: Config, workdir: str | Path, batches: BatchIterator, *, datase
     bar.write(f"mvlad train: {n_trainable:,} trainable / {n_frozen:,} frozen parameters, {steps} steps, "
               f"mesh {dict(mesh.shape)}")
   last_saved = latest
+  preemption = PreemptionWatch()
   tick = time.perf_counter()
   try:
     for step in range(start, steps):
@@ -180,7 +212,15 @@ def train(config: Config, workdir: str | Path, batches: BatchIterator, *, datase
         checkpoints.save(done, state, batches.get_state(), config)
         last_saved = done
       result = RunResult(start, done, values)
+      if done < steps and preemption.reached(done):
+        if last_saved != done:
+          checkpoints.save(done, state, batches.get_state(), config)
+          last_saved = done
+        checkpoints.wait()
+        result = RunResult(start, done, values, preempted=True)
+        break
   finally:
+    preemption.close()
     bar.close()
     log.close()
     checkpoints.close()

@@ -12,4 +12,4 @@ from mvlad_jax.train.loop import train  # noqa: E402
 if __name__ == "__main__":
   config = tiny_config(*sys.argv[2:])
   result = train(config, sys.argv[1], SyntheticBatches(config), progress=False)
-  print(f"finished at step {result.final_step}", flush=True)
+  print(f"{'preempted' if result.preempted else 'finished'} at step {result.final_step}", flush=True)
