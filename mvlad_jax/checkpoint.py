@@ -82,7 +82,23 @@ def write_state(directory: Path, tree: dict[str, Any], part_bytes: int | None = 
       checkpointer.wait_until_finished()
   finally:
     checkpointer.close()
-  atomic_write_json(directory / PARTS_FILE, {"parts": [["/".join(map(str, k)) for k, _ in part] for part in parts]})
+  sizes = {str(p.relative_to(directory)): p.stat().st_size for p in sorted(directory.rglob("*")) if p.is_file()}
+  atomic_write_json(directory / PARTS_FILE, {"parts": [["/".join(map(str, k)) for k, _ in part] for part in parts],
+                                             "files": sizes})
+
+
+def check_state_files(directory: Path, record: dict) -> None:
+  """A file of ``record["files"]`` (sizes written by ``write_state``) missing or truncated: a CheckpointError."""
+  sizes = record.get("files") if isinstance(record, dict) else None
+  if not isinstance(sizes, dict):
+    return  # written before sizes were recorded
+  for name, size in sizes.items():
+    path = directory / name
+    if not path.is_file():
+      raise CheckpointError(f"{directory}: damaged checkpoint, missing file {name}")
+    if path.stat().st_size != size:
+      raise CheckpointError(f"{directory}: damaged checkpoint, truncated file {name} ({path.stat().st_size} of "
+                            f"{size} bytes)")
 
 
 def write_checkpoint_folder(path: str | Path, config: Config, tree: dict[str, Any], kind: str = "llada") -> None:
@@ -131,24 +147,39 @@ def restore_state(directory: Path, target: dict[str, Any]) -> dict[str, Any]:
   directory = Path(directory).absolute()
   wanted = {"/".join(map(str, keys)): (keys, leaf) for keys, leaf in _leaves(target)}
   try:
-    parts = json.loads((directory / PARTS_FILE).read_text())["parts"]
+    record = json.loads((directory / PARTS_FILE).read_text())
+    parts = record["parts"]
   except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
     raise CheckpointError(f"{directory}: unreadable {PARTS_FILE} ({type(e).__name__}: {e})") from None
+  check_state_files(directory, record)
   checkpointer = ocp.StandardCheckpointer()
   try:
     stored: dict[str, Any] = {}
     for i, _ in enumerate(parts):
-      meta = checkpointer.metadata(directory / PART_NAME.format(i))
+      meta = _orbax_call(lambda: checkpointer.metadata(directory / PART_NAME.format(i)), directory, i)
       meta = getattr(getattr(meta, "item_metadata", meta), "tree", getattr(meta, "item_metadata", meta))
       stored.update({"/".join(map(str, k)): leaf for k, leaf in _leaves(meta)})
     check_tree_matches(stored, {path: leaf for path, (_, leaf) in wanted.items()}, str(directory))
     restored = []
     for i, paths in enumerate(parts):
       sub_target = _nest([wanted[path] for path in paths])
-      restored += _leaves(checkpointer.restore(directory / PART_NAME.format(i), sub_target))
+      restored += _leaves(_orbax_call(lambda: checkpointer.restore(directory / PART_NAME.format(i), sub_target),
+                                      directory, i))
   finally:
     checkpointer.close()
   return _nest(restored)
+
+
+def _orbax_call(call: Callable[[], Any], directory: Path, part: int) -> Any:
+  """Runs an orbax read; any failure (orbax and tensorstore raise many kinds) is one CheckpointError line."""
+  try:
+    return call()
+  except CheckpointError:
+    raise
+  except Exception as e:
+    first = (str(e).splitlines() or [""])[0][:200]
+    raise CheckpointError(f"{directory / PART_NAME.format(part)}: damaged checkpoint part ({type(e).__name__}: "
+                          f"{first})") from None
 
 
 def load_checkpoint(path: str | Path, *, mesh: jax.sharding.Mesh | None = None,

@@ -66,7 +66,7 @@ def test_refuses_input_foreign_and_unforced_outputs(command, tmp_path, capsys, m
     assert code == 2 and "holds the input" in err, err
   if command not in FOLDER_INPUTS or command == "data prepare":  # --out inside the input (strict inputs only)
     inside = (source / "sub") if source.is_dir() else None
-    if inside is not None and command != "data prepare":
+    if inside is not None and command not in ("data prepare", "convert export"):  # those may write inside
       code, err = _run(_argv(command, str(source), str(inside)), capsys)
       assert code == 2 and "lies inside it" in err, err
 

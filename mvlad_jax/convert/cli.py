@@ -38,7 +38,10 @@ def main(args: argparse.Namespace) -> int:
   from mvlad_jax.fileio import check_output, mark_output
 
   command = f"convert {args.direction}"
-  check_output(args.out, command, inputs=(getattr(args, _INPUTS[args.direction]),), force=args.force)
+  source = getattr(args, _INPUTS[args.direction])
+  # An export may go inside its training workdir (WORKDIR/export); a converted folder never inside its source.
+  check_output(args.out, command, inputs=() if args.direction == "export" else (source,),
+               roots=(source,) if args.direction == "export" else (), force=args.force)
   code = _convert(args)
   mark_output(args.out, command)
   return code

@@ -60,6 +60,33 @@ class Extraction:
   notes: collections.Counter
 
 
+# (table, field, table the field's token must name): what extraction follows.
+REFERENCES = (("sample_data", "ego_pose_token", "ego_pose"), ("sample_data", "calibrated_sensor_token",
+              "calibrated_sensor"), ("sample_data", "sample_token", "sample"), ("sample", "scene_token", "scene"),
+              ("calibrated_sensor", "sensor_token", "sensor"), ("sample_annotation", "sample_token", "sample"),
+              ("sample_annotation", "instance_token", "instance"), ("scene", "log_token", "log"))
+
+
+def check_tables(nusc, table_root: Path) -> None:
+  """A token naming no row (dangling) or a rotation that is not a unit quaternion: a DataError naming the table and
+  the row. (A NaN pose is not an error: extraction skips and counts the keyframes it touches.)"""
+  for table, field, target in REFERENCES:
+    known = nusc._token2ind[target]
+    for row in getattr(nusc, table):
+      if row[field] not in known:
+        raise DataError(f"{table_root / f'{table}.json'}: row {row['token']}: {field} {row[field]!r} names no "
+                        f"{target} row (dangling token)")
+  for table in ("calibrated_sensor", "ego_pose"):
+    for row in getattr(nusc, table):
+      q = np.asarray(row["rotation"], np.float64)
+      if q.shape != (4,):
+        raise DataError(f"{table_root / f'{table}.json'}: row {row['token']}: rotation is not 4 numbers")
+      norm = float(np.linalg.norm(q))
+      if np.isfinite(norm) and abs(norm - 1.0) > 1e-3:
+        raise DataError(f"{table_root / f'{table}.json'}: row {row['token']}: rotation {q.tolist()} is not a unit "
+                        f"quaternion (norm {norm:.4f})")
+
+
 def open_nuscenes(root: str | Path, version: str):
   """The devkit's NuScenes over ROOT/VERSION; a missing or malformed table is a DataError naming its file."""
   from nuscenes.nuscenes import NuScenes
@@ -83,7 +110,9 @@ def open_nuscenes(root: str | Path, version: str):
       return table
 
   try:
-    return CheckedNuScenes(version=version, dataroot=str(root), verbose=False)
+    nusc = CheckedNuScenes(version=version, dataroot=str(root), verbose=False)
+    check_tables(nusc, table_root)
+    return nusc
   except (KeyError, AssertionError, TypeError, IndexError) as e:
     raise DataError(f"{table_root}: inconsistent nuScenes tables ({type(e).__name__}: {e})") from None
   except Exception as e:  # the devkit raises bare Exception for e.g. a map table without log_tokens

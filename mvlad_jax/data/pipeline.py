@@ -165,7 +165,11 @@ def builder_from_config(config, encode_actions=None, stage: Optional[int] = None
     if not config.action.codebook_path:
       raise ConfigError("action.codebook_path is not set (CODEBOOK.npz from `mvlad codebook build`)")
     from mvlad_jax.actions.codebook import load_codebook
-    encode_actions = CodebookEncoder(load_codebook(config.action.codebook_path))
+    codebook = load_codebook(config.action.codebook_path)
+    if len(codebook.centroids) != config.action.num_codes:
+      raise DataError(f"{config.action.codebook_path}: {len(codebook.centroids)} codes, but config "
+                      f"action.num_codes is {config.action.num_codes}")
+    encode_actions = CodebookEncoder(codebook)
   return SequenceBuilder(load_tokenizer(config.data.tokenizer_dir, config.model),
                          SequenceLayout.from_config(config, stage), encode_actions)
 

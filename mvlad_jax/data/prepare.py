@@ -55,6 +55,9 @@ def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | 
       row = row_of_token.get(token)
       if row is not None:
         narrations[row], reasonings[row], has_nux[row] = narration, reasoning, True
+    if entries and not has_nux.any():
+      raise DataError(f"{path}: none of its {len(entries)} sample tokens is a keyframe of split {split!r} "
+                      f"(is it the file of another split or dataset?)")
     summary["nux"] = {"file": str(path), "entries": len(entries), "matched": int(has_nux.sum()),
                       "unmatched_entries": len(entries) - int(has_nux.sum()),
                       "keyframes_without_nux": len(records) - int(has_nux.sum())}
@@ -68,6 +71,9 @@ def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | 
     path = nux.split_file(qa_dir, "NuScenes_{}_questions.json", split)
     loaded = qa.load_questions(path)
     questions = [q for q in loaded if q.sample_token in row_of_token]
+    if loaded and not questions:
+      raise DataError(f"{path}: none of its {len(loaded)} questions is about a keyframe of split {split!r} "
+                      f"(is it the file of another split or dataset?)")
     vocabulary = qa.load_answer_vocabulary(qa_dir)
     summary["qa"] = {"file": str(path), "questions": len(loaded), "matched": len(questions),
                      "unmatched_questions": len(loaded) - len(questions),

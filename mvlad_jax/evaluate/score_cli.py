@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import json
 
+import numpy as np
+
 from mvlad_jax.errors import DataError
 from mvlad_jax.evaluate import planning
 from mvlad_jax.fileio import add_force_argument, atomic_write_json, check_output, mark_output, read_json
@@ -29,6 +31,10 @@ def main(args: argparse.Namespace) -> int:
                                           str(args.predictions))
   ground_truth = planning.parse_ground_truth(read_json(args.ground_truth, "ground-truth file", unique_keys=True),
                                             str(args.ground_truth))
+  for token, prediction in predictions.items():
+    if prediction is not None and not np.all(np.isfinite(prediction)):
+      raise DataError(f"{args.predictions}: sample_token {token}: waypoints not all finite (write null for a "
+                      "sample the planner failed on)")
   counted = {token for token, entry in ground_truth.items() if entry["valid"].all()}
   if not counted:
     raise DataError(f"{args.ground_truth}: no sample with all {planning.NUM_FUTURE_STEPS} future steps valid "
