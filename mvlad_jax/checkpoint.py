@@ -12,6 +12,7 @@ planner, models.mvlad.MVLAD(config)).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any, Callable
 
@@ -78,13 +79,30 @@ def write_state(directory: Path, tree: dict[str, Any], part_bytes: int | None = 
   checkpointer = ocp.StandardCheckpointer()
   try:
     for i, part in enumerate(parts):
-      checkpointer.save(directory / PART_NAME.format(i), _nest(part))
-      checkpointer.wait_until_finished()
+      try:
+        checkpointer.save(directory / PART_NAME.format(i), _nest(part))
+        checkpointer.wait_until_finished()
+      except Exception as e:
+        raise_if_disk_full(e, directory)
+        raise
   finally:
     checkpointer.close()
   sizes = {str(p.relative_to(directory)): p.stat().st_size for p in sorted(directory.rglob("*")) if p.is_file()}
   atomic_write_json(directory / PARTS_FILE, {"parts": [["/".join(map(str, k)) for k, _ in part] for part in parts],
                                              "files": sizes})
+
+
+def raise_if_disk_full(error: BaseException, where: Path) -> None:
+  """Orbax/tensorstore report a full disk (or RLIMIT_FSIZE) as ValueError text; make it the OSError it is."""
+  import errno
+  import re
+
+  text = str(error)
+  code = re.search(r"os_error_code='?(\d+)", text)
+  number = int(code.group(1)) if code else (errno.ENOSPC if "No space left" in text else
+                                            errno.EFBIG if "File too large" in text else None)
+  if number in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+    raise OSError(number, os.strerror(number), str(where)) from None
 
 
 def check_state_files(directory: Path, record: dict) -> None:

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
+import signal
 import sys
 
-from mvlad_jax.errors import MvladError, Terminated, raise_on_sigterm
+from mvlad_jax.errors import DISK_FULL_ERRNOS, MvladError, Terminated, raise_on_sigterm
 
 # command -> (module, one-line help). Modules may define nested subcommands in add_arguments.
 COMMANDS = {
@@ -56,7 +59,9 @@ def main(argv: list[str] | None = None) -> int:
   if rest:
     parser.error(f"unrecognized arguments: {' '.join(rest)}")
   args.config_overrides = overrides
-  raise_on_sigterm()  # `mvlad train` saves a checkpoint instead once its loop runs (train.distributed)
+  if not os.environ.get("MVLAD_DEBUG"):  # orbax's absl warnings and background-thread tracebacks are not messages
+    logging.getLogger("absl").setLevel(logging.CRITICAL)
+  previous = raise_on_sigterm()  # `mvlad train` saves a checkpoint instead once its loop runs (train.distributed)
   try:
     from mvlad_jax.fileio import require_local
     for name, value in vars(args).items():
@@ -71,6 +76,15 @@ def main(argv: list[str] | None = None) -> int:
   except Terminated:
     print(f"mvlad {args.command}: terminated (SIGTERM); no partial output was written", file=sys.stderr)
     return 143
+  except OSError as e:
+    if e.errno not in DISK_FULL_ERRNOS:
+      raise
+    print(f"mvlad {args.command}: error: disk full or file size limit writing {e.filename or 'a file'} "
+          f"({e.strerror}); the earlier output is unchanged", file=sys.stderr)
+    return 1
+  finally:
+    if previous is not None:
+      signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -21,14 +21,19 @@ class Terminated(BaseException):
   """SIGTERM arrived (raised by the handler of ``raise_on_sigterm``): unwinds like Ctrl-C, so temp files go away."""
 
 
-def raise_on_sigterm() -> None:
-  """SIGTERM raises Terminated in the main thread (the CLI reports it and exits 143, writing nothing partial)."""
+def raise_on_sigterm():
+  """SIGTERM raises Terminated in the main thread (the CLI reports it and exits 143, writing nothing partial).
+
+  Returns the previous handler (None when not in the main thread, where SIGTERM is left alone)."""
   import signal
 
   def handler(signum, frame):
     raise Terminated()
 
   try:
-    signal.signal(signal.SIGTERM, handler)
-  except ValueError:  # not the main thread: leave SIGTERM alone
-    pass
+    return signal.signal(signal.SIGTERM, handler)
+  except ValueError:
+    return None
+
+
+DISK_FULL_ERRNOS = (28, 27, 122)  # ENOSPC, EFBIG (RLIMIT_FSIZE), EDQUOT

@@ -128,18 +128,27 @@ class SampleTransform:
   """Raw store row -> fixed-shape numpy sample (grain map transform; runs in the data workers)."""
 
   def __init__(self, builder: SequenceBuilder, nuscenes_root: str | Path, cameras: tuple[str, ...],
-               image_size: int, use_images: bool, with_boxes: bool = False):
+               image_size: int, use_images: bool, with_boxes: bool = False, skip_bad_images: bool = False):
     self.builder, self.nuscenes_root = builder, Path(nuscenes_root)
     self.cameras, self.image_size, self.use_images, self.with_boxes = tuple(cameras), image_size, use_images, with_boxes
+    # Evaluation only: a sample with an unreadable image becomes a padding row flagged skipped_bad_image (counted).
+    self.skip_bad_images = skip_bad_images
 
   def map(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
     if raw["task"] == TASK_QA:
       sample = self.builder.build_qa(raw, raw["question"], raw["answer"])
     else:
       sample = self.builder.build_drive(raw)
+    skipped = False
     if self.use_images:
-      sample["images"] = np.stack([load_image(self.nuscenes_root / raw[f"camera_{c}"], self.image_size)
-                                   for c in self.cameras])  # uint8 [cameras, S, S, 3]
+      try:
+        sample["images"] = np.stack([load_image(self.nuscenes_root / raw[f"camera_{c}"], self.image_size)
+                                     for c in self.cameras])  # uint8 [cameras, S, S, 3]
+      except DataError:
+        if not self.skip_bad_images:
+          raise
+        skipped = not raw.get("is_padding", False)
+        sample["images"] = np.zeros((len(self.cameras), self.image_size, self.image_size, 3), np.uint8)
     state = np.asarray(raw["ego_state"], np.float32)
     sample.update(
         future_waypoints=np.asarray(raw["future_waypoints"], np.float32),
@@ -147,7 +156,8 @@ class SampleTransform:
         past_waypoints=np.asarray(raw["past_waypoints"], np.float32),
         past_valid=np.asarray(raw["past_valid"], np.int32), ego_speed=state[0], ego_state=state,
         command=np.int32(raw["command"]), sample_index=np.int32(raw["sample_index"]),
-        qa_index=np.int32(raw["qa_index"]), is_padding=np.bool_(raw.get("is_padding", False)))
+        qa_index=np.int32(raw["qa_index"]), is_padding=np.bool_(raw.get("is_padding", False) or skipped),
+        skipped_bad_image=np.bool_(skipped))
     if self.with_boxes:
       sample["gt_boxes"] = np.asarray(raw["boxes"], np.float32)
       sample["gt_box_valid"] = np.asarray(raw["box_valid"], bool)
@@ -175,7 +185,8 @@ def builder_from_config(config, encode_actions=None, stage: Optional[int] = None
 
 
 def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, process_index: Optional[int] = None,
-                 process_count: Optional[int] = None, with_boxes: bool = False, batch_size: Optional[int] = None):
+                 process_count: Optional[int] = None, with_boxes: bool = False, batch_size: Optional[int] = None,
+                 skip_bad_images: bool = False):
   """The grain IterDataset of per-process batches (see the module docstring)."""
   import grain
   import jax
@@ -192,7 +203,8 @@ def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, p
                           max_qa_per_keyframe=data.max_qa_per_keyframe if train else 0)
   source.encode_actions(builder.encode_actions)
   transform = SampleTransform(builder, source.store.info["nuscenes_root"], tuple(config.vision.cameras),
-                              data.image_size, data.use_images and config.vision.enabled, with_boxes)
+                              data.image_size, data.use_images and config.vision.enabled, with_boxes,
+                              skip_bad_images=skip_bad_images and not train)
   info = source.store.info
   for key, want in (("past_steps", data.past_steps), ("future_steps", config.action.num_waypoints)):
     if info.get(key) != want:

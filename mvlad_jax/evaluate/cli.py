@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--out", required=True, help="metrics JSON to write; the decoded outputs go beside it")
   parser.add_argument("--no-latency", action="store_true", help="skip the plan-only timing pass")
   parser.add_argument("--no-captions", action="store_true", help="skip the caption metrics (they need Java)")
+  parser.add_argument("--bad-images", choices=("stop", "skip"), default="stop",
+                      help="an unreadable camera image: stop with one line (default), or leave its sample out and "
+                      "count it (metrics.json skipped_bad_images)")
   from mvlad_jax.train.distributed import add_distributed_arguments
   add_distributed_arguments(parser)
 
@@ -68,7 +71,7 @@ def main(args: argparse.Namespace) -> int:
   with activate(mesh, config.mesh.logical_axis_rules):
     model = load_model(args.checkpoint, config, mesh)
   metrics, outputs = evaluate_split(config, model, mesh, split, measure_latency=not args.no_latency,
-                                    score_captions=not args.no_captions)
+                                    score_captions=not args.no_captions, skip_bad_images=args.bad_images == "skip")
   metrics["checkpoint"] = str(args.checkpoint)
   if jax.process_index() != 0:  # every process holds every sample (gathered); one writes
     return 0

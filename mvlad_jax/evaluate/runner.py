@@ -37,7 +37,7 @@ LIDAR_FORWARD_OFFSET = 0.985793  # nuScenes LIDAR_TOP ahead of the ego origin (e
 EGO_FRAME_COLLISION = collision.CollisionConfig(ego_center_offset=0.5 + LIDAR_FORWARD_OFFSET)
 # The host fields of a batch that the metrics read (gathered from every process with the decoded rows).
 HOST_KEYS = ("is_padding", "task", "sample_index", "qa_index", "future_waypoints", "future_valid", "gt_boxes",
-             "gt_box_valid")
+             "gt_box_valid", "skipped_bad_image")
 
 
 @dataclasses.dataclass
@@ -54,6 +54,7 @@ class EvalOutputs:
   total_steps: list[int] = dataclasses.field(default_factory=list)
   trajectory_seconds: list[float] = dataclasses.field(default_factory=list)  # per batch
   full_seconds: list[float] = dataclasses.field(default_factory=list)  # per batch
+  skipped_bad_images: int = 0  # samples left out because an image could not be read (--bad-images skip)
   samples_timed: int = 0
 
 
@@ -87,6 +88,7 @@ def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict],
       outputs.trajectory_seconds.append(decoder(batch, key, plan_only=True).seconds)
     batch, decoded = gather_rows(({k: np.asarray(batch[k]) for k in HOST_KEYS if k in batch}, full.output))
     real = ~np.asarray(batch["is_padding"], bool)
+    outputs.skipped_bad_images += int(np.asarray(batch.get("skipped_bad_image", False), bool).sum())
     outputs.samples_timed += int(real.sum())
     waypoints = decode_trajectory(codebook, decoded["action_codes"])  # float32 [b, 6, 2]
     for row in np.flatnonzero(real):
@@ -142,7 +144,7 @@ def compute_metrics(outputs: EvalOutputs, *, qa_questions: Optional[dict[int, di
 
 
 def evaluate_split(config: Config, model, mesh, split: str, *, measure_latency: bool = True,
-                   score_captions: bool = True) -> tuple[dict[str, Any], EvalOutputs]:
+                   score_captions: bool = True, skip_bad_images: bool = False) -> tuple[dict[str, Any], EvalOutputs]:
   """Decodes ``split`` of config.data.prepared_dir with ``model`` and computes every metric."""
   from mvlad_jax.actions.codebook import load_codebook
   from mvlad_jax.data.pipeline import builder_from_config, make_dataset
@@ -155,7 +157,7 @@ def evaluate_split(config: Config, model, mesh, split: str, *, measure_latency: 
   builder = builder_from_config(config)
   prepared = Path(config.data.prepared_dir)
   store = Store(prepared / f"{split}.store")
-  dataset = make_dataset(config, split, builder, train=False, with_boxes=True)
+  dataset = make_dataset(config, split, builder, train=False, with_boxes=True, skip_bad_images=skip_bad_images)
   decoder = BatchDecoder(config, model, mesh)
   outputs = decode_split(config, decoder, dataset, store, builder, codebook, stage=stage,
                          measure_latency=measure_latency)
@@ -171,5 +173,6 @@ def evaluate_split(config: Config, model, mesh, split: str, *, measure_latency: 
     scorer = CaptionScorer()
   metrics = compute_metrics(outputs, qa_questions=qa_questions, caption_scorer=scorer)
   metrics = {"split": split, "stage": stage, **metrics, "decode": to_dict(config.decode),
-             "num_devices": int(np.prod(list(mesh.shape.values()))), "num_processes": jax.process_count()}
+             "num_devices": int(np.prod(list(mesh.shape.values()))), "num_processes": jax.process_count(),
+             "skipped_bad_images": outputs.skipped_bad_images}
   return metrics, outputs

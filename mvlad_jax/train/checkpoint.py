@@ -65,7 +65,11 @@ class RunCheckpoints:
 
   def _seal(self) -> None:
     """Waits for the save in flight, then records its files' sizes."""
-    self.manager.wait_until_finished()
+    try:
+      self.manager.wait_until_finished()
+    except Exception as e:  # the background write failed (a full disk, a lost mount): say so in one line
+      step, self._unsealed = self._unsealed, None
+      raise self._failed(step, e) from None
     step, self._unsealed = self._unsealed, None
     folder = self.directory / str(step) if step is not None else None
     if self.primary and folder is not None and folder.is_dir():
@@ -136,10 +140,27 @@ class RunCheckpoints:
     """Starts saving (async): returns once the arrays are copied off the devices."""
     self._seal()  # orbax would wait for the previous save here anyway
     self._unsealed = step
-    self.manager.save(step, args=ocp.args.Composite(
-        state=ocp.args.StandardSave(state),
-        data=ocp.args.JsonSave(encode_iterator_state(iterator_state)),
-        config=ocp.args.JsonSave(to_dict(config))))
+    try:
+      self.manager.save(step, args=ocp.args.Composite(
+          state=ocp.args.StandardSave(state),
+          data=ocp.args.JsonSave(encode_iterator_state(iterator_state)),
+          config=ocp.args.JsonSave(to_dict(config))))
+    except Exception as e:
+      self._unsealed = None
+      raise self._failed(step, e) from None
+
+  def _failed(self, step: int | None, error: Exception) -> Exception:
+    cause = error
+    while cause.__cause__ is not None or cause.__context__ is not None:  # the OSError under orbax's wrappers
+      cause = cause.__cause__ or cause.__context__
+    from mvlad_jax.checkpoint import raise_if_disk_full
+    try:
+      raise_if_disk_full(cause, self.directory / str(step))
+    except OSError as full:
+      return full
+    first = (str(cause).splitlines() or [""])[0][:200]
+    return CheckpointError(f"{self.directory}: saving checkpoint {step} failed ({type(cause).__name__}: {first}); "
+                           "the earlier checkpoints are intact")
 
   def restore(self, step: int, abstract_state: Any) -> tuple[Any, Any, Config]:
     """(state in the shardings of ``abstract_state``, iterator state, saved config) of checkpoint ``step``."""
@@ -158,8 +179,10 @@ class RunCheckpoints:
     self._seal()
 
   def close(self) -> None:
-    self._seal()
-    self.manager.close()
+    try:
+      self._seal()
+    finally:
+      self.manager.close()
 
 
 class WorkdirLock:

@@ -140,3 +140,51 @@ def test_two_processes_on_loopback_equal_one(setup, tmp_path):
   explanations = [json.loads(p.with_name("metrics.explanations.json").read_text())
                   for p in (tmp_path / "one" / "metrics.json", out)]
   assert explanations[0] == explanations[1]
+
+
+def test_damaged_image_stops_or_is_skipped_and_counted(setup, capsys):
+  """One camera image truncated: by default one line naming it and nothing written; --bad-images skip leaves its
+  sample out and says how many in metrics.json."""
+  tmp, common = setup
+  store = Store(tmp / "prepared" / "val.store")
+  image = Path(store.info["nuscenes_root"]) / store.text("camera_CAM_FRONT", 0)
+  original = image.read_bytes()
+  out = tmp / "bad_images" / "metrics.json"
+  args = ["evaluate", *common, "--split", "val", "--no-latency", "--no-captions", "--out", str(out)]
+  try:
+    image.write_bytes(original[:len(original) // 3])
+    capsys.readouterr()
+    assert cli.main(args) == 2
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert str(image) in error and "cannot decode image" in error, error
+    assert not out.parent.exists() or not any(out.parent.iterdir())
+    assert cli.main(args + ["--bad-images", "skip"]) == 0
+  finally:
+    image.write_bytes(original)
+  metrics = json.loads(out.read_text())
+  # Samples that read the image: keyframe 0's drive sample and its QA samples.
+  questions = int((Store(tmp / "prepared" / "val.qa.store").column("keyframe_row") == 0).sum())
+  assert metrics["skipped_bad_images"] == 1 + questions
+  predictions = json.loads(out.with_name("metrics.predictions.json").read_text())
+  assert store.text("sample_token", 0) not in predictions and len(predictions) == len(store) - 1
+
+
+def test_sigterm_during_evaluate_writes_nothing(setup, capsys, monkeypatch):
+  import os
+  import signal
+
+  from mvlad_jax.evaluate import runner
+
+  tmp, common = setup
+  real = runner.compute_metrics
+
+  def terminated_midway(*args, **kwargs):  # SIGTERM arrives after decoding, before any file is written
+    os.kill(os.getpid(), signal.SIGTERM)
+    return real(*args, **kwargs)
+
+  monkeypatch.setattr(runner, "compute_metrics", terminated_midway)
+  out = tmp / "terminated" / "metrics.json"
+  assert cli.main(["evaluate", *common, "--split", "val", "--no-latency", "--no-captions", "--out", str(out)]) == 143
+  assert "terminated (SIGTERM)" in capsys.readouterr().err
+  assert not out.parent.exists() or not list(out.parent.iterdir())
+  assert signal.getsignal(signal.SIGTERM) is not None  # the CLI put the previous handler back
