@@ -6,6 +6,7 @@ docs/reliability.md lists the same rows (input -> exit status -> message). Rows 
 """
 
 import json
+import os
 import shutil
 import struct
 import sys
@@ -286,6 +287,8 @@ ROWS = {
         "ego_pose_token", "ego_pose_that_does_not_exist"))), "ego_pose_that_does_not_exist"),
     "nuscenes: non-unit quaternion": (prepare_with(_table_edit("calibrated_sensor", lambda rows: rows[0].__setitem__(
         "rotation", [2.0, 0.0, 0.0, 0.0]))), "quaternion"),
+    "nuscenes: image path leaves the data root": (prepare_with(_table_edit("sample_data", lambda rows: rows[0].__setitem__(
+        "filename", "../../../etc/passwd"))), "leaves the nuScenes root"),
     # Nu-X / QA
     "nux: wrong types": (prepare_with(None, nux=lambda r: {_sample_tokens(r)[0]: {"narration": 3, "reasoning": []}}),
                          "lacks string 'narration'"),
@@ -313,6 +316,10 @@ def test_bad_input_row(row, assets, tmp_path, capsys, monkeypatch):
   code = cli.main(argv)
   err = "\n".join(line for line in capsys.readouterr().err.strip().splitlines()
                   if "it/s]" not in line and "s/it]" not in line)  # progress bars are not messages
+  if os.environ.get("MVLAD_BAD_INPUT_LOG"):  # docs/reliability.md's table is made from this log
+    with open(os.environ["MVLAD_BAD_INPUT_LOG"], "a") as log:
+      log.write(json.dumps({"row": row, "argv": argv[:2], "code": code,
+                            "message": err.replace(str(tmp_path), "TMP")}) + "\n")
   assert code == 2, (code, err)
   assert len(err.splitlines()) == 1, err
   assert fragment in err, err

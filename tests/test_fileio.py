@@ -44,3 +44,30 @@ def test_restricted_unpickler(tmp_path):
   bad.write_bytes(pickle.dumps(_Evil()))
   with pytest.raises(DataError, match="refusing"):
     fileio.load_untrusted_pickle(bad)
+
+
+def test_restricted_unpickler_refuses_a_pickle_that_would_run_a_command(tmp_path):
+  """A pickle whose reduce calls os.system (and one through builtins.eval / subprocess) is refused before anything
+  runs: the marker file the command would create never appears, while plain pickle.load does create it."""
+  marker = tmp_path / "ran"
+
+  class Command:
+    def __init__(self, call):
+      self.call = call
+
+    def __reduce__(self):
+      return self.call
+
+  import os
+  import subprocess
+  payloads = {"os.system": Command((os.system, (f"touch {marker}",))),
+              "builtins.eval": Command((eval, (f"open({str(marker)!r}, 'w')",))),
+              "subprocess.call": Command((subprocess.call, (["touch", str(marker)],)))}
+  for name, payload in payloads.items():
+    path = tmp_path / f"{name}.pkl"
+    path.write_bytes(pickle.dumps(payload))
+    with pytest.raises(DataError, match="refusing to load"):
+      fileio.load_untrusted_pickle(path)
+    assert not marker.exists(), name
+  pickle.loads((tmp_path / "os.system.pkl").read_bytes())  # the payload is real: an ordinary unpickler runs it
+  assert marker.exists()

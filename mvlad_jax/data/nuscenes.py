@@ -76,6 +76,11 @@ def check_tables(nusc, table_root: Path) -> None:
       if row[field] not in known:
         raise DataError(f"{table_root / f'{table}.json'}: row {row['token']}: {field} {row[field]!r} names no "
                         f"{target} row (dangling token)")
+  for row in nusc.sample_data:  # paths in a data file are followed only inside the data root
+    name = str(row.get("filename", ""))
+    if Path(name).is_absolute() or ".." in Path(name).parts:
+      raise DataError(f"{table_root / 'sample_data.json'}: row {row['token']}: filename {name!r} leaves the "
+                      "nuScenes root (absolute or with '..')")
   for table in ("calibrated_sensor", "ego_pose"):
     for row in getattr(nusc, table):
       q = np.asarray(row["rotation"], np.float64)

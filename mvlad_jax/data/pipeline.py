@@ -134,6 +134,12 @@ class SampleTransform:
     # Evaluation only: a sample with an unreadable image becomes a padding row flagged skipped_bad_image (counted).
     self.skip_bad_images = skip_bad_images
 
+  def _inside_root(self, relative: str) -> Path:
+    """A camera path from the store, refused (DataError) when it would leave the nuScenes root."""
+    if Path(relative).is_absolute() or ".." in Path(relative).parts:
+      raise DataError(f"image path {relative!r} in the prepared store leaves the nuScenes root {self.nuscenes_root}")
+    return self.nuscenes_root / relative
+
   def map(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
     if raw["task"] == TASK_QA:
       sample = self.builder.build_qa(raw, raw["question"], raw["answer"])
@@ -142,7 +148,7 @@ class SampleTransform:
     skipped = False
     if self.use_images:
       try:
-        sample["images"] = np.stack([load_image(self.nuscenes_root / raw[f"camera_{c}"], self.image_size)
+        sample["images"] = np.stack([load_image(self._inside_root(raw[f"camera_{c}"]), self.image_size)
                                      for c in self.cameras])  # uint8 [cameras, S, S, 3]
       except DataError:
         if not self.skip_bad_images:

@@ -202,3 +202,34 @@ def test_kill_soak_short(tmp_path, reference, cache):
   shutil.copytree(cache, tmp_path / "jax_cache")
   result = soak.soak(3, STEPS + 4, seed=1, root=tmp_path, reference=None)
   assert result["kills"] == 3 and result["bit_identical_losses"]
+
+
+_FULL = """
+import resource, signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails (EFBIG) as on a full disk
+resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[1]), resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+sys.path.insert(0, sys.argv[2])
+from train_helpers import SyntheticBatches, tiny_config
+from mvlad_jax.errors import MvladError
+from mvlad_jax.train.loop import train
+config = tiny_config(*sys.argv[4:])
+try:
+  train(config, sys.argv[3], SyntheticBatches(config), progress=False)
+except (MvladError, OSError) as e:
+  print(f"error: {e}", file=sys.stderr)
+  sys.exit(2)
+"""
+
+
+@pytest.mark.slow
+def test_checkpoint_save_on_a_full_disk_keeps_the_earlier_ones(tmp_path, reference, cache):
+  workdir = tmp_path / "run"
+  shutil.copytree(reference[0], workdir)
+  before = {p: p.read_bytes() for p in (workdir / "checkpoints" / str(STEPS)).rglob("*") if p.is_file()}
+  longer = [o if not o.startswith("train.steps=") else f"train.steps={STEPS + 2}" for o in OVERRIDES]
+  done = subprocess.run([sys.executable, "-c", _FULL, str(200 * 1024), str(Path(__file__).parent), str(workdir),
+                         *longer], cwd=REPO, env=soak.child_env(cache), capture_output=True, text=True, timeout=600)
+  assert done.returncode == 2, done.stderr[-3000:]
+  last = done.stderr.strip().splitlines()[-1]
+  assert "File too large" in last and "checkpoints" in last, last
+  assert {p: p.read_bytes() for p in (workdir / "checkpoints" / str(STEPS)).rglob("*") if p.is_file()} == before
