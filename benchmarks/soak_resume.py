@@ -136,7 +136,10 @@ def soak(kills: int, steps: int, seed: int, root: Path, reference: dict[int, flo
     deadline = time.time() + 900
     hit = False
     while child.poll() is None and time.time() < deadline:
-      if in_write and writing(workdir):
+      # A write in flight counts only once this child has made a step: before that, a temporary folder is the
+      # killed predecessor's (the restart removes it when it opens the checkpoints).
+      progressed = logged_step(workdir) > base
+      if in_write and progressed and writing(workdir):
         hit = True
         break
       if not in_write and logged_step(workdir) >= target:
@@ -149,7 +152,7 @@ def soak(kills: int, steps: int, seed: int, root: Path, reference: dict[int, flo
       if logged_step(workdir) >= steps:
         raise AssertionError(f"the run finished after {done_kills} kills; use more --steps")
       continue
-    hit = hit or writing(workdir)
+    hit = hit or (logged_step(workdir) > base and writing(workdir))
     child.send_signal(signal.SIGKILL)
     child.wait()
     done_kills += 1
