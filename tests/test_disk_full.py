@@ -30,8 +30,9 @@ sys.exit(cli.main(sys.argv[2:]))
 
 
 def run_full(limit: int, argv: list[str]) -> subprocess.CompletedProcess:
-  # TF_CPP_MIN_LOG_LEVEL: no XLA C++ log lines (e.g. its slow-compilation alarm on a loaded machine) on stderr.
-  env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu", PYTHONDONTWRITEBYTECODE="1", TF_CPP_MIN_LOG_LEVEL="3")
+  # Not our messages: XLA's C++ log lines (its slow-compilation alarm on a loaded machine), import-time warnings.
+  env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu", PYTHONDONTWRITEBYTECODE="1",
+             TF_CPP_MIN_LOG_LEVEL="3", PYTHONWARNINGS="ignore")
   return subprocess.run([sys.executable, "-c", CHILD, str(limit), *argv], cwd=REPO, env=env, capture_output=True,
                         text=True, timeout=600)
 
