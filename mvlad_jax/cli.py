@@ -77,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"mvlad {args.command}: terminated (SIGTERM); no partial output was written", file=sys.stderr)
     return 143
   except OSError as e:
-    if e.errno not in DISK_FULL_ERRNOS:
+    # numpy's tofile reports a full disk as a short write without an errno ("N requested and M written").
+    if e.errno not in DISK_FULL_ERRNOS and not (e.errno is None and " requested and " in str(e)):
       raise
     print(f"mvlad {args.command}: error: disk full or file size limit writing {e.filename or 'a file'} "
           f"({e.strerror}); the earlier output is unchanged", file=sys.stderr)
