@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     if e.errno not in DISK_FULL_ERRNOS and not (e.errno is None and " requested and " in str(e)):
       raise
     print(f"mvlad {args.command}: error: disk full or file size limit writing {e.filename or 'a file'} "
-          f"({e.strerror}); the earlier output is unchanged", file=sys.stderr)
+          f"({e.strerror or e}); the earlier output is unchanged", file=sys.stderr)
     return 1
   finally:
     if previous is not None:
