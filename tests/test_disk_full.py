@@ -4,6 +4,7 @@ in tests/train/test_faults.py, the evaluate case in tests/evaluate/test_evaluate
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -77,7 +78,7 @@ def test_full_disk_keeps_the_earlier_output(make, tmp_path, capsys):
   out = Path(argv[argv.index("--out") + 1])
   before = snapshot(out)
   done = run_full(limit, argv + ["--force"])
-  errors = [line for line in done.stderr.splitlines() if "it/s]" not in line and "s/it]" not in line]
+  errors = [line for line in done.stderr.splitlines() if line.strip() and not re.search(r"\[\d+:\d+", line)]  # no bars
   assert done.returncode != 0 and len(errors) == 1, done.stderr[-3000:]
   assert "error" in errors[0] and ("disk full" in errors[0] or "File too large" in errors[0]), errors[0]
   assert snapshot(out) == before

@@ -188,3 +188,37 @@ def test_sigterm_during_evaluate_writes_nothing(setup, capsys, monkeypatch):
   assert "terminated (SIGTERM)" in capsys.readouterr().err
   assert not out.parent.exists() or not list(out.parent.iterdir())
   assert signal.getsignal(signal.SIGTERM) is not None  # the CLI put the previous handler back
+
+
+def test_full_disk_while_writing_keeps_the_earlier_output(setup, capsys, monkeypatch):
+  """RLIMIT_FSIZE (as a full disk) while evaluate writes its files: one line, exit 1, the earlier four files intact."""
+  import resource
+  import signal
+
+  from mvlad_jax.evaluate import cli as evaluate_cli
+
+  tmp, common = setup
+  out = tmp / "full_disk" / "metrics.json"
+  args = ["evaluate", *common, "--split", "val", "--no-latency", "--no-captions", "--out", str(out)]
+  assert cli.main(args) == 0
+  before = {p.name: p.read_bytes() for p in out.parent.iterdir()}
+  real = evaluate_cli.atomic_write_files
+
+  def on_a_full_disk(contents):
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (1024, hard))  # each file here is larger
+    try:
+      return real(contents)
+    finally:
+      resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+      signal.signal(signal.SIGXFSZ, previous)
+
+  monkeypatch.setattr(evaluate_cli, "atomic_write_files", on_a_full_disk)
+  capsys.readouterr()
+  assert cli.main(args + ["--force"]) == 1
+  import re
+  lines = [line for line in capsys.readouterr().err.strip().splitlines()
+           if line.strip() and not re.search(r"\[\d+:\d+", line)]  # progress bars are not messages
+  assert len(lines) == 1 and "disk full" in lines[0], lines
+  assert {p.name: p.read_bytes() for p in out.parent.iterdir()} == before

@@ -230,6 +230,7 @@ def test_checkpoint_save_on_a_full_disk_keeps_the_earlier_ones(tmp_path, referen
   done = subprocess.run([sys.executable, "-c", _FULL, str(200 * 1024), str(Path(__file__).parent), str(workdir),
                          *longer], cwd=REPO, env=soak.child_env(cache), capture_output=True, text=True, timeout=600)
   assert done.returncode == 2, done.stderr[-3000:]
-  last = done.stderr.strip().splitlines()[-1]
-  assert "File too large" in last and "checkpoints" in last, last
+  # The one error line (orbax's closed background loop may add a thread traceback at exit after it).
+  message = next((line for line in done.stderr.splitlines() if line.startswith("error: ")), done.stderr[-3000:])
+  assert "File too large" in message and "checkpoints" in message, message
   assert {p: p.read_bytes() for p in (workdir / "checkpoints" / str(STEPS)).rglob("*") if p.is_file()} == before
