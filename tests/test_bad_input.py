@@ -287,8 +287,9 @@ ROWS = {
         "ego_pose_token", "ego_pose_that_does_not_exist"))), "ego_pose_that_does_not_exist"),
     "nuscenes: non-unit quaternion": (prepare_with(_table_edit("calibrated_sensor", lambda rows: rows[0].__setitem__(
         "rotation", [2.0, 0.0, 0.0, 0.0]))), "quaternion"),
-    "nuscenes: image path leaves the data root": (prepare_with(_table_edit("sample_data", lambda rows: rows[0].__setitem__(
-        "filename", "../../../etc/passwd"))), "leaves the nuScenes root"),
+    "nuscenes: image path leaves the data root": (prepare_with(_table_edit(
+        "sample_data", lambda rows: rows[0].__setitem__("filename", "../../../etc/passwd"))),
+        "leaves the nuScenes root"),
     # Nu-X / QA
     "nux: wrong types": (prepare_with(None, nux=lambda r: {_sample_tokens(r)[0]: {"narration": 3, "reasoning": []}}),
                          "lacks string 'narration'"),

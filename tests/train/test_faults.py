@@ -186,7 +186,8 @@ def test_one_live_run_per_workdir(tmp_path):
       train(config, tmp_path, SyntheticBatches(config), progress=False)
   # A holder killed with SIGKILL leaves nothing stuck.
   holder = subprocess.Popen([sys.executable, "-c", "import sys, time; sys.path.insert(0, sys.argv[1]);"
-                             "from mvlad_jax.train.checkpoint import WorkdirLock; lock = WorkdirLock(sys.argv[2]).acquire();"
+                             "from mvlad_jax.train.checkpoint import WorkdirLock;"
+                             "lock = WorkdirLock(sys.argv[2]).acquire();"
                              "print('held', flush=True); time.sleep(600)", str(REPO), str(tmp_path)],
                             stdout=subprocess.PIPE, text=True)
   assert holder.stdout.readline().strip() == "held"
