@@ -102,6 +102,10 @@ def main(args: argparse.Namespace) -> int:
   config = ensure_data(config, quiet=args.no_progress)
   result = train_from_config(config, args.workdir, progress=not args.no_progress)
   metrics = result.last_metrics
+  if result.preempted:
+    print(f"mvlad train: SIGTERM: saved a checkpoint at step {result.final_step} in {args.workdir} and stopped; "
+          "the same command resumes it", flush=True)
+    return 0
   summary = f"loss {metrics['loss']:.4f}" if metrics else "nothing to do"
   print(f"mvlad train: step {result.final_step} in {args.workdir} ({summary})")
   return 0
