@@ -259,9 +259,9 @@ ROWS = {
         ckpt_damaged(lambda f: _json(f / "checkpoint.json", {"kind": "gpt", "format": 1}) and "checkpoint.json"),
         "unknown kind 'gpt'"),
     "checkpoint: truncated state file": (ckpt_damaged(lambda f: _truncate(_largest_state_file(f), 0.9)),
-                                         "truncated file"),
+                                         "inconsistent with its shape"),
     "checkpoint: state file missing": (ckpt_damaged(lambda f: _largest_state_file(f).unlink() or "state"),
-                                       "missing file"),
+                                       "not a readable safetensors file"),
     # tokenizer folders
     "tokenizer: folder missing": (plan_with(tokenizer=lambda tmp, a: tmp / "no_tokenizer"),
                                   "tokenizer folder not found"),

@@ -79,7 +79,7 @@ def test_sigterm_saves_at_next_step_and_continues_identically(tmp_path, referenc
 
 
 _TWO = """
-import os, sys
+import os, sys, time
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
 os.environ["JAX_PLATFORMS"] = "cpu"
 sys.path.insert(0, {tests!r})
@@ -91,6 +91,9 @@ from mvlad_jax.train.loop import train
 
 class Rows(SyntheticBatches):  # this process's half of every global batch
   def __next__(self):
+    # A real step lasts seconds; the preemption notice takes a moment to reach every process through the
+    # coordination service, and on an idle machine these tiny steps all finished before it arrived.
+    time.sleep(0.5)
     batch = super().__next__()
     half = len(batch["token_ids"]) // 2
     return {{k: v[jax.process_index() * half:(jax.process_index() + 1) * half] for k, v in batch.items()}}
