@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 PYTEST_ARGS ?=
 
-.PHONY: install test demo bench clean
+.PHONY: install test test-fast demo bench clean
 
 $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,8 +17,13 @@ $(STAMP): pyproject.toml Makefile
 
 install: $(STAMP)
 
+# --durations: the slowest tests are printed with every run, so a test that grows is seen.
 test: install
-	$(PY) -m pytest -q $(PYTEST_ARGS) tests
+	$(PY) -m pytest -q --durations=15 $(PYTEST_ARGS) tests
+
+# Everything but the tests marked slow (subprocess, multi-process and end-to-end runs).
+test-fast: install
+	$(PY) -m pytest -q --durations=15 -m "not slow" $(PYTEST_ARGS) tests
 
 demo: install
 	$(VENV)/bin/mvlad demo --out $(DEMO_OUT)
