@@ -200,19 +200,6 @@ def checkpoint_folder(path: str | Path, config: Config, kind: str) -> Iterator[P
     raise CheckpointError(f"{path}: write failed ({e.strerror or e})") from None
 
 
-def raise_if_disk_full(error: BaseException, where: Path) -> None:
-  """Orbax/tensorstore report a full disk (or RLIMIT_FSIZE) as ValueError text; make it the OSError it is."""
-  import errno
-  import re
-
-  text = str(error)
-  code = re.search(r"os_error_code='?(\d+)", text)
-  number = int(code.group(1)) if code else (errno.ENOSPC if "No space left" in text else
-                                            errno.EFBIG if "File too large" in text else None)
-  if number in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
-    raise OSError(number, os.strerror(number), str(where)) from None
-
-
 def write_checkpoint_folder(path: str | Path, config: Config, tree: dict[str, Any], kind: str = "llada") -> None:
   """Atomically writes ``path`` = config.json + checkpoint.json + state/ from a nested dict of arrays."""
   with checkpoint_folder(path, config, kind) as tmp:

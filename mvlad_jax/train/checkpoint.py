@@ -153,7 +153,6 @@ class RunCheckpoints:
     cause = error
     while cause.__cause__ is not None or cause.__context__ is not None:  # the OSError under orbax's wrappers
       cause = cause.__cause__ or cause.__context__
-    from mvlad_jax.checkpoint import raise_if_disk_full
     try:
       raise_if_disk_full(cause, self.directory / str(step))
     except OSError as full:
@@ -223,3 +222,16 @@ class WorkdirLock:
 
   def __exit__(self, *exc) -> None:
     self.release()
+
+
+def raise_if_disk_full(error: BaseException, where: Path) -> None:
+  """Orbax/tensorstore report a full disk (or RLIMIT_FSIZE) as ValueError text; make it the OSError it is."""
+  import errno
+  import re
+
+  text = str(error)
+  code = re.search(r"os_error_code='?(\d+)", text)
+  number = int(code.group(1)) if code else (errno.ENOSPC if "No space left" in text else
+                                            errno.EFBIG if "File too large" in text else None)
+  if number in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+    raise OSError(number, os.strerror(number), str(where)) from None

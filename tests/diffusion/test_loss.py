@@ -45,6 +45,14 @@ def _log_softmax(x):
   return x - np.log(np.exp(x).sum(-1, keepdims=True))
 
 
+def _reference_log_probs(model, batch, masked):
+  """numpy log-probabilities of both heads at every position of x_t (masked positions -> mask token 3)."""
+  noisy = dict(batch, token_ids=np.where(masked, 3, batch["token_ids"]))
+  hidden = np.asarray(model.hidden(noisy), np.float64)
+  return (_log_softmax(hidden @ np.asarray(model.backbone.lm_head[...], np.float64)),
+          _log_softmax(hidden @ np.asarray(model.backbone.extra_head[...], np.float64)))
+
+
 @pytest.mark.parametrize("stage", [1, 2])
 def test_loss_equals_numpy(stage):
   config = _config(stage)
@@ -61,10 +69,7 @@ def test_loss_equals_numpy(stage):
       num_reasoning_targets=R))(model, batch, masked, p_mask)
 
   # Reference: the hidden states of x_t, the two heads everywhere in numpy, CE at the masked targets.
-  noisy = dict(batch, token_ids=np.where(masked, 3, batch["token_ids"]))
-  hidden = np.asarray(model.hidden(noisy), np.float64)
-  text_logp = _log_softmax(hidden @ np.asarray(model.backbone.lm_head[...], np.float64))
-  action_logp = _log_softmax(hidden @ np.asarray(model.backbone.extra_head[...], np.float64))
+  text_logp, action_logp = _reference_log_probs(model, batch, masked)
   ids = batch["token_ids"]
   is_action_target = batch["action_mask"] & (ids >= V_TEXT)
   is_target = is_action_target | batch["reasoning_mask"]
@@ -143,10 +148,7 @@ def test_soft_targets_and_per_modality_balance_equal_numpy():
       mdl, b, m, p, mask_token_id=3, text_vocab_size=V_TEXT, num_action_targets=Na, num_reasoning_targets=R,
       balance="per_modality", action_soft_targets=s))(model, batch, masked, p_mask, soft)
 
-  noisy = dict(batch, token_ids=np.where(masked, 3, batch["token_ids"]))
-  hidden = np.asarray(model.hidden(noisy), np.float64)
-  text_logp = _log_softmax(hidden @ np.asarray(model.backbone.lm_head[...], np.float64))
-  action_logp = _log_softmax(hidden @ np.asarray(model.backbone.extra_head[...], np.float64))
+  text_logp, action_logp = _reference_log_probs(model, batch, masked)
   ids = batch["token_ids"]
   is_action = batch["action_mask"] & (ids >= V_TEXT)
   is_reasoning = batch["reasoning_mask"]
