@@ -29,9 +29,10 @@ from pathlib import Path
 
 OFF_VALUES = ("", "0", "off", "false", "no", "none")
 MAX_SIZE_BYTES = 4 << 30
-# Compiles faster than this are not written (reading an entry back costs ~10 ms: not worth it for the many tiny
-# programs, e.g. jnp ops run eagerly); JAX's default is 1 s, which would skip most of the project's steps on a GPU.
-MIN_COMPILE_SECONDS = 0.1
+# Every compile is written (JAX's default threshold is 1 s). Measured on a quiet machine (2026-12-15, load < 1.3,
+# benchmarks/bench_compile_cache.py): at 0.1 s the many small programs were compiled again on every start, so a warm
+# tests/models/test_lora.py still spent 33% of its cold compile time compiling (evaluate 21%); at 0 it is 5% (6%).
+MIN_COMPILE_SECONDS = 0.0
 
 
 def default_cache_root() -> Path:
