@@ -28,10 +28,11 @@ import torch  # noqa: E402
 from flax import nnx  # noqa: E402
 from transformers import LlamaConfig, LlamaForCausalLM  # noqa: E402
 
-from mvlad_jax.config import DecodeConfig, LLaDAConfig, LoRAConfig, load_config  # noqa: E402
-from mvlad_jax.diffusion.decode import TokenLayout, make_decoder  # noqa: E402
-from mvlad_jax.diffusion.forwards import llada_build_forward, llada_forward  # noqa: E402
-from mvlad_jax.models.llada import LLaDA  # noqa: E402
+from mvlad_jax.config import Config, DecodeConfig, LLaDAConfig, LoRAConfig, load_config  # noqa: E402
+from mvlad_jax.diffusion.decode import make_decoder  # noqa: E402
+from mvlad_jax.diffusion.forward import build_forward, make_forward  # noqa: E402
+from mvlad_jax.layout import SequenceLayout  # noqa: E402
+from mvlad_jax.models.mvlad import MVLAD  # noqa: E402
 from timing import best_times  # noqa: E402  (benchmarks/timing.py)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -46,10 +47,18 @@ class Setup:
   reasoning: int  # R
 
   @property
-  def layout(self) -> TokenLayout:
-    return TokenLayout(vocab_size=self.model.vocab_size, num_codes=self.model.extra_vocab_size,
-                       mask_token_id=self.model.mask_token_id, condition_length=self.condition,
-                       num_actions=NUM_ACTIONS)
+  def config(self) -> Config:
+    """The vision-blind MVLAD of this backbone without LoRA, with this setup's slots."""
+    base = load_config(REPO / "configs" / "tiny.py", ["vision.enabled=false", "data.use_images=false", "train.stage=2"])
+    return dataclasses.replace(
+        base, model=self.model, lora=LoRAConfig(enabled=False),
+        action=dataclasses.replace(base.action, num_codes=self.model.extra_vocab_size, num_waypoints=NUM_ACTIONS),
+        data=dataclasses.replace(base.data, max_instruction_tokens=self.condition,
+                                 max_reasoning_tokens=self.reasoning))
+
+  @property
+  def layout(self) -> SequenceLayout:
+    return SequenceLayout.from_config(self.config)
 
   @property
   def length(self) -> int:
@@ -84,21 +93,22 @@ class Bench:
 
   def __init__(self, setup: Setup, seed: int = 0, text_head_scale: float = 1.0):
     self.setup = setup
-    self.model = LLaDA(setup.model, LoRAConfig(enabled=False), rngs=nnx.Rngs(seed))
+    mvlad = MVLAD(setup.config, rngs=nnx.Rngs(seed))
+    self.model = mvlad.backbone  # the LLaDA backbone (what the PyTorch side copies)
     self.model.lm_head[...] = self.model.lm_head[...] * text_head_scale
-    self.graphdef, self.state = nnx.split(self.model)
+    self.graphdef, self.state = nnx.split(mvlad)
     self._decoders = {}
-    graphdef, start = self.graphdef, setup.condition
+    graphdef = self.graphdef
 
     @jax.jit
-    def forward(state, tokens, mask):
-      return llada_forward(nnx.merge(graphdef, state), mask, start)(tokens)
+    def forward(state, tokens, mask):  # the decoder's forward alone: suffix logits
+      return make_forward(graphdef, state, {"token_ids": tokens, "attention_mask": mask})(tokens)
 
     self.forward = forward
 
   def decoder(self, config: DecodeConfig):
     if config not in self._decoders:
-      build = llada_build_forward(self.graphdef, self.setup.condition, cached=config.prefix_cache)
+      build = build_forward(self.graphdef, cached=config.prefix_cache)
       self._decoders[config] = make_decoder(build, config, self.setup.layout)
     return self._decoders[config]
 
@@ -194,12 +204,13 @@ def main() -> None:
   if 1 in sections:
     batch = make_batch(mid.setup, 4)
     tokens, mask = jnp.asarray(batch["token_ids"]), jnp.asarray(batch["attention_mask"])
-    graphdef, start = mid.graphdef, mid.setup.condition
+    graphdef = mid.graphdef
 
     @jax.jit
     def looped_forward(state, tokens, mask):  # the bare forward inside a fori_loop: the loop's own cost
       def body(i, total):
-        text, action = llada_forward(nnx.merge(graphdef, state, copy=True), mask, start)(tokens.at[:, -1].set(i))
+        text, action = make_forward(graphdef, state, {"token_ids": tokens, "attention_mask": mask})(
+            tokens.at[:, -1].set(i))
         return total + text.sum() + action.sum()  # every logit is used, so none of the head is dead code
       return jax.lax.fori_loop(0, steps, body, 0.0)
 

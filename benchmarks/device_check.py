@@ -103,6 +103,7 @@ def check_parity(smoke: bool) -> list[dict]:
   from flax import nnx
 
   from mvlad_jax.diffusion.loss import diffusion_loss, sample_mask
+  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.models.mvlad import MVLAD
 
   rows = []
@@ -122,10 +123,8 @@ def check_parity(smoke: bool) -> list[dict]:
       def run(state, batch, masked, p_mask):
         model = nnx.merge(graphdef, state)
         text, action = model.logits(batch)
-        loss, _ = diffusion_loss(model, batch, masked, p_mask, mask_token_id=config.model.mask_token_id,
-                                 text_vocab_size=config.model.vocab_size,
-                                 num_action_targets=config.action.num_waypoints,
-                                 num_reasoning_targets=config.data.max_reasoning_tokens)
+        # synthetic_batch always has the reasoning slot: the stage-2 layout
+        loss, _ = diffusion_loss(model, batch, masked, p_mask, SequenceLayout.from_config(config, stage=2))
         return text, action, loss
 
       outputs, jitted = {}, jax.jit(run)

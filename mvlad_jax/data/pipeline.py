@@ -172,7 +172,8 @@ class SampleTransform:
 
 def builder_from_config(config, encode_actions=None, stage: Optional[int] = None) -> SequenceBuilder:
   """The SequenceBuilder of a config: its tokenizer folder and (unless given) its action codebook."""
-  from mvlad_jax.data.sequences import CodebookEncoder, SequenceLayout
+  from mvlad_jax.data.sequences import CodebookEncoder
+  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.data.tokenizer import load_tokenizer
 
   if not config.data.tokenizer_dir:

@@ -1,7 +1,6 @@
-"""Per-sample token sequences with fixed shapes: [instruction slot (I); N_a action tokens; reasoning slot (R)].
+"""Per-sample token sequences with fixed shapes, in the layout of mvlad_jax.layout.SequenceLayout: [instruction slot
+(I); N_a action tokens; reasoning slot (R)] (the paper's [X^i; X^a; X^r], MVLAD-AD.tex "Framework Overview").
 
-Glossary (interfaces.md section 4): I = data.max_instruction_tokens, N_a = action.num_waypoints, R =
-data.max_reasoning_tokens in stage 2 and 0 in stage 1, T = I + N_a + R.
 - Instruction slot: LLaDA's chat template around the instruction text, right-padded with EOS that are NOT attended.
   Too long: content tokens are cut from the end (the template's closing tokens stay) and counted in ``truncations``.
 - With ``data.ego_state`` "embed" the instruction text carries only the command and the last ``data.ego_slots``
@@ -19,7 +18,6 @@ action_mask, reasoning_mask. ``task``: 0 drive / explain, 1 QA.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import warnings
 from typing import Optional, Protocol
 
@@ -28,6 +26,7 @@ import numpy as np
 from mvlad_jax.data import nux, qa
 from mvlad_jax.data.tokenizer import BOS, END_HEADER, EOT, START_HEADER, special_ids
 from mvlad_jax.errors import DataError
+from mvlad_jax.layout import SequenceLayout
 
 COMMAND_TEXT = ("turn left", "turn right", "go straight")  # ids 0 left, 1 right, 2 straight
 TASK_DRIVE, TASK_QA = 0, 1
@@ -49,38 +48,6 @@ class CodebookEncoder:
   def __call__(self, waypoints: np.ndarray) -> np.ndarray:
     from mvlad_jax.actions.codebook import encode_trajectory
     return np.asarray(encode_trajectory(self.codebook, waypoints))
-
-
-@dataclasses.dataclass(frozen=True)
-class SequenceLayout:
-  instruction_tokens: int
-  num_actions: int
-  reasoning_tokens: int  # 0 = stage 1 (no reasoning slot)
-  text_vocab_size: int
-  num_codes: int
-  ego_state: str = "text"  # data.ego_state
-  ego_slots: int = 0  # instruction positions reserved for the ego encoder ("embed" only)
-
-  @classmethod
-  def from_config(cls, config, stage: Optional[int] = None) -> "SequenceLayout":
-    stage = config.train.stage if stage is None else stage
-    return cls(instruction_tokens=config.data.max_instruction_tokens, num_actions=config.action.num_waypoints,
-               reasoning_tokens=config.data.max_reasoning_tokens if stage == 2 else 0,
-               text_vocab_size=config.model.vocab_size, num_codes=config.action.num_codes,
-               ego_state=config.data.ego_state,
-               ego_slots=config.data.ego_slots if config.data.ego_state == "embed" else 0)
-
-  @property
-  def length(self) -> int:
-    return self.instruction_tokens + self.num_actions + self.reasoning_tokens
-
-  @property
-  def action_start(self) -> int:
-    return self.instruction_tokens
-
-  @property
-  def reasoning_start(self) -> int:
-    return self.instruction_tokens + self.num_actions
 
 
 def instruction_text(command: int, speed: float, acceleration: float, yaw_rate: float, past_waypoints: np.ndarray,

@@ -10,6 +10,7 @@ Process". Glossary:
   confidence        the probability of the chosen token under the modality's own distribution (softmax over the
                     text head without the mask token, or over the action head): the max probability when greedy,
                     LLaDA's ``low_confidence`` remasking score when sampling.
+  stage schedule    StageSchedule (make_schedule): per batch, each target's stage and each stage's step budget.
   schedule          fixed: stage g with M_g targets and S_g steps unmasks M_g // S_g tokens per step, the first
                     M_g % S_g steps one more (LLaDA's get_num_transfer_tokens; S_g is capped at M_g so no step is
                     empty); threshold: the best candidate plus every candidate with confidence >= threshold
@@ -17,16 +18,18 @@ Process". Glossary:
   sampling          temperature 0: argmax; > 0: Gumbel-max argmax(logits + temperature * g), g ~ Gumbel(0, 1) drawn
                     with ``jax.random.fold_in(rng, step)`` (LLaDA's exp(l) / (-log u)^temperature in log space).
 Action positions take the argmax over the action head only (token id = vocab_size + code), text positions over the
-text head with the mask token excluded, so every output is a valid trajectory and text by construction.
+text head with the mask token excluded, so every output is a valid trajectory and text by construction. Positions
+follow mvlad_jax.layout.SequenceLayout: the condition is [0, I) (I = instruction_tokens), the actions lead the suffix
+[I, T); the reasoning length comes from the masks, not the layout.
 
 Steps are global (the batch steps together) but done is per sample: a finished sample is frozen and its counters
 stop. ``plan_only`` stops when every sample's actions are complete (time-to-trajectory).
 
 The optional prefix cache (Fast-dLLM, approximate): the first step runs the full sequence and keeps the condition's
-keys/values; later steps run only the suffix [condition_length, T) against those stale keys/values (the condition
+keys/values; later steps run only the suffix [I, T) against those stale keys/values (the condition
 attends to the suffix, so they drift as targets are unmasked). With ``prefix_cache_refresh`` the first step of every
 stage (action_priority: the first reasoning step; semi_ar: each block) runs the full sequence again and renews them,
-as Fast-dLLM does per block. Forward functions for the LLaDA backbone are in mvlad_jax.diffusion.forwards.
+as Fast-dLLM does per block. The forward of an MVLAD model (with or without vision) is mvlad_jax.diffusion.forward.
 """
 
 from __future__ import annotations
@@ -38,15 +41,16 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mvlad_jax.config import Config, DecodeConfig
+from mvlad_jax.config import DecodeConfig
 from mvlad_jax.errors import ConfigError
+from mvlad_jax.layout import SequenceLayout
 
 POLICIES = ("action_priority", "global_confidence", "semi_ar")
 SCHEDULES = ("fixed", "threshold")
 READOUTS = ("code", "centroid")  # decode.action_readout (actions.codebook.read_trajectory)
 
 # forward(tokens int32 [b, T]) -> (text_logits float32 [b, T, V_text], action_logits float32 [b, T, V_action]); the
-# logits may also cover only the suffix [condition_length, T) (length T - I), which saves the head on the condition.
+# logits may also cover only the suffix [I, T) (length T - I), which saves the head on the condition.
 ForwardFn = Callable[[jax.Array], tuple[jax.Array, jax.Array]]
 
 
@@ -55,33 +59,16 @@ class CachedForward:
   """A forward split for the prefix cache.
 
   full(tokens [b, T]) -> (text_logits [b, T or T - I, V_text], action_logits [b, T or T - I, V_action], cache)
-  suffix(cache, suffix_tokens [b, T - condition_length]) -> (text_logits, action_logits) over the suffix.
+  suffix(cache, suffix_tokens [b, T - I]) -> (text_logits, action_logits) over the suffix.
   """
 
   full: Callable[[jax.Array], tuple[jax.Array, jax.Array, Any]]
   suffix: Callable[[Any, jax.Array], tuple[jax.Array, jax.Array]]
 
 
-@dataclasses.dataclass(frozen=True)
-class TokenLayout:
-  """Static facts about the token region: vocabularies and the fixed slot layout [condition | actions | reasoning]."""
-
-  vocab_size: int  # V_text; action token id = vocab_size + code
-  num_codes: int  # V_action
-  mask_token_id: int
-  condition_length: int  # I: actions start here
-  num_actions: int  # N_a
-
-  @classmethod
-  def from_config(cls, config: Config) -> "TokenLayout":
-    return cls(vocab_size=config.model.vocab_size, num_codes=config.model.extra_vocab_size,
-               mask_token_id=config.model.mask_token_id, condition_length=config.data.max_instruction_tokens,
-               num_actions=config.action.num_waypoints)
-
-
 @struct.dataclass
 class DecodeState:
-  """Loop state; everything evolves per step (batch constants live in ``DecodePlan``)."""
+  """Loop state; everything evolves per step (batch constants live in ``StageSchedule``)."""
 
   tokens: jax.Array  # int32 [b, T - I] the suffix (actions, reasoning); the condition never changes
   step: jax.Array  # int32 [] forward passes run so far
@@ -110,9 +97,9 @@ class DecodeState:
 
 
 @struct.dataclass
-class DecodePlan:
+class StageSchedule:
   """Per-batch constants of a decode: which positions are targets, their stages and each stage's step budget.
-  Positions are those of the suffix [condition_length, T)."""
+  Positions are those of the suffix [I, T) (I = layout.instruction_tokens)."""
 
   target_mask: jax.Array  # bool [b, T - I]
   action_mask: jax.Array  # bool [b, T - I]
@@ -155,7 +142,7 @@ def validate_config(config: DecodeConfig) -> None:
     raise ConfigError(f"decode.action_readout must be one of {', '.join(READOUTS)}, got {config.action_readout!r}")
 
 
-def make_plan(action_mask: jax.Array, reasoning_mask: jax.Array, config: DecodeConfig) -> DecodePlan:
+def make_schedule(action_mask: jax.Array, reasoning_mask: jax.Array, config: DecodeConfig) -> StageSchedule:
   """The stages of every target position and each stage's step budget (fixed schedule)."""
   action_mask = action_mask.astype(bool)
   target_mask = action_mask | reasoning_mask.astype(bool)
@@ -181,21 +168,21 @@ def make_plan(action_mask: jax.Array, reasoning_mask: jax.Array, config: DecodeC
     stage = jnp.maximum(rank, 0) // config.block_length
     num_blocks = (num_targets + config.block_length - 1) // config.block_length
     first = later = jnp.maximum(steps // jnp.maximum(num_blocks, 1), 1)
-  return DecodePlan(target_mask=target_mask, action_mask=action_mask, stage_of_position=stage,
-                    first_stage_steps=first.astype(jnp.int32), later_stage_steps=later.astype(jnp.int32))
+  return StageSchedule(target_mask=target_mask, action_mask=action_mask, stage_of_position=stage,
+                       first_stage_steps=first.astype(jnp.int32), later_stage_steps=later.astype(jnp.int32))
 
 
 def action_step_budget(config: DecodeConfig, num_actions: int, num_reasoning: int) -> int:
   """Forward passes the fixed schedule gives the action tokens of one sample with ``num_actions`` action and
-  ``num_reasoning`` reasoning targets: make_plan's budget of the stage(s) holding the actions, capped as decode_step
+  ``num_reasoning`` reasoning targets: make_schedule's budget of the stage(s) holding the actions, capped as decode_step
   caps it (no step is empty). Under global_confidence the actions share every step with the reasoning."""
   action_mask = jnp.zeros((1, num_actions + num_reasoning), bool).at[0, :num_actions].set(True)
-  plan = make_plan(action_mask, ~action_mask, config)
-  stages = [int(g) for g in jnp.unique(plan.stage_of_position[0][action_mask[0]])]
+  schedule = make_schedule(action_mask, ~action_mask, config)
+  stages = [int(g) for g in jnp.unique(schedule.stage_of_position[0][action_mask[0]])]
   total = 0
   for g in stages:
-    size = int(jnp.sum(plan.target_mask[0] & (plan.stage_of_position[0] == g)))
-    budget = int(plan.first_stage_steps[0] if g == 0 else plan.later_stage_steps[0])
+    size = int(jnp.sum(schedule.target_mask[0] & (schedule.stage_of_position[0] == g)))
+    budget = int(schedule.first_stage_steps[0] if g == 0 else schedule.later_stage_steps[0])
     total += min(max(budget, 1), max(size, 1))
   return total
 
@@ -219,26 +206,26 @@ def _choose(logits: jax.Array, key: jax.Array, temperature: float) -> tuple[jax.
   return choice, jnp.exp(chosen_logit) / normaliser
 
 
-def current_stage(tokens: jax.Array, plan: DecodePlan, layout: TokenLayout) -> jax.Array:
+def current_stage(tokens: jax.Array, stages: StageSchedule, layout: SequenceLayout) -> jax.Array:
   """int32 [b]: the lowest stage that still has masked targets (int32 max when none)."""
-  masked = plan.target_mask & (tokens == layout.mask_token_id)
-  return jnp.min(jnp.where(masked, plan.stage_of_position, jnp.iinfo(jnp.int32).max), axis=1)
+  masked = stages.target_mask & (tokens == layout.mask_token_id)
+  return jnp.min(jnp.where(masked, stages.stage_of_position, jnp.iinfo(jnp.int32).max), axis=1)
 
 
-def decode_step(state: DecodeState, text_logits: jax.Array, action_logits: jax.Array, plan: DecodePlan,
-                config: DecodeConfig, layout: TokenLayout) -> DecodeState:
+def decode_step(state: DecodeState, text_logits: jax.Array, action_logits: jax.Array, stages: StageSchedule,
+                config: DecodeConfig, layout: SequenceLayout) -> DecodeState:
   """Unmasks this step's tokens given the suffix logits [b, T - I, V] of the current tokens (one forward pass)."""
   key_text, key_action = jax.random.split(jax.random.fold_in(state.rng, state.step))
   text_logits = text_logits.astype(jnp.float32).at[..., layout.mask_token_id].set(-jnp.inf)
   text_choice, text_confidence = _choose(text_logits, key_text, config.temperature)  # [b, T - I]
   code_choice, action_confidence = _choose(action_logits.astype(jnp.float32), key_action, config.temperature)
-  is_action = plan.action_mask
-  proposal = jnp.where(is_action, layout.vocab_size + code_choice, text_choice)  # int32 [b, T - I]
+  is_action = stages.action_mask
+  proposal = jnp.where(is_action, layout.text_vocab_size + code_choice, text_choice)  # int32 [b, T - I]
   confidence = jnp.where(is_action, action_confidence, text_confidence)  # float32 [b, T - I]
 
-  masked = plan.target_mask & (state.tokens == layout.mask_token_id)  # [b, T - I]
-  stage = current_stage(state.tokens, plan, layout)
-  candidates = masked & (plan.stage_of_position == stage[:, None])
+  masked = stages.target_mask & (state.tokens == layout.mask_token_id)  # [b, T - I]
+  stage = current_stage(state.tokens, stages, layout)
+  candidates = masked & (stages.stage_of_position == stage[:, None])
   num_candidates = jnp.sum(candidates, axis=1).astype(jnp.int32)
   scored = jnp.where(candidates, confidence, -jnp.inf)
   order = jnp.argsort(-scored, axis=1, stable=True)  # ties: lower position first
@@ -246,8 +233,8 @@ def decode_step(state: DecodeState, text_logits: jax.Array, action_logits: jax.A
 
   stage_step = jnp.where(stage == state.stage, state.stage_step, 0)
   if config.schedule == "fixed":
-    stage_size = jnp.sum(plan.target_mask & (plan.stage_of_position == stage[:, None]), axis=1).astype(jnp.int32)
-    stage_steps = jnp.where(stage == 0, plan.first_stage_steps, plan.later_stage_steps)
+    stage_size = jnp.sum(stages.target_mask & (stages.stage_of_position == stage[:, None]), axis=1).astype(jnp.int32)
+    stage_steps = jnp.where(stage == 0, stages.first_stage_steps, stages.later_stage_steps)
     stage_steps = jnp.clip(stage_steps, 1, jnp.maximum(stage_size, 1))
     count = stage_size // stage_steps + (stage_step < stage_size % stage_steps)
     count = jnp.where(stage_step >= stage_steps - 1, num_candidates, jnp.minimum(count, num_candidates))
@@ -264,8 +251,8 @@ def decode_step(state: DecodeState, text_logits: jax.Array, action_logits: jax.A
                            state.action_probs)
   unmask_step = jnp.where(selected, state.step, state.unmask_step)
   still_masked = tokens == layout.mask_token_id
-  actions_complete = ~jnp.any(plan.action_mask & still_masked, axis=1)
-  targets_complete = ~jnp.any(plan.target_mask & still_masked, axis=1)
+  actions_complete = ~jnp.any(stages.action_mask & still_masked, axis=1)
+  targets_complete = ~jnp.any(stages.target_mask & still_masked, axis=1)
   finished = actions_complete if config.plan_only else targets_complete
   steps_done = state.step + 1
   return state.replace(
@@ -278,22 +265,22 @@ def decode_step(state: DecodeState, text_logits: jax.Array, action_logits: jax.A
 
 
 def decode(forward: Union[ForwardFn, CachedForward], token_ids: jax.Array, action_mask: jax.Array,
-           reasoning_mask: jax.Array, rng: jax.Array, *, config: DecodeConfig, layout: TokenLayout) -> DecodeOutput:
+           reasoning_mask: jax.Array, rng: jax.Array, *, config: DecodeConfig, layout: SequenceLayout) -> DecodeOutput:
   """Decodes the target positions of a batch (traceable: call it under jit, or use make_decoder).
 
   Args:
     forward: logits of the current tokens, or a CachedForward when config.prefix_cache. It may return logits over
-      all T positions or over the suffix [condition_length, T) only (cheaper: the condition is never decoded).
+      all T positions or over the suffix [I, T) only (cheaper: the condition is never decoded).
     token_ids: int32 [b, T] the sequence; target positions are overwritten with the mask token. Targets lie in the
-      suffix [condition_length, T) (the sequence layout); mask bits inside the condition are ignored.
+      suffix [I, T) (the sequence layout); mask bits inside the condition are ignored.
     action_mask, reasoning_mask: bool [b, T] (the attention/condition masks are closed over by ``forward``).
     rng: a key (used only when config.temperature > 0).
   """
   validate_config(config)
-  start = layout.condition_length
+  start = layout.instruction_tokens
   condition = token_ids[:, :start].astype(jnp.int32)  # [b, I] never changes
-  plan = make_plan(action_mask[:, start:], reasoning_mask[:, start:], config)  # all over the suffix [b, T - I]
-  state = DecodeState.make(token_ids[:, start:], plan.target_mask, plan.action_mask, rng, layout.mask_token_id,
+  stages = make_schedule(action_mask[:, start:], reasoning_mask[:, start:], config)  # all over the suffix [b, T - I]
+  state = DecodeState.make(token_ids[:, start:], stages.target_mask, stages.action_mask, rng, layout.mask_token_id,
                            config.plan_only, layout.num_actions, layout.num_codes)
   max_steps = state.tokens.shape[1] + 1  # every step unmasks >= 1 token per unfinished sample
 
@@ -318,17 +305,17 @@ def decode(forward: Union[ForwardFn, CachedForward], token_ids: jax.Array, actio
     if not config.prefix_cache:
       return full_pass(s)
     if config.prefix_cache_refresh:  # Fast-dLLM: fresh keys/values when a stage (block) begins
-      stage_begins = jnp.any(~s.done & (current_stage(s.tokens, plan, layout) != s.stage))
+      stage_begins = jnp.any(~s.done & (current_stage(s.tokens, stages, layout) != s.stage))
       return jax.lax.cond(stage_begins, full_pass, cached_pass, s)
     return cached_pass(s)
 
   def step(s: DecodeState, logits: tuple[jax.Array, jax.Array, Any]) -> DecodeState:
     text_logits, action_logits, cache = logits
-    return decode_step(s.replace(cache=cache), text_logits, action_logits, plan, config, layout)
+    return decode_step(s.replace(cache=cache), text_logits, action_logits, stages, config, layout)
 
   if config.prefix_cache:
     if not isinstance(forward, CachedForward):
-      raise ConfigError("decode.prefix_cache=true needs a CachedForward (mvlad_jax.diffusion.forwards)")
+      raise ConfigError("decode.prefix_cache=true needs a CachedForward (mvlad_jax.diffusion.forward)")
     state = step(state, full_pass(state))  # the first step fills the cache (the loop carries its shapes)
 
   def cond(s: DecodeState) -> jax.Array:
@@ -341,14 +328,14 @@ def decode(forward: Union[ForwardFn, CachedForward], token_ids: jax.Array, actio
   never = jnp.full(condition.shape, -1, jnp.int32)
   return DecodeOutput(
       token_ids=jnp.concatenate([condition, state.tokens], axis=1),
-      action_codes=state.tokens[:, :layout.num_actions] - layout.vocab_size,
+      action_codes=state.tokens[:, :layout.num_actions] - layout.text_vocab_size,
       reasoning_ids=state.tokens[:, layout.num_actions:], steps_to_trajectory=state.steps_to_trajectory,
       total_steps=state.total_steps, unmask_step=jnp.concatenate([never, state.unmask_step], axis=1),
       action_probs=state.action_probs)
 
 
 def make_decoder(build_forward: Callable[[Any, dict], Union[ForwardFn, CachedForward]], config: DecodeConfig,
-                 layout: TokenLayout) -> Callable[[Any, dict, jax.Array], DecodeOutput]:
+                 layout: SequenceLayout) -> Callable[[Any, dict, jax.Array], DecodeOutput]:
   """A jitted ``decode_batch(forward_args, batch, rng) -> DecodeOutput``.
 
   ``build_forward(forward_args, batch)`` runs inside the trace and returns the forward (e.g. merging an nnx graphdef

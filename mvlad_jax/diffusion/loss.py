@@ -1,6 +1,7 @@
 """The masked-diffusion training objective of MVLAD (LLaDA's SFT loss over action and reasoning targets).
 
-Glossary of the masks (all bool [batch, T] over the token region, interfaces item 4):
+Glossary of the masks (all bool [batch, T] over the token region of mvlad_jax.layout.SequenceLayout; built by
+data/sequences.py):
   condition_mask  the real instruction tokens; never masked, never a target.
   attention_mask  what may be attended; False only on the instruction slot's padding.
   action_mask     the N_a action-token positions (target, action vocabulary; a slot holding no action id, i.e. a
@@ -9,17 +10,18 @@ Glossary of the masks (all bool [batch, T] over the token region, interfaces ite
   target_mask     action_mask | reasoning_mask: the positions that may be masked.
   masked          the target positions replaced by the mask token in this sample's noisy input x_t.
 
-Objective (LLaDA, ../shared/reference/llada.md): per sample t ~ U(0, 1), p_mask = (1 - eps) t + eps, every target
-position masked independently with probability p_mask;
+Objective (MVLAD-AD.tex "Training Process", eq. diff_loss, in LLaDA's SFT form, ../shared/reference/llada.md): per
+sample t ~ U(0, 1), p_mask = (1 - eps) t + eps, every target position masked independently with probability p_mask;
   loss = mean_b [ sum_{i masked} CE_i / p_mask_b ] / n_target_b
 where n_target_b counts the sample's target positions (``balance="joint"``). Options beyond the paper (measured in
 docs/benchmarks.md, "Real trajectories" and "Demo"): ``balance="per_modality"`` normalises the action and the
 reasoning sums each over its own targets (n_action_b, n_reasoning_b) and adds them, so that in stage 2 the plan keeps
 the weight it had in stage 1 instead of N_a / (N_a + R) of it; ``action_soft_targets`` replaces the one-hot action
 label by a row of a fixed distribution over codes (soft_target_matrix: geometry-aware, by centroid distance);
-``min_p_mask`` raises each sample's p_mask to at least that value. Logits are computed only at the (statically many)
-target positions: hidden states are gathered there first, then action positions go through the action head (action
-vocabulary) and reasoning positions through the text head (text vocabulary), as the decoder reads them.
+``min_p_mask`` raises each sample's p_mask to at least that value. Logits are computed only at the (statically many:
+the layout's N_a and R) target positions: hidden states are gathered there first, then action positions go through
+the action head (action vocabulary) and reasoning positions through the text head (text vocabulary), as the decoder
+reads them.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ from typing import Callable, Mapping
 import jax
 import jax.numpy as jnp
 import optax
+
+from mvlad_jax.layout import SequenceLayout
 
 Array = jax.Array
 BALANCES = ("joint", "per_modality")
@@ -76,20 +80,20 @@ def loss_from_hidden(
     batch: Mapping[str, Array],
     masked: Array,
     p_mask: Array,
+    layout: SequenceLayout,
     *,
-    text_vocab_size: int,
-    num_action_targets: int,
-    num_reasoning_targets: int,
     balance: str = "joint",
     action_soft_targets: Array | None = None,
 ) -> tuple[Array, dict[str, Array]]:
   """The loss given the hidden states of the noisy sequence. hidden float32 [b, T, d] over the token region.
 
   batch holds token_ids int32 [b, T] (the clean tokens) and action_mask / reasoning_mask bool [b, T]; masked bool
-  [b, T] and p_mask float32 [b] come from ``sample_mask``. Returns (loss, metrics) with per-modality losses summing
-  to the loss, and the masked action-token counts behind the accuracy.
+  [b, T] and p_mask float32 [b] come from ``sample_mask``; ``layout`` gives the vocabulary split and the static
+  numbers of action (N_a) and reasoning (R, 0 in stage 1) targets. Returns (loss, metrics) with per-modality losses
+  summing to the loss, and the masked action-token counts behind the accuracy.
   """
   token_ids = batch["token_ids"]
+  text_vocab_size = layout.text_vocab_size
   # An action slot whose clean token is not an action id (a step without a valid future holds the mask token) is
   # not a target.
   action_mask = batch["action_mask"] & (token_ids >= text_vocab_size)
@@ -120,16 +124,16 @@ def loss_from_hidden(
     return loss, correct, jnp.sum(counted)
 
   action_loss, action_correct, action_masked = modality(
-      action_mask, num_action_targets, action_logits_fn, text_vocab_size, action_soft_targets)
+      action_mask, layout.num_actions, action_logits_fn, text_vocab_size, action_soft_targets)
   metrics = {
       "action_loss": action_loss,
       "action_correct": action_correct.astype(jnp.float32),
       "action_masked": action_masked.astype(jnp.float32),
   }
   loss = action_loss
-  if num_reasoning_targets > 0:
+  if layout.reasoning_tokens > 0:
     reasoning_loss, reasoning_correct, reasoning_masked = modality(
-        reasoning_mask, num_reasoning_targets, text_logits_fn, 0)
+        reasoning_mask, layout.reasoning_tokens, text_logits_fn, 0)
     loss = loss + reasoning_loss
     metrics.update(reasoning_loss=reasoning_loss, reasoning_correct=reasoning_correct.astype(jnp.float32),
                    reasoning_masked=reasoning_masked.astype(jnp.float32))
@@ -137,8 +141,7 @@ def loss_from_hidden(
   return loss, metrics
 
 
-def diffusion_loss(model, batch: Mapping[str, Array], masked: Array, p_mask: Array, *, mask_token_id: int,
-                   text_vocab_size: int, num_action_targets: int, num_reasoning_targets: int,
+def diffusion_loss(model, batch: Mapping[str, Array], masked: Array, p_mask: Array, layout: SequenceLayout, *,
                    balance: str = "joint", action_soft_targets: Array | None = None
                    ) -> tuple[Array, dict[str, Array]]:
   """Replaces the ``masked`` targets of ``batch`` by the mask token, runs ``model.hidden`` on x_t, returns the loss.
@@ -148,12 +151,11 @@ def diffusion_loss(model, batch: Mapping[str, Array], masked: Array, p_mask: Arr
   micro-batches sees exactly the masks of one large batch.
   """
   noisy = dict(batch)
-  noisy["token_ids"] = noisy_tokens(batch["token_ids"], masked, mask_token_id)
+  noisy["token_ids"] = noisy_tokens(batch["token_ids"], masked, layout.mask_token_id)
   hidden = model.hidden(noisy)
   return loss_from_hidden(
-      hidden, model.backbone.text_logits, model.backbone.action_logits, batch, masked, p_mask,
-      text_vocab_size=text_vocab_size, num_action_targets=num_action_targets,
-      num_reasoning_targets=num_reasoning_targets, balance=balance, action_soft_targets=action_soft_targets)
+      hidden, model.backbone.text_logits, model.backbone.action_logits, batch, masked, p_mask, layout,
+      balance=balance, action_soft_targets=action_soft_targets)
 
 
 def soft_target_matrix(centroids, tau: float, width: int) -> Array:

@@ -1,9 +1,7 @@
 """Jitted MVLAD batch decoding for evaluation and planning, sharded over the mesh's batch axis, with wall-clock timing.
 
-The decoder (mvlad_jax.diffusion.decode) wants ``forward(tokens) -> (text_logits, action_logits)`` over the token
-region. For MVLAD the vision tokens do not change while decoding, so ``mvlad_build_forward`` encodes the cameras once
-per batch (inside the jitted decode, before its while_loop) and each step re-runs only the backbone over
-[vision tokens; token region]. With the prefix cache the cached prefix is the vision tokens plus the instruction slot.
+The decoder is mvlad_jax.diffusion.decode, its forward mvlad_jax.diffusion.forward (the cameras encoded once per
+batch, each step re-running only the backbone), the token layout mvlad_jax.layout.SequenceLayout.
 
 Two compiled decoders serve one model: ``full`` (actions then explanation) and ``plan`` (stops when the trajectory
 is complete: time-to-trajectory). Weights are an argument of the jitted function, so a new checkpoint of the same
@@ -19,77 +17,23 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any, Callable, Mapping, Union
+from typing import Any, Mapping
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec
 
 from mvlad_jax.config import Config
-from mvlad_jax.data.images import to_model_range
-from mvlad_jax.diffusion.decode import CachedForward, DecodeOutput, ForwardFn, TokenLayout, make_decoder
+from mvlad_jax.diffusion.decode import DecodeOutput, make_decoder
+from mvlad_jax.diffusion.forward import build_forward
 from mvlad_jax.errors import ConfigError
-from mvlad_jax.models.ego_encoder import ego_vectors, insert_ego
-from mvlad_jax.models.llada import KVCache
+from mvlad_jax.layout import SequenceLayout
 from mvlad_jax.sharding import logical_to_spec
 
 # The batch entries the decoder reads (the rest of a batch stays on the host).
 DECODE_KEYS = ("token_ids", "attention_mask", "action_mask", "reasoning_mask", "images", "ego_features", "ego_valid")
-
-
-def mvlad_build_forward(graphdef: nnx.GraphDef, *, cached: bool, condition_length: int
-                        ) -> Callable[[Any, Mapping[str, jax.Array]], Union[ForwardFn, CachedForward]]:
-  """``build_forward(state, batch)`` for make_decoder over an MVLAD model (vision tokens computed once per batch)."""
-
-  def build_forward(state: Any, batch: Mapping[str, jax.Array]) -> Union[ForwardFn, CachedForward]:
-    model = nnx.merge(graphdef, state)
-    token_mask = batch["attention_mask"].astype(bool)  # [b, T]
-    batch_size = token_mask.shape[0]
-    if model.vision is not None:
-      images = batch["images"]
-      if jnp.issubdtype(images.dtype, jnp.integer):
-        images = to_model_range(images)  # uint8 -> float32 in [-1, 1]
-      vision_tokens = model.vision(images)  # [b, V, d]
-    else:
-      vision_tokens = jnp.zeros((batch_size, 0, model.config.model.d_model), jnp.float32)
-    n_vision = vision_tokens.shape[1]
-    mask = jnp.concatenate([jnp.ones((batch_size, n_vision), bool), token_mask], axis=1)  # [b, V + T]
-    ego = ego_vectors(model.ego_encoder, batch)  # [b, k, d] or None (data.ego_state="embed"), once per batch
-
-    def current():  # re-merged per call so the backbone's scan traces at the caller's level (the loop body)
-      return nnx.merge(graphdef, state, copy=True)
-
-    def sequence(backbone, tokens: jax.Array) -> jax.Array:
-      x = insert_ego(backbone.embed(tokens), ego, condition_length)  # [b, T, d]
-      return jnp.concatenate([vision_tokens.astype(x.dtype), x], axis=1)
-
-    def forward(tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
-      backbone = current().backbone
-      hidden = backbone.encode(sequence(backbone, tokens), mask)[:, n_vision:]
-      return backbone.text_logits(hidden), backbone.action_logits(hidden)
-
-    if not cached:
-      return forward
-    prefix = n_vision + condition_length
-
-    def full(tokens: jax.Array) -> tuple[jax.Array, jax.Array, KVCache]:
-      backbone = current().backbone
-      hidden, kv = backbone.encode(sequence(backbone, tokens), mask, return_kv=True)
-      cache = KVCache(keys=kv.keys[:, :, :prefix], values=kv.values[:, :, :prefix], mask=mask[:, :prefix])
-      hidden = hidden[:, n_vision:]
-      return backbone.text_logits(hidden), backbone.action_logits(hidden), cache
-
-    def suffix(cache: KVCache, suffix_tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
-      backbone = current().backbone
-      hidden = backbone.encode(backbone.embed(suffix_tokens), token_mask[:, condition_length:], prefix_kv=cache)
-      return backbone.text_logits(hidden), backbone.action_logits(hidden)
-
-    return CachedForward(full=full, suffix=suffix)
-
-  return build_forward
 
 
 @dataclasses.dataclass
@@ -131,9 +75,8 @@ class BatchDecoder:
     self.config = config
     self.mesh = mesh
     graphdef, self.state = nnx.split(model)
-    layout = TokenLayout.from_config(config)
-    build = mvlad_build_forward(graphdef, cached=config.decode.prefix_cache,
-                                condition_length=config.data.max_instruction_tokens)
+    layout = SequenceLayout.from_config(config)
+    build = build_forward(graphdef, cached=config.decode.prefix_cache)
     self._decoders = {
         plan_only: make_decoder(build, dataclasses.replace(config.decode, plan_only=plan_only), layout)
         for plan_only in (False, True)}

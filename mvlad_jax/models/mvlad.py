@@ -1,12 +1,13 @@
 """The assembled MVLAD model: multi-camera vision tokens + the LLaDA backbone over one bidirectional sequence.
 
 The full sequence is [vision (cameras * tokens_per_camera); token region], where the token region is the layout of
-mvlad_jax.data.sequences (instruction slot, action tokens, reasoning tokens). Vision tokens are projected embeddings
-prepended inside ``hidden`` and always attended; the token region follows its attention_mask. Action tokens are
-ids vocab_size + code: their embedding rows (``backbone.extra_embed``) start from the geometry-aware embeddings
-E.npz when ``action.embedding_path`` is set (overlaid after init by the training loop), and their logits come from
-the action rows of the output head (``backbone.extra_head``). With ``vision.enabled`` False the model is vision-blind:
-the token region alone. With ``data.ego_state`` "embed" an EgoEncoder (models/ego_encoder.py, beyond the paper) writes
+mvlad_jax.layout (instruction slot, action tokens, reasoning tokens). Vision tokens (``vision_tokens``) are projected
+embeddings prepended (``prepend_vision``) inside ``hidden`` (and the decoder's forward, diffusion/forward.py) and
+always attended; the token region follows its attention_mask. Action tokens are ids vocab_size + code: their
+embedding rows (``backbone.extra_embed``) start from the geometry-aware embeddings E.npz when
+``action.embedding_path`` is set (overlaid after init by the training loop), and their logits come from the action
+rows of the output head (``backbone.extra_head``). With ``vision.enabled`` False the model is vision-blind: the token
+region alone. With ``data.ego_state`` "embed" an EgoEncoder (models/ego_encoder.py, beyond the paper) writes
 the ego state's vectors into the instruction slot's last ``data.ego_slots`` positions.
 """
 
@@ -47,6 +48,33 @@ def num_vision_tokens(config: Config) -> int:
   return len(config.vision.cameras) * tokens_per_camera(config.vision)
 
 
+def vision_tokens(model: "MVLAD", batch: Mapping[str, jax.Array]) -> jax.Array:
+  """The projected camera tokens [b, V, d] that precede the token region (V = 0 for the vision-blind model).
+
+  batch: images uint8 (or float in [-1, 1]) [b, cameras, S, S, 3] unless the model is vision-blind; token_ids
+  [b, T] gives the batch size. The one place both ``MVLAD.hidden`` and the decoder's forward (diffusion/forward.py,
+  once per batch) get them.
+  """
+  if model.vision is None:
+    return jnp.zeros((batch["token_ids"].shape[0], 0, model.config.model.d_model), jnp.float32)
+  if "images" not in batch:
+    raise DataError("batch has no 'images' entry but vision.enabled is True (set data.use_images=true, or "
+                    "vision.enabled=false for the vision-blind model)")
+  images = batch["images"]
+  if jnp.issubdtype(images.dtype, jnp.integer):
+    images = to_model_range(images)  # uint8 -> float32 in [-1, 1]
+  return model.vision(images)
+
+
+def prepend_vision(vision: jax.Array, x: jax.Array, attention_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """[vision; token region]: embeddings [b, V + T, d] in x's dtype and the mask bool [b, V + T] (vision tokens are
+  always attended). x and attention_mask unchanged when V = 0."""
+  if vision.shape[1] == 0:
+    return x, attention_mask
+  ones = jnp.ones(vision.shape[:2], bool)
+  return jnp.concatenate([vision.astype(x.dtype), x], axis=1), jnp.concatenate([ones, attention_mask], axis=1)
+
+
 class MVLAD(nnx.Module):
   """Vision encoder (or None) + LLaDA backbone; ``hidden`` and ``logits`` run over the token region."""
 
@@ -67,23 +95,11 @@ class MVLAD(nnx.Module):
     batch: token_ids int32 [b, T], attention_mask bool [b, T], and images uint8 [b, cameras, S, S, 3] unless the
     model is vision-blind.
     """
-    token_ids = batch["token_ids"]
-    attention_mask = batch["attention_mask"].astype(bool)
-    x = self.backbone.embed(token_ids)  # [b, T, d] compute dtype
+    x = self.backbone.embed(batch["token_ids"])  # [b, T, d] compute dtype
     x = insert_ego(x, ego_vectors(self.ego_encoder, batch), self.config.data.max_instruction_tokens)
-    if self.vision is None:
-      return self.backbone.encode(x, attention_mask).astype(jnp.float32)
-    if "images" not in batch:
-      raise DataError("batch has no 'images' entry but vision.enabled is True (set data.use_images=true, or "
-                      "vision.enabled=false for the vision-blind model)")
-    images = batch["images"]
-    if jnp.issubdtype(images.dtype, jnp.integer):
-      images = to_model_range(images)  # uint8 -> float32 in [-1, 1]
-    vision_tokens = self.vision(images).astype(x.dtype)  # [b, V, d]
-    n_vision = vision_tokens.shape[1]
-    sequence = jnp.concatenate([vision_tokens, x], axis=1)  # [b, V + T, d]
-    mask = jnp.concatenate([jnp.ones((token_ids.shape[0], n_vision), bool), attention_mask], axis=1)
-    return self.backbone.encode(sequence, mask)[:, n_vision:].astype(jnp.float32)
+    vision = vision_tokens(self, batch)  # [b, V, d]
+    sequence, mask = prepend_vision(vision, x, batch["attention_mask"].astype(bool))  # [b, V + T, ...]
+    return self.backbone.encode(sequence, mask)[:, vision.shape[1]:].astype(jnp.float32)
 
   def logits(self, batch: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
     """(text_logits float32 [b, T, V_text], action_logits float32 [b, T, V_action]) over the token region."""

@@ -85,7 +85,7 @@ def data_counts(config: Config, quiet: bool) -> tuple[Config, dict | None, str |
 
 
 def tokens_per_step(config: Config) -> dict[str, int]:
-  from mvlad_jax.data.sequences import SequenceLayout
+  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.models.mvlad import num_vision_tokens
 
   b, layout = config.train.global_batch_size, SequenceLayout.from_config(config)
@@ -100,7 +100,7 @@ def dry_run(config: Config, *, target: str = "cpu", devices: int = DEFAULT_DEVIC
   """Everything ``mvlad train --dry-run`` prints, as one dict (see the module docstring)."""
   from flax import nnx
 
-  from mvlad_jax.data.sequences import SequenceLayout
+  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.diffusion.decode import action_step_budget, validate_config
   from mvlad_jax.models.mvlad import MVLAD
   from mvlad_jax.train.loop import total_steps

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from mvlad_jax.config import Config
+from mvlad_jax.layout import SequenceLayout
 from mvlad_jax.models.vision import grid_size
 
 # Dense bf16 peak FLOP/s per device (vendor figures).
@@ -46,7 +47,7 @@ def step_flops(config: Config, token_region_length: int) -> float:
   per_weight = 6.0 if backbone_trains else 4.0
   flops = batch * sequence * per_weight * backbone_weights(config)
   flops += batch * sequence * 3 * 4.0 * m.num_layers * sequence * m.d_model  # attention fwd + bwd
-  targets = config.action.num_waypoints + (config.data.max_reasoning_tokens if config.train.stage == 2 else 0)
+  targets = SequenceLayout.from_config(config).num_targets  # actions + the reasoning slot (stage 2 only)
   flops += batch * targets * 6.0 * m.d_model * (m.vocab_size + m.extra_vocab_size)  # heads at targets only
   if config.vision.enabled:
     v = config.vision

@@ -18,11 +18,13 @@ from jax.sharding import Mesh, NamedSharding
 from mvlad_jax.config import Config
 from mvlad_jax.diffusion.loss import BALANCES, diffusion_loss, sample_mask, soft_target_matrix, summarize
 from mvlad_jax.errors import ConfigError, DataError
+from mvlad_jax.layout import SequenceLayout
 from mvlad_jax.sharding import activations, logical_to_spec
 from mvlad_jax.train.optimizer import learning_rate_schedule
 from mvlad_jax.train.state import TrainState, pure
 
-# The batch entries the step reads (interfaces item 4); images only when the model sees them.
+# The batch entries the step reads (the token region and masks of mvlad_jax.layout / data/sequences.py); images only
+# when the model sees them.
 STEP_KEYS = ("token_ids", "attention_mask", "action_mask", "reasoning_mask")
 
 
@@ -52,10 +54,6 @@ def batch_shardings(config: Config, mesh: Mesh) -> dict[str, NamedSharding]:
   return {key: NamedSharding(mesh, spec) for key in step_keys(config)}
 
 
-def num_reasoning_targets(config: Config) -> int:
-  return config.data.max_reasoning_tokens if config.train.stage == 2 else 0
-
-
 def make_grad_fn(config: Config, graphdef: nnx.GraphDef, trainable) -> Callable:
   """grad_fn(params, frozen, batch, masked, p_mask) -> ((loss, summed metrics), grads of params); pure.
 
@@ -66,13 +64,11 @@ def make_grad_fn(config: Config, graphdef: nnx.GraphDef, trainable) -> Callable:
   if config.train.loss_balance not in BALANCES:
     raise ConfigError(f"train.loss_balance must be one of {', '.join(BALANCES)}, got {config.train.loss_balance!r}")
   soft = action_soft_targets(config)
+  layout = SequenceLayout.from_config(config)
 
   def model_loss(model, batch, masked, p_mask):
-    return diffusion_loss(
-        model, batch, masked, p_mask, mask_token_id=config.model.mask_token_id,
-        text_vocab_size=config.model.vocab_size, num_action_targets=config.action.num_waypoints,
-        num_reasoning_targets=num_reasoning_targets(config), balance=config.train.loss_balance,
-        action_soft_targets=soft)
+    return diffusion_loss(model, batch, masked, p_mask, layout, balance=config.train.loss_balance,
+                          action_soft_targets=soft)
 
   model_grad = nnx.value_and_grad(model_loss, argnums=nnx.DiffState(0, trainable), has_aux=True)
 

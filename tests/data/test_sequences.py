@@ -6,7 +6,8 @@ import pytest
 from mvlad_jax.config import load_config
 from mvlad_jax.data import nux, qa
 from mvlad_jax.actions.codebook import Codebook
-from mvlad_jax.data.sequences import CodebookEncoder, SequenceBuilder, SequenceLayout, instruction_text
+from mvlad_jax.data.sequences import CodebookEncoder, SequenceBuilder, instruction_text
+from mvlad_jax.layout import SequenceLayout
 from mvlad_jax.data.tokenizer import load_tokenizer
 from mvlad_jax.errors import DataError
 
@@ -86,7 +87,7 @@ def test_qa_sample_answer_reads_back_by_exact_match(tokenizer):
 
 def test_truncation_keeps_template_end_and_is_counted(tokenizer):
   layout = SequenceLayout(instruction_tokens=24, num_actions=6, reasoning_tokens=8, text_vocab_size=512,
-                          num_codes=64)
+                          num_codes=64, mask_token_id=TINY.model.mask_token_id)
   builder = SequenceBuilder(tokenizer, layout, NumpyCodebook(64))
   with pytest.warns(UserWarning, match="raise data.max_instruction_tokens"), pytest.warns(
       UserWarning, match="raise data.max_reasoning_tokens"):

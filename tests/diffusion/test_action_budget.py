@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from mvlad_jax.config import load_config
-from mvlad_jax.data.sequences import SequenceLayout
-from mvlad_jax.diffusion.decode import TokenLayout, action_step_budget, decode
+from mvlad_jax.diffusion.decode import action_step_budget, decode
+from mvlad_jax.layout import SequenceLayout
 
 
 @pytest.mark.parametrize("stage_file", ["configs/llada8b_stage1.py", "configs/llada8b_stage2.py"])
@@ -31,8 +31,7 @@ def test_decoder_fixes_one_action_per_step_in_the_8b_stage2_layout():
   config = load_config("configs/llada8b_stage2.py")
   seq = SequenceLayout.from_config(config)
   vocab, codes = 32, 16
-  layout = TokenLayout(vocab_size=vocab, num_codes=codes, mask_token_id=3, condition_length=seq.instruction_tokens,
-                       num_actions=seq.num_actions)
+  layout = dataclasses.replace(seq, text_vocab_size=vocab, num_codes=codes, mask_token_id=3)
   T = seq.length
   rng = np.random.default_rng(0)
   text = jnp.asarray(rng.normal(size=(1, T, vocab)), jnp.float32)

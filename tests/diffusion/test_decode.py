@@ -11,26 +11,29 @@ import pytest
 from flax import nnx
 
 from mvlad_jax.config import DecodeConfig, load_config
-from mvlad_jax.diffusion.decode import TokenLayout, make_decoder, validate_config
-from mvlad_jax.diffusion.forwards import llada_build_forward, llada_cached_forward, llada_forward
+from mvlad_jax.diffusion.decode import make_decoder, validate_config
+from mvlad_jax.diffusion.forward import build_forward, make_forward
 from mvlad_jax.errors import ConfigError
-from mvlad_jax.models.llada import LLaDA
+from mvlad_jax.layout import SequenceLayout
+from mvlad_jax.models.mvlad import MVLAD
 
 from tests.diffusion.reference_decode import reference_decode
 
 REPO = Path(__file__).resolve().parents[2]
-CONFIG = load_config(REPO / "configs" / "tiny.py")
-MODEL = CONFIG.model
-# Shorter slots than configs/tiny.py keep the tests fast; the decoder takes any layout.
-LAYOUT = TokenLayout(vocab_size=MODEL.vocab_size, num_codes=MODEL.extra_vocab_size,
-                     mask_token_id=MODEL.mask_token_id, condition_length=24, num_actions=CONFIG.action.num_waypoints)
 REASONING = 16
+# The vision-blind tiny model without LoRA (adapters start as no-ops; leaving them out compiles faster). Shorter slots
+# than configs/tiny.py keep the tests fast; the decoder takes any layout.
+CONFIG = load_config(REPO / "configs" / "tiny.py", [
+    "vision.enabled=false", "data.use_images=false", "lora.enabled=false", "train.stage=2",
+    "data.max_instruction_tokens=24", f"data.max_reasoning_tokens={REASONING}"])
+MODEL = CONFIG.model
+LAYOUT = SequenceLayout.from_config(CONFIG)
 
 
 def make_batch(seed: int, batch: int, reasoning: int = REASONING) -> dict:
   """A batch in the sequences.py layout: [chat instruction | EOS pads (not attended)] [N_a actions] [reasoning]."""
   rng = np.random.default_rng(seed)
-  cond, num_actions = LAYOUT.condition_length, LAYOUT.num_actions
+  cond, num_actions = LAYOUT.instruction_tokens, LAYOUT.num_actions
   length = cond + num_actions + reasoning
   token_ids = rng.integers(7, MODEL.vocab_size, (batch, length)).astype(np.int32)
   lengths = rng.integers(4, cond + 1, batch)
@@ -44,8 +47,7 @@ def make_batch(seed: int, batch: int, reasoning: int = REASONING) -> dict:
               action_mask=action_mask.copy(), reasoning_mask=reasoning_mask.copy())
 
 
-LORA = dataclasses.replace(CONFIG.lora, enabled=False)  # adapters start as no-ops; leaving them out compiles faster
-GRAPHDEF, _ = nnx.split(nnx.eval_shape(lambda: LLaDA(MODEL, LORA, rngs=nnx.Rngs(0))))
+GRAPHDEF, _ = nnx.split(nnx.eval_shape(lambda: MVLAD(CONFIG, rngs=nnx.Rngs(0))))
 
 
 def random_state(seed: int, sharpen: float = 1.0) -> nnx.State:
@@ -55,9 +57,9 @@ def random_state(seed: int, sharpen: float = 1.0) -> nnx.State:
 
 @jax.jit
 def _random_state(key: jax.Array, sharpen: float) -> nnx.State:
-  model = LLaDA(MODEL, LORA, rngs=nnx.Rngs(key))
-  model.lm_head[...] = model.lm_head[...] * sharpen
-  model.extra_head[...] = model.extra_head[...] * sharpen
+  model = MVLAD(CONFIG, rngs=nnx.Rngs(key))
+  model.backbone.lm_head[...] = model.backbone.lm_head[...] * sharpen
+  model.backbone.extra_head[...] = model.backbone.extra_head[...] * sharpen
   return nnx.state(model)
 
 
@@ -68,7 +70,8 @@ def sharp_model():
 
 @jax.jit
 def _logits(state, tokens, mask):
-  return llada_forward(nnx.merge(GRAPHDEF, state), mask)(tokens)
+  """The model's own logits over all T positions (MVLAD.logits), independent of the decoder's forward."""
+  return nnx.merge(GRAPHDEF, state).logits({"token_ids": tokens, "attention_mask": mask})
 
 
 def numpy_forward(state, attention_mask: np.ndarray):
@@ -83,7 +86,7 @@ def numpy_forward(state, attention_mask: np.ndarray):
 
 @functools.lru_cache(maxsize=None)
 def decoder_for(config: DecodeConfig):
-  build = llada_build_forward(GRAPHDEF, LAYOUT.condition_length, cached=config.prefix_cache)
+  build = build_forward(GRAPHDEF, cached=config.prefix_cache)
   return make_decoder(build, config, LAYOUT)
 
 
@@ -111,12 +114,12 @@ def test_while_loop_equals_python_reference(sharp_model, config):
   ref = reference_decode(numpy_forward(sharp_model, batch["attention_mask"]), batch["token_ids"],
                          batch["action_mask"], batch["reasoning_mask"], jax.random.key(3), config,
                          vocab_size=MODEL.vocab_size, mask_token_id=MODEL.mask_token_id,
-                         condition_length=LAYOUT.condition_length)
+                         condition_length=LAYOUT.instruction_tokens)
   np.testing.assert_array_equal(out.token_ids, ref.tokens)
   np.testing.assert_array_equal(out.unmask_step, ref.unmask_step)
   np.testing.assert_array_equal(out.steps_to_trajectory, ref.steps_to_trajectory)
   np.testing.assert_array_equal(out.total_steps, ref.total_steps)
-  cond, n_a = LAYOUT.condition_length, LAYOUT.num_actions
+  cond, n_a = LAYOUT.instruction_tokens, LAYOUT.num_actions
   np.testing.assert_array_equal(out.action_codes, ref.tokens[:, cond:cond + n_a] - MODEL.vocab_size)
   np.testing.assert_array_equal(out.reasoning_ids, ref.tokens[:, cond + n_a:])
   if config.schedule == "threshold":  # the sharpened heads make the threshold commit several tokens in some steps
@@ -133,7 +136,7 @@ def test_per_sample_target_counts_match_reference(sharp_model, config):
   ref = reference_decode(numpy_forward(sharp_model, batch["attention_mask"]), batch["token_ids"],
                          batch["action_mask"], batch["reasoning_mask"], jax.random.key(0), config,
                          vocab_size=MODEL.vocab_size, mask_token_id=MODEL.mask_token_id,
-                         condition_length=LAYOUT.condition_length)
+                         condition_length=LAYOUT.instruction_tokens)
   np.testing.assert_array_equal(out.token_ids, ref.tokens)
   np.testing.assert_array_equal(out.unmask_step, ref.unmask_step)
   np.testing.assert_array_equal(out.total_steps, ref.total_steps)
@@ -146,7 +149,7 @@ def test_stage_one_layout_without_reasoning(sharp_model):
   ref = reference_decode(numpy_forward(sharp_model, batch["attention_mask"]), batch["token_ids"],
                          batch["action_mask"], batch["reasoning_mask"], jax.random.key(0), config,
                          vocab_size=MODEL.vocab_size, mask_token_id=MODEL.mask_token_id,
-                         condition_length=LAYOUT.condition_length)
+                         condition_length=LAYOUT.instruction_tokens)
   np.testing.assert_array_equal(out.token_ids, ref.tokens)
   assert out.reasoning_ids.shape == (3, 0)
   # decode.action_steps=0 (the default): one step per action token even when decode.steps (4) is smaller
@@ -212,13 +215,13 @@ def test_prefix_cache_suffix_matches_full_forward_with_fresh_keys(sharp_model):
   """With keys/values of the current tokens, the suffix pass equals the full pass (the cache is only stale)."""
   batch = make_batch(6, 2)
   tokens, mask = jnp.asarray(batch["token_ids"]), jnp.asarray(batch["attention_mask"])
-  cached = llada_cached_forward(nnx.merge(GRAPHDEF, sharp_model), mask, LAYOUT.condition_length)
+  cached = make_forward(GRAPHDEF, sharp_model, {"token_ids": tokens, "attention_mask": mask}, cached=True)
   text, action, cache = cached.full(tokens)  # suffix logits
-  text_suffix, action_suffix = cached.suffix(cache, tokens[:, LAYOUT.condition_length:])
+  text_suffix, action_suffix = cached.suffix(cache, tokens[:, LAYOUT.instruction_tokens:])
   want_text, want_action = _logits(sharp_model, tokens, mask)  # all positions, no cache
-  np.testing.assert_allclose(text, want_text[:, LAYOUT.condition_length:], rtol=1e-5, atol=1e-5)
-  np.testing.assert_allclose(text_suffix, want_text[:, LAYOUT.condition_length:], rtol=1e-4, atol=1e-4)
-  np.testing.assert_allclose(action_suffix, want_action[:, LAYOUT.condition_length:], rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(text, want_text[:, LAYOUT.instruction_tokens:], rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(text_suffix, want_text[:, LAYOUT.instruction_tokens:], rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(action_suffix, want_action[:, LAYOUT.instruction_tokens:], rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.parametrize("refresh", [False, True])
@@ -259,7 +262,7 @@ def test_action_probs_are_the_distribution_each_action_was_committed_with(sharp_
 
   batch = make_batch(5, 2)
   out = run_decoder(sharp_model, batch, CASES[0])
-  cond, n_a = LAYOUT.condition_length, LAYOUT.num_actions
+  cond, n_a = LAYOUT.instruction_tokens, LAYOUT.num_actions
   forward = numpy_forward(sharp_model, batch["attention_mask"])
   target = batch["action_mask"] | batch["reasoning_mask"]
   for b in range(2):

@@ -9,6 +9,7 @@ from flax import nnx
 from mvlad_jax.config import load_config
 from mvlad_jax.diffusion.loss import (diffusion_loss, noisy_tokens, sample_mask, soft_target_matrix, summarize,
                                      target_indices)
+from mvlad_jax.layout import SequenceLayout
 from mvlad_jax.models.mvlad import MVLAD
 
 V_TEXT, V_ACTION = 512, 64
@@ -57,7 +58,7 @@ def _reference_log_probs(model, batch, masked):
 def test_loss_equals_numpy(stage):
   config = _config(stage)
   rng = np.random.default_rng(stage)
-  batch, (I, Na, R) = _batch(rng, config)
+  batch, (I, _, _) = _batch(rng, config)
   with nnx.use_eager_sharding(False):
     model = MVLAD(config, rngs=nnx.Rngs(0))
   target = batch["action_mask"] | batch["reasoning_mask"]
@@ -65,8 +66,7 @@ def test_loss_equals_numpy(stage):
   masked[:, I] = True  # at least one masked action per sample
   p_mask = np.array([0.3, 0.71, 0.05], np.float32)
   loss, metrics = nnx.jit(lambda mdl, b, m, p: diffusion_loss(
-      mdl, b, m, p, mask_token_id=3, text_vocab_size=V_TEXT, num_action_targets=Na,
-      num_reasoning_targets=R))(model, batch, masked, p_mask)
+      mdl, b, m, p, SequenceLayout.from_config(config)))(model, batch, masked, p_mask)
 
   # Reference: the hidden states of x_t, the two heads everywhere in numpy, CE at the masked targets.
   text_logp, action_logp = _reference_log_probs(model, batch, masked)
@@ -130,7 +130,7 @@ def test_soft_targets_and_per_modality_balance_equal_numpy():
   sum over its masked targets weighted 1 / (p_mask_b n_modality_b), batch mean, the two added."""
   config = _config(2)
   rng = np.random.default_rng(7)
-  batch, (I, Na, R) = _batch(rng, config)
+  batch, (I, _, _) = _batch(rng, config)
   with nnx.use_eager_sharding(False):
     model = MVLAD(config, rngs=nnx.Rngs(0))
   centroids = rng.uniform([-2, -10], [40, 10], (V_ACTION, 2))
@@ -145,8 +145,8 @@ def test_soft_targets_and_per_modality_balance_equal_numpy():
   masked[:, I] = True
   p_mask = np.array([0.3, 0.71, 0.05], np.float32)
   loss, metrics = nnx.jit(lambda mdl, b, m, p, s: diffusion_loss(
-      mdl, b, m, p, mask_token_id=3, text_vocab_size=V_TEXT, num_action_targets=Na, num_reasoning_targets=R,
-      balance="per_modality", action_soft_targets=s))(model, batch, masked, p_mask, soft)
+      mdl, b, m, p, SequenceLayout.from_config(config), balance="per_modality", action_soft_targets=s))(
+          model, batch, masked, p_mask, soft)
 
   text_logp, action_logp = _reference_log_probs(model, batch, masked)
   ids = batch["token_ids"]

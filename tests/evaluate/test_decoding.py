@@ -1,6 +1,6 @@
-"""MVLAD batch decoding for evaluation: the per-step forward equals MVLAD.logits, the prefix-cache pair is exact on
-the step it was built from, and decoding sharded over 8 devices gives the single-device result (plan-only decoding
-is covered end to end in test_evaluate_cli)."""
+"""MVLAD batch decoding for evaluation: the per-step forward (diffusion/forward.py) equals MVLAD.logits on the
+suffix it returns, the prefix-cache pair is exact on the step it was built from, and decoding sharded over 8 devices
+gives the single-device result (plan-only decoding is covered end to end in test_evaluate_cli)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import pytest
 from flax import nnx
 
 from mvlad_jax.config import MeshConfig, load_config
+from mvlad_jax.diffusion.forward import make_forward
 from mvlad_jax.evaluate import decoding
 from mvlad_jax.models.mvlad import MVLAD
 from mvlad_jax.sharding import make_mesh
@@ -55,15 +56,16 @@ def test_forward_equals_mvlad_logits_and_cache_is_exact_on_its_step(tiny):
   @jax.jit
   def run(state, batch):
     reference = nnx.merge(graphdef, state).logits(batch)
-    forward = decoding.mvlad_build_forward(graphdef, cached=False, condition_length=24)(state, batch)
-    cached = decoding.mvlad_build_forward(graphdef, cached=True, condition_length=24)(state, batch)
+    forward = make_forward(graphdef, state, batch)
+    cached = make_forward(graphdef, state, batch, cached=True)
     _, action_full, cache = cached.full(batch["token_ids"])
     return reference, forward(batch["token_ids"]), action_full, cached.suffix(cache, batch["token_ids"][:, 24:])
 
   (text_ref, action_ref), (text, action), action_full, (text_suffix, action_suffix) = run(state, batch)
-  np.testing.assert_allclose(text, text_ref, rtol=1e-4, atol=1e-4)
-  np.testing.assert_allclose(action, action_ref, rtol=1e-4, atol=1e-4)
-  np.testing.assert_allclose(action_full, action_ref, rtol=1e-4, atol=1e-4)
+  # The forwards return the logits of the suffix [I, T) the decoder reads (I = 24).
+  np.testing.assert_allclose(text, text_ref[:, 24:], rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(action, action_ref[:, 24:], rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(action_full, action_ref[:, 24:], rtol=1e-4, atol=1e-4)
   np.testing.assert_allclose(text_suffix, text_ref[:, 24:], rtol=1e-4, atol=1e-4)
   np.testing.assert_allclose(action_suffix, action_ref[:, 24:], rtol=1e-4, atol=1e-4)
 
