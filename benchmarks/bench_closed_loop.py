@@ -45,7 +45,7 @@ def main() -> None:
   from mvlad_jax.drive.tracker import TrackerConfig
   from mvlad_jax.drive.world import SceneRenderer, load_scene
   from mvlad_jax.planner import Planner
-  from mvlad_jax.train.setup_data import ensure_data
+  from mvlad_jax.data.synth import ensure_data
 
   config = ensure_data(load_config(args.config, ["train.stage=2", *overrides]), quiet=True)
   planner = Planner.from_checkpoint(args.checkpoint, config)

@@ -142,7 +142,7 @@ def main() -> None:
       # `mvlad evaluate` does not build the world: point it at what the training run's world holds.
       sys.path.insert(0, str(REPO))
       from mvlad_jax.config import load_config
-      from mvlad_jax.train.setup_data import ensure_data
+      from mvlad_jax.data.synth import ensure_data
 
       built = ensure_data(load_config("configs/tiny.py", [w.removeprefix("--config.") for w in world]), quiet=True)
       world = world + [f"--config.data.prepared_dir={built.data.prepared_dir}",

@@ -21,7 +21,7 @@ from mvlad_jax.demo import DEFAULT_CONFIG, variant_config
 from mvlad_jax.models.mvlad import MVLAD
 from mvlad_jax.sharding import make_mesh
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
-from mvlad_jax.train.setup_data import ensure_data
+from mvlad_jax.data.synth import ensure_data
 from mvlad_jax.train.state import init_train_state
 from mvlad_jax.train.step import global_batch, make_train_step
 

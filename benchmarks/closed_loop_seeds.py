@@ -37,15 +37,15 @@ def main() -> None:
   from mvlad_jax.config import apply_overrides, load_config
   from mvlad_jax.drive.run import DriveSettings, drive
   from mvlad_jax.fileio import atomic_write_json
-  from mvlad_jax.planner import _config_of
-  from mvlad_jax.train.setup_data import ensure_data
+  from mvlad_jax.planner import stored_config
+  from mvlad_jax.data.synth import ensure_data
 
   settings = DriveSettings(scenes=args.scenes, seconds=args.seconds)
   per_seed = [{p: e["overall"] for p, e in json.loads(Path(f).read_text())["planners"].items()}
               for f in args.from_json]
   for i, pair in enumerate(args.pair):
     model, blind = pair.split(":")
-    config = load_config(args.config, overrides) if args.config else apply_overrides(_config_of(Path(model)),
+    config = load_config(args.config, overrides) if args.config else apply_overrides(stored_config(Path(model)),
                                                                                       overrides)
     config = ensure_data(config, quiet=True)
     result = drive(config, model, blind, settings, progress=lambda m, i=i: print(f"seed {i}: {m}", flush=True))

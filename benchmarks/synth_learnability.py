@@ -17,9 +17,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from mvlad_jax.data.synth_cameras import rig
-from mvlad_jax.data.synth_render import ground_quads, render, scene_cuboids
-from mvlad_jax.data.synth_world import build_scene
+from mvlad_jax.data.synth import build_scene, ground_quads, render, rig, scene_cuboids
 
 PAST, FUTURE, SIZE = 4, 6, 64
 

@@ -35,7 +35,8 @@ MIN_COMPILE_SECONDS = 0.1
 
 
 def default_cache_root() -> Path:
-  """$MVLAD_CACHE or ~/.cache/mvlad_jax (the same folder train/setup_data.py uses for synthetic worlds)."""
+  """$MVLAD_CACHE or ~/.cache/mvlad_jax: the project's cache folder (compiled programs here; the synthetic worlds,
+  data/synth/setup_data.py, unless data.synth_cache_dir names another)."""
   if os.environ.get("MVLAD_CACHE"):
     return Path(os.environ["MVLAD_CACHE"]).expanduser()
   return Path.home() / ".cache" / "mvlad_jax"

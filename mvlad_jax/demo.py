@@ -203,7 +203,7 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
   from mvlad_jax.actions.codebook import load_codebook
   from mvlad_jax.actions.report import write_report
   from mvlad_jax.evaluate.planning import json_safe, score
-  from mvlad_jax.train.setup_data import ensure_data
+  from mvlad_jax.data.synth import ensure_data
 
   say = (lambda message: print(f"mvlad demo: {message}", flush=True)) if progress else (lambda message: None)
   started = time.perf_counter()

@@ -69,7 +69,7 @@ def command_id(command: Union[int, str]) -> int:
   raise DataError(f"command {command!r}: expected 0/1/2 or one of left, right, straight")
 
 
-def _config_of(path: Path):
+def stored_config(path: Path):
   """The config stored with a model checkpoint folder, a training workdir or one of its step folders."""
   from mvlad_jax.checkpoint import read_meta
   from mvlad_jax.config import read_config_json
@@ -109,7 +109,7 @@ class Planner:
     path = Path(path)
     if not path.exists():
       raise CheckpointError(f"checkpoint not found: {path}")
-    config = _config_of(path) if config is None else config
+    config = stored_config(path) if config is None else config
     mesh = make_mesh(config.mesh)
     with activate(mesh, config.mesh.logical_axis_rules):
       model = load_model(path, config, mesh)

@@ -77,7 +77,7 @@ def test_settings_and_variant_configs(tmp_path):
 def small_world(tmp_path_factory):
   """A cache folder holding a 2-scene world (1 train, 1 val) prepared for configs/demo.py."""
   from mvlad_jax.config import load_config
-  from mvlad_jax.train.setup_data import ensure_data
+  from mvlad_jax.data.synth import ensure_data
   cache = tmp_path_factory.mktemp("demo_cache")
   config = ensure_data(load_config(demo.DEFAULT_CONFIG, [f"data.synth_cache_dir={cache}", "data.synth_scenes=2"]),
                        quiet=True)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 
 from mvlad_jax.errors import ConfigError
 
@@ -24,15 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   prepare.set_defaults(_data_main=_main_prepare)
   synth = subparsers.add_parser("synth", help="write a synthetic nuScenes-format world")
   synth.set_defaults(_data_main=_main_synth)
-  try:  # the synthetic world is another module; `prepare` must work without it
-    synth_module = importlib.import_module("mvlad_jax.data.synth")
-  except ModuleNotFoundError as e:
-    if e.name != "mvlad_jax.data.synth":
-      raise
-    synth_module = None
-  if synth_module is not None:
-    synth_module.add_arguments_synth(synth)
-  synth.set_defaults(_synth_module=synth_module)
+  from mvlad_jax.data.synth import add_arguments_synth
+  add_arguments_synth(synth)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -68,6 +60,5 @@ def _main_prepare(args: argparse.Namespace) -> int:
 
 
 def _main_synth(args: argparse.Namespace) -> int:
-  if args._synth_module is None:
-    raise ConfigError("`mvlad data synth` needs mvlad_jax.data.synth, which this installation lacks")
-  return int(args._synth_module.main_synth(args) or 0)
+  from mvlad_jax.data.synth import main_synth
+  return int(main_synth(args) or 0)

@@ -233,7 +233,7 @@ def _can_state(can_bus, scene_name: str, timestamp: int, cache: dict) -> Optiona
   return values if all(math.isfinite(v) for v in values) else None
 
 
-def _pose_state(poses: list, times: np.ndarray, i: int) -> tuple[tuple[float, float, float], str]:
+def pose_state(poses: list, times: np.ndarray, i: int) -> tuple[tuple[float, float, float], str]:
   """(speed, acceleration, yaw rate) at keyframe i by backward differences, forward where the past is missing."""
   def speed_between(a: int, b: int) -> float:
     return float(np.linalg.norm(poses[b][0][:2] - poses[a][0][:2]) / (times[b] - times[a]))
@@ -312,7 +312,7 @@ def extract(nusc, scene_names: list[str], options: ExtractOptions = ExtractOptio
       if state is not None:
         source = "can_bus"
       else:
-        state, source = _pose_state(poses, times, i)
+        state, source = pose_state(poses, times, i)
       notes[f"ego_state_{source}"] += 1
       if future_valid.sum() < horizon_f:
         notes["partial_future"] += 1

@@ -64,7 +64,7 @@ def main(args: argparse.Namespace) -> int:
   from mvlad_jax.drive.run import DriveSettings, drive
   from mvlad_jax.drive.tracker import parse_tracker_settings
 
-  from mvlad_jax.train.setup_data import ensure_data
+  from mvlad_jax.data.synth import ensure_data
 
   # A config without prepared data (configs/demo.py, tiny.py) drives in its cached synthetic world, as training does.
   config = ensure_data(load_config(args.config, args.config_overrides), quiet=True)

@@ -34,8 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mvlad_jax.data import synth_road as road
-from mvlad_jax.data.synth_drive import EGO_FRONT, EGO_SIZE, SIM_DT
+from mvlad_jax.data.synth import EGO_FRONT, EGO_SIZE, SIM_DT, road
 
 PENALTIES = {"collision_pedestrian": 0.50, "collision_vehicle": 0.60, "red_light": 0.70, "crosswalk": 0.80,
              "speeding": 0.80, "off_road": 0.65}

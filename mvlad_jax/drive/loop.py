@@ -4,7 +4,7 @@ the plan for 0.5 s; all scenes step together (one decode batch per step).
 Per keyframe k (t = 0.5 k s, simulation step 10 k) and scene:
 - images: the configured cameras rendered from the ego's pose with the agents and lights of step 10 k
   (world.SceneRenderer; other agents follow their scripted tracks: non-reactive);
-- ego state as `mvlad data prepare` computes it (nuscenes._pose_state: backward differences of the keyframe poses),
+- ego state as `mvlad data prepare` computes it (nuscenes.pose_state: backward differences of the keyframe poses),
   over the poses the ego has driven; at k = 0 the ego is at the log's first pose and gets the log's state (the
   prepared keyframe's forward differences); with one driven pose before (k = 1) the acceleration is 0, since the
   forward difference training uses there would read the future;
@@ -28,9 +28,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from mvlad_jax.data.nuscenes import _pose_state, command_of
-from mvlad_jax.data.synth_cameras import yaw_quaternion
-from mvlad_jax.data.synth_drive import KEYFRAME_STEPS, SIM_DT
+from mvlad_jax.data.nuscenes import command_of, pose_state
+from mvlad_jax.data.synth import KEYFRAME_STEPS, SIM_DT, yaw_quaternion
 from mvlad_jax.drive import infractions
 from mvlad_jax.drive.tracker import PLAN_DT, EgoKinematics, TrackerConfig, track
 from mvlad_jax.planner import EgoState
@@ -70,10 +69,10 @@ def ego_state(poses_xy: np.ndarray, poses_yaw: np.ndarray, past_steps: int, log_
   times = np.arange(k + 1) * PLAN_DT
   if k == 0:  # the log's first pose: the log's own (forward-difference) state
     poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in zip(log_xy, log_yaw)]
-    state, _ = _pose_state(poses, np.arange(len(poses)) * PLAN_DT, 0)
+    state, _ = pose_state(poses, np.arange(len(poses)) * PLAN_DT, 0)
   else:
     poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in zip(poses_xy, poses_yaw)]
-    state, _ = _pose_state(poses, times, k)
+    state, _ = pose_state(poses, times, k)
   first = k - past_steps
   past_idx = np.arange(first, k)
   valid = (past_idx >= 0).astype(np.int32)

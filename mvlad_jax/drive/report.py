@@ -131,8 +131,7 @@ def bev_gif(path: Path, scene, renderer, drive, log, label: str, events: Sequenc
   (magenta) and the infractions of the last 0.5 s."""
   from PIL import Image, ImageDraw
 
-  from mvlad_jax.data.synth_drive import KEYFRAME_STEPS
-  from mvlad_jax.data.synth_render import GRASS, GREEN, RED, ground_quads
+  from mvlad_jax.data.synth import GRASS, GREEN, KEYFRAME_STEPS, RED, ground_quads
 
   quads, colours = renderer.ground if renderer is not None else ground_quads(scene)
   quads = quads[..., :2]

@@ -12,7 +12,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Optional
 
-from mvlad_jax.data.synth_drive import KEYFRAME_STEPS
+from mvlad_jax.data.synth import KEYFRAME_STEPS
 from mvlad_jax.drive import loop, report
 from mvlad_jax.drive.tracker import TrackerConfig
 from mvlad_jax.drive.world import SceneRenderer, World, held_out_scenes, load_scene, open_world
@@ -40,12 +40,12 @@ def blind_config(config):
 def check_checkpoint(path: str | Path, config, world: World, *, vision: bool) -> None:
   """A checkpoint whose stored camera set or image size differs from the config's, or whose cameras the world does
   not have, is a ConfigError (one line, before anything runs)."""
-  from mvlad_jax.planner import _config_of
+  from mvlad_jax.planner import stored_config
 
   path = Path(path)
   if not path.exists():
     raise CheckpointError(f"checkpoint not found: {path}")
-  stored = _config_of(path)
+  stored = stored_config(path)
   for key, a, b in (("train.stage", stored.train.stage, config.train.stage),
                     ("data.max_instruction_tokens", stored.data.max_instruction_tokens,
                      config.data.max_instruction_tokens)):

@@ -20,7 +20,7 @@ import dataclasses
 
 import numpy as np
 
-from mvlad_jax.data.synth_drive import MAX_STEER, SIM_DT, STEER_RATE, WHEELBASE
+from mvlad_jax.data.synth import MAX_STEER, SIM_DT, STEER_RATE, WHEELBASE
 from mvlad_jax.errors import ConfigError
 
 PLAN_DT = 0.5  # seconds between waypoints

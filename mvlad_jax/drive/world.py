@@ -20,12 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mvlad_jax.data import synth_tables as T
-from mvlad_jax.data.synth import FACTS_FILE
-from mvlad_jax.data.synth_cameras import FULL_WIDTH, Camera, image_size, rig
-from mvlad_jax.data.synth_drive import KEYFRAME_STEPS
-from mvlad_jax.data.synth_render import ground_quads, prepare_cuboids, render, scene_cuboids
-from mvlad_jax.data.synth_world import Scene, build_scene
+from mvlad_jax.data.synth import tables as T
+from mvlad_jax.data.synth import (FACTS_FILE, FULL_WIDTH, KEYFRAME_STEPS, Camera, Scene, build_scene, ground_quads,
+                                  image_size, prepare_cuboids, render, rig, scene_cuboids)
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.fileio import read_json
 

@@ -91,7 +91,7 @@ def main(args: argparse.Namespace) -> int:
   from mvlad_jax.train.distributed import initialize_from_args
   initialize_from_args(args)  # before anything touches a JAX backend
 
-  from mvlad_jax.train.setup_data import ensure_data
+  from mvlad_jax.data.synth import ensure_data
 
   config = load_config(args.config, args.config_overrides)
   if not args.dry_run and not args.workdir:

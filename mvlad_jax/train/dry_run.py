@@ -70,7 +70,7 @@ def parameter_groups(abstract_state, model_state) -> tuple[dict, dict]:
 def data_counts(config: Config, quiet: bool) -> tuple[Config, dict | None, str | None]:
   """(config with usable data paths, sample_mix or None, why None)."""
   from mvlad_jax.train.cli import sample_mix, train_source
-  from mvlad_jax.train.setup_data import ensure_data
+  from mvlad_jax.data.synth import ensure_data
 
   data = config.data
   prepared = Path(data.prepared_dir) / f"{data.train_split}.store" if data.prepared_dir else None

@@ -4,9 +4,7 @@ pedestrian, a slow zone, a parked car) and the driving-score arithmetic against 
 import numpy as np
 import pytest
 
-from mvlad_jax.data import synth_road as road
-from mvlad_jax.data.synth_drive import SIM_DT, DriverParams, EgoPath, Track
-from mvlad_jax.data.synth_world import Scene
+from mvlad_jax.data.synth import SIM_DT, DriverParams, EgoPath, Scene, Track, road
 from mvlad_jax.drive import infractions as I
 
 STEPS = 200  # 10 s

@@ -10,7 +10,7 @@ import pytest
 from mvlad_jax.cli import main as mvlad
 from mvlad_jax.config import load_config
 from mvlad_jax.train import loop
-from mvlad_jax.train.setup_data import ensure_data
+from mvlad_jax.data.synth import ensure_data
 
 WORLD = ("data.synth_scenes=4", "train.stage=2", "train.epochs=3", "train.global_batch_size=4",
          "data.use_images=false", "vision.enabled=false")

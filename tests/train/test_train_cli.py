@@ -8,7 +8,7 @@ import pytest
 
 from mvlad_jax.cli import main as mvlad
 from mvlad_jax.config import load_config
-from mvlad_jax.train.setup_data import ensure_data
+from mvlad_jax.data.synth import ensure_data
 
 WORLD = ("--config.data.synth_scenes=4",)
 

@@ -15,8 +15,8 @@ import dataclasses
 import numpy as np
 from PIL import Image, ImageDraw
 
-from mvlad_jax.data import synth_road as road
-from mvlad_jax.data.synth_cameras import Camera, global_to_ego
+from mvlad_jax.data.synth import road
+from mvlad_jax.data.synth.cameras import Camera, global_to_ego
 
 SKY, GRASS = (150, 185, 220), (92, 118, 78)
 ROAD, SIDEWALK, WHITE, YELLOW = (72, 72, 76), (165, 163, 155), (235, 235, 230), (225, 190, 40)

@@ -12,30 +12,28 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
-import os
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
+from mvlad_jax.compile_cache import default_cache_root
 from mvlad_jax.config import Config
+from mvlad_jax.data.synth.generate import GENERATOR_VERSION, synthesize
 from mvlad_jax.errors import ConfigError
 
 SPLITS = ("train", "val")
 
 
 def cache_root(config: Config) -> Path:
+  """data.synth_cache_dir, else the project's cache folder (compile_cache.default_cache_root)."""
   if config.data.synth_cache_dir:
     return Path(config.data.synth_cache_dir).expanduser()
-  if os.environ.get("MVLAD_CACHE"):
-    return Path(os.environ["MVLAD_CACHE"]).expanduser()
-  return Path.home() / ".cache" / "mvlad_jax"
+  return default_cache_root()
 
 
 def synth_folder(config: Config) -> Path:
   """The cache folder of a config's world: named by version, scene count, seed and the generator's version."""
-  from mvlad_jax.data.synth import GENERATOR_VERSION
-
   d = config.data
   return cache_root(config) / (f"synth-{d.version.removeprefix('v1.0-')}-{d.synth_scenes}scenes-seed{d.synth_seed}"
                                f"-gen{GENERATOR_VERSION}")
@@ -91,7 +89,6 @@ def ensure_data(config: Config, *, quiet: bool = False) -> Config:
   version = data.version
   with _locked(folder):
     if not (world / version).is_dir():
-      from mvlad_jax.data.synth import synthesize
       _say(f"dataset missing: synthesising a {data.synth_scenes}-scene world into {world} (cached for next time)",
            quiet)
       synthesize(world, data.synth_scenes, data.synth_seed, name=version.removeprefix("v1.0-"), progress=not quiet)

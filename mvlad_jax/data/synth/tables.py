@@ -15,7 +15,7 @@ import io
 import numpy as np
 from PIL import Image, ImageDraw
 
-from mvlad_jax.data.synth_cameras import (LIDAR_ROTATION, LIDAR_TRANSLATION, Camera, global_to_ego, quaternion_matrix,
+from mvlad_jax.data.synth.cameras import (LIDAR_ROTATION, LIDAR_TRANSLATION, Camera, global_to_ego, quaternion_matrix,
                                           yaw_quaternion)
 
 ANNOTATION_RANGE = 50.0  # metres; nuScenes annotates objects within about 50 m

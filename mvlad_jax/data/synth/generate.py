@@ -21,13 +21,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mvlad_jax.data import synth_tables as T
-from mvlad_jax.data.synth_cameras import rig
-from mvlad_jax.data.synth_drive import KEYFRAME_STEPS
-from mvlad_jax.data.synth_render import ground_quads, prepare_cuboids, render, scene_cuboids
-from mvlad_jax.data.synth_road import LEFT_EDGE, RIGHT_EDGE
-from mvlad_jax.data.synth_text import ANSWERS, SeenObject, narration_and_reasoning, questions
-from mvlad_jax.data.synth_world import Scene, build_scene
+from mvlad_jax.data.synth import tables as T
+from mvlad_jax.data.synth.cameras import rig
+from mvlad_jax.data.synth.drive import KEYFRAME_STEPS
+from mvlad_jax.data.synth.render import ground_quads, prepare_cuboids, render, scene_cuboids
+from mvlad_jax.data.synth.road import LEFT_EDGE, RIGHT_EDGE
+from mvlad_jax.data.synth.text import ANSWERS, SeenObject, narration_and_reasoning, questions
+from mvlad_jax.data.synth.world import Scene, build_scene
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.fileio import atomic_directory
 

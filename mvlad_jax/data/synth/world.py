@@ -1,7 +1,7 @@
 """Scenarios of the synthetic world: each scene picks a theme whose cause is visible in the cameras before the ego
 reacts (a light turning red or green, a braking lead car, a crossing pedestrian, a blocked lane to pass, a curve or a
 junction turn), adds slow zones behind visible gates and traffic around it, and drives the ego through it
-(synth_drive). Roads bend gently now and then, and the driver's speed and lane keeping wander a little.
+(drive.py). Roads bend gently now and then, and the driver's speed and lane keeping wander a little.
 
 Everything is drawn from one ``numpy.random.Generator`` per scene, so a (seed, scene index) pair fixes the scene.
 """
@@ -12,8 +12,8 @@ import dataclasses
 
 import numpy as np
 
-from mvlad_jax.data import synth_road as road
-from mvlad_jax.data.synth_drive import EGO_FRONT, SIM_DT, DriverParams, EgoPath, Track, drive
+from mvlad_jax.data.synth import road
+from mvlad_jax.data.synth.drive import EGO_FRONT, SIM_DT, DriverParams, EgoPath, Track, drive
 from mvlad_jax.errors import ConfigError
 
 THEMES = ("light", "lead", "pedestrian", "curve", "turn", "lane_change")

@@ -12,7 +12,7 @@ import dataclasses
 
 import numpy as np
 
-from mvlad_jax.data.synth_road import CENTRE_LINE, LANE_WIDTH, Route
+from mvlad_jax.data.synth.road import CENTRE_LINE, LANE_WIDTH, Route
 
 SIM_DT = 0.05  # seconds per simulation step
 KEYFRAME_STEPS = 10  # 2 Hz keyframes
@@ -94,7 +94,7 @@ def _zone_speed(zones, s: float, desired: float, p: DriverParams) -> float:
 
 def drive(scene, p: DriverParams, steps: int, start_s: float, start_offset: float, start_speed: float,
           speed_factor: np.ndarray, lateral_wander: np.ndarray) -> EgoPath:
-  """Simulates the ego for ``steps`` steps through ``scene`` (a synth_world.Scene).
+  """Simulates the ego for ``steps`` steps through ``scene`` (a world.Scene).
 
   ``speed_factor`` [steps + 1] scales the desired speed and ``lateral_wander`` [steps + 1] (metres) shifts the lane
   target over time: the imperfect speed and lane keeping of a human driver.

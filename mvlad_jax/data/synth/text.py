@@ -9,7 +9,7 @@ import dataclasses
 
 import numpy as np
 
-from mvlad_jax.data.synth_drive import KEYFRAME_STEPS, SIM_DT
+from mvlad_jax.data.synth.drive import KEYFRAME_STEPS, SIM_DT
 
 HORIZON_STEPS = 6 * KEYFRAME_STEPS  # 3 s
 CATEGORIES = ("car", "truck", "bus", "pedestrian")

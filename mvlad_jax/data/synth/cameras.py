@@ -96,12 +96,3 @@ def global_to_ego(points: np.ndarray, ego_xy: np.ndarray, ego_yaw: float) -> np.
   rel = np.asarray(points, dtype=np.float64) - np.array([ego_xy[0], ego_xy[1], 0.0])
   return np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], axis=-1)
 
-
-def in_image(camera: Camera, points_ego: np.ndarray, min_depth: float = 1.0) -> np.ndarray:
-  """bool [...]: the ego-frame points project inside the camera's image, in front of it."""
-  cam = camera.ego_to_camera(points_ego)
-  depth = cam[..., 2]
-  uv = cam @ camera.intrinsic.T
-  with np.errstate(divide="ignore", invalid="ignore"):
-    u, v = uv[..., 0] / depth, uv[..., 1] / depth
-  return (depth > min_depth) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
