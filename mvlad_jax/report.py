@@ -74,9 +74,9 @@ def summary_line(metrics: Mapping[str, Any]) -> str:
 
 def loss_curves(path: str | Path, runs: Mapping[str, Sequence[Mapping[str, Any]]]) -> None:
   """Training loss against step, one line per run (stage 2 continues after stage 1 on the x axis)."""
-  from mvlad_jax.evaluate.plots import _pyplot
+  from mvlad_jax.evaluate.plots import pyplot
 
-  plt = _pyplot()
+  plt = pyplot()
   figure, axes = plt.subplots(figsize=(7, 4), dpi=100)
   offsets: dict[str, int] = {}
   for name, records in runs.items():

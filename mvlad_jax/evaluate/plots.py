@@ -30,7 +30,8 @@ class CameraCalibration:
   translation: np.ndarray  # float [3], camera position in the ego frame
 
 
-def _pyplot():
+def pyplot():
+  """matplotlib.pyplot on the Agg backend (files only, no display), imported on first use."""
   import matplotlib
   matplotlib.use("Agg", force=True)
   import matplotlib.pyplot as plt
@@ -62,7 +63,7 @@ def save_camera_plot(path: str | Path, image: np.ndarray, camera: CameraCalibrat
   Returns the drawn pixel coordinates per trajectory ({"predicted": float [k, 2], "ground_truth": ...}), only the
   points in front of the camera and inside the image.
   """
-  plt = _pyplot()
+  plt = pyplot()
   height, width = image.shape[:2]
   dpi = 100
   figure = plt.figure(figsize=(width / dpi, height / dpi), dpi=dpi)
@@ -93,7 +94,7 @@ def save_bev_plot(path: str | Path, predicted: np.ndarray, ground_truth: Optiona
                   past: Optional[np.ndarray] = None, agent_boxes: Optional[np.ndarray] = None,
                   extent: float = 30.0, title: str = "") -> None:
   """Bird's-eye view, forward up and left to the left: agents (boxes [m, 5]), the ego box, past, GT and prediction."""
-  plt = _pyplot()
+  plt = pyplot()
   figure, axes = plt.subplots(figsize=(6, 6), dpi=100)
 
   def view(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -126,7 +127,7 @@ def save_bev_plot(path: str | Path, predicted: np.ndarray, ground_truth: Optiona
 
 
 def _save(figure, path: str | Path, dpi: int) -> None:
-  plt = _pyplot()
+  plt = pyplot()
   try:
     with atomic_file(path) as f:
       figure.savefig(f, format="png", dpi=dpi)
