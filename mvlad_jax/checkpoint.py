@@ -28,6 +28,7 @@ from mvlad_jax.convert.safetensors_io import (DTYPES, TensorInfo, allocate, grou
                                               pwrite_all, read_header, read_tensor)
 from mvlad_jax.errors import CheckpointError, ConfigError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
+from mvlad_jax.tree_paths import nest
 
 CONFIG_FILE = "config.json"
 META_FILE = "checkpoint.json"
@@ -182,7 +183,7 @@ def restore_state(directory: Path, target: dict[str, Any]) -> dict[str, Any]:
   wanted = {"/".join(map(str, keys)): (keys, leaf) for keys, leaf in _leaves(target)}
   stored = open_state(directory)
   check_tree_matches(stored_shapes(stored), {path: leaf for path, (_, leaf) in wanted.items()}, str(directory))
-  return _nest([(keys, _read_into_sharding(stored[path], leaf)) for path, (keys, leaf) in wanted.items()])
+  return nest([(keys, _read_into_sharding(stored[path], leaf)) for path, (keys, leaf) in wanted.items()])
 
 
 @contextlib.contextmanager
@@ -258,7 +259,7 @@ def load_checkpoint(path: str | Path, *, mesh: jax.sharding.Mesh | None = None,
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     shardings = jax.tree.map(lambda _: device, params)
   else:
-    shardings = sharding.state_shardings(params, mesh, config.mesh.logical_axis_rules)
+    shardings = sharding.tree_shardings(params, mesh, config.mesh.logical_axis_rules)
   target = jax.tree.map(lambda v, s: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=s), nnx.to_pure_dict(params),
                         nnx.to_pure_dict(shardings))
   restored = restore_state(path / STATE_DIR, target)
@@ -276,16 +277,6 @@ def _leaves(tree: Any, keys: tuple = ()) -> list[tuple[tuple, Any]]:
       out += _leaves(tree[key], keys + (key,))
     return out
   return [(keys, tree)]
-
-
-def _nest(leaves: list[tuple[tuple, Any]]) -> dict[str, Any]:
-  tree: dict = {}
-  for keys, leaf in leaves:
-    node = tree
-    for key in keys[:-1]:
-      node = node.setdefault(key, {})
-    node[keys[-1]] = leaf
-  return tree
 
 
 def check_tree_matches(stored: dict[str, Any], wanted: dict[str, Any], where: str) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import math
 import threading
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import jax
 import numpy as np
@@ -65,21 +65,34 @@ def logical_to_spec(logical_axes: Sequence[str | None], rules: Sequence[tuple[st
   return PartitionSpec(*spec)
 
 
-def named_sharding(mesh: Mesh, logical_axes: Sequence[str | None], rules) -> NamedSharding:
-  return NamedSharding(mesh, logical_to_spec(logical_axes, rules))
+def variable_axes(variable: nnx.Variable) -> tuple[str | None, ...] | None:
+  """The logical axis names a Variable was annotated with (None when it has none)."""
+  metadata = variable.get_metadata() if hasattr(variable, "get_metadata") else {}
+  names = metadata.get("out_sharding") or metadata.get("sharding_names") or metadata.get("sharding")
+  return tuple(names) if names else None
 
 
-def state_shardings(state: nnx.State, mesh: Mesh, rules) -> nnx.State:
-  """NamedShardings for an nnx State from each Variable's ``out_sharding`` metadata (replicated if none)."""
+def tree_shardings(tree: Any, mesh: Mesh, rules) -> Any:
+  """NamedShardings for every leaf of a tree holding nnx Variables (by their axis names) and plain arrays
+  (replicated). Variables become one NamedSharding each, a valid prefix for jit's in/out_shardings."""
 
-  def one(variable):
-    names = variable.get_metadata().get("out_sharding")  # flax 0.12 key (sharding_names is deprecated)
-    value = variable.get_value() if hasattr(variable, "get_value") else variable.value
-    if not names or len(names) != np.ndim(value):
-      return NamedSharding(mesh, PartitionSpec())
-    return NamedSharding(mesh, logical_to_spec(names, rules, np.shape(value), mesh))
+  def one(leaf):
+    if isinstance(leaf, nnx.Variable):
+      names = variable_axes(leaf)
+      value = leaf.get_value() if hasattr(leaf, "get_value") else leaf.value
+      if names and len(names) == np.ndim(value):
+        return NamedSharding(mesh, logical_to_spec(names, rules, np.shape(value), mesh))
+    return NamedSharding(mesh, PartitionSpec())
 
-  return jax.tree.map(one, state, is_leaf=lambda x: isinstance(x, nnx.Variable))
+  return jax.tree.map(one, tree, is_leaf=lambda x: isinstance(x, nnx.Variable))
+
+
+def sharding_context():
+  """Builds variables without eager sharding when no mesh is active (tests, conversion on one host); under
+  ``activate`` they are sharded at creation."""
+  if jax.sharding.get_abstract_mesh().empty:
+    return nnx.use_eager_sharding(False)
+  return contextlib.nullcontext()
 
 
 _activation_context = threading.local()  # (mesh, rules) for constrain_batch, set by ``activations``

@@ -20,7 +20,6 @@ action rows are initialised from.
 
 from __future__ import annotations
 
-import contextlib
 import json
 from pathlib import Path
 from typing import Any
@@ -33,16 +32,11 @@ from flax import nnx
 from mvlad_jax.actions.codebook import read_npz
 from mvlad_jax.errors import DataError
 from mvlad_jax.fileio import atomic_file
+from mvlad_jax.sharding import sharding_context
 
 
 def _param(value: jax.Array, axes: tuple[str | None, ...]) -> nnx.Param:
   return nnx.Param(value, out_sharding=axes)
-
-
-def _sharding_context():
-  if jax.sharding.get_abstract_mesh().empty:
-    return nnx.use_eager_sharding(False)
-  return contextlib.nullcontext()
 
 
 class ActionEmbeddingModel(nnx.Module):
@@ -50,7 +44,7 @@ class ActionEmbeddingModel(nnx.Module):
 
   def __init__(self, num_codes: int, dim: int, *, model_dim: int | None = None, hidden: int = 128,
                rngs: nnx.Rngs):
-    with _sharding_context():
+    with sharding_context():
       self.embeddings = _param(0.02 * jax.random.normal(rngs.params(), (num_codes, dim)), ("action_vocab", "embed"))
       out_dim = dim if model_dim is None else model_dim
       if out_dim != dim:

@@ -15,7 +15,8 @@ Parameter paths (the conversion table in mvlad_jax/convert/mapping.py names them
   layers/ff_out/kernel [layers, mlp, embed], final_norm/scale [embed], lm_head [embed, vocab], extra_head
   [embed, extra_vocab]. LoRA factors sit beside a kernel as lora_a / lora_b.
 
-Deviation from interfaces.md item 1: the base embedding parameter is ``text_embed`` (``embed`` is the method).
+The base embedding parameter is ``text_embed`` (HF LLaDA: ``model.transformer.wte``, LLaDA-V: ``model.embed_tokens``;
+../shared/reference/llada.md), not ``embed``, which is the method.
 """
 
 from __future__ import annotations
@@ -29,13 +30,10 @@ from flax import nnx
 from mvlad_jax.config import LLaDAConfig, LoRAConfig
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.attention import attention
-from mvlad_jax.models.lora import Projection, check_lora_config, merge_lora, sharding_context
+from mvlad_jax.models.compute import REMAT_POLICIES, check_remat, dtype_of
+from mvlad_jax.models.lora import Projection, check_lora_config, merge_lora
+from mvlad_jax.sharding import sharding_context
 
-REMAT_POLICIES = {
-    "full": jax.checkpoint_policies.nothing_saveable,
-    "dots_saveable": jax.checkpoint_policies.dots_saveable,
-    "dots_with_no_batch_dims_saveable": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
-}
 _LAYERS = {nnx.PARTITION_NAME: "layers"}
 
 
@@ -45,13 +43,6 @@ class KVCache(NamedTuple):
   keys: jax.Array  # compute dtype [layers, batch, prefix, kv_heads, head_dim]
   values: jax.Array  # compute dtype [layers, batch, prefix, kv_heads, head_dim]
   mask: jax.Array  # bool [batch, prefix]
-
-
-def dtype_of(name: str, key: str):
-  try:
-    return jnp.dtype(name)
-  except TypeError:
-    raise ConfigError(f"{key}: unknown dtype {name!r}") from None
 
 
 class RMSNorm(nnx.Module):
@@ -148,8 +139,7 @@ class LLaDA(nnx.Module):
                         f"{config.num_kv_heads} must divide evenly with an even head_dim")
     if config.attention not in ("xla", "cudnn"):
       raise ConfigError(f"model.attention: unknown kind {config.attention!r} (xla | cudnn)")
-    if config.remat not in REMAT_POLICIES and config.remat != "none":
-      raise ConfigError(f"model.remat: unknown policy {config.remat!r} (none | {' | '.join(REMAT_POLICIES)})")
+    check_remat(config.remat, "model.remat")
     self.config = config
     param_dtype = dtype_of(config.param_dtype, "model.param_dtype")
     self.compute_dtype = dtype_of(config.compute_dtype, "model.compute_dtype")

@@ -9,7 +9,6 @@ every variable has an extra leading "layers" axis; ``merge`` handles any number 
 
 from __future__ import annotations
 
-import contextlib
 import math
 from typing import Sequence
 
@@ -19,7 +18,7 @@ from flax import nnx
 
 from mvlad_jax.config import LoRAConfig
 from mvlad_jax.errors import ConfigError
-from mvlad_jax.sharding import constrain_batch
+from mvlad_jax.sharding import constrain_batch, sharding_context
 
 # Names a LoRAConfig.targets entry may take (the backbone's projections, LLaDA's own names).
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out")
@@ -29,13 +28,6 @@ EMBED_AXES = ("embed", "vision_embed")
 
 # What TrainConfig.trainable may name, besides LoRA (always trainable when enabled).
 TRAINABLE_GROUPS = ("action_rows", "backbone", "vision", "projector", "camera_embed", "ego_encoder")
-
-
-def sharding_context():
-  """Builds variables without eager sharding when no mesh is active (tests, conversion on one host)."""
-  if jax.sharding.get_abstract_mesh().empty:
-    return nnx.use_eager_sharding(False)
-  return contextlib.nullcontext()
 
 
 def rank_axis(other_names: Sequence[str]) -> str:

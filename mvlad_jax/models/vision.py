@@ -24,7 +24,6 @@ float32; both modules return float32. Every parameter carries logical axis names
 
 from __future__ import annotations
 
-import contextlib
 import math
 from typing import Any, Sequence
 
@@ -34,34 +33,15 @@ from flax import nnx
 
 from mvlad_jax.config import VisionConfig
 from mvlad_jax.errors import ConfigError, DataError
-from mvlad_jax.sharding import constrain_batch
 from mvlad_jax.models.attention import attention
-
-_REMAT_POLICIES = {
-    "full": None,
-    "dots_saveable": jax.checkpoint_policies.dots_saveable,
-    "dots_with_no_batch_dims_saveable": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
-}
-
-
-def _dtype(name: str, field: str) -> jnp.dtype:
-  try:
-    return jnp.dtype(name)
-  except TypeError:
-    raise ConfigError(f"vision.{field}: unknown dtype {name!r}") from None
-
-
-def _sharding_context():
-  """Eager sharding only when a mesh is active (without one: tests, conversion on one host)."""
-  if jax.sharding.get_abstract_mesh().empty:
-    return nnx.use_eager_sharding(False)
-  return contextlib.nullcontext()
+from mvlad_jax.models.compute import REMAT_POLICIES, check_remat, dtype_of
+from mvlad_jax.sharding import constrain_batch, sharding_context
 
 
 def _param(rngs: nnx.Rngs | None, init, shape: Sequence[int], axes: Sequence[str | None], dtype) -> nnx.Param:
   """A parameter of ``shape`` from ``init(key, shape, dtype)`` annotated with logical ``axes``."""
   value = init(rngs.params() if rngs is not None else None, tuple(shape), dtype)
-  with _sharding_context():
+  with sharding_context():
     return nnx.Param(value, out_sharding=tuple(axes))
 
 
@@ -101,10 +81,9 @@ def validate_vision_config(config: VisionConfig) -> None:
         f"vision.feature_layer {config.feature_layer} must be -1 or in 1..vision.num_layers ({config.num_layers})")
   if config.pool < 1:
     raise ConfigError(f"vision.pool must be >= 1, got {config.pool}")
-  if config.remat not in ("none", *_REMAT_POLICIES):
-    raise ConfigError(f"vision.remat {config.remat!r} is not one of none, {', '.join(_REMAT_POLICIES)}")
-  _dtype(config.param_dtype, "param_dtype")
-  _dtype(config.compute_dtype, "compute_dtype")
+  check_remat(config.remat, "vision.remat")
+  dtype_of(config.param_dtype, "vision.param_dtype")
+  dtype_of(config.compute_dtype, "vision.compute_dtype")
 
 
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> jax.Array:
@@ -150,7 +129,7 @@ class EncoderLayers(nnx.Module):
 
   def __init__(self, config: VisionConfig, *, rngs: nnx.Rngs):
     d, f, stack = config.hidden_size, config.intermediate_size, (config.num_layers,)
-    dtype = _dtype(config.param_dtype, "param_dtype")
+    dtype = dtype_of(config.param_dtype, "vision.param_dtype")
     self.norm1 = LayerNorm(d, stack=stack, dtype=dtype)
     self.query = Dense(d, d, ("vision_embed", "vision_heads"), stack=stack, dtype=dtype, rngs=rngs)
     self.key = Dense(d, d, ("vision_embed", "vision_heads"), stack=stack, dtype=dtype, rngs=rngs)
@@ -161,7 +140,7 @@ class EncoderLayers(nnx.Module):
     self.fc2 = Dense(f, d, ("vision_mlp", "vision_embed"), stack=stack, dtype=dtype, rngs=rngs)
     self.num_heads = config.num_heads
     self.eps = config.layer_norm_eps
-    self.compute_dtype = _dtype(config.compute_dtype, "compute_dtype")
+    self.compute_dtype = dtype_of(config.compute_dtype, "vision.compute_dtype")
     self.remat = config.remat
 
   def __call__(self, x: jax.Array, num_layers: int) -> jax.Array:
@@ -172,7 +151,7 @@ class EncoderLayers(nnx.Module):
       return encoder_block(layer_weights, h, self.num_heads, self.eps, self.compute_dtype), None
 
     if self.remat != "none":
-      body = jax.checkpoint(body, policy=_REMAT_POLICIES[self.remat])
+      body = jax.checkpoint(body, policy=REMAT_POLICIES[self.remat])
     x, _ = jax.lax.scan(body, x, weights)
     return x
 
@@ -199,7 +178,7 @@ class SiglipVisionTower(nnx.Module):
     validate_vision_config(config)
     self.config = config
     p, c, d = config.patch_size, config.num_channels, config.hidden_size
-    dtype = _dtype(config.param_dtype, "param_dtype")
+    dtype = dtype_of(config.param_dtype, "vision.param_dtype")
     # kernel [patch, patch, channels, hidden] = torch conv weight [hidden, channels, patch, patch] transposed.
     self.patch_kernel = _param(rngs, _normal(1.0 / math.sqrt(p * p * c)), (p, p, c, d),
                                (None, None, None, "vision_embed"), dtype)
@@ -219,7 +198,7 @@ class SiglipVisionTower(nnx.Module):
   def __call__(self, pixels: jax.Array) -> jax.Array:
     self.check_pixels(pixels)
     cfg = self.config
-    compute_dtype = _dtype(cfg.compute_dtype, "compute_dtype")
+    compute_dtype = dtype_of(cfg.compute_dtype, "vision.compute_dtype")
     b, p, g = pixels.shape[0], cfg.patch_size, grid_size(cfg)
     patches = pixels[:, :g * p, :g * p, :].reshape(b, g, p, g, p, cfg.num_channels)  # [b, gy, py, gx, px, c]
     x = jnp.einsum("bypxqc,pqcd->byxd", patches.astype(compute_dtype), self.patch_kernel[...].astype(compute_dtype),
@@ -256,11 +235,11 @@ class Projector(nnx.Module):
   """mlp2x_gelu: Linear(hidden -> projector_hidden), exact GELU, Linear(-> d_model); LLaDA-V's mm_projector.{0,2}."""
 
   def __init__(self, config: VisionConfig, d_model: int, *, rngs: nnx.Rngs):
-    dtype = _dtype(config.param_dtype, "param_dtype")
+    dtype = dtype_of(config.param_dtype, "vision.param_dtype")
     h = config.projector_hidden_size
     self.fc1 = Dense(config.hidden_size, h, ("vision_embed", "vision_mlp"), dtype=dtype, rngs=rngs)
     self.fc2 = Dense(h, d_model, ("vision_mlp", "embed"), dtype=dtype, rngs=rngs)
-    self.compute_dtype = _dtype(config.compute_dtype, "compute_dtype")
+    self.compute_dtype = dtype_of(config.compute_dtype, "vision.compute_dtype")
 
   def __call__(self, x: jax.Array) -> jax.Array:
     """x [..., hidden] -> float32 [..., d_model]."""
@@ -282,7 +261,7 @@ class MultiCameraEncoder(nnx.Module):
     self.tower = SiglipVisionTower(config, rngs=rngs)
     self.projector = Projector(config, d_model, rngs=rngs)
     self.camera_embed = _param(rngs, _normal(0.02), (len(config.cameras), d_model), ("cameras", "embed"),
-                               _dtype(config.param_dtype, "param_dtype"))
+                               dtype_of(config.param_dtype, "vision.param_dtype"))
 
   @property
   def num_tokens(self) -> int:

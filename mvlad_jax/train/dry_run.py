@@ -34,8 +34,7 @@ def parameter_groups(abstract_state, model_state) -> tuple[dict, dict]:
   import jax
   import optax
 
-  def name(path) -> str:
-    return "/".join(str(getattr(k, "key", getattr(k, "name", k))) for k in path)
+  from mvlad_jax.tree_paths import flatten
 
   def group(path: str) -> str:
     if "lora_a" in path or "lora_b" in path:
@@ -45,14 +44,13 @@ def parameter_groups(abstract_state, model_state) -> tuple[dict, dict]:
         return label
     return "vision" if path.startswith("vision") else "backbone"
 
-  declared = {name(p): str(x.dtype) for p, x in jax.tree_util.tree_flatten_with_path(model_state)[0]}
+  declared = {key: str(x.dtype) for key, x in flatten(model_state).items()}
   adam = [s for s in jax.tree.leaves(abstract_state.opt_state, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
           if isinstance(s, optax.ScaleByAdamState)]
-  moments = {name(p): str(x.dtype) for p, x in jax.tree_util.tree_flatten_with_path(adam[0].mu)[0]} if adam else {}
+  moments = {key: str(x.dtype) for key, x in flatten(adam[0].mu).items()} if adam else {}
   out: tuple[dict, dict] = ({}, {})
   for index, part in enumerate((abstract_state.params, abstract_state.frozen)):
-    for path, leaf in jax.tree_util.tree_flatten_with_path(part)[0]:
-      key = name(path)
+    for key, leaf in flatten(part).items():
       entry = out[index].setdefault(group(key), {"params": 0, "param_dtype": set(), "moment_dtype": set(),
                                                   "declared_dtype": set()})
       entry["params"] += int(np.prod(leaf.shape))

@@ -19,23 +19,15 @@ from flax import nnx
 from mvlad_jax.errors import CheckpointError, ConfigError
 from mvlad_jax.train.checkpoint import RunCheckpoints
 from mvlad_jax.train.state import TrainState
-
-
-def _path_name(path: tuple) -> str:
-  return "/".join(str(getattr(k, "key", getattr(k, "name", k))) for k in path)
-
-
-def _flat(tree: Any, prefix: str = "") -> dict[str, jax.Array]:
-  return {prefix + _path_name(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+from mvlad_jax.tree_paths import flatten, map_named
 
 
 def _overlay(tree: Any, source: dict[str, jax.Array], where: str) -> tuple[Any, int]:
   """``tree`` with every leaf whose path is in ``source`` replaced (cast + placed in the leaf's sharding)."""
   count = 0
 
-  def one(path, leaf):
+  def one(name, leaf):
     nonlocal count
-    name = _path_name(path)
     if name not in source:
       return leaf
     value = source[name]
@@ -45,7 +37,7 @@ def _overlay(tree: Any, source: dict[str, jax.Array], where: str) -> tuple[Any, 
     count += 1
     return jax.device_put(value.astype(leaf.dtype), leaf.sharding)
 
-  return jax.tree_util.tree_map_with_path(one, tree), count
+  return map_named(one, tree), count
 
 
 def _from_workdir(path: Path, abstract: TrainState) -> dict[str, jax.Array]:
@@ -57,7 +49,7 @@ def _from_workdir(path: Path, abstract: TrainState) -> dict[str, jax.Array]:
     restored, _, _ = checkpoints.restore(step, abstract)
   finally:
     checkpoints.close()
-  return {**_flat(restored.params), **_flat(restored.frozen)}
+  return {**flatten(restored.params), **flatten(restored.frozen)}
 
 
 def _from_model_checkpoint(path: Path, mesh) -> dict[str, jax.Array]:
@@ -65,7 +57,7 @@ def _from_model_checkpoint(path: Path, mesh) -> dict[str, jax.Array]:
   _, kind = read_meta(path)
   _, model = load_checkpoint(path, mesh=mesh)
   prefix = "backbone/" if kind == "llada" else ""
-  return _flat(nnx.to_pure_dict(nnx.state(model, nnx.Param)), prefix)
+  return flatten(nnx.to_pure_dict(nnx.state(model, nnx.Param)), prefix)
 
 
 def init_from(source: str, fresh: TrainState, abstract: TrainState, tx: optax.GradientTransformation, mesh

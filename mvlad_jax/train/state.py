@@ -23,7 +23,8 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mvlad_jax.errors import ConfigError
-from mvlad_jax.sharding import activate, logical_to_spec
+from mvlad_jax.sharding import activate, tree_shardings
+from mvlad_jax.tree_paths import flatten, map_named
 
 
 @flax.struct.dataclass
@@ -62,28 +63,6 @@ def to_master(params: Any) -> Any:
 def to_declared(params: Any, declared: Any) -> Any:
   """Master copies cast back to the dtypes the model declares (``declared``: the same tree, arrays or structs)."""
   return jax.tree.map(lambda x, d: x.astype(d.dtype) if x.dtype != d.dtype else x, params, declared)
-
-
-def variable_axes(variable: nnx.Variable) -> tuple[str | None, ...] | None:
-  """The logical axis names a Variable was annotated with (None when it has none)."""
-  metadata = variable.get_metadata() if hasattr(variable, "get_metadata") else {}
-  names = metadata.get("out_sharding") or metadata.get("sharding_names") or metadata.get("sharding")
-  return tuple(names) if names else None
-
-
-def tree_shardings(tree: Any, mesh: Mesh, rules) -> Any:
-  """NamedShardings for every leaf of a tree holding nnx Variables (by their axis names) and plain arrays
-  (replicated). Variables become one NamedSharding each, a valid prefix for jit's in/out_shardings."""
-
-  def one(leaf):
-    if isinstance(leaf, nnx.Variable):
-      names = variable_axes(leaf)
-      value = leaf.get_value() if hasattr(leaf, "get_value") else leaf.value
-      if names and len(names) == np.ndim(value):
-        return NamedSharding(mesh, logical_to_spec(names, rules, np.shape(value), mesh))
-    return NamedSharding(mesh, PartitionSpec())
-
-  return jax.tree.map(one, tree, is_leaf=lambda x: isinstance(x, nnx.Variable))
 
 
 def with_shardings(abstract: Any, shardings: Any) -> Any:
@@ -142,11 +121,7 @@ def init_train_state(model_factory, trainable, tx: optax.GradientTransformation,
 
 def _named_leaves(state: TrainState) -> dict[str, tuple[str, Any]]:
   """'backbone/extra_embed' -> ('params' | 'frozen', array) for every parameter of the state."""
-  out = {}
-  for part in ("params", "frozen"):
-    for path, leaf in jax.tree_util.tree_flatten_with_path(getattr(state, part))[0]:
-      out["/".join(str(getattr(k, "key", getattr(k, "name", k))) for k in path)] = (part, leaf)
-  return out
+  return {name: (part, leaf) for part in ("params", "frozen") for name, leaf in flatten(getattr(state, part)).items()}
 
 
 ACTION_ROWS = {"backbone/extra_embed": "backbone/text_embed", "backbone/extra_head": "backbone/lm_head"}
@@ -184,10 +159,7 @@ def overlay_action_embeddings(config, state: TrainState, fresh: dict[str, Any] |
     replaced[part][name] = jax.device_put(jnp.asarray(table, leaf.dtype), leaf.sharding)
 
   def swap(part):
-    def one(path, leaf):
-      name = "/".join(str(getattr(k, "key", getattr(k, "name", k))) for k in path)
-      return replaced[part].get(name, leaf)
-    return jax.tree_util.tree_map_with_path(one, getattr(state, part))
+    return map_named(lambda name, leaf: replaced[part].get(name, leaf), getattr(state, part))
 
   return state.replace(params=swap("params"), frozen=swap("frozen"))
 

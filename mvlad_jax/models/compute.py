@@ -1,0 +1,33 @@
+"""What both towers (LLaDA, SigLIP) read from their config the same way: dtypes by name and remat policies.
+
+``remat`` names a ``jax.checkpoint`` policy for the scanned layer: "full" saves nothing (everything is recomputed
+in the backward pass), "dots_saveable" / "dots_with_no_batch_dims_saveable" keep matmul outputs, "none" runs the
+layer without checkpointing.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mvlad_jax.errors import ConfigError
+
+REMAT_POLICIES = {
+    "full": jax.checkpoint_policies.nothing_saveable,
+    "dots_saveable": jax.checkpoint_policies.dots_saveable,
+    "dots_with_no_batch_dims_saveable": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+}
+
+
+def dtype_of(name: str, key: str) -> jnp.dtype:
+  """The dtype called ``name`` (e.g. "bfloat16"); a ConfigError naming the config ``key`` if there is none."""
+  try:
+    return jnp.dtype(name)
+  except TypeError:
+    raise ConfigError(f"{key}: unknown dtype {name!r}") from None
+
+
+def check_remat(name: str, key: str) -> None:
+  """Raises ConfigError unless ``name`` is "none" or a key of REMAT_POLICIES."""
+  if name != "none" and name not in REMAT_POLICIES:
+    raise ConfigError(f"{key}: unknown policy {name!r} (none | {' | '.join(REMAT_POLICIES)})")
