@@ -9,7 +9,7 @@ bus or a past pose before the scene start is 0, never a silent 0.0 that reads as
   h = dropout(h, data.ego_dropout)   training only: the train step passes batch["ego_dropout_key"]
   e = W2 h + b2 -> [b, k, d]         W2 [H, k d]  logical axes ("ego_hidden", "embed")
 
-Its parameters live under ``ego_encoder`` (their own trainable group, mvlad_jax.models.lora.trainable_filter) and are
+Its parameters live under ``ego_encoder`` (their own trainable group, mvlad_jax.train.optimizer.groups_filter) and are
 saved and restored with the rest of the MVLAD checkpoint. What F holds is the data's business (sequences.ego_vector
 for prepared keyframes; benchmarks/real_trajectories.py for LightEMMA): the encoder only sees already-scaled numbers.
 """

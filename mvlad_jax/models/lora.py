@@ -1,4 +1,4 @@
-"""Projections with optional low-rank adapters (LoRA), the LoRA parameter type, merging, and the trainable filter.
+"""Projections with optional low-rank adapters (LoRA), the LoRA parameter type and merging.
 
 A ``Projection`` is ``y = x @ kernel + (alpha / rank) * (x @ lora_a) @ lora_b`` with a kernel of shape
 ``[*in_shape, *out_shape]`` (e.g. q_proj ``[embed, heads, head_dim]``), contracted over the ``in_shape`` dims of x.
@@ -25,9 +25,6 @@ LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", 
 
 # Logical axes that MeshConfig shards over "fsdp" (the model width of the backbone and of the vision tower).
 EMBED_AXES = ("embed", "vision_embed")
-
-# What TrainConfig.trainable may name, besides LoRA (always trainable when enabled).
-TRAINABLE_GROUPS = ("action_rows", "backbone", "vision", "projector", "camera_embed", "ego_encoder")
 
 
 def rank_axis(other_names: Sequence[str]) -> str:
@@ -152,35 +149,3 @@ def merge_lora(model: nnx.Module) -> nnx.Module:
     if isinstance(node, Projection):
       node.merge()
   return model
-
-
-def trainable_filter(trainable: Sequence[str], lora: LoRAConfig | None = None) -> nnx.filterlib.Filter:
-  """The nnx filter of the parameters the optimiser updates.
-
-  LoRA factors train whenever ``lora.enabled``. ``trainable`` (TrainConfig.trainable) adds groups:
-    action_rows   the extra vocabulary rows (``extra_embed``, ``extra_head``);
-    backbone      every parameter outside the ``vision`` and ``ego_encoder`` subtrees (the whole LLaDA, extra rows
-                  included);
-    ego_encoder   the numeric ego-state encoder (models/ego_encoder.py, data.ego_state="embed");
-    vision        the vision subtree except its projector and camera embedding;
-    projector     anything under a ``projector`` path; camera_embed: the ``camera_embed`` parameter.
-  """
-  unknown = [g for g in trainable if g not in TRAINABLE_GROUPS]
-  if unknown:
-    raise ConfigError(f"train.trainable: unknown group(s) {unknown} (known: {', '.join(TRAINABLE_GROUPS)})")
-  vision = nnx.PathContains("vision")
-  head_parts = nnx.Any(nnx.PathContains("projector"), nnx.PathContains("camera_embed"))
-  groups = {
-      "action_rows": nnx.Any(nnx.PathContains("extra_embed"), nnx.PathContains("extra_head")),
-      "backbone": nnx.Not(nnx.Any(vision, nnx.PathContains("ego_encoder"))),
-      "vision": nnx.All(vision, nnx.Not(head_parts)),
-      "projector": nnx.PathContains("projector"),
-      "camera_embed": nnx.PathContains("camera_embed"),
-      "ego_encoder": nnx.PathContains("ego_encoder"),
-  }
-  selected = [groups[g] for g in trainable]
-  if lora is None or lora.enabled:
-    selected.append(nnx.OfType(LoRAParam))
-  if not selected:
-    return nnx.Nothing
-  return nnx.All(nnx.Param, nnx.Any(*selected))

@@ -12,7 +12,8 @@ from flax import nnx
 from mvlad_jax.config import LLaDAConfig, LoRAConfig
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.llada import LLaDA
-from mvlad_jax.models.lora import LoRAParam, Projection, trainable_filter
+from mvlad_jax.models.lora import LoRAParam, Projection
+from mvlad_jax.train.optimizer import groups_filter as trainable_filter
 
 TINY = LLaDAConfig(vocab_size=64, d_model=32, num_layers=2, num_heads=4, num_kv_heads=4, mlp_hidden_size=48,
                    extra_vocab_size=4, param_dtype="float32", compute_dtype="float32", remat="none")
