@@ -82,22 +82,6 @@ def validate_camera_config(cameras: Sequence[str]) -> None:
     raise ConfigError(f"vision.cameras {', '.join(cameras)} is out of the fixed order {', '.join(NUSCENES_CAMERAS)}")
 
 
-def check_camera_order(names: Sequence[str], cameras: Sequence[str], where: str = "sample") -> None:
-  """Raises DataError unless the camera ``names`` given for ``where`` are exactly ``cameras`` in that order."""
-  names = list(names)
-  for name in cameras:
-    if name not in names:
-      raise DataError(f"{where}: missing camera {name} (expected {', '.join(cameras)})")
-  extra = [n for n in names if n not in cameras]
-  if extra:
-    raise DataError(f"{where}: unexpected camera {extra[0]} (expected {', '.join(cameras)})")
-  if len(names) != len(cameras):
-    raise DataError(f"{where}: a camera appears twice in {', '.join(names)}")
-  for position, (got, want) in enumerate(zip(names, cameras)):
-    if got != want:
-      raise DataError(f"{where}: camera {got} out of order at position {position} (expected {', '.join(cameras)})")
-
-
 def stack_cameras(images: Mapping[str, np.ndarray], cameras: Sequence[str], size: int,
                   where: str = "sample") -> np.ndarray:
   """Per-camera uint8 images {name: [h, w, 3]} -> uint8 [len(cameras), size, size, 3] in ``cameras`` order.

@@ -1,13 +1,12 @@
 """Nu-X narration + reasoning (Hint-AD): ``Nu_X_{train,val}.json`` = {sample_token: {"narration", "reasoning"}}.
 
 The training target in the reasoning slot is ``"Narration: <narration> Reasoning: <reasoning>"`` (each part ends with
-sentence punctuation); ``split_target`` inverts it for the caption metrics, which score narration and reasoning
-separately.
+sentence punctuation); mvlad_jax.evaluate.captions.split_explanation inverts it for the caption metrics, which score
+narration and reasoning separately.
 """
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 from mvlad_jax.errors import DataError
@@ -37,17 +36,6 @@ def _sentence(text: str) -> str:
 def target_text(narration: str, reasoning: str) -> str:
   """The reasoning-slot target of a Nu-X sample."""
   return f"Narration: {_sentence(narration)} Reasoning: {_sentence(reasoning)}"
-
-
-_TARGET = re.compile(r"^\s*Narration:\s*(.*?)\s*Reasoning:\s*(.*?)\s*$", re.S)
-
-
-def split_target(text: str) -> tuple[str, str]:
-  """(narration, reasoning) of a decoded target; text without the markers is all narration, no reasoning."""
-  match = _TARGET.match(text)
-  if match is None:
-    return text.replace("Narration:", "").strip(), ""
-  return match.group(1), match.group(2)
 
 
 def load_nux(path: str | Path) -> dict[str, tuple[str, str]]:

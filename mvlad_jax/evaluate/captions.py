@@ -28,11 +28,6 @@ _EXPLANATION = re.compile(r"^\s*narration\s*:\s*(?P<narration>.*?)\s*(?:reasonin
                           re.IGNORECASE | re.DOTALL)
 
 
-def format_explanation(narration: str, reasoning: str) -> str:
-  """The Nu-X target text: "Narration: ... Reasoning: ..."."""
-  return f"Narration: {narration.strip()} Reasoning: {reasoning.strip()}"
-
-
 def joined_explanation(narration: str, reasoning: str) -> str:
   """The whole explanation as one caption (what the combined Nu-X score compares): narration, space, reasoning."""
   return " ".join(part.strip() for part in (narration, reasoning) if part.strip())

@@ -9,6 +9,7 @@ from mvlad_jax.actions.codebook import Codebook
 from mvlad_jax.data.sequences import CodebookEncoder, SequenceBuilder, SequenceLayout, instruction_text
 from mvlad_jax.data.tokenizer import load_tokenizer
 from mvlad_jax.errors import DataError
+from mvlad_jax.evaluate import captions
 
 TINY = load_config("configs/tiny.py")
 
@@ -114,7 +115,7 @@ def test_invalid_future_steps_hold_the_mask_token_and_bad_codes_error(tokenizer)
 def test_nux_target_round_trip():
   text = nux.target_text(" the ego car  stops", "the light is red.")
   assert text == "Narration: the ego car stops. Reasoning: the light is red."
-  assert nux.split_target(text) == ("the ego car stops.", "the light is red.")
+  assert captions.split_explanation(text) == ("the ego car stops.", "the light is red.")
 
 
 def test_tokenizer_ids_are_checked_against_the_model_config(tiny_tokenizer_dir):

@@ -9,6 +9,7 @@ import json
 
 import pytest
 
+from mvlad_jax.data import nux
 from mvlad_jax.errors import DataError
 from mvlad_jax.evaluate import captions
 
@@ -118,7 +119,7 @@ def test_split_explanation_and_mismatched_ids():
   assert captions.split_explanation("only text") == ("only text", "")
   assert captions.split_explanation("Narration: a b") == ("a b", "")
   assert captions.split_explanation("stuff Reasoning: r") == ("stuff", "r")
-  text = captions.format_explanation(" the car stops. ", "red light.")
+  text = nux.target_text(" the car stops. ", "red light.")
   assert text == "Narration: the car stops. Reasoning: red light."
   assert captions.split_explanation(text) == ("the car stops.", "red light.")
   with pytest.raises(DataError, match="no candidate for 'b'"):

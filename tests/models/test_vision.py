@@ -239,14 +239,6 @@ def test_load_image_errors(tmp_path):
 
 def test_camera_order_helpers():
   cams = image_lib.NUSCENES_CAMERAS
-  image_lib.check_camera_order(cams, cams)
-  with pytest.raises(DataError, match="missing camera CAM_BACK"):
-    image_lib.check_camera_order([c for c in cams if c != "CAM_BACK"], cams, "sample 7")
-  swapped = (cams[1], cams[0]) + cams[2:]
-  with pytest.raises(DataError, match="CAM_FRONT_RIGHT out of order at position 0"):
-    image_lib.check_camera_order(swapped, cams)
-  with pytest.raises(DataError, match="unexpected camera CAM_BACK"):
-    image_lib.check_camera_order(("CAM_FRONT", "CAM_BACK"), ("CAM_FRONT",))
   rng = np.random.default_rng(0)
   per_camera = {c: rng.integers(0, 256, (20, 30, 3), dtype=np.uint8) for c in reversed(cams)}
   stacked = image_lib.stack_cameras(per_camera, cams, 16)
@@ -255,5 +247,8 @@ def test_camera_order_helpers():
   del per_camera["CAM_BACK_LEFT"]
   with pytest.raises(DataError, match="missing camera CAM_BACK_LEFT"):
     image_lib.stack_cameras(per_camera, cams, 16)
+  with pytest.raises(DataError, match="unexpected camera CAM_BACK"):
+    image_lib.stack_cameras({"CAM_FRONT": per_camera["CAM_FRONT"], "CAM_BACK": per_camera["CAM_BACK"]},
+                            ("CAM_FRONT",), 16)
   with pytest.raises(DataError, match="RGB uint8"):
     image_lib.stack_cameras({"CAM_FRONT": np.zeros((4, 4), np.uint8)}, ("CAM_FRONT",), 4)
