@@ -1,4 +1,4 @@
-"""What both towers (LLaDA, SigLIP) read from their config the same way: dtypes by name and remat policies.
+"""What both towers (LLaDA, SigLIP) share: dtypes by name, remat policies and the stacked-layer axis they scan.
 
 ``remat`` names a ``jax.checkpoint`` policy for the scanned layer: "full" saves nothing (everything is recomputed
 in the backward pass), "dots_saveable" / "dots_with_no_batch_dims_saveable" keep matmul outputs, "none" runs the
@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from flax import nnx
 
 from mvlad_jax.errors import ConfigError
+
+# transform_metadata of nnx.vmap / nnx.scan over the layer stack: the leading axis' logical name.
+LAYERS = {nnx.PARTITION_NAME: "layers"}
 
 REMAT_POLICIES = {
     "full": jax.checkpoint_policies.nothing_saveable,

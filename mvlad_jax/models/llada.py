@@ -30,11 +30,9 @@ from flax import nnx
 from mvlad_jax.config import LLaDAConfig, LoRAConfig
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.attention import attention
-from mvlad_jax.models.compute import REMAT_POLICIES, check_remat, dtype_of
+from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, check_remat, dtype_of
 from mvlad_jax.models.lora import Projection, check_lora_config, merge_lora
 from mvlad_jax.sharding import sharding_context
-
-_LAYERS = {nnx.PARTITION_NAME: "layers"}
 
 
 class KVCache(NamedTuple):
@@ -157,7 +155,7 @@ class LLaDA(nnx.Module):
         self.extra_embed = self.extra_head = None
 
       @nnx.split_rngs(splits=config.num_layers)
-      @nnx.vmap(in_axes=(0,), out_axes=0, axis_size=config.num_layers, transform_metadata=_LAYERS)
+      @nnx.vmap(in_axes=(0,), out_axes=0, axis_size=config.num_layers, transform_metadata=LAYERS)
       def make_layers(layer_rngs: nnx.Rngs) -> Block:
         return Block(config, lora, rngs=layer_rngs)
 
@@ -207,7 +205,7 @@ class LLaDA(nnx.Module):
 
     if self.config.remat != "none":
       layer = nnx.remat(layer, policy=REMAT_POLICIES[self.config.remat])
-    run = nnx.scan(layer, in_axes=(0, nnx.Carry, 0), out_axes=(nnx.Carry, 0), transform_metadata=_LAYERS,
+    run = nnx.scan(layer, in_axes=(0, nnx.Carry, 0), out_axes=(nnx.Carry, 0), transform_metadata=LAYERS,
                    unroll=1 if self.config.scan_layers else self.config.num_layers)
     x, (keys, values) = run(self.layers, x, prefix)
     hidden = self.final_norm(x)

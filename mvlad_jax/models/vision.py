@@ -4,7 +4,7 @@ SiglipVisionTower is HF's SiglipVisionModel (without the attention-pooling head)
 patch embedding (a VALID stride-patch convolution, written as a reshape + einsum; pixels past grid * patch are dropped
 exactly as the convolution drops them: 384 px / patch 14 -> a 27 x 27 grid), learned position embeddings, pre-LN
 encoder blocks (attention with biases, gelu_tanh MLP), post-layernorm. The encoder layers are stacked along a leading
-``layers`` axis and run by ``jax.lax.scan`` (one compiled layer, remat policy from ``VisionConfig.remat``).
+``layers`` axis and run by ``nnx.scan`` (one compiled layer, remat policy from ``VisionConfig.remat``).
 
 ``VisionConfig.feature_layer``: -1 returns the last hidden state after the post-layernorm (HF ``last_hidden_state``);
 k >= 1 returns the output of encoder layer k before the post-layernorm (HF ``hidden_states[k]``; LLaDA-V uses k = 26
@@ -34,7 +34,7 @@ from flax import nnx
 from mvlad_jax.config import VisionConfig
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.models.attention import attention
-from mvlad_jax.models.compute import REMAT_POLICIES, check_remat, dtype_of
+from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, check_remat, dtype_of
 from mvlad_jax.sharding import constrain_batch, sharding_context
 
 
@@ -103,6 +103,9 @@ class LayerNorm(nnx.Module):
     self.scale = _param(rngs, _ones, (*stack, dim), axes, dtype)
     self.bias = _param(rngs, _zeros, (*stack, dim), axes, dtype)
 
+  def __call__(self, x: jax.Array, eps: float) -> jax.Array:
+    return layer_norm(x, self.scale[...], self.bias[...], eps)
+
 
 class Dense(nnx.Module):
   """A linear map with bias: ``kernel`` [*stack, in, out] (x @ kernel, the transpose of torch's weight), ``bias``."""
@@ -114,18 +117,18 @@ class Dense(nnx.Module):
     self.bias = _param(rngs, _zeros, (*stack, out_features), lead + axes[1:], dtype)
 
   def __call__(self, x: jax.Array, compute_dtype=jnp.float32) -> jax.Array:
-    return dense(nnx.to_pure_dict(nnx.state(self)), x, compute_dtype)
-
-
-def dense(weights: dict, x: jax.Array, compute_dtype) -> jax.Array:
-  """x @ kernel + bias with the matmul in ``compute_dtype`` and float32 accumulation; returns compute_dtype."""
-  y = jnp.einsum("...i,io->...o", constrain_batch(x.astype(compute_dtype)), weights["kernel"].astype(compute_dtype),
-                 preferred_element_type=jnp.float32)
-  return (y + weights["bias"].astype(jnp.float32)).astype(compute_dtype)
+    """x @ kernel + bias with the matmul in ``compute_dtype`` and float32 accumulation; returns compute_dtype."""
+    y = jnp.einsum("...i,io->...o", constrain_batch(x.astype(compute_dtype)), self.kernel[...].astype(compute_dtype),
+                   preferred_element_type=jnp.float32)
+    return (y + self.bias[...].astype(jnp.float32)).astype(compute_dtype)
 
 
 class EncoderLayers(nnx.Module):
-  """``num_layers`` pre-LN SigLIP encoder blocks with their parameters stacked on a leading ``layers`` axis."""
+  """``num_layers`` pre-LN SigLIP encoder blocks with their parameters stacked on a leading ``layers`` axis, run
+  by ``nnx.scan`` one layer at a time (as LLaDA's blocks: ``block`` sees one layer's slice of every parameter).
+
+  The stack is drawn whole (one normal draw per [layers, in, out] kernel), so a seed gives the weights it always
+  gave."""
 
   def __init__(self, config: VisionConfig, *, rngs: nnx.Rngs):
     d, f, stack = config.hidden_size, config.intermediate_size, (config.num_layers,)
@@ -138,37 +141,39 @@ class EncoderLayers(nnx.Module):
     self.norm2 = LayerNorm(d, stack=stack, dtype=dtype)
     self.fc1 = Dense(d, f, ("vision_embed", "vision_mlp"), stack=stack, dtype=dtype, rngs=rngs)
     self.fc2 = Dense(f, d, ("vision_mlp", "vision_embed"), stack=stack, dtype=dtype, rngs=rngs)
+    self.num_layers = config.num_layers
     self.num_heads = config.num_heads
     self.eps = config.layer_norm_eps
     self.compute_dtype = dtype_of(config.compute_dtype, "vision.compute_dtype")
     self.remat = config.remat
 
+  def block(self, x: jax.Array) -> jax.Array:
+    """One SigLIP block (this module holding one layer) on x [b, n, d]: x + attn(ln1(x)), then
+    + fc2(gelu_tanh(fc1(ln2(x))))."""
+    b, n, d = x.shape
+    heads, compute_dtype = self.num_heads, self.compute_dtype
+    h = self.norm1(x, self.eps)
+    q = self.query(h, compute_dtype).reshape(b, n, heads, d // heads)
+    k = self.key(h, compute_dtype).reshape(b, n, heads, d // heads)
+    v = self.value(h, compute_dtype).reshape(b, n, heads, d // heads)
+    attended = attention(q, k, v)  # [b, n, heads, head_dim]
+    x = x + self.out(attended.reshape(b, n, d), compute_dtype).astype(x.dtype)
+    h = jax.nn.gelu(self.fc1(self.norm2(x, self.eps), compute_dtype), approximate=True)
+    return x + self.fc2(h, compute_dtype).astype(x.dtype)
+
   def __call__(self, x: jax.Array, num_layers: int) -> jax.Array:
     """Runs the first ``num_layers`` blocks on x [b, tokens, d] (compute dtype)."""
-    weights = jax.tree.map(lambda w: w[:num_layers], nnx.to_pure_dict(nnx.state(self, nnx.Param)))
+    layers = self
+    if num_layers != self.num_layers:  # LLaDA-V's feature layer: the first k layers only
+      graphdef, state = nnx.split(self)
+      layers = nnx.merge(graphdef, jax.tree.map(lambda w: w[:num_layers], state))
 
-    def body(h, layer_weights):
-      return encoder_block(layer_weights, h, self.num_heads, self.eps, self.compute_dtype), None
+    def layer(one: EncoderLayers, h: jax.Array) -> jax.Array:
+      return one.block(h)
 
     if self.remat != "none":
-      body = jax.checkpoint(body, policy=REMAT_POLICIES[self.remat])
-    x, _ = jax.lax.scan(body, x, weights)
-    return x
-
-
-def encoder_block(w: dict, x: jax.Array, num_heads: int, eps: float, compute_dtype) -> jax.Array:
-  """One SigLIP block on x [b, n, d]: x + attn(ln1(x)), then + fc2(gelu_tanh(fc1(ln2(x))))."""
-  b, n, d = x.shape
-  head_dim = d // num_heads
-  h = layer_norm(x, w["norm1"]["scale"], w["norm1"]["bias"], eps)
-  q = dense(w["query"], h, compute_dtype).reshape(b, n, num_heads, head_dim)
-  k = dense(w["key"], h, compute_dtype).reshape(b, n, num_heads, head_dim)
-  v = dense(w["value"], h, compute_dtype).reshape(b, n, num_heads, head_dim)
-  attended = attention(q, k, v)  # [b, n, heads, head_dim]
-  x = x + dense(w["out"], attended.reshape(b, n, d), compute_dtype).astype(x.dtype)
-  h = layer_norm(x, w["norm2"]["scale"], w["norm2"]["bias"], eps)
-  h = jax.nn.gelu(dense(w["fc1"], h, compute_dtype), approximate=True)
-  return x + dense(w["fc2"], h, compute_dtype).astype(x.dtype)
+      layer = nnx.remat(layer, policy=REMAT_POLICIES[self.remat])
+    return nnx.scan(layer, in_axes=(0, nnx.Carry), out_axes=nnx.Carry, transform_metadata=LAYERS)(layers, x)
 
 
 class SiglipVisionTower(nnx.Module):
@@ -207,7 +212,7 @@ class SiglipVisionTower(nnx.Module):
     x = (x + self.position_embed[...].astype(jnp.float32)).astype(compute_dtype)  # [b, tokens, hidden]
     if cfg.feature_layer == -1:
       x = self.encoder(x, cfg.num_layers)
-      x = layer_norm(x, self.post_norm.scale[...], self.post_norm.bias[...], cfg.layer_norm_eps)
+      x = self.post_norm(x, cfg.layer_norm_eps)
     else:
       x = self.encoder(x, cfg.feature_layer)
     return x.astype(jnp.float32)
