@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mvlad_jax.data.synth import tables as T
+import mvlad_jax.data.synth.tables as T
 from mvlad_jax.data.synth.cameras import rig
 from mvlad_jax.data.synth.drive import KEYFRAME_STEPS
 from mvlad_jax.data.synth.render import ground_quads, prepare_cuboids, render, scene_cuboids

@@ -15,7 +15,7 @@ import dataclasses
 import numpy as np
 from PIL import Image, ImageDraw
 
-from mvlad_jax.data.synth import road
+import mvlad_jax.data.synth.road as road
 from mvlad_jax.data.synth.cameras import Camera, global_to_ego
 
 SKY, GRASS = (150, 185, 220), (92, 118, 78)

@@ -12,7 +12,7 @@ import dataclasses
 
 import numpy as np
 
-from mvlad_jax.data.synth import road
+import mvlad_jax.data.synth.road as road
 from mvlad_jax.data.synth.drive import EGO_FRONT, SIM_DT, DriverParams, EgoPath, Track, drive
 from mvlad_jax.errors import ConfigError
 
