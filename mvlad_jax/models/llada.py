@@ -15,7 +15,8 @@ Parameter paths (the conversion table in mvlad_jax/convert/mapping.py names them
   layers/ff_out/kernel [layers, mlp, embed], final_norm/scale [embed], lm_head [embed, vocab], extra_head
   [embed, extra_vocab]. LoRA factors sit beside a kernel as lora_a / lora_b.
 
-Deviation from interfaces.md item 1: the base embedding parameter is ``text_embed`` (``embed`` is the method).
+The base embedding parameter is ``text_embed`` (HF LLaDA: ``model.transformer.wte``, LLaDA-V: ``model.embed_tokens``;
+../shared/reference/llada.md), not ``embed``, which is the method.
 """
 
 from __future__ import annotations
@@ -29,14 +30,9 @@ from flax import nnx
 from mvlad_jax.config import LLaDAConfig, LoRAConfig
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.attention import attention
-from mvlad_jax.models.lora import Projection, check_lora_config, merge_lora, sharding_context
-
-REMAT_POLICIES = {
-    "full": jax.checkpoint_policies.nothing_saveable,
-    "dots_saveable": jax.checkpoint_policies.dots_saveable,
-    "dots_with_no_batch_dims_saveable": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
-}
-_LAYERS = {nnx.PARTITION_NAME: "layers"}
+from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, check_remat, dtype_of
+from mvlad_jax.models.lora import Projection, check_lora_config, merge_lora
+from mvlad_jax.sharding import sharding_context
 
 
 class KVCache(NamedTuple):
@@ -45,13 +41,6 @@ class KVCache(NamedTuple):
   keys: jax.Array  # compute dtype [layers, batch, prefix, kv_heads, head_dim]
   values: jax.Array  # compute dtype [layers, batch, prefix, kv_heads, head_dim]
   mask: jax.Array  # bool [batch, prefix]
-
-
-def dtype_of(name: str, key: str):
-  try:
-    return jnp.dtype(name)
-  except TypeError:
-    raise ConfigError(f"{key}: unknown dtype {name!r}") from None
 
 
 class RMSNorm(nnx.Module):
@@ -148,8 +137,7 @@ class LLaDA(nnx.Module):
                         f"{config.num_kv_heads} must divide evenly with an even head_dim")
     if config.attention not in ("xla", "cudnn"):
       raise ConfigError(f"model.attention: unknown kind {config.attention!r} (xla | cudnn)")
-    if config.remat not in REMAT_POLICIES and config.remat != "none":
-      raise ConfigError(f"model.remat: unknown policy {config.remat!r} (none | {' | '.join(REMAT_POLICIES)})")
+    check_remat(config.remat, "model.remat")
     self.config = config
     param_dtype = dtype_of(config.param_dtype, "model.param_dtype")
     self.compute_dtype = dtype_of(config.compute_dtype, "model.compute_dtype")
@@ -167,7 +155,7 @@ class LLaDA(nnx.Module):
         self.extra_embed = self.extra_head = None
 
       @nnx.split_rngs(splits=config.num_layers)
-      @nnx.vmap(in_axes=(0,), out_axes=0, axis_size=config.num_layers, transform_metadata=_LAYERS)
+      @nnx.vmap(in_axes=(0,), out_axes=0, axis_size=config.num_layers, transform_metadata=LAYERS)
       def make_layers(layer_rngs: nnx.Rngs) -> Block:
         return Block(config, lora, rngs=layer_rngs)
 
@@ -217,7 +205,7 @@ class LLaDA(nnx.Module):
 
     if self.config.remat != "none":
       layer = nnx.remat(layer, policy=REMAT_POLICIES[self.config.remat])
-    run = nnx.scan(layer, in_axes=(0, nnx.Carry, 0), out_axes=(nnx.Carry, 0), transform_metadata=_LAYERS,
+    run = nnx.scan(layer, in_axes=(0, nnx.Carry, 0), out_axes=(nnx.Carry, 0), transform_metadata=LAYERS,
                    unroll=1 if self.config.scan_layers else self.config.num_layers)
     x, (keys, values) = run(self.layers, x, prefix)
     hidden = self.final_norm(x)
