@@ -88,7 +88,8 @@ def main() -> None:
   from conftest import tokenizer_corpus
   from mvlad_jax.config import load_config
   from mvlad_jax.data.prepare import prepare
-  from mvlad_jax.data.sequences import SequenceBuilder, SequenceLayout
+  from mvlad_jax.data.sequences import SequenceBuilder
+  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.data.tokenizer import load_tokenizer, train_tokenizer
   from nuscenes_fixture import driving_scene, write_nuscenes
 

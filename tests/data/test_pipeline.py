@@ -10,7 +10,8 @@ from PIL import Image
 from mvlad_jax.config import load_config
 from mvlad_jax.data.pipeline import PreparedSource, iterator_state, make_dataset, restore_iterator
 from mvlad_jax.data.prepare import prepare
-from mvlad_jax.data.sequences import SequenceBuilder, SequenceLayout
+from mvlad_jax.data.sequences import SequenceBuilder
+from mvlad_jax.layout import SequenceLayout
 from mvlad_jax.data.tokenizer import load_tokenizer
 from nuscenes_fixture import driving_scene, write_nuscenes
 

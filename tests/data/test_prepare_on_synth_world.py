@@ -10,7 +10,8 @@ from mvlad_jax import cli
 from mvlad_jax.config import load_config
 from mvlad_jax.data import synth
 from mvlad_jax.data.pipeline import make_dataset
-from mvlad_jax.data.sequences import SequenceBuilder, SequenceLayout
+from mvlad_jax.data.sequences import SequenceBuilder
+from mvlad_jax.layout import SequenceLayout
 from mvlad_jax.data.tokenizer import load_tokenizer
 from nuscenes_fixture import raw_lidar_poses
 
