@@ -22,6 +22,19 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
+def with_current_axis_rules(config):
+  """A stored config lists the mesh's logical-axis rules of the day it was trained; names the code has gained since
+  (e.g. "lora_rank") get the current defaults, or building the model fails ("Resource axis ... not found")."""
+  import dataclasses
+
+  from mvlad_jax.config import MeshConfig
+
+  known = {name for name, _ in config.mesh.logical_axis_rules}
+  extra = tuple(rule for rule in MeshConfig().logical_axis_rules if rule[0] not in known)
+  mesh = dataclasses.replace(config.mesh, logical_axis_rules=tuple(config.mesh.logical_axis_rules) + extra)
+  return dataclasses.replace(config, mesh=mesh)
+
+
 def main() -> None:
   parser = argparse.ArgumentParser()
   parser.add_argument("--pair", action="append", default=[], help="MODEL_CHECKPOINT:BLIND_CHECKPOINT")
@@ -47,7 +60,7 @@ def main() -> None:
     model, blind = pair.split(":")
     config = load_config(args.config, overrides) if args.config else apply_overrides(_config_of(Path(model)),
                                                                                       overrides)
-    config = ensure_data(config, quiet=True)
+    config = ensure_data(with_current_axis_rules(config), quiet=True)
     result = drive(config, model, blind, settings, progress=lambda m, i=i: print(f"seed {i}: {m}", flush=True))
     atomic_write_json(Path(args.out) / f"seed{i}" / "closed_loop.json", result["closed_loop"])
     per_seed.append({p: e["overall"] for p, e in result["closed_loop"]["planners"].items()})

@@ -17,7 +17,8 @@ Then the plan (ego frame) is tracked for 0.5 s (tracker.track). The loop runs ``
 whole log, keyframes - 1); decoding keys are jax.random.fold_in(key(seed), k), so a seed fixes the run.
 
 Planners: a Planner (the model; its vision-blind twin), constant velocity (the last driven 0.5 s step repeated;
-at k = 0 the log's speed straight ahead), and the expert (the log replayed: the scene's ceiling).
+at k = 0 the log's speed straight ahead), the tracker oracle (the log's next 6 keyframe positions in the ego's frame,
+tracked: what the tracker alone loses) and the expert (the log replayed: the scene's ceiling).
 """
 
 from __future__ import annotations
@@ -56,7 +57,9 @@ class Observation:
   images: list[Optional[dict[str, np.ndarray]]]
   ego: list[EgoState]
   command: list[int]
-  rng_index: int
+  rng_index: int  # the keyframe k (simulation step 10 k)
+  xy: np.ndarray  # float64 [b, 2]: the egos' poses (scene-local frame), for planners that read the world (oracle)
+  yaw: np.ndarray  # [b]
 
 
 def _quaternion(yaw: float):
@@ -110,6 +113,27 @@ def constant_velocity_plans(obs: Observation, num_waypoints: int) -> np.ndarray:
   return np.stack(plans)
 
 
+def log_future_plans(scenes: list, num_waypoints: int) -> Callable[[Observation], np.ndarray]:
+  """The tracker's oracle: the expert's logged positions at the next ``num_waypoints`` keyframes, in the ego's
+  current frame (absolute targets, so a drift is steered back; beyond the log's end its last 0.05 s step goes on).
+  A feasible plan by construction: the drive it gets is what the tracker alone loses against the log replay."""
+
+  def plan(obs: Observation) -> np.ndarray:
+    step = obs.rng_index * KEYFRAME_STEPS
+    plans = []
+    for scene, xy, yaw in zip(scenes, obs.xy, obs.yaw):
+      log = scene.ego.xy
+      want = step + KEYFRAME_STEPS * np.arange(1, num_waypoints + 1)
+      last = len(log) - 1
+      future = log[np.minimum(want, last)] + np.maximum(want - last, 0)[:, None] * (log[last] - log[last - 1])
+      rel = future - xy
+      c, s = np.cos(yaw), np.sin(yaw)
+      plans.append(np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1))
+    return np.stack(plans)
+
+  return plan
+
+
 def model_plans(planner, seed: int, timings: dict) -> Callable[[Observation], np.ndarray]:
   """A plan function over a Planner: builds training's samples from the observation, decodes plan-only."""
   import jax
@@ -152,7 +176,8 @@ def run_closed_loop(scenes: list, renderers: list, plan_fn: Callable[[Observatio
       arcs[i], _ = scene.route.project(state.xy[i], arcs[i], window=8.0)
       cmds.append(route_command(scene, step, state.xy[i], float(state.yaw[i]), float(arcs[i])))
     timings["state"].append(time.perf_counter() - tick)
-    plan = plan_fn(Observation(images=images, ego=egos, command=cmds, rng_index=k))
+    plan = plan_fn(Observation(images=images, ego=egos, command=cmds, rng_index=k, xy=state.xy.copy(),
+                               yaw=state.yaw.copy()))
     tick = time.perf_counter()
     for i in range(b):
       plans[i].append(np.asarray(plan[i], np.float64))

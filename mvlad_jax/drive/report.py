@@ -22,7 +22,8 @@ import numpy as np
 from mvlad_jax.drive import infractions
 
 PLANNER_LABELS = {"model": "MVLAD (cameras)", "vision_blind": "vision-blind twin", "constant_velocity":
-                  "constant velocity", "expert": "expert (log replay)"}
+                  "constant velocity", "tracker_oracle": "tracker oracle (log future tracked)",
+                  "expert": "expert (log replay)"}
 
 
 def _round(obj: Any) -> Any:

@@ -18,7 +18,7 @@ from mvlad_jax.drive.tracker import TrackerConfig
 from mvlad_jax.drive.world import SceneRenderer, World, held_out_scenes, load_scene, open_world
 from mvlad_jax.errors import CheckpointError, ConfigError
 
-PLANNERS = ("model", "vision_blind", "constant_velocity", "expert")
+PLANNERS = ("model", "vision_blind", "constant_velocity", "tracker_oracle", "expert")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,6 +127,9 @@ def drive(config, checkpoint: str | Path, blind_checkpoint: Optional[str | Path]
   drives["constant_velocity"] = loop.run_closed_loop(
       scenes, renderers, lambda obs: loop.constant_velocity_plans(obs, num_waypoints), keyframes=keyframes,
       past_steps=past_steps, tracker=settings.tracker, needs_images=False, timings=timings)
+  drives["tracker_oracle"] = loop.run_closed_loop(
+      scenes, renderers, loop.log_future_plans(scenes, num_waypoints), keyframes=keyframes, past_steps=past_steps,
+      tracker=settings.tracker, needs_images=False, timings=collections.defaultdict(list))
   drives["expert"] = [loop.expert_drive(scene, keyframes) for scene in scenes]
   progress("scoring")
   scores = {planner: [loop.score_drive(scene, d) for scene, d in zip(scenes, planner_drives)]

@@ -1,6 +1,6 @@
 """The kinematic tracker that moves the ego along a plan in closed loop: a rear-axle bicycle model with the world's
 car (synth_drive: wheelbase, steering limit and steering rate) and speed, acceleration and lateral-acceleration
-limits, so a plan the car cannot drive is not followed perfectly.
+limits, so a plan the car cannot drive is not followed perfectly, while a plan it can drive is followed faithfully.
 
 A plan is ego-frame waypoints [N, 2] (x forward, y left, metres) 0.5 s apart from the ego's pose when it was made.
 Per simulation step (synth_drive.SIM_DT) the tracker
@@ -8,9 +8,17 @@ Per simulation step (synth_drive.SIM_DT) the tracker
   (piecewise linear, origin at t = 0); the acceleration is the constant one that reaches r(t + preview_time) at
   t + preview_time, a = 2 (d - v T) / T^2 with d its distance ahead along the heading and T = preview_time;
   clipped to [-max_decel, max_accel] and the speed to [0, max_speed];
-- laterally runs pure pursuit on the plan polyline (extended straight beyond its end) with lookahead
-  max(min_lookahead, lookahead_time * v); the steering angle is clipped to max_steer, its rate to steer_rate, and the
-  curvature to max_lateral_accel / v^2.
+- laterally follows the plan as a path (_PlanPath: the polyline from the origin through the waypoints, extended
+  straight beyond its end; its heading is each segment's direction at the segment's midpoint, linear in arc length in
+  between, so its curvature is piecewise constant and exact on a circle sampled at any spacing). With the rear axle's
+  signed lateral error e to the path, its heading error theta and the path's curvature kappa_p read
+  curvature_preview seconds ahead (the steering wheel's lag), the curvature asked for is
+      kappa = kappa_p - e / L^2 - 2 sin(theta) / L,   L = max(min_convergence, convergence_time * v),
+  which makes the errors decay critically damped over L metres (linearised: e'' + 2 e' / L + e / L^2 = 0 in arc
+  length), i.e. in about convergence_time seconds at any speed. Pure pursuit (what this replaced) cuts a 90-degree
+  junction turn and, re-planned every 0.5 s, keeps the heading error it made. The curvature is clipped to
+  max_lateral_accel / v^2, the steering angle to max_steer and its rate to steer_rate, so an infeasible plan is still
+  clipped by the car.
 The bicycle is integrated as in synth_drive.drive (midpoint speed and heading), vectorised over scenes.
 """
 
@@ -24,6 +32,8 @@ from mvlad_jax.data.synth_drive import MAX_STEER, SIM_DT, STEER_RATE, WHEELBASE
 from mvlad_jax.errors import ConfigError
 
 PLAN_DT = 0.5  # seconds between waypoints
+MIN_SEGMENT = 0.25  # m: shorter plan segments (a stop's jitter) give the path no heading of their own
+EXTENSION = 100.0  # m: the path goes on straight beyond the plan's last waypoint
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,8 +45,9 @@ class TrackerConfig:
   steer_rate: float = STEER_RATE  # rad/s, the world's car
   max_lateral_accel: float = 4.0  # m/s^2
   preview_time: float = 0.5  # s, the longitudinal controller aims at the plan's point this far ahead in time
-  lookahead_time: float = 0.8  # s
-  min_lookahead: float = 3.0  # m
+  convergence_time: float = 0.6  # s, lateral and heading errors decay over max(min_convergence, this x speed) metres
+  min_convergence: float = 2.0  # m
+  curvature_preview: float = 0.2  # s, the plan's curvature is read this far ahead (the steering rate's lag)
 
 
 def parse_tracker_settings(items: list[str] | tuple[str, ...]) -> TrackerConfig:
@@ -91,27 +102,44 @@ def _reference(plan: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
   return points[:, k] + f * segment, np.hypot(segment[:, 0], segment[:, 1]) / PLAN_DT
 
 
-def _lookahead_point(plan: np.ndarray, position: np.ndarray, distance: np.ndarray) -> np.ndarray:
-  """The point ``distance`` metres ahead of the projection of ``position`` on the plan polyline (plan frame)."""
-  points = np.concatenate([np.zeros_like(plan[:, :1]), plan], axis=1)  # [b, N + 1, 2]
-  tail = points[:, -1] - points[:, -2]
-  tail_norm = np.maximum(np.hypot(tail[:, 0], tail[:, 1]), 1e-6)[:, None]
-  points = np.concatenate([points, points[:, -1:] + (100.0 * tail / tail_norm)[:, None]], axis=1)  # extended
-  a, b = points[:, :-1], points[:, 1:]  # segments [b, S, 2]
-  ab = b - a
-  length = np.hypot(ab[..., 0], ab[..., 1])  # [b, S]
-  t = np.clip(np.einsum("bsk,bsk->bs", position[:, None] - a, ab) / np.maximum(length ** 2, 1e-12), 0.0, 1.0)
-  nearest = a + t[..., None] * ab
-  d2 = np.sum((nearest - position[:, None]) ** 2, axis=-1)
-  seg = np.argmin(d2, axis=1)  # [b]
-  cumulative = np.concatenate([np.zeros((len(plan), 1)), np.cumsum(length, axis=1)], axis=1)  # [b, S + 1]
-  rows = np.arange(len(plan))
-  target_s = cumulative[rows, seg] + t[rows, seg] * length[rows, seg] + distance  # arc of the lookahead point
-  out = np.empty((len(plan), 2))
-  for i in range(len(plan)):  # a handful of scenes: interpolation per row is clear and cheap
-    out[i, 0] = np.interp(target_s[i], cumulative[i], points[i, :, 0])
-    out[i, 1] = np.interp(target_s[i], cumulative[i], points[i, :, 1])
-  return out
+class _PlanPath:
+  """One plan [N, 2] as a path (see the module docstring): polyline segments, cumulative arc length and the heading
+  profile's knots (segment midpoints, unwrapped headings) of the segments at least MIN_SEGMENT long."""
+
+  def __init__(self, plan: np.ndarray):
+    points = np.concatenate([np.zeros((1, 2)), np.asarray(plan, np.float64)], axis=0)
+    seg = np.diff(points, axis=0)
+    length = np.hypot(seg[:, 0], seg[:, 1])
+    long = np.flatnonzero(length >= MIN_SEGMENT)
+    direction = seg[long[-1]] / length[long[-1]] if len(long) else np.array([1.0, 0.0])  # no motion: straight on
+    points = np.concatenate([points, points[-1:] + EXTENSION * direction], axis=0)
+    self.a, self.ab = points[:-1], np.diff(points, axis=0)
+    self.length = np.hypot(self.ab[:, 0], self.ab[:, 1])
+    self.cumulative = np.concatenate([[0.0], np.cumsum(self.length)])
+    keep = self.length >= MIN_SEGMENT  # the extension always is
+    self.knot_s = (self.cumulative[:-1] + 0.5 * self.length)[keep]
+    self.knot_heading = np.unwrap(np.arctan2(self.ab[keep, 1], self.ab[keep, 0]))
+
+  def frame(self, position: np.ndarray) -> tuple[float, float, float]:
+    """(arc length of the nearest path point, signed lateral offset of ``position`` from it (left +), the path's
+    heading there)."""
+    rel = position - self.a
+    t = np.clip((rel[:, 0] * self.ab[:, 0] + rel[:, 1] * self.ab[:, 1]) / np.maximum(self.length ** 2, 1e-12), 0.0,
+                1.0)
+    nearest = self.a + t[:, None] * self.ab
+    j = int(np.argmin(np.sum((nearest - position) ** 2, axis=1)))
+    s = float(self.cumulative[j] + t[j] * self.length[j])
+    heading = float(np.interp(s, self.knot_s, self.knot_heading))
+    rel = position - nearest[j]
+    lateral = float(np.cos(heading) * rel[1] - np.sin(heading) * rel[0])
+    return s, lateral, heading
+
+  def curvature(self, s: float) -> float:
+    """The heading profile's slope at arc ``s`` (0 before the first and after the last knot)."""
+    i = int(np.searchsorted(self.knot_s, s, side="right"))
+    if i == 0 or i == len(self.knot_s):
+      return 0.0
+    return float((self.knot_heading[i] - self.knot_heading[i - 1]) / (self.knot_s[i] - self.knot_s[i - 1]))
 
 
 def track(state: EgoKinematics, plan: np.ndarray, seconds: float, config: TrackerConfig) -> list[EgoKinematics]:
@@ -126,6 +154,7 @@ def track(state: EgoKinematics, plan: np.ndarray, seconds: float, config: Tracke
   steps = int(round(seconds / SIM_DT))
   origin, origin_yaw = state.xy.copy(), state.yaw.copy()
   c0, s0 = np.cos(origin_yaw), np.sin(origin_yaw)
+  paths = [_PlanPath(row) for row in plan]
   current = state.copy()
   out = []
   for step in range(steps):
@@ -141,13 +170,14 @@ def track(state: EgoKinematics, plan: np.ndarray, seconds: float, config: Tracke
     accel = np.clip(accel, -config.max_decel, config.max_accel)
     v_next = np.clip(v + accel * SIM_DT, 0.0, config.max_speed)
     accel = (v_next - v) / SIM_DT  # what the car actually did (stops at zero speed, caps at max speed)
-    # Pure pursuit on the plan polyline.
-    lookahead = np.maximum(config.min_lookahead, config.lookahead_time * v)
-    target = _lookahead_point(plan, pos, lookahead)
-    dx, dy = target[:, 0] - pos[:, 0], target[:, 1] - pos[:, 1]
-    local_x = np.cos(heading) * dx + np.sin(heading) * dy
-    local_y = -np.sin(heading) * dx + np.cos(heading) * dy
-    kappa = 2.0 * local_y / np.maximum(local_x ** 2 + local_y ** 2, 1e-6)
+    # Path following: the path's curvature ahead plus critically damped feedback on the lateral and heading errors.
+    kappa = np.empty(len(v))
+    for i, path in enumerate(paths):  # a handful of scenes: one small projection per row
+      s, lateral, path_heading = path.frame(pos[i])
+      error = np.angle(np.exp(1j * (heading[i] - path_heading)))
+      settle = max(config.min_convergence, config.convergence_time * v[i])
+      kappa[i] = (path.curvature(s + config.curvature_preview * v[i]) - lateral / settle ** 2
+                  - 2.0 * np.sin(error) / settle)
     kappa_limit = config.max_lateral_accel / np.maximum(v * v, 1e-6)
     kappa = np.clip(kappa, -kappa_limit, kappa_limit)
     wanted = np.clip(np.arctan(WHEELBASE * kappa), -config.max_steer, config.max_steer)

@@ -4,6 +4,7 @@ car's limits, and unknown settings are rejected. Expected values are closed-form
 import numpy as np
 import pytest
 
+from mvlad_jax.data.synth_road import build_route, turn_segments
 from mvlad_jax.drive.tracker import EgoKinematics, TrackerConfig, parse_tracker_settings, track
 from mvlad_jax.errors import ConfigError
 
@@ -39,6 +40,42 @@ def test_accelerating_plan_and_arc_are_followed_closely():
   states = track(EgoKinematics.make([[0.0, 0.0]], [0.0], [8.0]), arc, 3.0, TrackerConfig())
   assert np.linalg.norm(states[-1].xy[0] - arc[0, -1]) < 0.6  # steering-rate lag at the start only
   assert np.hypot(*states[-1].xy[0]) == pytest.approx(np.hypot(*arc[0, -1]), abs=0.6)
+
+
+def _ego_frame(points, xy, yaw):
+  c, s = np.cos(yaw), np.sin(yaw)
+  rel = np.asarray(points) - xy
+  return np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1)
+
+
+@pytest.mark.parametrize("turn, radius", [("right", 9.0), ("left", 13.0)])
+def test_junction_turn_is_followed_within_tolerance(turn, radius):
+  # The world's own 90-degree junction turn (synth_road.turn_segments: easing ramps, then the arc) between straights,
+  # driven at 5 m/s (lateral acceleration 2.8 / 1.9 m/s^2: inside the car's limits, the expert's range). Every 0.5 s
+  # the plan is the route's next 6 points at the reference's own timing in the ego's frame, as a planner that knows
+  # the road would give it; the rear axle must stay within 0.25 m of the route and leave it heading along it.
+  speed = 5.0
+  route = build_route(np.zeros(2), 0.0, [(15.0, 0.0, 0.0)] + turn_segments(turn, radius) + [(40.0, 0.0, 0.0)])
+  state = EgoKinematics.make([[0.0, 0.0]], [0.0], [speed])
+  worst, s_guess = 0.0, 0.0
+  for k in range(20):  # 10 s: through the turn (16 m + about radius x pi / 2) and 10+ m beyond
+    future = route.point(speed * 0.5 * (k + np.arange(1, 7)))
+    states = track(state, _ego_frame(future, state.xy[0], state.yaw[0])[None], 0.5, TrackerConfig())
+    for moved in states:
+      s_guess, lateral = route.project(moved.xy[0], s_guess, window=6.0)
+      worst = max(worst, abs(lateral))
+    state = states[-1]
+  assert worst < 0.25
+  assert s_guess > 15.0 + radius * np.pi / 2 + 5.0  # past the turn
+  heading_error = np.angle(np.exp(1j * (state.yaw[0] - route.heading_at(s_guess))))
+  assert abs(heading_error) < np.radians(2.0) and state.speed[0] == pytest.approx(speed, abs=0.05)
+  # One plan through the turn tracked for its whole 3 s (no re-planning): within 0.4 m of the route's point at the
+  # same time (the steering rate makes the wheel lag at the turn's entry).
+  state = EgoKinematics.make(route.point(12.5)[None], [0.0], [speed])
+  future = route.point(12.5 + speed * 0.5 * np.arange(1, 7))
+  states = track(state, _ego_frame(future, state.xy[0], 0.0)[None], 3.0, TrackerConfig())
+  reached = np.array([states[10 * k - 1].xy[0] for k in range(1, 7)])
+  assert np.linalg.norm(reached - future, axis=1).max() < 0.4
 
 
 def test_infeasible_plans_are_clipped_by_the_limits():
