@@ -116,6 +116,8 @@ def test_two_scene_closed_loop_run_is_complete_and_deterministic(setup):
     assert overall["driving_score"] == pytest.approx(np.mean([s["driving_score"] for s in entry["scenes"].values()]),
                                                      abs=1e-3)
   assert record["planners"]["expert"]["overall"]["route_completion"] == 100.0
+  oracle = record["planners"]["tracker_oracle"]["overall"]  # the log's future tracked: what the tracker alone loses
+  assert oracle["route_completion"] > 99.0 and sum(oracle["infractions"].values()) == 0
   table = [line for line in (tmp / "run1" / "report.md").read_text().splitlines() if line.startswith("| expert")]
   assert len(table) == 1 and table[0].startswith("| expert (log replay) | 100.0 ± 0.0 | 100.0 | 1.000 |")
   with Image.open(tmp / "run1" / "gifs" / f"{record['scenes'][0]}.gif") as gif:

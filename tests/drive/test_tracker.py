@@ -78,6 +78,15 @@ def test_junction_turn_is_followed_within_tolerance(turn, radius):
   assert np.linalg.norm(reached - future, axis=1).max() < 0.4
 
 
+def test_a_stop_plan_with_jitter_does_not_steer():
+  # A stop as the codebook writes it: the waypoints within a few cm of each other, left and right of the line. Its
+  # segments are shorter than MIN_SEGMENT, so they give the path no heading: the car stops straight.
+  plan = np.array([[[0.20, 0.04], [0.24, -0.05], [0.22, 0.06], [0.25, -0.04], [0.23, 0.05], [0.24, -0.06]]])
+  states = track(EgoKinematics.make([[0.0, 0.0]], [0.0], [1.0]), plan, 3.0, TrackerConfig())
+  assert abs(states[-1].yaw[0]) < np.radians(0.5) and states[-1].speed[0] == 0.0
+  assert abs(states[-1].xy[0, 1]) < 0.02
+
+
 def test_infeasible_plans_are_clipped_by_the_limits():
   config = TrackerConfig(max_accel=3.0, max_decel=6.0, max_steer=0.6, steer_rate=0.8)
   # 40 m/s demanded from 5 m/s: the speed can rise by at most max_accel x 0.5 s.
