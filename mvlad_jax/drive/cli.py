@@ -3,8 +3,8 @@
 For each of the first N held-out scenes (the config's data.eval_split of the world behind data.prepared_dir) the ego
 starts where the log starts; every 0.5 s the model sees the cameras rendered from its actual pose, plans (plan-only,
 jitted, batched over the scenes) and the kinematic tracker drives 0.5 s of the plan; other agents replay their
-tracks. The vision-blind twin (--vision-blind-checkpoint), constant velocity and the expert's log replay drive the
-same scenes. Writes DIR atomically (an existing DIR is replaced only if it is an earlier `mvlad drive` output):
+tracks. The vision-blind twin (--vision-blind-checkpoint), constant velocity, the tracker oracle (the log's future
+tracked: what the tracker alone loses) and the expert's log replay drive the same scenes. Writes DIR atomically (an existing DIR is replaced only if it is an earlier `mvlad drive` output):
   closed_loop.json   driving score, route completion, infractions and comfort per planner, per scene and overall
   timing.json        median seconds per closed-loop step and phase (render, state, build, decode, track)
   report.md          the table; gifs/<scene>.gif: animated bird's-eye view + front camera of the model's drive
