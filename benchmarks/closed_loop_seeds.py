@@ -6,6 +6,7 @@ do not depend on the seed (they are run once per seed all the same, as a check t
 Usage: .venv/bin/python benchmarks/closed_loop_seeds.py --pair MODEL_CK:BLIND_CK [--pair ...] --out DIR
        [--config configs/demo.py (default: each model's stored config)] [--scenes 20] [--seconds 0] [--config.x=y]
        or --from-json DIR_i/closed_loop.json (repeatable) to aggregate runs made one seed at a time.
+The summary also says where the score is lost: each infraction kind's share of the summed log-penalties.
 Writes DIR/seed<i>/closed_loop.json and DIR/summary.json, prints the Markdown table.
 """
 
@@ -20,6 +21,31 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+
+def with_current_axis_rules(config):
+  """A stored config lists the mesh's logical-axis rules of the day it was trained; names the code has gained since
+  (e.g. "lora_rank") get the current defaults, or building the model fails ("Resource axis ... not found")."""
+  import dataclasses
+
+  from mvlad_jax.config import MeshConfig
+
+  known = {name for name, _ in config.mesh.logical_axis_rules}
+  extra = tuple(rule for rule in MeshConfig().logical_axis_rules if rule[0] not in known)
+  mesh = dataclasses.replace(config.mesh, logical_axis_rules=tuple(config.mesh.logical_axis_rules) + extra)
+  return dataclasses.replace(config, mesh=mesh)
+
+
+def penalty_share(records: list[dict], planner: str) -> dict[str, float]:
+  """Where the score is lost: each infraction kind's share of -sum(log penalty) over all scenes and seeds (the
+  driving score is completion x prod(penalties), so the log splits it exactly)."""
+  lost: dict[str, float] = {}
+  for record in records:
+    for scene in record["planners"][planner]["scenes"].values():
+      for kind, count in scene["infractions"].items():
+        lost[kind] = lost.get(kind, 0.0) - count * float(np.log(record["penalties"][kind]))
+  total = sum(lost.values())
+  return {kind: (value / total if total > 0 else 0.0) for kind, value in lost.items()}
 
 
 def main() -> None:
@@ -41,16 +67,16 @@ def main() -> None:
   from mvlad_jax.data.synth import ensure_data
 
   settings = DriveSettings(scenes=args.scenes, seconds=args.seconds)
-  per_seed = [{p: e["overall"] for p, e in json.loads(Path(f).read_text())["planners"].items()}
-              for f in args.from_json]
+  records = [json.loads(Path(f).read_text()) for f in args.from_json]
   for i, pair in enumerate(args.pair):
     model, blind = pair.split(":")
     config = load_config(args.config, overrides) if args.config else apply_overrides(stored_config(Path(model)),
                                                                                       overrides)
-    config = ensure_data(config, quiet=True)
+    config = ensure_data(with_current_axis_rules(config), quiet=True)
     result = drive(config, model, blind, settings, progress=lambda m, i=i: print(f"seed {i}: {m}", flush=True))
     atomic_write_json(Path(args.out) / f"seed{i}" / "closed_loop.json", result["closed_loop"])
-    per_seed.append({p: e["overall"] for p, e in result["closed_loop"]["planners"].items()})
+    records.append(result["closed_loop"])
+  per_seed = [{p: e["overall"] for p, e in record["planners"].items()} for record in records]
   keys = ("driving_score", "route_completion", "red_light_and_crosswalk_per_km")
   summary = {}
   for planner in per_seed[0]:
@@ -59,14 +85,16 @@ def main() -> None:
                               "per_seed": [s[planner][key] for s in per_seed]} for key in keys}
     summary[planner]["infractions"] = {k: [s[planner]["infractions"][k] for s in per_seed]
                                        for k in per_seed[0][planner]["infractions"]}
+    summary[planner]["penalty_share"] = penalty_share(records, planner)
   atomic_write_json(Path(args.out) / "summary.json", {"pairs": args.pair, "settings": vars(args), **summary})
   print(f"| planner | driving score (mean ± std over {len(per_seed)} seeds) | per seed | route completion % | "
-        "red light + crosswalk per km |")
-  print("| --- | --- | --- | --- | --- |")
+        "red light + crosswalk per km | share of the penalty by kind |")
+  print("| --- | --- | --- | --- | --- | --- |")
   for planner, entry in summary.items():
     ds, rc, rl = entry["driving_score"], entry["route_completion"], entry["red_light_and_crosswalk_per_km"]
     print(f"| {planner} | {ds['mean']:.1f} ± {ds['std']:.1f} | {', '.join(f'{v:.1f}' for v in ds['per_seed'])} | "
-          f"{rc['mean']:.1f} ± {rc['std']:.1f} | {rl['mean']:.2f} ± {rl['std']:.2f} |")
+          f"{rc['mean']:.1f} ± {rc['std']:.1f} | {rl['mean']:.2f} ± {rl['std']:.2f} | " +
+          ", ".join(f"{k} {100 * v:.0f}%" for k, v in entry["penalty_share"].items() if v >= 0.005) + " |")
 
 
 if __name__ == "__main__":
