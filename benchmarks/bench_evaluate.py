@@ -1,6 +1,6 @@
 """Evaluation-side costs on the CPU: batch decoding latency/throughput against batch size, and the metric code.
 
-1. The tiny stage-2 MVLAD (configs/tiny_stage2.py: 6 cameras at 64 px = 96 vision tokens, 112 + 6 + 32 token region,
+1. The tiny stage-2 MVLAD (configs/tiny.py:stage2: 6 cameras at 64 px = 96 vision tokens, 112 + 6 + 32 token region,
    random weights) decoded by mvlad_jax.evaluate.decoding.BatchDecoder: time-to-trajectory (plan-only decode) and
    time-to-full-output (actions + explanation), median over repeats after a compile pass, and samples/s, for each
    batch size. Both decodes of one batch size run interleaved in the same process.
@@ -49,7 +49,7 @@ def bench_decoding(batch_sizes: list[int], repeats: int) -> None:
   from mvlad_jax.models.mvlad import MVLAD
   from mvlad_jax.sharding import make_mesh
 
-  config = load_config(REPO / "configs" / "tiny_stage2.py")
+  config = load_config(f"{REPO / 'configs' / 'tiny.py'}:stage2")
   model = MVLAD(config, rngs=nnx.Rngs(0))
   mesh = make_mesh(MeshConfig(shape=(1, 1, 1)), jax.devices()[:1])
   rng = np.random.default_rng(0)

@@ -211,7 +211,7 @@ def check_train(smoke: bool, repeats: int) -> dict:
   if smoke:
     config = load_config("configs/tiny.py", SMOKE + common + ["train.global_batch_size=2"])
   else:
-    config = load_config("configs/llada8b_stage2.py", common + [
+    config = load_config("configs/llada8b.py:stage2", common + [
         "model.d_model=2048", "model.num_layers=16", "model.num_heads=16", "model.num_kv_heads=16",
         "model.mlp_hidden_size=8192", "data.max_instruction_tokens=1336", "data.max_reasoning_tokens=128",
         "train.global_batch_size=8", "lora.rank=64", "lora.alpha=64"])
@@ -257,7 +257,7 @@ def check_decode(smoke: bool, repeats: int) -> list[dict]:
   if smoke:
     config = load_config("configs/tiny.py", SMOKE + ["lora.enabled=false", "mesh.shape=1,1,1", "decode.steps=4"])
   else:
-    config = load_config("configs/llada8b_stage2.py", ["lora.enabled=false", "mesh.shape=1,1,1", "decode.steps=32",
+    config = load_config("configs/llada8b.py:stage2", ["lora.enabled=false", "mesh.shape=1,1,1", "decode.steps=32",
                                                        "model.remat=none", "vision.remat=none"])
   mesh = make_mesh(config.mesh, [accelerator()])
   with jax.default_device(accelerator()):

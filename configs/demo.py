@@ -6,21 +6,23 @@ synthetic world's deciding cues, traffic lights, lead vehicles and crossing pede
 the step counts of the embedding pre-training and of both stages, and one decoding step per action token. Stage 2 mixes in at most one nuScenes-QA question
 per keyframe so the drive samples keep most of the batch. The demo runs this config as stage 1, then as stage 2
 initialised from stage 1, and once more without images (vision.enabled=False) for the vision-blind baseline.
+
+Variants: `configs/demo.py` (the demo) and `configs/demo.py:quick` (the world and step counts of `mvlad demo --quick`:
+a smoke test of the plumbing).
 """
 
 import dataclasses
-import importlib.util
 from pathlib import Path
 
 from mvlad_jax import config as C
+from mvlad_jax.errors import ConfigError
 
 
-def get_config() -> C.Config:
-  spec = importlib.util.spec_from_file_location("_tiny", Path(__file__).with_name("tiny.py"))
-  tiny = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(tiny)
-  base = tiny.get_config()
-  return dataclasses.replace(
+def get_config(arg: str = "") -> C.Config:
+  if arg not in ("", "quick"):
+    raise ConfigError(f"configs/demo.py: unknown variant {arg!r} (quick)")
+  base = C.config_from_file(Path(__file__).with_name("tiny.py"))
+  config = dataclasses.replace(
       base, name="demo",
       vision=dataclasses.replace(base.vision, cameras=("CAM_FRONT",)),
       # embedding_scale="none": E's rows as trained, the setting every demo figure in docs/benchmarks.md was measured
@@ -43,3 +45,11 @@ def get_config() -> C.Config:
       # 3.98 m at 3 s against 3.48 m for the same weights (docs/benchmarks.md, "Demo").
       decode=dataclasses.replace(base.decode, steps=8, action_steps=6, batch_size=16),  # 6 = the default now (0)
   )
+  if arg == "quick":  # the world and step counts of `mvlad demo --quick` (mvlad_jax/demo.py)
+    from mvlad_jax.demo import QUICK, QUICK_SCENES
+
+    config = dataclasses.replace(
+        config, data=dataclasses.replace(config.data, synth_scenes=QUICK_SCENES),
+        action=dataclasses.replace(config.action, embed_steps=QUICK.embed_steps),
+        train=dataclasses.replace(config.train, steps=QUICK.stage1_steps))
+  return config

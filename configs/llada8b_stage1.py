@@ -1,34 +1,9 @@
-"""The paper's stage 1 (action-centric warm-up) on LLaDA-8B: LoRA r=256, bf16, global batch 32, 8 epochs, 4 devices.
+"""The old name of `configs/llada8b.py:stage1` (kept so recorded commands still run)."""
 
-Six cameras at 384 px through SigLIP2-so400m (layer 26 features), pooled 2x2 (729 -> 196 tokens a camera), so the
-sequence is 6 * 196 vision tokens + instruction + 6 action tokens. Start from a converted LLaDA-V or LLaDA-8B
-checkpoint: `mvlad convert hf-to-jax --hf-dir ... --out CKPT`, then `--config.train.init_checkpoint=CKPT`.
-"""
+from pathlib import Path
 
-import dataclasses
-
-from mvlad_jax import config as C
+from mvlad_jax.config import config_from_file
 
 
-def fsdp_mesh() -> C.MeshConfig:
-  """ZeRO-3 style FSDP over every device: weights, optimiser state and the batch are all split over "fsdp"."""
-  remap = {"batch": "fsdp"}
-  rules = tuple((name, remap.get(name, axis)) for name, axis in C.MeshConfig().logical_axis_rules)
-  return dataclasses.replace(C.MeshConfig(), shape=(1, -1, 1), logical_axis_rules=rules)
-
-
-def get_config() -> C.Config:
-  return C.Config(
-      name="llada8b_stage1",
-      model=C.LLaDAConfig(extra_vocab_size=256, remat="full"),
-      lora=C.LoRAConfig(enabled=True, rank=256, alpha=256.0),
-      # LLaDA-V stores SigLIP2-so400m without its last layer: 26 layers, features = layer 26 before post-LN.
-      vision=C.VisionConfig(num_layers=26, feature_layer=26, pool=2),
-      action=C.ActionConfig(num_codes=256),
-      data=C.DataConfig(version="v1.0-trainval", max_instruction_tokens=160, max_reasoning_tokens=128,
-                        image_size=384, num_workers=8),
-      mesh=fsdp_mesh(),  # FSDP over the 4 devices, the batch split over them too
-      train=C.TrainConfig(stage=1, epochs=8, global_batch_size=32, learning_rate=2e-4, warmup_steps=200,
-                          trainable=("action_rows", "projector", "camera_embed"), checkpoint_every=1000),
-      decode=C.DecodeConfig(steps=32, batch_size=8),
-  )
+def get_config():
+  return config_from_file(Path(__file__).with_name("llada8b.py"), "stage1")

@@ -2,16 +2,19 @@
 
 Backbone and vision tower are random-init and small; the data is the synthetic nuScenes-format world, synthesised
 into the cache folder (data.synth_cache_dir, default $MVLAD_CACHE or ~/.cache/mvlad_jax) when missing.
-Stage 1 by default; `--config.train.stage=2` (or configs/tiny_stage2.py) for the joint stage.
+Variants: `configs/tiny.py` (or `:stage1`) is stage 1; `configs/tiny.py:stage2` the joint stage.
 """
 
 import dataclasses
 
 from mvlad_jax import config as C
+from mvlad_jax.errors import ConfigError
 
 
-def get_config() -> C.Config:
-  return C.Config(
+def get_config(arg: str = "") -> C.Config:
+  if arg not in ("", "stage1", "stage2"):
+    raise ConfigError(f"configs/tiny.py: unknown variant {arg!r} (stage1, stage2)")
+  config = C.Config(
       name="tiny",
       model=C.LLaDAConfig(
           vocab_size=512, d_model=64, num_layers=2, num_heads=4, num_kv_heads=4, mlp_hidden_size=192,
@@ -34,3 +37,6 @@ def get_config() -> C.Config:
           trainable=("action_rows", "projector", "camera_embed", "vision", "backbone"), log_every=10),
       decode=C.DecodeConfig(steps=8, batch_size=16),
   )
+  if arg == "stage2":  # joint actions + reasoning
+    config = dataclasses.replace(config, name="tiny_stage2", train=dataclasses.replace(config.train, stage=2))
+  return config

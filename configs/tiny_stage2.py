@@ -1,15 +1,9 @@
-"""configs/tiny.py, stage 2 (joint actions + reasoning)."""
+"""The old name of `configs/tiny.py:stage2` (kept so recorded commands still run)."""
 
-import dataclasses
-import importlib.util
 from pathlib import Path
 
-from mvlad_jax import config as C
+from mvlad_jax.config import config_from_file
 
 
-def get_config() -> C.Config:
-  spec = importlib.util.spec_from_file_location("_tiny", Path(__file__).with_name("tiny.py"))
-  tiny = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(tiny)
-  base = tiny.get_config()
-  return dataclasses.replace(base, name="tiny_stage2", train=dataclasses.replace(base.train, stage=2))
+def get_config():
+  return config_from_file(Path(__file__).with_name("tiny.py"), "stage2")

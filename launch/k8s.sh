@@ -5,7 +5,7 @@
 #   export JOB_NAME=mvlad-s1 IMAGE=us-docker.pkg.dev/my-project/mvlad/mvlad:latest NUM_HOSTS=4 \
 #     NODE_SELECTOR_KEY=cloud.google.com/gke-tpu-accelerator NODE_SELECTOR_VALUE=tpu-v5p-slice \
 #     ACCELERATOR_RESOURCE=google.com/tpu ACCELERATORS_PER_HOST=4 \
-#     BUCKET=my-bucket SERVICE_ACCOUNT=mvlad-ksa CONFIG=configs/llada8b_stage1.py WORKDIR=/gcs/my-bucket/mvlad/stage1
+#     BUCKET=my-bucket SERVICE_ACCOUNT=mvlad-ksa CONFIG=configs/llada8b.py:stage1 WORKDIR=/gcs/my-bucket/mvlad/stage1
 #   launch/k8s.sh
 # Every pod mounts BUCKET at /gcs/BUCKET (GCS FUSE CSI driver; SERVICE_ACCOUNT is a Kubernetes service account with
 # access to the bucket); mvlad_jax reads and writes local paths, so WORKDIR and the data paths are under /gcs/BUCKET.

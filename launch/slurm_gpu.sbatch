@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # SLURM, multi-node GPU: one process per GPU; jax.distributed reads the SLURM_* environment (auto-detected).
 #
-#   CONFIG=configs/llada8b_stage1.py WORKDIR=/shared/mvlad/stage1 sbatch --nodes=2 launch/slurm_gpu.sbatch
+#   CONFIG=configs/llada8b.py:stage1 WORKDIR=/shared/mvlad/stage1 sbatch --nodes=2 launch/slurm_gpu.sbatch
 #   (extra flags: EXTRA_ARGS="--config.train.init_checkpoint=/shared/llada8b" ...)
 #
 # Submit from the repository root on a shared filesystem with `make install` done there (the .venv is used on every
 # node). The paper's setup is 4 x H100 on one node: `sbatch --nodes=1 --gpus-per-node=4 --ntasks-per-node=4 ...`
-# with CONFIG=configs/llada8b_stage1.py.
+# with CONFIG=configs/llada8b.py:stage1.
 #SBATCH --job-name=mvlad
 #SBATCH --nodes=1
 #SBATCH --ntasks-per-node=8

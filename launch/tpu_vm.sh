@@ -3,7 +3,7 @@
 #
 #   export PROJECT=my-project ZONE=us-east5-a TPU_NAME=mvlad ACCELERATOR_TYPE=v5p-32 RUNTIME_VERSION=v2-alpha-tpuv5
 #   export BUCKET=my-bucket   # mounted at /gcs/my-bucket on every worker by `mount` (gcsfuse)
-#   export CONFIG=configs/llada8b_stage1.py WORKDIR=/gcs/my-bucket/mvlad/stage1
+#   export CONFIG=configs/llada8b.py:stage1 WORKDIR=/gcs/my-bucket/mvlad/stage1
 #   export EXTRA_ARGS="--config.data.prepared_dir=/gcs/my-bucket/nuscenes_prepared --config.train.init_checkpoint=/gcs/my-bucket/llada8b"
 #   launch/tpu_vm.sh create && launch/tpu_vm.sh install && launch/tpu_vm.sh mount && launch/tpu_vm.sh run
 #   CHECKPOINT=$WORKDIR OUT=/gcs/my-bucket/mvlad/stage1/eval/metrics.json launch/tpu_vm.sh evaluate

@@ -1,23 +1,38 @@
 """Typed, frozen configuration for every part of mvlad_jax.
 
-A config file (configs/*.py) is Python that defines ``get_config() -> Config``. The CLI loads it with
-``load_config(path, overrides)`` where overrides are dotted ``key=value`` strings
-(``model.num_layers=2``). Unknown keys and values of the wrong type are errors that name the key.
-
-Sections follow the data path: data -> vision/model/lora/action -> train -> decode -> eval.
+A config file (configs/*.py) is Python that defines ``get_config(arg="") -> Config`` (big_vision style): ``FILE:ARG``
+picks a variant (``configs/tiny.py:stage2``). The CLI loads it with ``load_config(path, overrides)`` where overrides are
+dotted ``key=value`` strings (``model.num_layers=2``). Unknown keys, values of the wrong type and choices outside a
+field's ``Literal`` are errors that name the key, all raised at load (config_checks.py). Sections follow the data
+path: data -> vision/model/lora/action -> train -> decode -> eval.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import inspect
 import json
-import types
 import typing
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Literal, Optional
 
+from mvlad_jax import config_checks
 from mvlad_jax.errors import ConfigError
+
+# The choices of the enum-like fields; config_checks.check_config refuses any other value at load time.
+Dtype = Literal["float32", "bfloat16", "float16"]
+Remat = Literal["none", "full", "dots_saveable", "dots_with_no_batch_dims_saveable"]
+Attention = Literal["xla", "cudnn"]  # xla (einsum softmax) | cudnn (jax.nn.dot_product_attention, GPU)
+LoRATarget = Literal["q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out"]
+ActionMode = Literal["waypoint", "displacement"]  # displacement: the paper's ablation
+EmbeddingScale = Literal["text_rows", "none"]
+EgoState = Literal["text", "digits", "embed"]
+TrainableGroup = Literal["action_rows", "backbone", "vision", "projector", "camera_embed", "ego_encoder"]
+LossBalance = Literal["joint", "per_modality"]
+Policy = Literal["action_priority", "global_confidence", "semi_ar"]
+Schedule = Literal["fixed", "threshold"]  # fixed (tokens per step from LLaDA's schedule) | threshold (Fast-dLLM)
+Readout = Literal["code", "centroid"]
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -42,11 +57,11 @@ class LLaDAConfig:
   mask_token_id: int = 126336
   eos_token_id: int = 126081
   bos_token_id: int = 126080
-  param_dtype: str = "bfloat16"  # storage dtype of base weights
-  compute_dtype: str = "bfloat16"  # matmul dtype; norms, softmax and logits are always float32
+  param_dtype: Dtype = "bfloat16"  # storage dtype of base weights
+  compute_dtype: Dtype = "bfloat16"  # matmul dtype; norms, softmax and logits are always float32
   scan_layers: bool = True
-  remat: str = "full"  # none | full | dots_saveable | dots_with_no_batch_dims_saveable
-  attention: str = "xla"  # xla (einsum softmax) | cudnn (jax.nn.dot_product_attention, GPU)
+  remat: Remat = "full"
+  attention: Attention = "xla"
   # xla attention runs queries in blocks of this many (0 = all at once): the [heads, block, keys] scores of a block
   # stay in cache (about 2x faster at 1,024 tokens on CPU) and only one block's scores is live at a time.
   attention_query_chunk: int = 256
@@ -63,8 +78,8 @@ class LoRAConfig:
   enabled: bool = False
   rank: int = 256
   alpha: float = 256.0
-  targets: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out")
-  dtype: str = "float32"  # LoRA weights are trained in fp32
+  targets: tuple[LoRATarget, ...] = ("q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out")
+  dtype: Dtype = "float32"  # LoRA weights are trained in fp32
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,9 +102,9 @@ class VisionConfig:
   cameras: tuple[str, ...] = (
       "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
   projector_hidden_size: int = 4096  # mlp2x_gelu: Linear(hidden -> proj_hidden), GELU, Linear(-> d_model)
-  param_dtype: str = "bfloat16"
-  compute_dtype: str = "bfloat16"
-  remat: str = "full"
+  param_dtype: Dtype = "bfloat16"
+  compute_dtype: Dtype = "bfloat16"
+  remat: Remat = "full"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,19 +113,18 @@ class ActionConfig:
 
   num_codes: int = 256
   num_waypoints: int = 6  # N_a, 0.5 s apart (3 s horizon)
-  mode: str = "waypoint"  # waypoint | displacement (the paper's ablation)
+  mode: ActionMode = "waypoint"
   codebook_path: str = ""  # CODEBOOK.npz from `mvlad codebook build`
   embedding_path: str = ""  # E.npz from `mvlad codebook embed`; "" = random init of the action rows
   # How E's rows are scaled when they replace the fresh action rows (after init and init_checkpoint, before step 1):
   # text_rows = shifted and scaled so their entries have the mean and std of the (frozen) text embedding rows, which
   # the backbone was trained to read; none = as trained (E's scale is arbitrary: its losses are scale-free or
   # set by the decoder, so raw rows can be orders of magnitude off the text rows).
-  embedding_scale: str = "text_rows"
+  embedding_scale: EmbeddingScale = "text_rows"
   # Also start the output rows (the action head's columns) from E, scaled to the text head's statistics; False = the
   # head's random init.
   output_rows_from_embeddings: bool = False
-  # Geometry-aware embedding pre-training.
-  embed_dim: int = 0  # 0 = d_model
+  embed_dim: int = 0  # geometry-aware embedding pre-training (actions/embed_train.py) from here on; 0 = d_model
   embed_steps: int = 2000
   embed_batch_size: int = 512
   embed_lr: float = 3e-3
@@ -164,20 +178,11 @@ class DataConfig:
   # text cut by the tokenizer: the paper's), "digits" (one token per digit, sign and point: the in-process tokenizer
   # is trained with digit splitting) or "embed" (beyond the paper: a float vector with a validity mask through
   # models/ego_encoder.py into the last ego_slots positions of the instruction slot).
-  ego_state: str = "text"
+  ego_state: EgoState = "text"
   ego_slots: int = 4  # embed: instruction positions the encoder writes
   ego_features: int = 0  # embed: length of the ego vector; 0 = sequences.ego_vector's (6 + 2 * past_steps)
   ego_hidden: int = 128  # embed: the encoder MLP's width
   ego_dropout: float = 0.0  # embed: dropout on the encoder's hidden units in training
-
-  def __post_init__(self):
-    if self.ego_state not in EGO_STATES:
-      raise ConfigError(f"data.ego_state must be one of {', '.join(EGO_STATES)}, got {self.ego_state!r}")
-    if self.ego_state == "embed" and not 1 <= self.ego_slots < self.max_instruction_tokens:
-      raise ConfigError(f"data.ego_slots must be in [1, data.max_instruction_tokens), got {self.ego_slots}")
-
-
-EGO_STATES = ("text", "digits", "embed")
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -227,7 +232,7 @@ class TrainConfig:
   adam_b2: float = 0.999
   mask_eps: float = 1e-3  # p_mask = (1 - eps) t + eps
   # What trains besides LoRA: any of action_rows, projector, vision, backbone, camera_embed.
-  trainable: tuple[str, ...] = ("action_rows", "projector", "camera_embed")
+  trainable: tuple[TrainableGroup, ...] = ("action_rows", "projector", "camera_embed")
   init_checkpoint: str = ""  # converted backbone/vision checkpoint to start from ("" = random init)
   checkpoint_every: int = 500
   keep_checkpoints: int = 3
@@ -242,19 +247,19 @@ class TrainConfig:
   action_min_mask: float = 0.0
   # "joint" (LLaDA: one normalisation over all N_a + R targets of a sample) or "per_modality" (the action and the
   # reasoning losses are each normalised over their own targets and summed: the plan keeps its weight in stage 2).
-  loss_balance: str = "joint"
+  loss_balance: LossBalance = "joint"
 
 
 @dataclasses.dataclass(frozen=True)
 class DecodeConfig:
-  policy: str = "action_priority"  # action_priority | global_confidence | semi_ar
+  policy: Policy = "action_priority"
   steps: int = 16  # denoising steps over all target positions
   # Steps reserved for the actions under action_priority: 0 = one per action token (the default, every stage: the
   # most confident action is fixed first, each seeing those already fixed); -1 = a share of `steps` proportional to
   # the actions' share of the targets (with stage 2's 6 + 128 targets and 32 steps: 1 step, all six at once).
   action_steps: int = 0
   block_length: int = 32  # semi_ar only
-  schedule: str = "fixed"  # fixed (tokens per step from LLaDA's schedule) | threshold (Fast-dLLM)
+  schedule: Schedule = "fixed"
   threshold: float = 0.9
   temperature: float = 0.0  # 0 = greedy; > 0 = Gumbel-max with this temperature
   plan_only: bool = False  # stop when the actions are complete
@@ -264,7 +269,7 @@ class DecodeConfig:
   # How a committed action position becomes a waypoint: "code" (its code's centroid: the paper) or "centroid"
   # (beyond the paper: the probability-weighted mean of the centroids under the code distribution it was committed
   # with; waypoint and residual codebooks only).
-  action_readout: str = "code"
+  action_readout: Readout = "code"
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -289,63 +294,50 @@ class Config:
 
 
 def load_config(path: str | Path, overrides: typing.Sequence[str] = ()) -> Config:
-  """Loads ``get_config()`` from a Python config file and applies dotted ``key=value`` overrides."""
-  path = Path(path)
+  """Loads ``FILE.py[:ARG]`` (or a recorded config.json, or a run's folder), applies dotted ``key=value`` overrides
+  and checks every value once (config_checks.check_config)."""
+  path, arg = split_variant(path)
   if path.is_dir() and (path / "config.json").is_file():  # a run's or a checkpoint's folder: its recorded config
     path = path / "config.json"
   if not path.is_file():
     raise ConfigError(f"config file not found: {path}")
   if path.suffix == ".json":  # the config a run or a checkpoint recorded (save_config)
-    return _checked(apply_overrides(read_config_json(path), overrides), path)
+    config = read_config_json(path)
+  else:
+    config = config_from_file(path, arg)
+  config = apply_overrides(config, overrides)
+  config_checks.check_local_paths(config)
+  config_checks.check_values(config)
+  config_checks.check_config(config, str(path) + (f":{arg}" if arg else ""))
+  return config
+
+
+def split_variant(path: str | Path) -> tuple[Path, str]:
+  """``configs/tiny.py:stage2`` -> (configs/tiny.py, "stage2"); a path without ``.py:ARG`` -> (path, "")."""
+  head, sep, arg = str(path).rpartition(":")
+  return (Path(head), arg.strip()) if sep and head.endswith(".py") else (Path(path), "")
+
+
+def config_from_file(path: str | Path, arg: str = "") -> Config:
+  """``get_config(arg)`` of a Python config file (``get_config()`` when ``arg`` is empty), not yet checked: config
+  files build on one another with it (configs/demo.py on configs/tiny.py)."""
+  path = Path(path)
   spec = importlib.util.spec_from_file_location(f"_mvlad_config_{path.stem}", path)
   module = importlib.util.module_from_spec(spec)
   try:
     spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+      raise ConfigError(f"{path}: defines no get_config()")
+    if arg and not inspect.signature(module.get_config).parameters:
+      raise ConfigError(f"{path}: defines no variants (its get_config() takes no argument), got ':{arg}'")
+    config = module.get_config(arg) if arg else module.get_config()
+  except ConfigError:
+    raise
   except Exception as e:  # a config file is user code: report where it failed
     raise ConfigError(f"{path}: {type(e).__name__}: {e}") from e
-  if not hasattr(module, "get_config"):
-    raise ConfigError(f"{path}: defines no get_config()")
-  config = module.get_config()
   if not isinstance(config, Config):
     raise ConfigError(f"{path}: get_config() returned {type(config).__name__}, not mvlad_jax.config.Config")
-  return _checked(apply_overrides(config, overrides), path)
-
-
-def _checked(config: Config, path: Path) -> Config:
-  from mvlad_jax.config_checks import check_config
-  check_local_paths(config)
-  check_values(config)
-  check_config(config, str(path))
   return config
-
-
-EMBEDDING_SCALES = ("text_rows", "none")
-
-
-def check_values(config: Config) -> None:
-  """The cross-field checks a config file must pass at load time (ConfigError naming the field)."""
-  if config.model.extra_vocab_size > config.action.num_codes:
-    raise ConfigError(f"model.extra_vocab_size {config.model.extra_vocab_size} exceeds action.num_codes "
-                      f"{config.action.num_codes}: the rows past the codebook have no code (the decoder could choose "
-                      "one, and dequantize would clip it silently); set them equal")
-  if config.action.embedding_scale not in EMBEDDING_SCALES:
-    raise ConfigError(f"action.embedding_scale must be one of {', '.join(EMBEDDING_SCALES)}, got "
-                      f"{config.action.embedding_scale!r}")
-  if config.data.max_qa_per_keyframe < 0:
-    raise ConfigError(f"data.max_qa_per_keyframe must be >= 0 (0 = every question), got "
-                      f"{config.data.max_qa_per_keyframe}")
-
-
-def check_local_paths(obj: Any, prefix: str = "") -> None:
-  """Every path field (``*_dir``, ``*_path``, ``*_root``, ``*checkpoint``) must be a local or mounted path, not a URL."""
-  from mvlad_jax.fileio import require_local
-
-  for field in dataclasses.fields(obj):
-    value = getattr(obj, field.name)
-    if dataclasses.is_dataclass(value):
-      check_local_paths(value, f"{prefix}{field.name}.")
-    elif field.name.endswith(("_dir", "_path", "_root", "checkpoint")):
-      require_local(value, prefix + field.name)
 
 
 def apply_overrides(config: Config, overrides: typing.Sequence[str]) -> Config:
@@ -372,73 +364,8 @@ def replace_path(obj: Any, dotted: str, raw: Any, _prefix: str = "") -> Any:
   else:
     if dataclasses.is_dataclass(current):
       raise ConfigError(f"config key {full!r} is a section; set one of its fields")
-    value = _coerce(raw, typing.get_type_hints(type(obj))[head], full)
+    value = config_checks.coerce(raw, typing.get_type_hints(type(obj))[head], full)
   return dataclasses.replace(obj, **{head: value})
-
-
-def _coerce(raw: Any, hint: Any, key: str) -> Any:
-  if not isinstance(raw, str):
-    if _matches(raw, hint):
-      return raw
-    raise ConfigError(f"config key {key!r} expects {_type_name(hint)}, got {type(raw).__name__} {raw!r}")
-  text = raw.strip()
-  origin = typing.get_origin(hint)
-  if origin in (typing.Union, types.UnionType):
-    args = [a for a in typing.get_args(hint) if a is not type(None)]
-    if text.lower() in ("none", "null"):
-      return None
-    return _coerce(text, args[0], key)
-  if hint is bool:
-    if text.lower() in ("true", "1", "yes"):
-      return True
-    if text.lower() in ("false", "0", "no"):
-      return False
-    raise ConfigError(f"config key {key!r} expects a bool, got {raw!r}")
-  if hint is int:
-    try:
-      return int(text)
-    except ValueError:
-      raise ConfigError(f"config key {key!r} expects an int, got {raw!r}") from None
-  if hint is float:
-    try:
-      return float(text)
-    except ValueError:
-      raise ConfigError(f"config key {key!r} expects a float, got {raw!r}") from None
-  if hint is str:
-    return text
-  if origin is tuple:
-    if text.startswith("["):
-      try:
-        return _from_json_value(json.loads(text), hint, key)
-      except json.JSONDecodeError as e:
-        raise ConfigError(f"config key {key!r}: malformed JSON list {raw!r} ({e})") from None
-    items = [v.strip() for v in text.strip("()").split(",") if v.strip()]
-    args = typing.get_args(hint)
-    if len(args) == 2 and args[1] is Ellipsis:
-      return tuple(_coerce(v, args[0], key) for v in items)
-    if len(items) != len(args):
-      raise ConfigError(f"config key {key!r} expects {len(args)} comma-separated values, got {len(items)}")
-    return tuple(_coerce(v, a, key) for v, a in zip(items, args))
-  raise ConfigError(f"config key {key!r} has type {_type_name(hint)}, which cannot be set from the command line")
-
-
-def _matches(value: Any, hint: Any) -> bool:
-  origin = typing.get_origin(hint)
-  if origin in (typing.Union, types.UnionType):
-    return any(_matches(value, a) for a in typing.get_args(hint))
-  if hint is type(None):
-    return value is None
-  if hint is float:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-  if hint is int:
-    return isinstance(value, int) and not isinstance(value, bool)
-  if origin is tuple:
-    return isinstance(value, tuple)
-  return isinstance(value, hint)
-
-
-def _type_name(hint: Any) -> str:
-  return getattr(hint, "__name__", str(hint))
 
 
 def to_dict(config: Any) -> dict:
@@ -450,39 +377,17 @@ def from_dict(cls: type, data: dict, where: str = "config") -> Any:
   """Builds a config dataclass from ``to_dict`` output; unknown keys and wrong types are errors."""
   if not isinstance(data, dict):
     raise ConfigError(f"{where}: expected an object, got {type(data).__name__}")
-  fields = {f.name: f for f in dataclasses.fields(cls)}
   hints = typing.get_type_hints(cls)
   kwargs = {}
   for key, value in data.items():
-    if key not in fields:
+    if key not in hints:
       raise ConfigError(f"{where}: unknown config key {key!r} in {cls.__name__}")
     hint = hints[key]
     if dataclasses.is_dataclass(hint):
       kwargs[key] = from_dict(hint, value, f"{where}.{key}")
     else:
-      kwargs[key] = _from_json_value(value, hint, f"{where}.{key}")
+      kwargs[key] = config_checks.from_json_value(value, hint, f"{where}.{key}")
   return cls(**kwargs)
-
-
-def _from_json_value(value: Any, hint: Any, key: str) -> Any:
-  origin = typing.get_origin(hint)
-  if origin is tuple and isinstance(value, list):
-    args = typing.get_args(hint)
-    if len(args) == 2 and args[1] is Ellipsis:
-      return tuple(_from_json_value(v, args[0], key) for v in value)
-    if len(value) != len(args):
-      raise ConfigError(f"{key}: expects {len(args)} values, got {len(value)}")
-    return tuple(_from_json_value(v, a, key) for v, a in zip(value, args))
-  if origin in (typing.Union, types.UnionType):
-    if value is None:
-      return None
-    args = [a for a in typing.get_args(hint) if a is not type(None)]
-    return _from_json_value(value, args[0], key)
-  if hint is float and isinstance(value, int) and not isinstance(value, bool):
-    return float(value)
-  if not _matches(value, hint):
-    raise ConfigError(f"{key}: expects {_type_name(hint)}, got {value!r}")
-  return value
 
 
 def save_config(config: Config, path: str | Path) -> None:

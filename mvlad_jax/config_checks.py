@@ -1,22 +1,26 @@
-"""Range and choice checks of a loaded config: a value that cannot work is a ConfigError naming its key at load time,
-not a traceback from deep inside training (``train.global_batch_size=-4`` -> "config key 'train.global_batch_size'
-must be >= 1, got -4").
+"""What a config value may be, checked once when a config is loaded: its type (overrides and JSON parsed by the
+field's type hint), its range and its choices (the field's ``Literal``). A value that cannot work is a one-line
+ConfigError naming its key at load time, not a traceback from deep inside training or decoding
+(``train.global_batch_size=-4`` -> "config key 'train.global_batch_size' must be >= 1, got -4").
 
-Only what is certainly wrong is refused (a non-positive size, a probability outside [0, 1], an unknown choice);
-relations between keys (divisibility by the mesh, token budgets) are checked where they are used.
+Only what is certainly wrong is refused (a non-positive size, a probability outside [0, 1], an unknown choice, a
+URL where a local path goes); relations between keys (divisibility by the mesh, token budgets) are checked where they
+are used, but for the few in ``check_values``.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
-from typing import Any
+import types
+import typing
+from typing import Any, Literal
 
 from mvlad_jax.errors import ConfigError
 
 POSITIVE = (1, None)  # an int >= 1
 NON_NEGATIVE = (0, None)
-DTYPES = ("float32", "bfloat16", "float16")
-REMATS = ("none", "full", "dots_saveable", "dots_with_no_batch_dims_saveable")
 
 # dotted key -> (low, high) inclusive (None = unbounded), for ints and floats.
 RANGES: dict[str, tuple[float | None, float | None]] = {
@@ -48,14 +52,6 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "decode.threshold": (0.0, 1.0), "decode.temperature": (0.0, None), "decode.batch_size": POSITIVE,
 }
 
-CHOICES: dict[str, tuple[str, ...]] = {
-    "model.param_dtype": DTYPES, "model.compute_dtype": DTYPES, "model.remat": REMATS,
-    "model.attention": ("xla", "cudnn"), "lora.dtype": DTYPES,
-    "vision.param_dtype": DTYPES, "vision.compute_dtype": DTYPES, "vision.remat": REMATS,
-    "action.mode": ("waypoint", "displacement"),
-    "decode.policy": ("action_priority", "global_confidence", "semi_ar"), "decode.schedule": ("fixed", "threshold"),
-}
-
 
 def _get(config: Any, dotted: str) -> Any:
   value = config
@@ -75,7 +71,157 @@ def check_config(config: Any, where: str = "config") -> None:
       raise ConfigError(f"{where}: config key {key!r} must be {bound}, got {value}")
     if high is not None and value > high:
       raise ConfigError(f"{where}: config key {key!r} must be in [{low}, {high}], got {value}")
-  for key, allowed in CHOICES.items():
-    value = _get(config, key)
-    if value not in allowed:
-      raise ConfigError(f"{where}: config key {key!r} must be one of {', '.join(allowed)}, got {value!r}")
+  check_choices(config, where)
+
+
+def choices(hint: Any) -> tuple | None:
+  """The allowed values of a ``Literal`` hint or of the items of ``tuple[Literal, ...]``; None for other hints."""
+  if typing.get_origin(hint) is Literal:
+    return typing.get_args(hint)
+  if typing.get_origin(hint) is tuple:
+    args = typing.get_args(hint)
+    if len(args) == 2 and args[1] is Ellipsis and typing.get_origin(args[0]) is Literal:
+      return typing.get_args(args[0])
+  return None
+
+
+def check_choice(value: Any, hint: Any, key: str, where: str = "") -> None:
+  """ConfigError unless ``value`` (or each item of a tuple) is one of the hint's choices; no-op for other hints."""
+  allowed = choices(hint)
+  if allowed is None:
+    return
+  prefix = f"{where}: " if where else ""
+  if typing.get_origin(hint) is tuple:
+    bad = [v for v in value if v not in allowed]
+    if bad:
+      raise ConfigError(f"{prefix}config key {key!r} holds {', '.join(map(repr, bad))}; each item must be one of "
+                        f"{', '.join(allowed)}")
+  elif value not in allowed:
+    raise ConfigError(f"{prefix}config key {key!r} must be one of {', '.join(allowed)}, got {value!r}")
+
+
+def check_choices(config: Any, where: str = "config") -> None:
+  """Every ``Literal`` field of every section (``decode.policy``, ``train.trainable``, ...) holds an allowed value."""
+  for section in dataclasses.fields(config):
+    value = getattr(config, section.name)
+    if dataclasses.is_dataclass(value):
+      hints = typing.get_type_hints(type(value))
+      for field in dataclasses.fields(value):
+        check_choice(getattr(value, field.name), hints[field.name], f"{section.name}.{field.name}", where)
+
+
+def check_values(config: Any) -> None:
+  """The cross-field checks a config file must pass at load time (ConfigError naming the field)."""
+  if config.model.extra_vocab_size > config.action.num_codes:
+    raise ConfigError(f"model.extra_vocab_size {config.model.extra_vocab_size} exceeds action.num_codes "
+                      f"{config.action.num_codes}: the rows past the codebook have no code (the decoder could choose "
+                      "one, and dequantize would clip it silently); set them equal")
+  data = config.data
+  if data.ego_state == "embed" and not 1 <= data.ego_slots < data.max_instruction_tokens:
+    raise ConfigError(f"data.ego_slots must be in [1, data.max_instruction_tokens), got {data.ego_slots}")
+
+
+def check_local_paths(obj: Any, prefix: str = "") -> None:
+  """Every path field (``*_dir``, ``*_path``, ``*_root``, ``*checkpoint``) must be a local or mounted path, not a URL."""
+  from mvlad_jax.fileio import require_local
+
+  for field in dataclasses.fields(obj):
+    value = getattr(obj, field.name)
+    if dataclasses.is_dataclass(value):
+      check_local_paths(value, f"{prefix}{field.name}.")
+    elif field.name.endswith(("_dir", "_path", "_root", "checkpoint")):
+      require_local(value, prefix + field.name)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Parsing a value by its field's type: a command-line string (coerce) or a JSON value (from_json_value)
+
+
+def coerce(raw: Any, hint: Any, key: str) -> Any:
+  """``raw`` (a command-line string, or an already typed value) as the type ``hint`` of config key ``key``."""
+  if not isinstance(raw, str):
+    if matches(raw, hint):
+      return raw
+    raise ConfigError(f"config key {key!r} expects {type_name(hint)}, got {type(raw).__name__} {raw!r}")
+  text = raw.strip()
+  origin = typing.get_origin(hint)
+  if origin in (typing.Union, types.UnionType):
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if text.lower() in ("none", "null"):
+      return None
+    return coerce(text, args[0], key)
+  if origin is Literal:
+    check_choice(text, hint, key)
+    return text
+  if hint is bool:
+    if text.lower() in ("true", "1", "yes"):
+      return True
+    if text.lower() in ("false", "0", "no"):
+      return False
+    raise ConfigError(f"config key {key!r} expects a bool, got {raw!r}")
+  if hint in (int, float):
+    try:
+      return hint(text)
+    except ValueError:
+      raise ConfigError(f"config key {key!r} expects {'an int' if hint is int else 'a float'}, got {raw!r}") from None
+  if hint is str:
+    return text
+  if origin is tuple:
+    if text.startswith("["):
+      try:
+        return from_json_value(json.loads(text), hint, key)
+      except json.JSONDecodeError as e:
+        raise ConfigError(f"config key {key!r}: malformed JSON list {raw!r} ({e})") from None
+    items = [v.strip() for v in text.strip("()").split(",") if v.strip()]
+    return parse_tuple(items, hint, key, coerce, "config key {key!r} expects {n} comma-separated values, got {m}")
+  raise ConfigError(f"config key {key!r} has type {type_name(hint)}, which cannot be set from the command line")
+
+
+def parse_tuple(items: list, hint: Any, key: str, parse, mismatch: str) -> tuple:
+  """``items`` as ``hint`` (``tuple[X, ...]`` or a fixed-length tuple), each parsed by ``parse(item, hint, key)``;
+  ``mismatch`` formats the error for a wrong count (``{key}``, ``{n}`` expected, ``{m}`` given)."""
+  args = typing.get_args(hint)
+  if len(args) == 2 and args[1] is Ellipsis:
+    return tuple(parse(v, args[0], key) for v in items)
+  if len(items) != len(args):
+    raise ConfigError(mismatch.format(key=key, n=len(args), m=len(items)))
+  return tuple(parse(v, a, key) for v, a in zip(items, args))
+
+
+def matches(value: Any, hint: Any) -> bool:
+  origin = typing.get_origin(hint)
+  if origin in (typing.Union, types.UnionType):
+    return any(matches(value, a) for a in typing.get_args(hint))
+  if origin is Literal:
+    return value in typing.get_args(hint)
+  if hint is type(None):
+    return value is None
+  if hint is float:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+  if hint is int:
+    return isinstance(value, int) and not isinstance(value, bool)
+  if origin is tuple:
+    return isinstance(value, tuple)
+  return isinstance(value, hint)
+
+
+def type_name(hint: Any) -> str:
+  if typing.get_origin(hint) is Literal:
+    return "one of " + ", ".join(map(str, typing.get_args(hint)))
+  return getattr(hint, "__name__", str(hint))
+
+
+def from_json_value(value: Any, hint: Any, key: str) -> Any:
+  origin = typing.get_origin(hint)
+  if origin is tuple and isinstance(value, list):
+    return parse_tuple(value, hint, key, from_json_value, "{key}: expects {n} values, got {m}")
+  if origin in (typing.Union, types.UnionType):
+    if value is None:
+      return None
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    return from_json_value(value, args[0], key)
+  if hint is float and isinstance(value, int) and not isinstance(value, bool):
+    return float(value)
+  if not matches(value, hint):
+    raise ConfigError(f"{key}: expects {type_name(hint)}, got {value!r}")
+  return value

@@ -38,11 +38,11 @@ def test_tpu_missing_variables_fail_clearly():
 def test_tpu_run_uses_all_workers_and_a_mounted_path(fake_bin):
   bin_dir, log = fake_bin
   env = dict(PATH=f"{bin_dir}:{os.environ['PATH']}", PROJECT="p", ZONE="z", TPU_NAME="t",
-             CONFIG="configs/llada8b_stage1.py", WORKDIR="/gcs/b/w")
+             CONFIG="configs/llada8b.py:stage1", WORKDIR="/gcs/b/w")
   out = _run("tpu_vm.sh", dict(env), "run")
   assert out.returncode == 0, out.stderr
   call = log.read_text()
-  assert "tpu-vm" in call and "--worker=all" in call and "mvlad train --config configs/llada8b_stage1.py" in call
+  assert "tpu-vm" in call and "--worker=all" in call and "mvlad train --config configs/llada8b.py:stage1" in call
   bad = _run("tpu_vm.sh", dict(env, WORKDIR="gs://b/w"), "run")  # mvlad_jax would write to a local "gs:" folder
   assert bad.returncode == 2 and "not a URL" in bad.stderr
   bad = _run("tpu_vm.sh", dict(env, WORKDIR="relative/dir"), "run")
@@ -57,10 +57,10 @@ def test_tpu_mount_and_evaluate_run_on_every_worker(fake_bin):
   out = _run("tpu_vm.sh", dict(env, BUCKET="b"), "mount")
   assert out.returncode == 0, out.stderr
   assert "--worker=all" in log.read_text() and "gcsfuse --implicit-dirs b /gcs/b" in log.read_text()
-  evaluate = dict(env, CONFIG="configs/llada8b_stage2.py", CHECKPOINT="/gcs/b/run", OUT="/gcs/b/run/eval/m.json")
+  evaluate = dict(env, CONFIG="configs/llada8b.py:stage2", CHECKPOINT="/gcs/b/run", OUT="/gcs/b/run/eval/m.json")
   out = _run("tpu_vm.sh", dict(evaluate), "evaluate")
   assert out.returncode == 0, out.stderr
-  assert "mvlad evaluate --config configs/llada8b_stage2.py --checkpoint /gcs/b/run --out /gcs/b/run/eval/m.json" in \
+  assert "mvlad evaluate --config configs/llada8b.py:stage2 --checkpoint /gcs/b/run --out /gcs/b/run/eval/m.json" in \
       log.read_text()
   bad = _run("tpu_vm.sh", dict(evaluate, OUT="gs://b/m.json"), "evaluate")
   assert bad.returncode == 2 and "OUT must be a path mounted on every host" in bad.stderr
@@ -76,7 +76,7 @@ def test_k8s_renders_a_valid_jobset(fake_bin):
   bin_dir, log = fake_bin
   env = dict(PATH=f"{bin_dir}:{os.environ['PATH']}", JOB_NAME="mvlad-s1", IMAGE="img:1", NUM_HOSTS="4",
              NODE_SELECTOR_KEY="cloud.google.com/gke-tpu-accelerator", NODE_SELECTOR_VALUE="tpu-v5p-slice",
-             ACCELERATOR_RESOURCE="google.com/tpu", ACCELERATORS_PER_HOST="4", CONFIG="configs/llada8b_stage1.py",
+             ACCELERATOR_RESOURCE="google.com/tpu", ACCELERATORS_PER_HOST="4", CONFIG="configs/llada8b.py:stage1",
              WORKDIR="/gcs/b/w", BUCKET="b", SERVICE_ACCOUNT="ksa")
   out = _run("k8s.sh", dict(env, DRY_RUN="1"))
   assert out.returncode == 0, out.stderr

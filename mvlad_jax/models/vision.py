@@ -101,8 +101,6 @@ def validate_vision_config(config: VisionConfig) -> None:
         f"vision.feature_layer {config.feature_layer} must be -1 or in 1..vision.num_layers ({config.num_layers})")
   if config.pool < 1:
     raise ConfigError(f"vision.pool must be >= 1, got {config.pool}")
-  if config.remat not in ("none", *_REMAT_POLICIES):
-    raise ConfigError(f"vision.remat {config.remat!r} is not one of none, {', '.join(_REMAT_POLICIES)}")
   _dtype(config.param_dtype, "param_dtype")
   _dtype(config.compute_dtype, "compute_dtype")
 

@@ -16,7 +16,7 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding
 
 from mvlad_jax.config import Config
-from mvlad_jax.diffusion.loss import BALANCES, diffusion_loss, sample_mask, soft_target_matrix, summarize
+from mvlad_jax.diffusion.loss import diffusion_loss, sample_mask, soft_target_matrix, summarize
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.sharding import activations, logical_to_spec
 from mvlad_jax.train.optimizer import learning_rate_schedule
@@ -63,8 +63,6 @@ def make_grad_fn(config: Config, graphdef: nnx.GraphDef, trainable) -> Callable:
   the params: nnx's scanned layers require all of a module's variables to live at one trace level.
   """
 
-  if config.train.loss_balance not in BALANCES:
-    raise ConfigError(f"train.loss_balance must be one of {', '.join(BALANCES)}, got {config.train.loss_balance!r}")
   soft = action_soft_targets(config)
 
   def model_loss(model, batch, masked, p_mask):

@@ -57,7 +57,7 @@ def world_tokenizer(world, tmp_path_factory):
 
 def test_synth_world_batches_in_stage2(world, world_tokenizer):
   _, out = world
-  config = load_config("configs/tiny_stage2.py")
+  config = load_config("configs/tiny.py:stage2")
   config = dataclasses.replace(config, data=dataclasses.replace(config.data, prepared_dir=str(out)))
   builder = SequenceBuilder(world_tokenizer, SequenceLayout.from_config(config),
                             lambda waypoints: np.zeros(waypoints.shape[:-1], int))
@@ -73,7 +73,7 @@ def test_tokenizer_trained_on_the_world_fits_the_tiny_slots(world, world_tokeniz
   from mvlad_jax.data.pipeline import PreparedSource, corpus_from_prepared
 
   _, out = world
-  config = load_config("configs/tiny_stage2.py")
+  config = load_config("configs/tiny.py:stage2")
   source = PreparedSource(out, "train", stage=2, require_full_future=False)
   assert len(corpus_from_prepared(out, "train")) == 2 * len(source.store) + 2 * len(source.qa_store)
   builder = SequenceBuilder(world_tokenizer, SequenceLayout.from_config(config), lambda w: np.zeros(w.shape[:-1], int))

@@ -13,7 +13,7 @@ from mvlad_jax.data.sequences import SequenceLayout
 from mvlad_jax.diffusion.decode import TokenLayout, action_step_budget, decode
 
 
-@pytest.mark.parametrize("stage_file", ["configs/llada8b_stage1.py", "configs/llada8b_stage2.py"])
+@pytest.mark.parametrize("stage_file", ["configs/llada8b.py:stage1", "configs/llada8b.py:stage2"])
 def test_8b_layout_gives_each_action_its_own_step(stage_file):
   config = load_config(stage_file)
   layout = SequenceLayout.from_config(config)
@@ -28,7 +28,7 @@ def test_8b_layout_gives_each_action_its_own_step(stage_file):
 def test_decoder_fixes_one_action_per_step_in_the_8b_stage2_layout():
   """The real decoder on the 8B stage-2 slot layout (small vocabularies): the six actions are unmasked at six
   different steps, most confident first, before any reasoning token."""
-  config = load_config("configs/llada8b_stage2.py")
+  config = load_config("configs/llada8b.py:stage2")
   seq = SequenceLayout.from_config(config)
   vocab, codes = 32, 16
   layout = TokenLayout(vocab_size=vocab, num_codes=codes, mask_token_id=3, condition_length=seq.instruction_tokens,

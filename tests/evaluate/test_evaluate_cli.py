@@ -20,7 +20,7 @@ from mvlad_jax.data.store import Store
 from mvlad_jax.data.synth import synthesize
 from mvlad_jax.models.mvlad import MVLAD
 
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "tiny_stage2.py"
+CONFIG = f"{Path(__file__).resolve().parents[2] / 'configs' / 'tiny.py'}:stage2"
 
 
 @pytest.fixture(scope="module")

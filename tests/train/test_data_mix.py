@@ -24,7 +24,7 @@ def world(tmp_path_factory):
 
 
 def test_8b_stage2_sets_the_mix_explicitly():
-  stage2 = load_config("configs/llada8b_stage2.py")
+  stage2 = load_config("configs/llada8b.py:stage2")
   assert stage2.train.stage == 2 and stage2.data.use_qa and stage2.data.max_qa_per_keyframe == 1
   assert stage2.train.epochs == 8
 

@@ -1,4 +1,4 @@
-"""No replicated LoRA state on the 8B mesh: with the shipped 8B rules (configs/llada8b_stage1.py fsdp_mesh) on a
+"""No replicated LoRA state on the 8B mesh: with the shipped 8B rules (configs/llada8b.py fsdp_mesh) on a
 4-device FSDP mesh, every LoRA factor and both of its Adam moments are split over "fsdp" (tiny shapes, same rules)."""
 
 import dataclasses
@@ -18,7 +18,7 @@ from train_helpers import tiny_config
 
 
 def _fsdp_mesh_config():
-  spec = importlib.util.spec_from_file_location("_stage1", "configs/llada8b_stage1.py")
+  spec = importlib.util.spec_from_file_location("_stage1", "configs/llada8b.py")
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
   return module.fsdp_mesh()
