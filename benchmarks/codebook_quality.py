@@ -23,7 +23,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from mvlad_jax.actions.codebook import Codebook  # noqa: E402
-from mvlad_jax.actions.embed_train import EmbedSettings, train_action_embeddings  # noqa: E402
+from mvlad_jax.actions.embed_train import train_action_embeddings  # noqa: E402
+from mvlad_jax.config import ActionConfig  # noqa: E402
 from mvlad_jax.actions.kmeans import fit_kmeans  # noqa: E402
 from mvlad_jax.data.lightemma import load_lightemma  # noqa: E402
 from mvlad_jax.actions.report import quantization_errors  # noqa: E402
@@ -59,9 +60,9 @@ def main() -> None:
     }
   if args.embed_codes:
     codebook = codebooks.get(args.embed_codes) or Codebook(fit_kmeans(points, args.embed_codes, seed=0).centroids)
-    settings = EmbedSettings(dim=args.embed_dim, steps=args.embed_steps, seed=0)
     start = time.perf_counter()
-    embedded = train_action_embeddings(codebook, points, settings, progress=False)
+    embedded = train_action_embeddings(codebook, points, ActionConfig(embed_steps=args.embed_steps), args.embed_dim,
+                                       seed=0, progress=False)
     report = {k: v for k, v in embedded.report.items() if k != "history"}
     results["embedding"] = {"codes": args.embed_codes, "dim": args.embed_dim, "steps": args.embed_steps,
                             "seconds": time.perf_counter() - start, **report,

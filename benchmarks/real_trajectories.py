@@ -125,7 +125,7 @@ def main() -> int:
 
   from mvlad_jax.actions.codebook import (Codebook, decode_trajectory, read_trajectory, save_codebook,
                                           trajectory_steps)
-  from mvlad_jax.actions.embed_train import EmbedSettings, train_action_embeddings
+  from mvlad_jax.actions.embed_train import train_action_embeddings
   from mvlad_jax.actions.embeddings import save_action_embeddings
   from mvlad_jax.actions.kmeans import fit_kmeans
   from mvlad_jax.data.sequences import (PROMPT_PREFIX, PROMPT_SUFFIX, TASK_DRIVE, CodebookEncoder, SequenceBuilder,
@@ -134,7 +134,7 @@ def main() -> int:
   from mvlad_jax.evaluate.decoding import BatchDecoder
   from mvlad_jax.evaluate.model_loading import load_model
   from mvlad_jax.sharding import activate, make_mesh
-  from mvlad_jax.train.cli import PipelineBatches
+  from mvlad_jax.train.run import PipelineBatches
   from mvlad_jax.train.loop import train
 
   started = time.time()
@@ -153,8 +153,8 @@ def main() -> int:
                       {"source": "LightEMMA train scenes", "points": int(len(train_points))})
   codebook_path = out / "CODEBOOK.npz"
   save_codebook(codebook, codebook_path)
-  embedded = train_action_embeddings(codebook, train_points, EmbedSettings(dim=args.d_model, steps=args.embed_steps,
-                                                                           seed=args.seed))
+  embedded = train_action_embeddings(codebook, train_points, C.ActionConfig(embed_steps=args.embed_steps), args.d_model,
+                                     seed=args.seed)
   embedding_path = out / "E.npz"
   save_action_embeddings(embedding_path, embedded.embeddings, embedded.projection, embedded.report)
   if args.action_embeddings == "random":  # the ablation: the action rows keep their random init

@@ -1,7 +1,9 @@
 """The `mvlad` command line: one subcommand per job, each implemented in the module that owns the concept.
 
-Each command module exposes ``add_arguments(parser)`` and ``main(args) -> int``; it is imported only when its command
-runs, so `mvlad --help` is fast. Bad input raises ``MvladError`` and becomes one line on stderr with exit status 2.
+docs/cli.md is the convention every command follows: a command module exposes ``add_arguments(parser)`` and
+``main(args) -> int`` and is imported only when its command runs (so `mvlad --help` is fast); subcommands
+``set_defaults(_run=fn)``; ``add_config_argument`` / ``add_progress_argument`` are the one ``--config`` and the one
+``--no-progress``; overrides that no config takes are refused; bad input (``MvladError``) is one line on stderr, exit 2.
 """
 
 from __future__ import annotations
@@ -22,13 +24,39 @@ COMMANDS = {
     "codebook": ("mvlad_jax.actions.cli", "action codebook: build, report, embed"),
     "data": ("mvlad_jax.data.cli", "datasets: prepare (nuScenes + Nu-X + QA), synth (synthetic nuScenes world)"),
     "train": ("mvlad_jax.train.cli", "train MVLAD (stage 1 or 2), resuming from the workdir"),
-    "plan-memory": ("mvlad_jax.train.memory_plan", "compile the train step ahead of time and print per-device memory"),
+    "plan-memory": ("mvlad_jax.train.plan_memory_cli", "compile the train step ahead of time and print per-device memory"),
     "evaluate": ("mvlad_jax.evaluate.cli", "decode a split and compute planning, caption and QA metrics"),
     "score": ("mvlad_jax.evaluate.score_cli", "score any planner's predictions against ground truth (L2)"),
     "plan": ("mvlad_jax.evaluate.plan_cli", "plan one sample: print trajectory + explanation, save pictures"),
     "drive": ("mvlad_jax.drive.cli", "closed-loop driving in the synthetic world: driving score and infractions"),
-    "demo": ("mvlad_jax.demo", "the whole pipeline on a synthetic world, on the CPU"),
+    "demo": ("mvlad_jax.demo_cli", "the whole pipeline on a synthetic world, on the CPU"),
 }
+
+
+def add_config_argument(parser: argparse.ArgumentParser, *, required: bool = False, default: str | None = None,
+                        missing: str = "") -> None:
+  """``--config FILE[:VARIANT]``; ``missing`` says what a command does without one (when it is optional)."""
+  help_text = "config file: configs/*.py[:VARIANT] or a run's config.json; --config.KEY=VALUE overrides a field"
+  parser.add_argument("--config", required=required, default=default, metavar="FILE[:VARIANT]",
+                      help=f"{help_text} ({missing})" if missing else help_text)
+
+
+def add_progress_argument(parser: argparse.ArgumentParser, *aliases: str) -> None:
+  """``--no-progress``; ``aliases`` (an older spelling still in use) are accepted but not listed in --help."""
+  parser.add_argument("--no-progress", action="store_true", help="no progress bars or status lines")
+  for alias in aliases:
+    parser.add_argument(alias, dest="no_progress", action="store_true", help=argparse.SUPPRESS)
+
+
+def override_error(args: argparse.Namespace, overrides: list[str]) -> str | None:
+  """Why ``overrides`` cannot apply to this command (None when they can)."""
+  if not overrides:
+    return None
+  if "config" not in vars(args):
+    return f"--config.{overrides[0]}: this command takes no config, so --config.* overrides have nothing to set"
+  if not args.config and not getattr(args, "checkpoint", None):  # no file, and no recorded config to fall back to
+    return "--config.* overrides need --config FILE"
+  return None
 
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
@@ -61,6 +89,10 @@ def main(argv: list[str] | None = None) -> int:
       rest.append(item)
   if rest:
     parser.error(f"unrecognized arguments: {' '.join(rest)}")
+  refused = override_error(args, overrides)
+  if refused:
+    print(f"mvlad {args.command}: error: {refused}", file=sys.stderr)
+    return 2
   args.config_overrides = overrides
   if not os.environ.get("MVLAD_DEBUG"):  # orbax's absl warnings and background-thread tracebacks are not messages
     logging.getLogger("absl").setLevel(logging.CRITICAL)

@@ -1,4 +1,5 @@
-"""`mvlad demo --out DIR`: the whole pipeline on a synthetic world, on the CPU, with no downloads (what `make demo` runs).
+"""`mvlad demo --out DIR` (demo_cli.py): the whole pipeline on a synthetic world, on the CPU, with no downloads
+(what `make demo` runs).
 
 1. ensure_data: synthesise the world, prepare train/val, train the tokenizer and the action codebook (cached).
 2. Geometry-aware action embeddings (E.npz) from the train split's waypoints; MVLAD's action rows start from them.
@@ -21,7 +22,6 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 from pathlib import Path
@@ -29,10 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from mvlad_jax.config import Config, apply_overrides, load_config
-from mvlad_jax.errors import ConfigError
-from mvlad_jax.fileio import (add_force_argument, atomic_directory, atomic_write_json, atomic_write_text,
-                              check_output, mark_output)
+from mvlad_jax.config import Config
+from mvlad_jax.fileio import atomic_directory, atomic_write_json, atomic_write_text
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.py"
 VARIANTS = ("model", "vision_blind")
@@ -58,27 +56,6 @@ QUICK_SCENES = 5  # --quick: one val scene
 QUICK = DemoSettings(stage1_steps=3, stage2_steps=2, embed_steps=10, pictures=2, questions=2)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--out", required=True, help="output folder (replaced atomically when the demo completes)")
-  parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="config file (default configs/demo.py)")
-  parser.add_argument("--quick", action="store_true", help="a few steps and scenes: checks the plumbing only")
-  parser.add_argument("--stage1-steps", type=int, default=None, help="override the stage-1 step count")
-  parser.add_argument("--stage2-steps", type=int, default=None, help="override the stage-2 step count")
-  parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-  add_force_argument(parser)
-
-
-def settings_from_args(args: argparse.Namespace) -> DemoSettings:
-  settings = QUICK if args.quick else DemoSettings()
-  for name in ("stage1_steps", "stage2_steps"):
-    value = getattr(args, name)
-    if value is not None:
-      if value < 1:
-        raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-      settings = dataclasses.replace(settings, **{name: value})
-  return settings
-
-
 def variant_config(config: Config, variant: str, stage: int, steps: int, init: str = "",
                    learning_rate: float | None = None) -> Config:
   """The config of one training run: stage, steps, images on or off (vision_blind), stage-1 init, learning rate."""
@@ -94,7 +71,7 @@ def variant_config(config: Config, variant: str, stage: int, steps: int, init: s
 
 def _train_run(config: Config, workdir: Path, progress: bool) -> float:
   """One run through train_from_config, the function `mvlad train` runs (the same config counts the same steps)."""
-  from mvlad_jax.train.cli import train_from_config
+  from mvlad_jax.train.run import train_from_config
 
   start = time.perf_counter()
   train_from_config(config, workdir, progress=progress)
@@ -104,18 +81,14 @@ def _train_run(config: Config, workdir: Path, progress: bool) -> float:
 def action_embeddings(config: Config, path: Path, steps: int, progress: bool = True) -> dict[str, Any]:
   """Trains the geometry-aware action embeddings on the train split's waypoints and saves E.npz at ``path``."""
   from mvlad_jax.actions.codebook import load_codebook, trajectory_steps
-  from mvlad_jax.actions.embed_train import EmbedSettings, train_action_embeddings
+  from mvlad_jax.actions.embed_train import train_action_embeddings
   from mvlad_jax.actions.embeddings import save_action_embeddings
 
-  action = config.action
+  action = dataclasses.replace(config.action, embed_steps=steps)
   codebook = load_codebook(action.codebook_path)
   points = trajectory_steps(train_trajectories(config), codebook.mode).reshape(-1, 2)
-  settings = EmbedSettings(dim=action.embed_dim or config.model.d_model, steps=steps,
-                           batch_size=action.embed_batch_size, learning_rate=action.embed_lr,
-                           topk_start=action.soft_topk_start, topk_end=action.soft_topk_end, tau=action.soft_tau,
-                           contrastive_tau=action.contrastive_tau, loss_weights=tuple(action.loss_weights),
-                           seed=config.train.seed)
-  result = train_action_embeddings(codebook, points, settings, progress=progress)
+  result = train_action_embeddings(codebook, points, action, action.embed_dim or config.model.d_model,
+                                   seed=config.train.seed, progress=progress)
   report = {k: v for k, v in result.report.items() if k != "history"}
   save_action_embeddings(path, result.embeddings, result.projection, {"steps": steps, "report": report})
   return report
@@ -294,15 +267,3 @@ def relocate_run_configs(tmp: Path, out: Path) -> None:
   folder will be, so `mvlad evaluate` / `mvlad train` can use a run's own config after the demo."""
   for path in sorted((tmp / "runs").glob("*/*/config.json")):
     atomic_write_text(path, path.read_text().replace(str(tmp), str(out.absolute())))
-
-
-def main(args: argparse.Namespace) -> int:
-  check_output(args.out, "demo", inputs=(args.config,), force=args.force)
-  config = load_config(args.config)
-  if args.quick:  # before the overrides, which may set it
-    config = dataclasses.replace(config, data=dataclasses.replace(config.data, synth_scenes=QUICK_SCENES))
-  config = apply_overrides(config, args.config_overrides)
-  settings = settings_from_args(args)
-  run_demo(args.out, config, settings, progress=not args.no_progress)
-  mark_output(args.out, "demo")
-  return 0

@@ -14,6 +14,7 @@ import pytest
 
 from mvlad_jax import demo, report
 from mvlad_jax.cli import main as mvlad
+from mvlad_jax.errors import ConfigError
 from mvlad_jax.evaluate.planning import METRIC_KEYS
 
 MVLAD = Path(sys.executable).with_name("mvlad")
@@ -145,7 +146,7 @@ def test_failure_leaves_no_output(small_world, tmp_path, monkeypatch, capsys):
   cache, _ = small_world
 
   def broken(*args, **kwargs):
-    raise demo.ConfigError("embeddings failed on purpose")
+    raise ConfigError("embeddings failed on purpose")
 
   monkeypatch.setattr(demo, "action_embeddings", broken)
   out = tmp_path / "out"

@@ -11,6 +11,7 @@ trajectories). On a CPU-only machine, build spreads the points over one XLA devi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -27,6 +28,9 @@ def _use_all_cpu_cores() -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+  from mvlad_jax.cli import add_config_argument, add_progress_argument
+  from mvlad_jax.fileio import add_force_argument
+
   commands = parser.add_subparsers(dest="codebook_command", metavar="SUBCOMMAND", required=True)
 
   build = commands.add_parser("build", help="K-Means codebook of waypoints")
@@ -50,14 +54,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   embed.add_argument("--waypoints", required=True)
   embed.add_argument("--dim", type=int, required=True, help="embedding width D")
   embed.add_argument("--model-dim", type=int, default=None, help="d_model; != D learns a projection [D, d_model]")
-  embed.add_argument("--config", default=None, help="a config file whose `action` section gives the defaults")
+  add_config_argument(embed, missing="its action section gives the defaults; default: ActionConfig's")
   embed.add_argument("--steps", type=int, default=None)
   embed.add_argument("--batch-size", type=int, default=None)
   embed.add_argument("--lr", type=float, default=None)
   embed.add_argument("--seed", type=int, default=0)
   embed.add_argument("--out", required=True, help="E.npz")
+  add_progress_argument(embed)
   embed.set_defaults(_run=_embed)
-  from mvlad_jax.fileio import add_force_argument
   for sub in (build, report, embed):
     add_force_argument(sub)
   _use_all_cpu_cores()
@@ -120,30 +124,24 @@ def _report(args) -> int:
 
 def _embed(args) -> int:
   from mvlad_jax.actions.codebook import load_codebook, load_waypoints
-  from mvlad_jax.actions.embed_train import EmbedSettings, train_action_embeddings
+  from mvlad_jax.actions.embed_train import train_action_embeddings
   from mvlad_jax.actions.embeddings import save_action_embeddings
-  from mvlad_jax.config import ActionConfig, load_config
+  from mvlad_jax.config import ActionConfig, load_config, to_dict
 
   action = load_config(args.config, args.config_overrides).action if args.config else ActionConfig()
   if args.dim < 1:
     raise DataError(f"--dim must be >= 1, got {args.dim}")
   codebook = load_codebook(args.codebook)
   points = _points_for(load_waypoints(args.waypoints), codebook.mode)
-  settings = EmbedSettings(
-      dim=args.dim, model_dim=args.model_dim, steps=args.steps or action.embed_steps,
-      batch_size=args.batch_size or action.embed_batch_size, learning_rate=args.lr or action.embed_lr,
-      topk_start=action.soft_topk_start, topk_end=action.soft_topk_end, tau=action.soft_tau,
-      contrastive_tau=action.contrastive_tau, loss_weights=tuple(action.loss_weights), seed=args.seed)
-  result = train_action_embeddings(codebook, points, settings)
-  metadata = {"codebook": os.path.basename(str(args.codebook)), "settings": _jsonable(settings),
-              "report": result.report}
+  action = dataclasses.replace(action, embed_steps=args.steps or action.embed_steps,
+                               embed_batch_size=args.batch_size or action.embed_batch_size,
+                               embed_lr=args.lr or action.embed_lr)
+  result = train_action_embeddings(codebook, points, action, args.dim, args.model_dim, args.seed,
+                                   progress=not args.no_progress)
+  settings = {"dim": args.dim, "model_dim": args.model_dim, "seed": args.seed, "action": to_dict(action)}
+  metadata = {"codebook": os.path.basename(str(args.codebook)), "settings": settings, "report": result.report}
   save_action_embeddings(args.out, result.embeddings, result.projection, metadata)
   report = {k: v for k, v in result.report.items() if k != "history"}
   print(json.dumps({"out": str(args.out), **report}))
   return 0
 
-
-def _jsonable(settings) -> dict:
-  import dataclasses
-
-  return json.loads(json.dumps(dataclasses.asdict(settings)))

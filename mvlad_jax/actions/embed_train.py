@@ -25,25 +25,14 @@ from tqdm import tqdm
 from mvlad_jax.actions.codebook import Codebook
 from mvlad_jax.actions.embeddings import ActionEmbeddingModel, embedding_losses
 from mvlad_jax.actions.kmeans import DENSE_CHUNK
+from mvlad_jax.config import ActionConfig
 from mvlad_jax.errors import DataError
 
 
-@dataclasses.dataclass(frozen=True)
-class EmbedSettings:
-  dim: int
-  model_dim: int | None = None  # != dim: learn a projection [dim, model_dim]
-  steps: int = 2000
-  batch_size: int = 512
-  learning_rate: float = 3e-3
-  topk_start: int = 16
-  topk_end: int = 1
-  decay_fraction: float = 0.8
-  tau: float = 0.5
-  contrastive_tau: float = 0.1
-  loss_weights: tuple[float, float, float] = (1.0, 1.0, 0.1)
-  holdout_fraction: float = 0.1
-  report_points: int = 1000
-  seed: int = 0
+# The settings are the action.embed_* / soft_* / contrastive_tau / loss_weights fields of ActionConfig; these stay fixed.
+DECAY_FRACTION = 0.8  # the curriculum's K reaches soft_topk_end after this fraction of the steps
+HOLDOUT_FRACTION = 0.1  # waypoints held out for the report
+REPORT_POINTS = 1000  # held-out points in the Spearman correlation
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,11 +42,12 @@ class EmbedResult:
   report: dict
 
 
-def curriculum_k(step: int, settings: EmbedSettings) -> int:
-  """Active neighbours at ``step``: linear from topk_start to topk_end over decay_fraction of the steps, then end."""
-  decay_steps = max(1, int(settings.decay_fraction * settings.steps))
+def curriculum_k(step: int, action: ActionConfig) -> int:
+  """Active neighbours at ``step``: linear from soft_topk_start to soft_topk_end over DECAY_FRACTION of the
+  embed_steps, then soft_topk_end."""
+  decay_steps = max(1, int(DECAY_FRACTION * action.embed_steps))
   frac = min(1.0, step / decay_steps)
-  return int(round(settings.topk_start + (settings.topk_end - settings.topk_start) * frac))
+  return int(round(action.soft_topk_start + (action.soft_topk_end - action.soft_topk_start) * frac))
 
 
 @functools.partial(jax.jit, static_argnames=("k",))
@@ -77,33 +67,34 @@ def nearest_k(points: jax.Array, centroids: jax.Array, k: int) -> tuple[jax.Arra
   return ids.reshape(padded, k)[:m], dist.reshape(padded, k)[:m]
 
 
-def train_action_embeddings(codebook: Codebook, waypoints: np.ndarray, settings: EmbedSettings,
-                            progress: bool = True) -> EmbedResult:
-  """Trains E for ``codebook`` on float [M, 2] points in the codebook's space (waypoints or per-step displacements)."""
+def train_action_embeddings(codebook: Codebook, waypoints: np.ndarray, action: ActionConfig, dim: int,
+                            model_dim: int | None = None, seed: int = 0, progress: bool = True) -> EmbedResult:
+  """Trains E [num_codes, dim] (and a projection [dim, model_dim] when model_dim != dim) for ``codebook`` on float
+  [M, 2] points in the codebook's space (waypoints or per-step displacements), with ``action``'s embed_* settings."""
   waypoints = np.asarray(waypoints, np.float32).reshape(-1, 2)
   num_codes = codebook.num_codes
-  k_max = min(settings.topk_start, num_codes)
-  if settings.topk_end < 1 or settings.topk_end > k_max:
-    raise DataError(f"embedding curriculum: topk_end {settings.topk_end} must be in [1, {k_max}]")
-  rng = np.random.default_rng(settings.seed)
+  k_max = min(action.soft_topk_start, num_codes)
+  if action.soft_topk_end < 1 or action.soft_topk_end > k_max:
+    raise DataError(f"embedding curriculum: topk_end {action.soft_topk_end} must be in [1, {k_max}]")
+  rng = np.random.default_rng(seed)
   order = rng.permutation(len(waypoints))
-  num_held_out = int(round(settings.holdout_fraction * len(waypoints)))
+  num_held_out = int(round(HOLDOUT_FRACTION * len(waypoints)))
   held_out, train = waypoints[order[:num_held_out]], waypoints[order[num_held_out:]]
   if len(train) < 2 or len(held_out) < 2:
     raise DataError(f"embedding: {len(waypoints)} waypoints are too few for a train / held-out split")
-  batch_size = min(settings.batch_size, len(train))
+  batch_size = min(action.embed_batch_size, len(train))
 
   centroids = jnp.asarray(codebook.centroids)
   train_points = jnp.asarray(train)
   train_ids, train_dist = nearest_k(train_points, centroids, k_max)
-  model = ActionEmbeddingModel(num_codes, settings.dim, model_dim=settings.model_dim, rngs=nnx.Rngs(settings.seed))
-  optimizer = nnx.Optimizer(model, optax.adam(settings.learning_rate), wrt=nnx.Param)
-  loss_kwargs = dict(tau=settings.tau, contrastive_tau=settings.contrastive_tau,
-                     loss_weights=tuple(settings.loss_weights))
+  model = ActionEmbeddingModel(num_codes, dim, model_dim=model_dim, rngs=nnx.Rngs(seed))
+  optimizer = nnx.Optimizer(model, optax.adam(action.embed_lr), wrt=nnx.Param)
+  loss_kwargs = dict(tau=action.soft_tau, contrastive_tau=action.contrastive_tau,
+                     loss_weights=tuple(action.loss_weights))
 
   graphdef, state = nnx.split((model, optimizer))
-  base_key = jax.random.key(settings.seed)
-  decay_steps = max(1, int(settings.decay_fraction * settings.steps))
+  base_key = jax.random.key(seed)
+  decay_steps = max(1, int(DECAY_FRACTION * action.embed_steps))
 
   @functools.partial(jax.jit, static_argnames=("count",), donate_argnums=(0,))
   def run_steps(state, first_step, count: int):
@@ -113,7 +104,7 @@ def train_action_embeddings(codebook: Codebook, waypoints: np.ndarray, settings:
       state, _ = carry
       model, optimizer = nnx.merge(graphdef, state)
       frac = jnp.minimum(1.0, step / decay_steps)
-      active_k = jnp.round(settings.topk_start + (settings.topk_end - settings.topk_start) * frac).astype(jnp.int32)
+      active_k = jnp.round(action.soft_topk_start + (action.soft_topk_end - action.soft_topk_start) * frac).astype(jnp.int32)
       batch = jax.random.randint(jax.random.fold_in(base_key, step), (batch_size,), 0, train_points.shape[0])
 
       def loss_fn(model):
@@ -128,13 +119,13 @@ def train_action_embeddings(codebook: Codebook, waypoints: np.ndarray, settings:
     return jax.lax.fori_loop(first_step, first_step + count, one_step, (state, zeros))
 
   history = []
-  chunk = max(1, min(100, settings.steps // 10))  # steps per jitted call (one history record each)
-  with tqdm(total=settings.steps, desc="embed", disable=not progress, mininterval=1.0) as bar:
-    for first in range(0, settings.steps, chunk):
-      count = min(chunk, settings.steps - first)
+  chunk = max(1, min(100, action.embed_steps // 10))  # steps per jitted call (one history record each)
+  with tqdm(total=action.embed_steps, desc="embed", disable=not progress, mininterval=1.0) as bar:
+    for first in range(0, action.embed_steps, chunk):
+      count = min(chunk, action.embed_steps - first)
       state, (loss, terms) = run_steps(state, jnp.int32(first), count)
       last = first + count - 1
-      record = {"step": last, "k": curriculum_k(last, settings), "loss": float(loss),
+      record = {"step": last, "k": curriculum_k(last, action), "loss": float(loss),
                 **{name: float(value) for name, value in terms.items()}}
       history.append(record)
       bar.update(count)
@@ -145,14 +136,13 @@ def train_action_embeddings(codebook: Codebook, waypoints: np.ndarray, settings:
 
   embeddings = np.asarray(model.embeddings[...], np.float32)
   projection = None if model.projection is None else np.asarray(model.projection[...], np.float32)
-  report = evaluate_embeddings(model, codebook, held_out, settings)
+  report = evaluate_embeddings(model, codebook, held_out, seed)
   report["history"] = history
   report["train_points"] = int(len(train))
   return EmbedResult(embeddings=embeddings, projection=projection, report=report)
 
 
-def evaluate_embeddings(model: ActionEmbeddingModel, codebook: Codebook, held_out: np.ndarray,
-                        settings: EmbedSettings) -> dict:
+def evaluate_embeddings(model: ActionEmbeddingModel, codebook: Codebook, held_out: np.ndarray, seed: int = 0) -> dict:
   """Held-out reconstruction error (m) and latent-vs-physical Spearman, next to random embeddings'."""
   centroids = jnp.asarray(codebook.centroids)
   ids, dist = nearest_k(jnp.asarray(held_out), centroids, 1)
@@ -160,8 +150,8 @@ def evaluate_embeddings(model: ActionEmbeddingModel, codebook: Codebook, held_ou
   table = np.asarray(model.table(), np.float32)
   decoded = np.asarray(model.decode(jnp.asarray(table[codes])))
   recon = np.linalg.norm(decoded - held_out, axis=-1)
-  rng = np.random.default_rng(settings.seed + 1)
-  sample = rng.choice(len(held_out), size=min(settings.report_points, len(held_out)), replace=False)
+  rng = np.random.default_rng(seed + 1)
+  sample = rng.choice(len(held_out), size=min(REPORT_POINTS, len(held_out)), replace=False)
   random_table = rng.normal(size=table.shape).astype(np.float32)
   return {
       "held_out_points": int(len(held_out)),

@@ -11,7 +11,10 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  sub = parser.add_subparsers(dest="direction", metavar="DIRECTION", required=True)
+  from mvlad_jax.cli import add_progress_argument
+  from mvlad_jax.fileio import add_force_argument
+
+  sub = parser.add_subparsers(dest="direction", metavar="SUBCOMMAND", required=True)
   to_jax = sub.add_parser("hf-to-jax", help="a Hugging Face LLaDA folder (either layout) -> our checkpoint")
   to_jax.add_argument("--hf-dir", required=True, help="folder with config.json and safetensors")
   to_jax.add_argument("--out", required=True, help="checkpoint folder to write (replaced only when complete)")
@@ -24,11 +27,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   export.add_argument("--out", required=True, help="checkpoint folder to write (replaced only when complete)")
   export.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
   export.add_argument("--merge-lora", action="store_true", help="fold the LoRA adapters into the kernels")
-  for p in (to_jax, to_hf):
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-  from mvlad_jax.fileio import add_force_argument
-  for p in (to_jax, to_hf, export):
+  for p, run in ((to_jax, _hf_to_jax), (to_hf, _jax_to_hf), (export, _export)):
     add_force_argument(p)
+    p.set_defaults(_run=run)
+  for p in (to_jax, to_hf):
+    add_progress_argument(p, "--quiet")
 
 
 _INPUTS = {"hf-to-jax": "hf_dir", "jax-to-hf": "checkpoint", "export": "workdir"}
@@ -42,26 +45,32 @@ def main(args: argparse.Namespace) -> int:
   # An export may go inside its training workdir (WORKDIR/export); a converted folder never inside its source.
   check_output(args.out, command, inputs=() if args.direction == "export" else (source,),
                roots=(source,) if args.direction == "export" else (), force=args.force)
-  code = _convert(args)
+  code = args._run(args)
   mark_output(args.out, command)
   return code
 
 
-def _convert(args: argparse.Namespace) -> int:
-  if args.direction == "export":
-    from mvlad_jax.convert.export import export_workdir
+def _export(args: argparse.Namespace) -> int:
+  from mvlad_jax.convert.export import export_workdir
 
-    step = export_workdir(args.workdir, args.out, step=args.step, merge_lora=args.merge_lora)
-    print(f"wrote {args.out}: step {step} of {args.workdir}")
-    return 0
+  step = export_workdir(args.workdir, args.out, step=args.step, merge_lora=args.merge_lora)
+  print(f"wrote {args.out}: step {step} of {args.workdir}")
+  return 0
+
+
+def _hf_to_jax(args: argparse.Namespace) -> int:
   from mvlad_jax.convert import dispatch
 
-  if args.direction == "hf-to-jax":
-    kind = dispatch.detect(args.hf_dir) or "llada"
-    config = dispatch.hf_to_jax(args.hf_dir, args.out, progress=not args.quiet, kind=kind)
-    print(f"wrote {args.out}: {dispatch.summary(kind, config)}")
-  else:
-    dispatch.jax_to_hf(args.checkpoint, args.out, max_shard_bytes=args.max_shard_mb * 1024 * 1024,
-                       progress=not args.quiet)
-    print(f"wrote {args.out}")
+  kind = dispatch.detect(args.hf_dir) or "llada"
+  config = dispatch.hf_to_jax(args.hf_dir, args.out, progress=not args.no_progress, kind=kind)
+  print(f"wrote {args.out}: {dispatch.summary(kind, config)}")
+  return 0
+
+
+def _jax_to_hf(args: argparse.Namespace) -> int:
+  from mvlad_jax.convert import dispatch
+
+  dispatch.jax_to_hf(args.checkpoint, args.out, max_shard_bytes=args.max_shard_mb * 1024 * 1024,
+                     progress=not args.no_progress)
+  print(f"wrote {args.out}")
   return 0

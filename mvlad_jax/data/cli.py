@@ -9,6 +9,9 @@ from mvlad_jax.errors import ConfigError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+  from mvlad_jax.cli import add_config_argument, add_progress_argument
+  from mvlad_jax.fileio import add_force_argument
+
   subparsers = parser.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
   prepare = subparsers.add_parser("prepare", help="extract keyframes of one split into DIR/SPLIT.{jsonl,store}")
   prepare.add_argument("--nuscenes-root", required=True, help="folder holding VERSION/ (the 13 tables) and samples/")
@@ -17,13 +20,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   prepare.add_argument("--out", required=True, help="output folder")
   prepare.add_argument("--nux-dir", default="", help="folder with Nu_X_{train,val}.json (optional)")
   prepare.add_argument("--qa-dir", default="", help="folder with NuScenes_{train,val}_questions.json (optional)")
-  prepare.add_argument("--config", default="", help="config file whose data/vision sections set steps, cameras, boxes")
+  add_config_argument(prepare, default="", missing="its data/vision sections set steps, cameras, boxes")
   prepare.add_argument("--no-image-check", action="store_true", help="do not require every camera image on disk")
-  from mvlad_jax.fileio import add_force_argument
   add_force_argument(prepare)
-  prepare.set_defaults(_data_main=_main_prepare)
+  add_progress_argument(prepare)
+  prepare.set_defaults(_run=_main_prepare)
   synth = subparsers.add_parser("synth", help="write a synthetic nuScenes-format world")
-  synth.set_defaults(_data_main=_main_synth)
+  synth.set_defaults(_run=_main_synth)
   try:  # the synthetic world is another module; `prepare` must work without it
     synth_module = importlib.import_module("mvlad_jax.data.synth")
   except ModuleNotFoundError as e:
@@ -36,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-  return args._data_main(args)
+  return args._run(args)
 
 
 def _main_prepare(args: argparse.Namespace) -> int:
@@ -57,10 +60,8 @@ def _main_prepare(args: argparse.Namespace) -> int:
     options = ExtractOptions(past_steps=config.data.past_steps, future_steps=config.data.future_steps,
                              cameras=tuple(config.vision.cameras), boxes=BoxOptions(max_boxes=config.data.max_boxes),
                              check_images=not args.no_image_check)
-  elif args.config_overrides:
-    raise ConfigError("--config.* overrides need --config FILE")
   summary = prepare(args.nuscenes_root, args.version, args.split, args.out, options,
-                    nux_dir=args.nux_dir or None, qa_dir=args.qa_dir or None, progress=True)
+                    nux_dir=args.nux_dir or None, qa_dir=args.qa_dir or None, progress=not args.no_progress)
   mark_output(args.out, "data prepare")
   print(format_summary(summary))
   print(f"wrote {args.out}/{args.split}.jsonl and {args.split}.store")

@@ -22,7 +22,10 @@ from mvlad_jax.fileio import atomic_directory, atomic_write_json, atomic_write_t
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--config", required=True, help="config file (configs/*.py); --config.x.y=v overrides")
+  from mvlad_jax.cli import add_config_argument, add_progress_argument
+
+  add_config_argument(parser, required=True)
+  add_progress_argument(parser)
   parser.add_argument("--checkpoint", required=True, help="the model: checkpoint folder or training workdir")
   parser.add_argument("--vision-blind-checkpoint", default="", help="its vision-blind twin (trained without images)")
   parser.add_argument("--scenes", type=int, default=20, help="drive the first N held-out scenes (default 20)")
@@ -74,8 +77,8 @@ def main(args: argparse.Namespace) -> int:
     raise ConfigError(f"--gifs must be >= 0, got {args.gifs}")
   out = Path(args.out)
   check_replaceable(out)
-  result = drive(config, args.checkpoint, args.vision_blind_checkpoint or None, settings,
-                 progress=lambda message: print(f"mvlad drive: {message}", flush=True))
+  say = (lambda message: None) if args.no_progress else (lambda message: print(f"mvlad drive: {message}", flush=True))
+  result = drive(config, args.checkpoint, args.vision_blind_checkpoint or None, settings, progress=say)
   write_outputs(out, result, args.gifs)
   summary = {planner: {k: entry["overall"][k] for k in ("driving_score", "route_completion", "infraction_penalty")}
              for planner, entry in result["closed_loop"]["planners"].items()}

@@ -24,8 +24,9 @@ from mvlad_jax.fileio import atomic_write_json, check_output, mark_output
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--config", default=None, help="config file (configs/*.py, or a run's config.json; default: "
-                      "the config --checkpoint recorded); --config.x.y=v overrides")
+  from mvlad_jax.cli import add_config_argument
+
+  add_config_argument(parser, missing="default: the config --checkpoint recorded")
   parser.add_argument("--checkpoint", required=True, help="model checkpoint folder or training workdir")
   from mvlad_jax.fileio import add_force_argument
   add_force_argument(parser)

@@ -1,4 +1,4 @@
-"""`mvlad plan-memory --config FILE --devices N [--target cpu|tpu-v5p|tpu-v5e|tpu-v6e] [--json]`.
+"""`mvlad plan-memory --config FILE --devices N [--target cpu|tpu-v5p|tpu-v5e|tpu-v6e] [--json]` (plan_memory_cli.py).
 
 Compiles the real train step ahead of time for N devices, with abstract state and batch (ShapeDtypeStructs carrying
 their NamedShardings: no weight is materialised), and prints XLA's per-device memory analysis: arguments (state +
@@ -15,12 +15,9 @@ reports the same figures through ``plan``.
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
 import time
 
-from mvlad_jax.config import Config, load_config
+from mvlad_jax.config import Config
 from mvlad_jax.errors import ConfigError
 
 TARGETS = ("cpu", "tpu-v5p", "tpu-v5e", "tpu-v6e")
@@ -32,13 +29,6 @@ TOPOLOGIES = {
     "tpu-v5e": {1: "v5e:1x1", 4: "v5e:2x2", 8: "v5e:2x4", 16: "v5e:4x4", 32: "v5e:4x8", 64: "v5e:8x8"},
     "tpu-v6e": {1: "v6e:1x1", 4: "v6e:2x2", 8: "v6e:2x4", 16: "v6e:4x4", 32: "v6e:4x8", 64: "v6e:8x8"},
 }
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--config", required=True, help="config file (configs/*.py)")
-  parser.add_argument("--devices", type=int, required=True, help="number of devices (chips) to plan for")
-  parser.add_argument("--target", choices=TARGETS, default="cpu", help="what to compile for (default cpu)")
-  parser.add_argument("--json", action="store_true", help="end with one JSON line (per_device_bytes, ...)")
 
 
 def target_devices(target: str, count: int) -> list:
@@ -171,20 +161,3 @@ def format_plan(result: dict, target: str) -> str:
         f"{result['memory_seconds']:.2f} s",
     ]
   return "\n".join(lines)
-
-
-def main(args: argparse.Namespace) -> int:
-  if args.devices < 1:
-    raise ConfigError(f"--devices must be >= 1, got {args.devices}")
-  if args.target == "cpu" and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    import jax
-    jax.config.update("jax_num_cpu_devices", max(args.devices, 1))
-  config = load_config(args.config, args.config_overrides)
-  result = plan(config, target_devices(args.target, args.devices), args.target)
-  result["target"] = args.target
-  if args.target in HBM_BYTES:
-    result["hbm_bytes"] = HBM_BYTES[args.target]
-  print(format_plan(result, args.target))
-  if args.json:
-    print(json.dumps(result))
-  return 0

@@ -7,7 +7,8 @@ import pytest
 from flax import nnx
 
 from mvlad_jax.actions import embeddings as E
-from mvlad_jax.actions.embed_train import EmbedSettings, curriculum_k, nearest_k
+from mvlad_jax.actions.embed_train import curriculum_k, nearest_k
+from mvlad_jax.config import ActionConfig
 from mvlad_jax.errors import DataError
 
 RNG = np.random.default_rng(0)
@@ -89,7 +90,7 @@ def test_weighted_sum_and_gradients_stay_finite_with_identical_hard_embeddings()
 
 
 def test_curriculum_decays_from_16_to_1_and_holds():
-  settings = EmbedSettings(dim=4, steps=1000)
+  settings = ActionConfig(embed_steps=1000)
   ks = [curriculum_k(s, settings) for s in range(1000)]
   assert ks[0] == 16 and ks[-1] == 1 and ks[800] == 1
   assert all(a >= b for a, b in zip(ks, ks[1:]))
