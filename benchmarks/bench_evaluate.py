@@ -78,13 +78,13 @@ def bench_decoding(batch_sizes: list[int], repeats: int) -> None:
 
 
 def bench_metrics(shared: Path) -> None:
-  sys.path.insert(0, str(REPO / "tests" / "evaluate"))
-  import conftest as nuscenes_gt  # the tests' GT builder from the raw poses and boxes
+  sys.path.insert(0, str(REPO))
+  from tests.helpers import nuscenes_gt  # the tests' GT builder from the raw poses and boxes
 
   from mvlad_jax.evaluate import collision, planning
 
-  samples = nuscenes_gt.mini_val_future.__wrapped__(shared)
-  predictions = nuscenes_gt.agent_driver_predictions.__wrapped__(shared)
+  samples = nuscenes_gt.mini_val_future(shared)
+  predictions = nuscenes_gt.agent_driver_predictions(shared)
   ground_truth = {t: {"waypoints": s["waypoints"], "valid": s["valid"]} for t, s in samples.items()}
   start = time.perf_counter()
   metrics = planning.score(predictions, ground_truth)

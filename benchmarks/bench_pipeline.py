@@ -1,6 +1,6 @@
 """Samples/s of the grain pipeline with images decoded (0 and 2 workers) against the tiny training step.
 
-Writes a nuScenes-format dataset with camera JPEGs of the given size (tests/data/nuscenes_fixture.py), prepares it,
+Writes a nuScenes-format dataset with camera JPEGs of the given size (tests/helpers/nuscenes.py), prepares it,
 then times batches of configs/tiny.py's shapes. The tiny train step is timed in the same process on the same batches,
 so the ratio is what counts (absolute times on a shared CPU are noise).
 
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(REPO), str(REPO / "tests"), str(REPO / "tests" / "data")]
+sys.path.insert(0, str(REPO))  # tests.helpers
 
 
 class NearestCentroid:
@@ -85,12 +85,12 @@ def main() -> None:
 
   from absl import flags
   flags.FLAGS.mark_as_parsed()
-  from conftest import tokenizer_corpus
+  from tests.helpers.tokenizer import tokenizer_corpus
   from mvlad_jax.config import load_config
   from mvlad_jax.data.prepare import prepare
   from mvlad_jax.data.sequences import SequenceBuilder, SequenceLayout
   from mvlad_jax.data.tokenizer import load_tokenizer, train_tokenizer
-  from nuscenes_fixture import driving_scene, write_nuscenes
+  from tests.helpers.nuscenes import driving_scene, write_nuscenes
 
   work = Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
   scenes = [driving_scene(f"scene-{n:04d}", 20, n * 100_000_000, 3.0 + n, 0.05 * n) for n in range(1, args.scenes + 1)]

@@ -89,8 +89,8 @@ def check_sizes(workdir: Path) -> list[str]:
 def restore_all(workdir: Path, steps: int) -> list[int]:
   """Restores every checkpoint left (in a child: the JAX set-up of the runner); returns the steps restored."""
   code = f"""
-import sys; sys.path.insert(0, {str(RUNNER.parent)!r})
-from train_helpers import tiny_config
+import sys; sys.path.insert(0, {str(REPO)!r})
+from tests.helpers.train import tiny_config
 from mvlad_jax.models.mvlad import MVLAD
 from mvlad_jax.sharding import make_mesh
 from mvlad_jax.train.checkpoint import RunCheckpoints

@@ -9,19 +9,14 @@ import json
 import os
 import shutil
 import struct
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from mvlad_jax import cli
-
-sys.path.insert(0, str(Path(__file__).parent / "convert"))
-sys.path.insert(0, str(Path(__file__).parent / "data"))
-
-from hf_fixtures import torch_reference, write_hf_folder  # noqa: E402
-from nuscenes_fixture import driving_scene, write_nuscenes  # noqa: E402
+from tests.helpers.hf import torch_reference, write_hf_folder
+from tests.helpers.nuscenes import driving_scene, write_nuscenes
 
 VERSION = "v1.0-bad"
 TINY = "configs/tiny.py"

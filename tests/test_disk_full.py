@@ -13,12 +13,8 @@ import numpy as np
 import pytest
 
 from mvlad_jax import cli
-
-sys.path.insert(0, str(Path(__file__).parent / "convert"))
-sys.path.insert(0, str(Path(__file__).parent / "data"))
-
-from hf_fixtures import torch_reference, write_hf_folder  # noqa: E402
-from nuscenes_fixture import driving_scene, write_nuscenes  # noqa: E402
+from tests.helpers.hf import torch_reference, write_hf_folder
+from tests.helpers.nuscenes import driving_scene, write_nuscenes
 
 REPO = Path(__file__).resolve().parents[1]
 CHILD = """

@@ -3,8 +3,6 @@ E as an option, code-less extra rows refused at config load, and E read after in
 eval_shape and the jitted init touch no file); a checkpoint's trained rows are kept."""
 
 import dataclasses
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -19,8 +17,7 @@ from mvlad_jax.sharding import make_mesh
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
 from mvlad_jax.train.state import action_row_arrays, init_train_state, overlay_action_embeddings
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
-from train_helpers import TINY_OVERRIDES, tiny_config  # noqa: E402
+from tests.helpers.train import TINY_OVERRIDES, tiny_config
 
 
 def _state(config):

@@ -11,7 +11,7 @@ import mvlad_jax
 from mvlad_jax import cli
 from mvlad_jax.errors import CheckpointError
 
-from hf_fixtures import torch_reference, write_hf_folder
+from tests.helpers.hf import torch_reference, write_hf_folder
 
 SHARD2 = "model-00002-of-00003.safetensors"
 

@@ -2,7 +2,6 @@
 
 import subprocess
 import sys
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -18,8 +17,7 @@ from mvlad_jax.models.lora import LoRAParam
 from mvlad_jax.sharding import activate, make_mesh
 from mvlad_jax.train.loop import train
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
-from train_helpers import SyntheticBatches, make_batch, tiny_config  # noqa: E402
+from tests.helpers.train import SyntheticBatches, make_batch, tiny_config
 
 
 def _logits(model, batch):

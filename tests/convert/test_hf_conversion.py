@@ -16,7 +16,7 @@ from mvlad_jax.convert.dispatch import hf_to_jax, jax_to_hf
 from mvlad_jax.convert.hf_config import llada_config_from_hf
 from mvlad_jax.models.llada import LLaDA
 
-from hf_fixtures import llada_key, read_tensors, reference_logits, torch_reference, write_hf_folder
+from tests.helpers.hf import llada_key, read_tensors, reference_logits, torch_reference, write_hf_folder
 
 
 @pytest.fixture(scope="module")

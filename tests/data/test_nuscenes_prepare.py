@@ -7,7 +7,7 @@ import pytest
 
 from mvlad_jax import cli
 from mvlad_jax.data.store import Store
-from nuscenes_fixture import CAMERAS, driving_scene, raw_lidar_poses, write_nuscenes
+from tests.helpers.nuscenes import CAMERAS, driving_scene, raw_lidar_poses, write_nuscenes
 
 VERSION = "v1.0-fixture"
 SPLITS = {"train": ["scene-0001", "scene-0003"], "val": ["scene-0002"]}

@@ -11,7 +11,7 @@ from mvlad_jax.data import nuscenes as nus
 from mvlad_jax.data.prepare import prepare
 from mvlad_jax.data.store import Store
 from mvlad_jax.fileio import load_untrusted_pickle
-from nuscenes_fixture import Agent, Keyframe, Scene, rotation_matrix, write_nuscenes
+from tests.helpers.nuscenes import Agent, Keyframe, Scene, rotation_matrix, write_nuscenes
 
 CATEGORY = {"car": "vehicle.car", "truck": "vehicle.truck", "bus": "vehicle.bus.rigid", "trailer": "vehicle.trailer",
             "construction_vehicle": "vehicle.construction", "motorcycle": "vehicle.motorcycle",

@@ -12,7 +12,7 @@ from mvlad_jax.data.pipeline import PreparedSource, iterator_state, make_dataset
 from mvlad_jax.data.prepare import prepare
 from mvlad_jax.data.sequences import SequenceBuilder, SequenceLayout
 from mvlad_jax.data.tokenizer import load_tokenizer
-from nuscenes_fixture import driving_scene, write_nuscenes
+from tests.helpers.nuscenes import driving_scene, write_nuscenes
 
 VERSION = "v1.0-pipe"
 

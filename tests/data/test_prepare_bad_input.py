@@ -8,7 +8,7 @@ import pytest
 from mvlad_jax import cli
 from mvlad_jax.data.prepare import prepare
 from mvlad_jax.errors import DataError
-from nuscenes_fixture import driving_scene, write_nuscenes
+from tests.helpers.nuscenes import driving_scene, write_nuscenes
 
 VERSION = "v1.0-bad"
 

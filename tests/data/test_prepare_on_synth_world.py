@@ -11,7 +11,7 @@ from mvlad_jax.config import load_config
 from mvlad_jax.data.pipeline import make_dataset
 from mvlad_jax.data.sequences import SequenceBuilder, SequenceLayout
 from mvlad_jax.data.tokenizer import load_tokenizer
-from nuscenes_fixture import raw_lidar_poses
+from tests.helpers.nuscenes import raw_lidar_poses
 
 synth = pytest.importorskip("mvlad_jax.data.synth")
 

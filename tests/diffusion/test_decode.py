@@ -16,7 +16,7 @@ from mvlad_jax.diffusion.forwards import llada_build_forward, llada_cached_forwa
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.llada import LLaDA
 
-from tests.diffusion.reference_decode import reference_decode
+from tests.helpers.reference_decode import reference_decode
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIG = load_config(REPO / "configs" / "tiny.py")

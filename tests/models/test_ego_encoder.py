@@ -1,8 +1,6 @@
 """The numeric ego-state encoder (data.ego_state="embed"): shapes, validity mask, the instruction slots it writes,
 gradients reaching it, its own trainable group, a checkpoint round trip, and the bad-input rules."""
 
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -17,8 +15,7 @@ from mvlad_jax.models.ego_encoder import EgoEncoder
 from mvlad_jax.models.mvlad import MVLAD, ego_feature_count
 from mvlad_jax.train.optimizer import trainable_filter
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
-from train_helpers import make_batch, tiny_config  # noqa: E402
+from tests.helpers.train import make_batch, tiny_config
 
 F = ego_vector_size(4)
 

@@ -1,8 +1,6 @@
 """The assembled MVLAD: geometry-aware action rows, vision tokens attended, instruction padding not, vision-blind."""
 
 import dataclasses
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +10,7 @@ from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.models.mvlad import MVLAD, num_vision_tokens
 from mvlad_jax.models.vision import tokens_per_camera
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
-from train_helpers import make_batch, tiny_config  # noqa: E402
+from tests.helpers.train import make_batch, tiny_config
 
 
 def _build(config):

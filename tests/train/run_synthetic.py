@@ -3,9 +3,9 @@
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository: tests.helpers
 
-from train_helpers import SyntheticBatches, tiny_config  # noqa: E402
+from tests.helpers.train import SyntheticBatches, tiny_config  # noqa: E402
 
 from mvlad_jax.train.loop import train  # noqa: E402
 

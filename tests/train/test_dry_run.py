@@ -9,7 +9,7 @@ import pytest
 from mvlad_jax.cli import main as mvlad
 from mvlad_jax.train import flops, memory_plan
 
-from train_helpers import TINY_OVERRIDES, tiny_config
+from tests.helpers.train import TINY_OVERRIDES, tiny_config
 
 KEYS = ("sample_mix", "steps_per_epoch", "total_steps", "tokens_per_step", "trainable", "frozen", "action_decode_steps",
         "per_device_bytes", "step_flops", "estimated_step_seconds")

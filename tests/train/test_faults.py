@@ -19,7 +19,7 @@ from mvlad_jax.errors import CheckpointError
 from mvlad_jax.train.checkpoint import DAMAGED_DIR, FILES_RECORD, WorkdirLock
 from mvlad_jax.train.loop import train
 
-from train_helpers import SyntheticBatches, tiny_config
+from tests.helpers.train import SyntheticBatches, tiny_config
 
 REPO = Path(__file__).resolve().parents[2]
 RUNNER = Path(__file__).with_name("run_synthetic.py")
@@ -86,7 +86,7 @@ sys.path.insert(0, {tests!r})
 from mvlad_jax.train import distributed
 distributed.initialize(distributed.detect(sys.argv[1], 2, int(sys.argv[2]), env={{}}))
 import jax
-from train_helpers import SyntheticBatches, tiny_config
+from tests.helpers.train import SyntheticBatches, tiny_config
 from mvlad_jax.train.loop import train
 
 class Rows(SyntheticBatches):  # this process's half of every global batch
@@ -108,7 +108,7 @@ print(("preempted" if result.preempted else "finished") + f" at step {{result.fi
 @pytest.mark.multiprocess
 def test_sigterm_on_two_processes_saves_the_same_step(tmp_path, reference, cache):
   script = tmp_path / "two.py"
-  script.write_text(_TWO.format(tests=str(Path(__file__).parent), overrides=OVERRIDES))
+  script.write_text(_TWO.format(tests=str(REPO), overrides=OVERRIDES))
   env = {k: v for k, v in soak.child_env(cache).items() if k != "XLA_FLAGS"}
   workdir = tmp_path / "run"
 
@@ -213,7 +213,7 @@ import resource, signal, sys
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails (EFBIG) as on a full disk
 resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[1]), resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
 sys.path.insert(0, sys.argv[2])
-from train_helpers import SyntheticBatches, tiny_config
+from tests.helpers.train import SyntheticBatches, tiny_config
 from mvlad_jax.errors import MvladError
 from mvlad_jax.train.loop import train
 config = tiny_config(*sys.argv[4:])
@@ -231,7 +231,7 @@ def test_checkpoint_save_on_a_full_disk_keeps_the_earlier_ones(tmp_path, referen
   shutil.copytree(reference[0], workdir)
   before = {p: p.read_bytes() for p in (workdir / "checkpoints" / str(STEPS)).rglob("*") if p.is_file()}
   longer = [o if not o.startswith("train.steps=") else f"train.steps={STEPS + 2}" for o in OVERRIDES]
-  done = subprocess.run([sys.executable, "-c", _FULL, str(200 * 1024), str(Path(__file__).parent), str(workdir),
+  done = subprocess.run([sys.executable, "-c", _FULL, str(200 * 1024), str(REPO), str(workdir),
                          *longer], cwd=REPO, env=soak.child_env(cache), capture_output=True, text=True, timeout=600)
   assert done.returncode == 2, done.stderr[-3000:]
   # The one error line (orbax's closed background loop may add a thread traceback at exit after it).

@@ -13,7 +13,7 @@ from mvlad_jax.train.init_from import init_from
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
 from mvlad_jax.train.state import abstract_train_state, init_train_state
 
-from train_helpers import tiny_config
+from tests.helpers.train import tiny_config
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from mvlad_jax.sharding import logical_to_spec, make_mesh
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
 from mvlad_jax.train.state import abstract_train_state
 
-from train_helpers import tiny_config
+from tests.helpers.train import tiny_config
 
 
 def _fsdp_mesh_config():

@@ -16,7 +16,7 @@ from mvlad_jax.train.memory_plan import abstract_batch
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
 from mvlad_jax.train.state import abstract_train_state
 
-from train_helpers import TINY_OVERRIDES, tiny_config
+from tests.helpers.train import TINY_OVERRIDES, tiny_config
 
 PLAN_OVERRIDES = ("train.trainable=action_rows,projector,camera_embed", "mesh.shape=1,-1,1")
 

@@ -16,7 +16,7 @@ import pytest
 from mvlad_jax.train.checkpoint import RunCheckpoints
 from mvlad_jax.train.loop import TrainingDiverged, train
 
-from train_helpers import SyntheticBatches, tiny_config
+from tests.helpers.train import SyntheticBatches, tiny_config
 
 RUNNER = Path(__file__).with_name("run_synthetic.py")
 REPO = Path(__file__).resolve().parents[2]

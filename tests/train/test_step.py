@@ -13,7 +13,7 @@ from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
 from mvlad_jax.train.state import init_train_state
 from mvlad_jax.train.step import global_batch, make_train_step
 
-from train_helpers import make_batch, tiny_config
+from tests.helpers.train import make_batch, tiny_config
 
 
 def _run(config, mesh_shape, steps=2):
