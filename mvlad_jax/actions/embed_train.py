@@ -29,7 +29,7 @@ from mvlad_jax.config import ActionConfig
 from mvlad_jax.errors import DataError
 
 
-# The settings are the action.embed_* / soft_* / contrastive_tau / loss_weights fields of ActionConfig; these stay fixed.
+# The settings are ActionConfig's embed_* / soft_* / contrastive_tau / loss_weights fields; these stay fixed.
 DECAY_FRACTION = 0.8  # the curriculum's K reaches soft_topk_end after this fraction of the steps
 HOLDOUT_FRACTION = 0.1  # waypoints held out for the report
 REPORT_POINTS = 1000  # held-out points in the Spearman correlation
@@ -104,7 +104,8 @@ def train_action_embeddings(codebook: Codebook, waypoints: np.ndarray, action: A
       state, _ = carry
       model, optimizer = nnx.merge(graphdef, state)
       frac = jnp.minimum(1.0, step / decay_steps)
-      active_k = jnp.round(action.soft_topk_start + (action.soft_topk_end - action.soft_topk_start) * frac).astype(jnp.int32)
+      start, end = action.soft_topk_start, action.soft_topk_end
+      active_k = jnp.round(start + (end - start) * frac).astype(jnp.int32)
       batch = jax.random.randint(jax.random.fold_in(base_key, step), (batch_size,), 0, train_points.shape[0])
 
       def loss_fn(model):
