@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "models"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.helpers
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -55,7 +55,7 @@ def main() -> None:
   parser.add_argument("--repeats", type=int, default=5)
   args = parser.parse_args()
   torch.set_num_threads(os.cpu_count() or 1)
-  from test_llada import copy_into, torch_llama  # the test's independent weight copy
+  from tests.helpers.llama import copy_into, torch_llama  # the tests' independent weight copy
 
   config = LLaDAConfig(vocab_size=args.vocab, d_model=args.d_model, num_layers=args.layers, num_heads=args.heads,
                        num_kv_heads=args.heads, mlp_hidden_size=args.mlp, param_dtype="float32",
