@@ -30,8 +30,3 @@ def dtype_of(name: str, key: str) -> jnp.dtype:
   except TypeError:
     raise ConfigError(f"{key}: unknown dtype {name!r}") from None
 
-
-def check_remat(name: str, key: str) -> None:
-  """Raises ConfigError unless ``name`` is "none" or a key of REMAT_POLICIES."""
-  if name != "none" and name not in REMAT_POLICIES:
-    raise ConfigError(f"{key}: unknown policy {name!r} (none | {' | '.join(REMAT_POLICIES)})")

@@ -30,7 +30,7 @@ from flax import nnx
 from mvlad_jax.config import LLaDAConfig, LoRAConfig
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.attention import attention
-from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, check_remat, dtype_of
+from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, dtype_of
 from mvlad_jax.models.lora import Projection, check_lora_config, merge_lora
 from mvlad_jax.sharding import sharding_context
 
@@ -135,9 +135,6 @@ class LLaDA(nnx.Module):
     if config.d_model % config.num_heads or config.num_heads % config.num_kv_heads or config.head_dim % 2:
       raise ConfigError(f"model: d_model {config.d_model}, num_heads {config.num_heads}, num_kv_heads "
                         f"{config.num_kv_heads} must divide evenly with an even head_dim")
-    if config.attention not in ("xla", "cudnn"):
-      raise ConfigError(f"model.attention: unknown kind {config.attention!r} (xla | cudnn)")
-    check_remat(config.remat, "model.remat")
     self.config = config
     param_dtype = dtype_of(config.param_dtype, "model.param_dtype")
     self.compute_dtype = dtype_of(config.compute_dtype, "model.compute_dtype")

@@ -34,7 +34,7 @@ from flax import nnx
 from mvlad_jax.config import VisionConfig
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.models.attention import attention
-from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, check_remat, dtype_of
+from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, dtype_of
 from mvlad_jax.sharding import constrain_batch, sharding_context
 
 
@@ -81,7 +81,6 @@ def validate_vision_config(config: VisionConfig) -> None:
         f"vision.feature_layer {config.feature_layer} must be -1 or in 1..vision.num_layers ({config.num_layers})")
   if config.pool < 1:
     raise ConfigError(f"vision.pool must be >= 1, got {config.pool}")
-  check_remat(config.remat, "vision.remat")
   dtype_of(config.param_dtype, "vision.param_dtype")
   dtype_of(config.compute_dtype, "vision.compute_dtype")
 

@@ -17,7 +17,7 @@ from mvlad_jax.errors import ConfigError
 from mvlad_jax.layout import SequenceLayout
 from mvlad_jax.models.mvlad import MVLAD
 
-from tests.diffusion.reference_decode import reference_decode
+from tests.helpers.reference_decode import reference_decode
 
 REPO = Path(__file__).resolve().parents[2]
 REASONING = 16

@@ -1,4 +1,4 @@
-"""No replicated LoRA state on the 8B mesh: with the shipped 8B rules (configs/llada8b_stage1.py fsdp_mesh) on a
+"""No replicated LoRA state on the 8B mesh: with the shipped 8B rules (configs/llada8b.py fsdp_mesh) on a
 4-device FSDP mesh, every LoRA factor and both of its Adam moments are split over "fsdp" (tiny shapes, same rules)."""
 
 import dataclasses
@@ -14,11 +14,11 @@ from mvlad_jax.sharding import logical_to_spec, make_mesh
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
 from mvlad_jax.train.state import abstract_train_state
 
-from train_helpers import tiny_config
+from tests.helpers.train import tiny_config
 
 
 def _fsdp_mesh_config():
-  spec = importlib.util.spec_from_file_location("_stage1", "configs/llada8b_stage1.py")
+  spec = importlib.util.spec_from_file_location("_stage1", "configs/llada8b.py")
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
   return module.fsdp_mesh()
