@@ -165,10 +165,11 @@ def test_the_literals_are_the_choices_the_code_implements():
 
   from mvlad_jax.actions.codebook import MODES
   from mvlad_jax.diffusion import decode, loss
-  from mvlad_jax.models import llada, lora
+  from mvlad_jax.models import compute, lora
+  from mvlad_jax.train import optimizer
 
-  assert set(typing.get_args(C.Remat)) == {"none", *llada.REMAT_POLICIES}
-  assert typing.get_args(C.TrainableGroup) == lora.TRAINABLE_GROUPS
+  assert set(typing.get_args(C.Remat)) == {"none", *compute.REMAT_POLICIES}
+  assert typing.get_args(C.TrainableGroup) == optimizer.TRAINABLE_GROUPS
   assert typing.get_args(C.LoRATarget) == lora.LORA_TARGETS
   assert typing.get_args(C.ActionMode) == MODES
   assert typing.get_args(C.LossBalance) == loss.BALANCES

@@ -1,7 +1,7 @@
 """Infraction detectors and the driving score of one closed-loop (or log-replay) drive through a synthetic scene.
 
-Inputs: the ego's path at simulation resolution (synth_drive.SIM_DT): xy float [T + 1, 2], yaw [T + 1], speed
-[T + 1], in the scene's local frame, and the scene (synth_world.Scene: route, junctions with their signal phases,
+Inputs: the ego's path at simulation resolution (synth/drive.py SIM_DT): xy float [T + 1, 2], yaw [T + 1], speed
+[T + 1], in the scene's local frame, and the scene (data/synth/world.py Scene: route, junctions with their signal phases,
 crosswalks with their pedestrians, slow zones, agent tracks). The ego is the world's car: box EGO_SIZE (width,
 length) whose front bumper is EGO_FRONT ahead of the origin (the rear axle).
 
@@ -13,7 +13,7 @@ Detectors (each returns a list of events, one per occurrence, each with its time
 - red_light: the ego's front bumper crosses a junction's stop line (route arc s_stop) in the ego's half of the road
   while the junction's signal is red.
 - crosswalk (failure to yield): the front bumper enters a crosswalk (route arc s +- width / 2) while its pedestrian is
-  on the crossing in the ego's half of the road (the lateral band the expert yields for, synth_drive.drive).
+  on the crossing in the ego's half of the road (the lateral band the expert yields for, synth/drive.py drive).
 - speeding: inside a slow zone (front bumper between the zone's start and end) the speed exceeds the zone's limit
   by more than SPEEDING_TOLERANCE for SPEEDING_MIN_S or longer in all; one event per zone, with the top speed and
   the seconds over.

@@ -1,9 +1,9 @@
 """The kinematic tracker that moves the ego along a plan in closed loop: a rear-axle bicycle model with the world's
-car (synth_drive: wheelbase, steering limit and steering rate) and speed, acceleration and lateral-acceleration
+car (data/synth/drive.py: wheelbase, steering limit and steering rate) and speed, acceleration and lateral-acceleration
 limits, so a plan the car cannot drive is not followed perfectly, while a plan it can drive is followed faithfully.
 
 A plan is ego-frame waypoints [N, 2] (x forward, y left, metres) 0.5 s apart from the ego's pose when it was made.
-Per simulation step (synth_drive.SIM_DT) the tracker
+Per simulation step (synth/drive.py SIM_DT) the tracker
 - longitudinally tracks the plan in time: the reference point r(t) runs along the waypoints at their own timing
   (piecewise linear, origin at t = 0); the acceleration is the constant one that reaches r(t + preview_time) at
   t + preview_time, a = 2 (d - v T) / T^2 with d its distance ahead along the heading and T = preview_time;
@@ -19,7 +19,7 @@ Per simulation step (synth_drive.SIM_DT) the tracker
   junction turn and, re-planned every 0.5 s, keeps the heading error it made. The curvature is clipped to
   max_lateral_accel / v^2, the steering angle to max_steer and its rate to steer_rate, so an infeasible plan is still
   clipped by the car.
-The bicycle is integrated as in synth_drive.drive (midpoint speed and heading), vectorised over scenes.
+The bicycle is integrated as in synth/drive.py drive (midpoint speed and heading), vectorised over scenes.
 """
 
 from __future__ import annotations

@@ -1,13 +1,13 @@
 """The synthetic world behind a prepared split, rebuilt for closed-loop driving: its held-out scenes, their roads,
 lights, agents and expert, and its camera rig.
 
-A scene of `mvlad data synth` is fixed by (seed, scene index) (synth_world.build_scene); synth_facts.json records the
+A scene of `mvlad data synth` is fixed by (seed, scene index) (data/synth/world.py build_scene); synth_facts.json records the
 seed, the global offset of the local frames and each scene's theme. The rebuilt scene is checked against the world's
 tables: the theme, variant and every keyframe's logged ego pose (ego_pose.json) must match, so the closed loop drives
 exactly the world the model was trained and evaluated on. Scenes synthesised with forced themes (--themes) are
 rebuilt by trying the recorded theme as the forced one when the random draw does not reproduce them.
 
-The camera rig is the world's: scaled intrinsics from the image size in sample_data.json (synth_cameras.rig), and
+The camera rig is the world's: scaled intrinsics from the image size in sample_data.json (synth/cameras.py rig), and
 images pass through the same JPEG encoding as the world's files (JPEG_QUALITY, synth.synthesize's default), so a
 rendered frame at the log's pose is byte-identical to the keyframe's image on disk.
 """

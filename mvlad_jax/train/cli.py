@@ -1,7 +1,7 @@
 """`mvlad train --config FILE --workdir DIR [--config.key=value ...]`: trains, resuming from DIR's latest checkpoint.
 
 When the config's prepared data is missing and data.synth_if_missing is set (configs/tiny.py), the synthetic world is
-synthesised, prepared, tokenised and codebooked in the cache folder first (mvlad_jax.train.setup_data), and the run
+synthesised, prepared, tokenised and codebooked in the cache folder first (mvlad_jax.data.synth.setup_data), and the run
 says so. Multi-host: explicit --coordinator-address/--num-processes/--process-id, or auto-detected on Cloud TPU and
 SLURM (mvlad_jax.train.distributed); each process reads its own rows of every global batch.
 """

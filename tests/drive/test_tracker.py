@@ -4,7 +4,7 @@ car's limits, and unknown settings are rejected. Expected values are closed-form
 import numpy as np
 import pytest
 
-from mvlad_jax.data.synth_road import build_route, turn_segments
+from mvlad_jax.data.synth.road import build_route, turn_segments
 from mvlad_jax.drive.tracker import EgoKinematics, TrackerConfig, parse_tracker_settings, track
 from mvlad_jax.errors import ConfigError
 
@@ -50,7 +50,7 @@ def _ego_frame(points, xy, yaw):
 
 @pytest.mark.parametrize("turn, radius", [("right", 9.0), ("left", 13.0)])
 def test_junction_turn_is_followed_within_tolerance(turn, radius):
-  # The world's own 90-degree junction turn (synth_road.turn_segments: easing ramps, then the arc) between straights,
+  # The world's own 90-degree junction turn (data/synth/road.py turn_segments: easing ramps, then the arc) between straights,
   # driven at 5 m/s (lateral acceleration 2.8 / 1.9 m/s^2: inside the car's limits, the expert's range). Every 0.5 s
   # the plan is the route's next 6 points at the reference's own timing in the ego's frame, as a planner that knows
   # the road would give it; the rear axle must stay within 0.25 m of the route and leave it heading along it.
