@@ -23,19 +23,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def with_current_axis_rules(config):
-  """A stored config lists the mesh's logical-axis rules of the day it was trained; names the code has gained since
-  (e.g. "lora_rank") get the current defaults, or building the model fails ("Resource axis ... not found")."""
-  import dataclasses
-
-  from mvlad_jax.config import MeshConfig
-
-  known = {name for name, _ in config.mesh.logical_axis_rules}
-  extra = tuple(rule for rule in MeshConfig().logical_axis_rules if rule[0] not in known)
-  mesh = dataclasses.replace(config.mesh, logical_axis_rules=tuple(config.mesh.logical_axis_rules) + extra)
-  return dataclasses.replace(config, mesh=mesh)
-
-
 def penalty_share(records: list[dict], planner: str) -> dict[str, float]:
   """Where the score is lost: each infraction kind's share of -sum(log penalty) over all scenes and seeds (the
   driving score is completion x prod(penalties), so the log splits it exactly)."""
@@ -72,7 +59,7 @@ def main() -> None:
     model, blind = pair.split(":")
     config = load_config(args.config, overrides) if args.config else apply_overrides(stored_config(Path(model)),
                                                                                       overrides)
-    config = ensure_data(with_current_axis_rules(config), quiet=True)
+    config = ensure_data(config, quiet=True)  # a stored config gains new axis rules on reading (config_checks)
     result = drive(config, model, blind, settings, progress=lambda m, i=i: print(f"seed {i}: {m}", flush=True))
     atomic_write_json(Path(args.out) / f"seed{i}" / "closed_loop.json", result["closed_loop"])
     records.append(result["closed_loop"])

@@ -387,7 +387,7 @@ def from_dict(cls: type, data: dict, where: str = "config") -> Any:
       kwargs[key] = from_dict(hint, value, f"{where}.{key}")
     else:
       kwargs[key] = config_checks.from_json_value(value, hint, f"{where}.{key}")
-  return cls(**kwargs)
+  return config_checks.with_new_axis_rules(cls(**kwargs), MeshConfig()) if cls is MeshConfig else cls(**kwargs)
 
 
 def save_config(config: Config, path: str | Path) -> None:

@@ -225,3 +225,13 @@ def from_json_value(value: Any, hint: Any, key: str) -> Any:
   if not matches(value, hint):
     raise ConfigError(f"{key}: expects {type_name(hint)}, got {value!r}")
   return value
+
+
+def with_new_axis_rules(mesh: Any, defaults: Any) -> Any:
+  """A stored config.json lists the logical-axis rules of the day it was written. Logical names the code has gained
+  since (e.g. "lora_rank", for LoRA factors without an "embed" dim) get today's default rule, after the stored rules
+  so that those keep priority; without it an older checkpoint fails to build ("Resource axis: lora_rank ... not
+  found in mesh"). A name the stored rules list, even as replicated (None), is left as stored."""
+  known = {name for name, _ in mesh.logical_axis_rules}
+  extra = tuple(rule for rule in defaults.logical_axis_rules if rule[0] not in known)
+  return dataclasses.replace(mesh, logical_axis_rules=tuple(mesh.logical_axis_rules) + extra) if extra else mesh

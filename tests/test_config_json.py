@@ -26,3 +26,21 @@ def test_config_defaults_to_the_checkpoints_own(tmp_path):
   assert config_path("configs/tiny.py", tmp_path / "run") == "configs/tiny.py"
   with pytest.raises(ConfigError, match="records no config.json"):
     config_path(None, tmp_path / "elsewhere")
+
+
+def test_a_stored_config_from_before_a_new_logical_axis_still_loads(tmp_path):
+  """A config.json written before the "lora_rank" rule existed (the lr x0.3 demo checkpoints) gains today's default
+  rule for it, after its own; a rule it does store, even a replicated one, is kept as stored."""
+  import json
+
+  from mvlad_jax.config import read_config_json
+
+  data = json.loads(json.dumps(__import__("dataclasses").asdict(load_config("configs/tiny.py"))))
+  data["mesh"]["logical_axis_rules"] = [r for r in data["mesh"]["logical_axis_rules"]
+                                        if r[0] not in ("lora_rank", "ego_hidden")]
+  data["mesh"]["logical_axis_rules"].insert(0, ["ego_hidden", "tensor"])
+  (tmp_path / "config.json").write_text(json.dumps(data))
+  rules = read_config_json(tmp_path / "config.json").mesh.logical_axis_rules
+  assert rules[-1] == ("lora_rank", "fsdp") and rules[0] == ("ego_hidden", "tensor")
+  assert [name for name, _ in rules].count("ego_hidden") == 1  # the stored rule, not the default as well
+  assert read_config_json(tmp_path / "config.json") == load_config(tmp_path / "config.json")
