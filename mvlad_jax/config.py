@@ -98,7 +98,7 @@ class ActionConfig:
 
   num_codes: int = 256
   num_waypoints: int = 6  # N_a, 0.5 s apart (3 s horizon)
-  mode: str = "waypoint"  # waypoint | displacement (the paper's ablation)
+  mode: str = "waypoint"  # waypoint | displacement (the paper's ablation) | residual (to const. velocity, beyond)
   codebook_path: str = ""  # CODEBOOK.npz from `mvlad codebook build`
   embedding_path: str = ""  # E.npz from `mvlad codebook embed`; "" = random init of the action rows
   # How E's rows are scaled when they replace the fresh action rows (after init and init_checkpoint, before step 1):

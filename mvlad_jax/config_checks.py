@@ -52,7 +52,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.param_dtype": DTYPES, "model.compute_dtype": DTYPES, "model.remat": REMATS,
     "model.attention": ("xla", "cudnn"), "lora.dtype": DTYPES,
     "vision.param_dtype": DTYPES, "vision.compute_dtype": DTYPES, "vision.remat": REMATS,
-    "action.mode": ("waypoint", "displacement"),
+    "action.mode": ("waypoint", "displacement", "residual"),
     "decode.policy": ("action_priority", "global_confidence", "semi_ar"), "decode.schedule": ("fixed", "threshold"),
 }
 

@@ -14,6 +14,11 @@ Export (``export_plan``): LoRA merged, every tensor in the backbone's dtype, ext
 embed_tokens / lm_head and counted by hf_config.EXTRA_VOCAB_KEY as the backbone's exporter does; llama-style
 config.json with LLaDA-V's mm_* fields, our vision_config, camera order and feature layer (``mvlad_cameras``,
 ``mvlad_feature_layer``; import reads them back, LLaDA-V's own files lack them). HF -> ours -> HF is bit-identical.
+
+The ego-state encoder (``data.ego_state`` "embed", models/ego_encoder.py; beyond the paper) is ours too: its four
+arrays go out as ``model.mvlad_ego_encoder.{w1,b1,w2,b2}`` (as stored, [in, out]) and its shape settings as
+``mvlad_ego_encoder`` in config.json (slots, features, hidden, and the instruction length and past steps that say
+where its vectors go and what it reads); import restores both (data.ego_state "embed").
 """
 
 from __future__ import annotations
@@ -23,20 +28,27 @@ from pathlib import Path
 
 import numpy as np
 
-from mvlad_jax.config import ActionConfig, Config, LoRAConfig, VisionConfig
+from mvlad_jax.config import ActionConfig, Config, DataConfig, LoRAConfig, VisionConfig
 from mvlad_jax.convert import engine, mapping, siglip_table
 from mvlad_jax.convert.hf_config import EXTRA_VOCAB_KEY, llada_config_from_hf, read_hf_config
 from mvlad_jax.convert.mapping import Entry, Table
-from mvlad_jax.errors import CheckpointError
+from mvlad_jax.data.sequences import ego_vector_size
+from mvlad_jax.errors import CheckpointError, ConfigError
 
 KIND = "mvlad"
 CAMERA_EMBED_KEY = "model.mvlad_camera_embed"
 CAMERAS_KEY = "mvlad_cameras"
 FEATURE_LAYER_KEY = "mvlad_feature_layer"  # our VisionConfig.feature_layer; absent in LLaDA-V's own files
+EGO_KEY = "mvlad_ego_encoder"  # config.json: the ego encoder's settings (our exports with data.ego_state "embed")
 PASSTHROUGH = ("model.image_newline",)
 BACKBONE = dataclasses.replace(mapping.LLAMA_BACKBONE, prefix="backbone")
 CAMERAS = Table(name="mvlad_cameras", detect=CAMERA_EMBED_KEY, prefix="vision",
                 entries=(Entry("camera_embed", CAMERA_EMBED_KEY, "same"),))
+EGO_ENCODER = Table(name="mvlad_ego_encoder", detect="model.mvlad_ego_encoder.w1", prefix="ego_encoder",
+                    entries=tuple(Entry(name, f"model.mvlad_ego_encoder.{name}", "same")
+                                  for name in ("w1", "b1", "w2", "b2")))
+EGO_SETTINGS = {"slots": "ego_slots", "features": "ego_features", "hidden": "ego_hidden",
+                "instruction_tokens": "max_instruction_tokens", "past_steps": "past_steps"}  # EGO_KEY -> DataConfig
 
 
 def extra_rows(config: Config) -> dict[str, str]:
@@ -48,7 +60,21 @@ def extra_rows(config: Config) -> dict[str, str]:
 def tables(config: Config, cameras: bool = True) -> list[tuple[Table, int]]:
   tower, projector = siglip_table.llada_v_vision_tables()
   return [(BACKBONE, config.model.num_layers), (tower, config.vision.num_layers), (projector, 0)] + (
-      [(CAMERAS, 0)] if cameras else [])
+      [(CAMERAS, 0)] if cameras else []) + ([(EGO_ENCODER, 0)] if config.data.ego_state == "embed" else [])
+
+
+def ego_data_config(hf: dict, where: str):
+  """The DataConfig an export's ``mvlad_ego_encoder`` settings describe (the default one without them)."""
+  settings = hf.get(EGO_KEY)
+  if settings is None:
+    return DataConfig()
+  if not isinstance(settings, dict) or set(settings) != set(EGO_SETTINGS) or not all(
+      isinstance(v, int) and v >= 0 for v in settings.values()):
+    raise CheckpointError(f"{where}: {EGO_KEY} must hold the integers {', '.join(EGO_SETTINGS)}, got {settings!r}")
+  try:
+    return DataConfig(ego_state="embed", **{EGO_SETTINGS[k]: v for k, v in settings.items()})
+  except ConfigError as e:
+    raise CheckpointError(f"{where}: {EGO_KEY}: {e}") from None
 
 
 def camera_init(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
@@ -79,7 +105,7 @@ def plan(hf_dir: Path) -> engine.ImportPlan:
       param_dtype=model_config.param_dtype, compute_dtype=model_config.compute_dtype)
   action = dataclasses.replace(ActionConfig(), num_codes=min(extra, ActionConfig().num_codes))
   config = Config(name=f"llada-v-{hf_dir.name}", model=model_config, lora=LoRAConfig(enabled=False), vision=vision,
-                  action=action)
+                  action=action, data=ego_data_config(hf, where))
   has_cameras = CAMERA_EMBED_KEY in tensors
   table_list = tables(config, has_cameras)
   expected = {key for table, n in table_list for _, _, key in table.hf_keys(n)}
@@ -114,6 +140,10 @@ def hf_config_llada_v(config: Config) -> dict:
   }
   if m.extra_vocab_size:
     out[EXTRA_VOCAB_KEY] = m.extra_vocab_size
+  if config.data.ego_state == "embed":
+    d = dataclasses.replace(config.data, ego_features=config.data.ego_features or ego_vector_size(
+        config.data.past_steps))  # models.mvlad.ego_feature_count
+    out[EGO_KEY] = {key: getattr(d, field) for key, field in EGO_SETTINGS.items()}
   return dict(sorted(out.items()))
 
 

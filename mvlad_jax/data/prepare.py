@@ -7,7 +7,8 @@ Output in DIR (each file written atomically):
                       box_class, has_nux; texts sample_token, scene_name, camera_<CHANNEL> (path relative to the
                       nuScenes root, which info.nuscenes_root records), narration, reasoning
   SPLIT.qa.jsonl, SPLIT.qa.store/   when QA is given: one row per matched question (keyframe_row into SPLIT.store)
-  SPLIT.summary.json  counts: keyframes, skips by reason, notes, Nu-X / QA matched and unmatched
+  SPLIT.summary.json  counts: keyframes, skips by reason, notes, incomplete ego states by kind (ego_incomplete),
+                      Nu-X / QA matched and unmatched
 """
 
 from __future__ import annotations
@@ -29,6 +30,16 @@ def _jsonl(rows: list[dict]) -> str:
   return "".join(json.dumps(row, separators=(",", ":")) + "\n" for row in rows)
 
 
+def ego_incomplete(records: list[dict], past_steps: int) -> dict[str, int]:
+  """Keyframes whose ego state the model sees only in part, by kind (a keyframe may count under several):
+  no_can_bus (speed / acceleration / yaw rate from ego-pose differences, not the CAN bus), no_ego_state (neither:
+  the state is unknown), short_past (fewer than ``past_steps`` valid past poses: the scene started less than
+  past_steps keyframes ago). The ego encoder's validity mask marks the missing past poses (data/sequences.py)."""
+  return {"no_can_bus": sum(r["ego_state_source"] != "can_bus" for r in records),
+          "no_ego_state": sum(r["ego_state_source"] == "unavailable" for r in records),
+          "short_past": sum(sum(r["past_valid"]) < past_steps for r in records)}
+
+
 def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | Path,
             options: nus.ExtractOptions = nus.ExtractOptions(), nux_dir: Optional[str | Path] = None,
             qa_dir: Optional[str | Path] = None, progress: bool = False) -> dict:
@@ -44,7 +55,8 @@ def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | 
   row_of_token = {r["sample_token"]: n for n, r in enumerate(records)}
   summary = {"nuscenes_root": str(root), "version": version, "split": split, "scenes": len(scene_names),
              "keyframes": len(records), "full_future": int(sum(min(r["future_valid"]) for r in records)),
-             "skips": dict(extraction.skips), "notes": dict(extraction.notes)}
+             "skips": dict(extraction.skips), "notes": dict(extraction.notes),
+             "ego_incomplete": ego_incomplete(records, options.past_steps)}
 
   narrations, reasonings = [""] * len(records), [""] * len(records)
   has_nux = np.zeros(len(records), bool)
@@ -110,6 +122,9 @@ def format_summary(summary: dict) -> str:
     lines.append("skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["skips"].items())))
   if summary["notes"]:
     lines.append("notes: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["notes"].items())))
+  incomplete = {k: v for k, v in summary.get("ego_incomplete", {}).items() if v}
+  if incomplete:
+    lines.append("incomplete ego state: " + ", ".join(f"{k} {v}" for k, v in sorted(incomplete.items())))
   for key in ("nux", "qa"):
     if key in summary:
       lines.append(f"{key}: " + ", ".join(f"{k} {v}" for k, v in summary[key].items() if k != "file"))

@@ -59,14 +59,16 @@ def _say(message: str, quiet: bool) -> None:
 
 def build_codebook(config: Config, prepared_dir: Path, path: Path) -> None:
   """K-Means codebook (action.num_codes, action.mode) of the train split's fully valid future waypoints."""
-  from mvlad_jax.actions.codebook import Codebook, save_codebook, trajectory_steps
+  from mvlad_jax.actions.codebook import EGO_KEYS, Codebook, save_codebook, trajectory_steps
   from mvlad_jax.actions.kmeans import fit_kmeans
   from mvlad_jax.data.store import Store
 
   store = Store(prepared_dir / "train.store")
   future, valid = store.column("future_waypoints"), store.column("future_valid")
-  trajectories = np.asarray(future[valid.min(axis=1) > 0], np.float32)  # [M, T, 2]
-  points = trajectory_steps(trajectories, config.action.mode).reshape(-1, 2)
+  keep = valid.min(axis=1) > 0
+  trajectories = np.asarray(future[keep], np.float32)  # [M, T, 2]
+  ego = {key: store.column(key)[keep] for key in EGO_KEYS}  # residual mode: codes relative to constant velocity
+  points = trajectory_steps(trajectories, config.action.mode, ego).reshape(-1, 2)
   result = fit_kmeans(points, config.action.num_codes, seed=config.data.synth_seed)
   save_codebook(Codebook(result.centroids, config.action.mode,
                          {"source": str(prepared_dir / "train.store"), "points": int(points.shape[0]),
@@ -87,7 +89,9 @@ def ensure_data(config: Config, *, quiet: bool = False) -> Config:
   folder = synth_folder(config)
   world, prepared = folder / "world", folder / "prepared"
   digits = data.ego_state == "digits"  # the in-process tokenizer with digit splitting (its own folder)
-  tokenizer_dir, codebook_path = folder / ("tokenizer-digits" if digits else "tokenizer"), folder / "CODEBOOK.npz"
+  mode = config.action.mode  # each codebook mode its own cached file (the waypoint one keeps its old name)
+  codebook_path = folder / ("CODEBOOK.npz" if mode == "waypoint" else f"CODEBOOK-{mode}.npz")
+  tokenizer_dir = folder / ("tokenizer-digits" if digits else "tokenizer")
   version = data.version
   with _locked(folder):
     if not (world / version).is_dir():

@@ -1,5 +1,7 @@
-"""`mvlad convert export`: a training run's weights as a model checkpoint that computes what the run's model does."""
+"""`mvlad convert export`: a training run's weights as a model checkpoint that computes what the run's model does
+(the ego encoder included, and through a Hugging Face folder and back)."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +12,7 @@ import pytest
 from flax import nnx
 
 import mvlad_jax
+import mvlad_jax.models.mvlad
 from mvlad_jax.config import MeshConfig
 from mvlad_jax.convert.export import export_workdir
 from mvlad_jax.errors import CheckpointError
@@ -60,3 +63,69 @@ def test_export_errors_name_the_folder(trained_run, tmp_path):
   out = subprocess.run([sys.executable, "-m", "mvlad_jax.cli", "convert", "export", "--workdir", str(tmp_path),
                         "--out", str(tmp_path / "out")], capture_output=True, text=True)
   assert out.returncode == 2 and "not a training workdir" in out.stderr and not (tmp_path / "out").exists()
+
+
+def _with_ego(config, batch, rng):
+  """The ego-encoder inputs a data.ego_state="embed" batch carries (slots attended, as sequences.py lays them)."""
+  b, features = len(batch["token_ids"]), mvlad_jax.models.mvlad.ego_feature_count(config)
+  I, k = config.data.max_instruction_tokens, config.data.ego_slots
+  batch["attention_mask"][:, I - k:I] = True
+  batch["condition_mask"][:, I - k:I] = True
+  batch["ego_features"] = rng.normal(size=(b, features)).astype(np.float32)
+  batch["ego_valid"] = (rng.uniform(size=(b, features)) > 0.2).astype(np.float32)
+  return batch
+
+
+class EgoBatches(SyntheticBatches):
+  def __next__(self):
+    return _with_ego(self.config, super().__next__(), np.random.default_rng(self.position))
+
+
+EGO = ("data.ego_state=embed", "data.ego_slots=3", "train.trainable=backbone,action_rows,ego_encoder")
+
+
+def test_export_carries_the_ego_encoder(tmp_path):
+  """A run with the ego encoder trained: the export holds its trained arrays and computes the run's hidden states."""
+  config = tiny_config(*EGO, "vision.enabled=false", "data.use_images=false", "lora.enabled=false",
+                       "train.steps=2", "train.checkpoint_every=2", "train.learning_rate=1e-2")
+  train(config, tmp_path / "run", EgoBatches(config), progress=False)
+  assert export_workdir(tmp_path / "run", tmp_path / "ckpt") == 2
+  mesh = make_mesh(MeshConfig(shape=(1, 1, 1)), jax.local_devices()[:1])
+  with activate(mesh, config.mesh.logical_axis_rules):
+    reference = load_model(tmp_path / "run", config, mesh)
+    fresh = mvlad_jax.models.mvlad.MVLAD(config, rngs=nnx.Rngs(config.train.seed))
+  stored, exported = mvlad_jax.load_checkpoint(tmp_path / "ckpt")
+  assert stored.data.ego_state == "embed" and stored.data.ego_slots == 3
+  for name in ("w1", "b1", "w2", "b2"):
+    ours = np.asarray(getattr(exported.ego_encoder, name)[...])
+    np.testing.assert_array_equal(ours, np.asarray(getattr(reference.ego_encoder, name)[...]))
+    assert np.abs(ours - np.asarray(getattr(fresh.ego_encoder, name)[...])).max() > 0  # trained, not re-initialised
+  batch = {k: jax.numpy.asarray(v) for k, v in _with_ego(config, make_batch(config, np.random.default_rng(4), 2),
+                                                         np.random.default_rng(5)).items()}
+  np.testing.assert_array_equal(np.asarray(exported.hidden(batch)), np.asarray(reference.hidden(batch)))
+
+
+def test_ego_encoder_round_trips_through_hugging_face(tmp_path):
+  """An MVLAD with vision and the ego encoder -> LLaDA-V folder (+ model.mvlad_ego_encoder.*) -> MVLAD: the same
+  encoder arrays and settings."""
+  from mvlad_jax.checkpoint import save_checkpoint
+  from mvlad_jax.convert import dispatch
+
+  config = tiny_config(*EGO, "data.ego_hidden=16")
+  model = mvlad_jax.models.mvlad.MVLAD(config, rngs=nnx.Rngs(0))
+  save_checkpoint(tmp_path / "ckpt", config, model, kind="mvlad")
+  dispatch.jax_to_hf(tmp_path / "ckpt", tmp_path / "hf", progress=False)
+  hf = json.loads((tmp_path / "hf" / "config.json").read_text())
+  assert hf["mvlad_ego_encoder"] == {"slots": 3, "features": 14, "hidden": 16, "instruction_tokens": 24,
+                                     "past_steps": 4}
+  again = dispatch.hf_to_jax(tmp_path / "hf", tmp_path / "again", progress=False, kind="llada_v")
+  assert (again.data.ego_state, again.data.ego_slots, again.data.ego_hidden) == ("embed", 3, 16)
+  _, restored = mvlad_jax.load_checkpoint(tmp_path / "again")
+  for name in ("w1", "b1", "w2", "b2"):
+    np.testing.assert_array_equal(np.asarray(getattr(restored.ego_encoder, name)[...]),
+                                  np.asarray(getattr(model.ego_encoder, name)[...]))
+  hf["mvlad_ego_encoder"]["slots"] = "three"
+  (tmp_path / "hf" / "config.json").write_text(json.dumps(hf))
+  with pytest.raises(CheckpointError, match="mvlad_ego_encoder"):
+    dispatch.hf_to_jax(tmp_path / "hf", tmp_path / "bad", progress=False, kind="llada_v")
+  assert not (tmp_path / "bad").exists()

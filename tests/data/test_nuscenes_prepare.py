@@ -108,6 +108,8 @@ def test_nux_and_qa_joined_and_unmatched_counted(dataset):
   summary = json.loads((out / "train.summary.json").read_text())
   assert summary["keyframes"] == 14 and summary["full_future"] == 4
   assert summary["notes"]["scenes_shorter_than_horizon"] == 1
+  # No CAN bus in this dataset; fewer than 4 past poses: scene-0001's first 4 keyframes and all 4 of scene-0003.
+  assert summary["ego_incomplete"] == {"no_can_bus": 14, "no_ego_state": 0, "short_past": 8}
   # The first 12 sample rows are scene-0001's 10 and 2 of scene-0002 (val); train matches 10 of 13 entries.
   assert summary["nux"] == {"file": summary["nux"]["file"], "entries": 13, "matched": 10, "unmatched_entries": 3,
                             "keyframes_without_nux": 4}
@@ -121,7 +123,7 @@ def test_nux_and_qa_joined_and_unmatched_counted(dataset):
 
 
 def test_can_bus_pose_messages_give_the_ego_state(tmp_path):
-  from mvlad_jax.data.prepare import prepare
+  from mvlad_jax.data.prepare import format_summary, prepare
 
   root = write_nuscenes(tmp_path / "nus", VERSION, [driving_scene("scene-0001", 5, 1_000_000, 4.0, 0.1),
                                                     driving_scene("scene-0002", 5, 9_000_000, 4.0, 0.1)],
@@ -132,7 +134,7 @@ def test_can_bus_pose_messages_give_the_ego_state(tmp_path):
                "rotation_rate": [0.0, 0.0, 0.001 * k], "pos": [0, 0, 0], "orientation": [1, 0, 0, 0]}
               for k in range(30)]
   (root / "can_bus" / "scene-0001_pose.json").write_text(json.dumps(messages))
-  prepare(root, VERSION, "train", tmp_path / "out")
+  summary = prepare(root, VERSION, "train", tmp_path / "out")
   records = [json.loads(line) for line in (tmp_path / "out" / "train.jsonl").read_text().splitlines()]
   for record in records[:5]:
     k = (record["timestamp"] - 1_000_000) // 100_000  # the message 1 us before the keyframe
@@ -141,3 +143,9 @@ def test_can_bus_pose_messages_give_the_ego_state(tmp_path):
     assert record["ego_acceleration"] == pytest.approx(0.01 * k, abs=1e-4)
     assert record["ego_yaw_rate"] == pytest.approx(0.001 * k, abs=1e-5)
   assert [r["ego_state_source"] for r in records[5:]] == ["ego_pose_forward"] * 2 + ["ego_pose"] * 3
+  # The summary counts the incomplete ego states: scene-0002 has no CAN bus (5 keyframes); the first 4 keyframes
+  # of each scene have fewer than 4 past poses.
+  assert summary["ego_incomplete"] == {"no_can_bus": 5, "no_ego_state": 0, "short_past": 8}
+  written = json.loads((tmp_path / "out" / "train.summary.json").read_text())
+  assert written["ego_incomplete"] == summary["ego_incomplete"]
+  assert "incomplete ego state: no_can_bus 5, short_past 8" in format_summary(summary)
