@@ -45,9 +45,7 @@ def setup(tmp_path_factory, tiny_tokenizer_dir):
   overrides = [f"data.prepared_dir={tmp / 'prepared'}", f"data.tokenizer_dir={tiny_tokenizer_dir}",
                f"action.codebook_path={tmp / 'CODEBOOK.npz'}", "action.mode=residual", "decode.batch_size=8",
                "data.eval_split=val", "action.num_codes=64"]
-  config = load_config(CONFIG, overrides)
-  save_checkpoint(tmp / "ckpt", config, MVLAD(config, rngs=nnx.Rngs(0)), kind="mvlad")
-  return tmp, config, overrides
+  return tmp, load_config(CONFIG, overrides), overrides
 
 
 def test_prepared_codes_are_the_residuals_to_constant_velocity(setup):
@@ -60,8 +58,10 @@ def test_prepared_codes_are_the_residuals_to_constant_velocity(setup):
   np.testing.assert_array_equal(source.action_codes, want)
 
 
+@pytest.mark.slow  # a decoder compilation each for evaluate and the planner
 def test_evaluate_and_planner_give_ego_frame_metres(setup):
   tmp, config, overrides = setup
+  save_checkpoint(tmp / "ckpt", config, MVLAD(config, rngs=nnx.Rngs(0)), kind="mvlad")
   out = tmp / "run" / "metrics.json"
   assert cli.main(["evaluate", "--config", str(CONFIG), "--checkpoint", str(tmp / "ckpt"), "--split", "val",
                    "--out", str(out), "--no-latency", *[f"--config.{o}" for o in overrides]]) == 0

@@ -84,6 +84,7 @@ class EgoBatches(SyntheticBatches):
 EGO = ("data.ego_state=embed", "data.ego_slots=3", "train.trainable=backbone,action_rows,ego_encoder")
 
 
+@pytest.mark.slow  # a training run of its own (a train-step compilation)
 def test_export_carries_the_ego_encoder(tmp_path):
   """A run with the ego encoder trained: the export holds its trained arrays and computes the run's hidden states."""
   config = tiny_config(*EGO, "vision.enabled=false", "data.use_images=false", "lora.enabled=false",
