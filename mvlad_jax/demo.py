@@ -109,7 +109,8 @@ def action_embeddings(config: Config, path: Path, steps: int, progress: bool = T
 
   action = config.action
   codebook = load_codebook(action.codebook_path)
-  points = trajectory_steps(*train_trajectories(config, with_ego=True), codebook.mode).reshape(-1, 2)
+  trajectories, ego = train_trajectories(config, with_ego=True)
+  points = trajectory_steps(trajectories, codebook.mode, ego).reshape(-1, 2)
   settings = EmbedSettings(dim=action.embed_dim or config.model.d_model, steps=steps,
                            batch_size=action.embed_batch_size, learning_rate=action.embed_lr,
                            topk_start=action.soft_topk_start, topk_end=action.soft_topk_end, tau=action.soft_tau,
