@@ -86,10 +86,10 @@ def main() -> None:
   from mvlad_jax.drive.run import world_of
   from mvlad_jax.drive.tracker import TrackerConfig
   from mvlad_jax.drive.world import SceneRenderer, held_out_scenes, load_scene
-  from mvlad_jax.planner import Planner, _config_of
-  from mvlad_jax.train.setup_data import ensure_data
+  from mvlad_jax.planner import Planner, stored_config
+  from mvlad_jax.data.synth import ensure_data
 
-  config = ensure_data(with_current_axis_rules(_config_of(Path(args.checkpoint))), quiet=True)
+  config = ensure_data(with_current_axis_rules(stored_config(Path(args.checkpoint))), quiet=True)
   world = world_of(config)
   names = held_out_scenes(world, config.data.eval_split, [], args.scenes)
   scenes = [load_scene(world, name) for name in names]
