@@ -93,7 +93,8 @@ def main() -> int:
   result = {"recovery": args.recovery, "seed": args.seed, "prepared_dir": config.data.prepared_dir,
             "model": json_safe(score({t: np.asarray(w) for t, w in outputs.trajectories.items()}, truth)),
             "constant_velocity": json_safe(score({t: cv[t] for t in truth}, truth)),
-            "keyframes": len(truth), "target_bearing_slopes": slopes, "seconds": {k: round(v, 1) for k, v in timings.items()},
+            "keyframes": len(truth), "target_bearing_slopes": slopes,
+            "seconds": {k: round(v, 1) for k, v in timings.items()},
             "load_average": list(os.getloadavg())}
   atomic_write_json(out / "open_loop.json", result)
   print({k: result[k]["l2_at_3s"] for k in ("model", "constant_velocity")}, result["seconds"])

@@ -3,15 +3,18 @@ expert's line, with a future that steers back to it (ChauffeurNet-style perturba
 
 A clip perturbs the expert's path around keyframe k0 by a lateral offset d(sigma) along the expert's arc length
 sigma (sigma = 0 at k0), applied along the expert's left normal:
-- before k0, d ramps from 0 (OUT_TIME seconds of the expert's driving before k0) to D with slope tan(psi): the drift that led
-  there, so the past poses and the ego state (speed, yaw rate: backward differences of those poses) are consistent;
-- from k0, d returns from (D, tan psi) to 0 over RETURN_TIME seconds of the expert's driving, then the ego follows the expert.
+- before k0, d ramps from 0 (OUT_TIME seconds of the expert's driving before k0) to D with slope tan(psi): the
+  drift that led there, so the past poses and the ego state (speed, yaw rate: backward differences of those poses)
+  are consistent;
+- from k0, d returns from (D, tan psi) to 0 over RETURN_TIME seconds of the expert's driving, then the ego follows
+  the expert.
 Both pieces are quintic Hermite curves with zero second derivative at their ends (curvature continuous). The heading
-turns by the angle between the perturbed path's tangent and the expert's. |D| in OFFSET_RANGE metres, |psi| in HEADING_RANGE degrees (away from the line
-with probability AWAY_P), both seeded. A draw is rejected (and redrawn, DRAWS times at most) where the expert is
-slower than MIN_SPEED anywhere in the clip, where the ego centre would leave [RIGHT_EDGE - EDGE_SLACK,
-CENTRE_LINE - EDGE_SLACK] of the route, or where it would come nearer an agent than the expert did and than
-CLEARANCE metres beyond half the agent's length.
+turns by the angle between the perturbed path's tangent and the expert's. |D| in OFFSET_RANGE metres, |psi| in
+HEADING_RANGE degrees (away from the line with probability AWAY_P), both seeded. A draw is rejected (and redrawn,
+DRAWS times at most) where the expert is slower than MIN_SPEED anywhere in the clip, where the ego centre would
+leave [RIGHT_EDGE - EDGE_SLACK, CENTRE_LINE - EDGE_SLACK] of the route, or where it would come nearer an agent than
+the expert did and than CLEARANCE metres beyond half the agent's length. The past may swing beyond |D| (a heading
+towards the line means the drift peaked earlier), and so may the return (a heading away from it).
 """
 
 from __future__ import annotations

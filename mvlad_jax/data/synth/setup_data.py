@@ -2,8 +2,8 @@
 an in-process tokenizer and the action codebook, all in one cache folder.
 
 Cache folder: data.synth_cache_dir, else $MVLAD_CACHE, else ~/.cache/mvlad_jax; inside it
-``synth-<version>-<scenes>scenes-seed<seed>-gen<generator version>[-recovery<N>]/`` holds world/ (nuScenes format + Nu-X + QA), prepared/ (train and val),
-tokenizer/ and CODEBOOK.npz. Each piece is built only when absent (each write is atomic; a lock file serialises
+``synth-<version>-<scenes>scenes-seed<seed>-gen<generator version>[-recovery<N>]/`` (N = data.synth_recovery, when
+set) holds world/ (nuScenes format + Nu-X + QA), prepared/ (train and val), tokenizer/ and CODEBOOK.npz. Each piece is built only when absent (each write is atomic; a lock file serialises
 concurrent callers), so the second call is instant. Used by `mvlad train` and the demo.
 """
 
@@ -35,8 +35,9 @@ def cache_root(config: Config) -> Path:
 def synth_folder(config: Config) -> Path:
   """The cache folder of a config's world: named by version, scene count, seed and the generator's version."""
   d = config.data
+  recovery = f"-recovery{d.synth_recovery}" if d.synth_recovery else ""  # none: the folder of before the option
   return cache_root(config) / (f"synth-{d.version.removeprefix('v1.0-')}-{d.synth_scenes}scenes-seed{d.synth_seed}"
-                               f"-gen{GENERATOR_VERSION}" + (f"-recovery{d.synth_recovery}" if d.synth_recovery else ""))
+                               f"-gen{GENERATOR_VERSION}{recovery}")
 
 
 @contextlib.contextmanager
