@@ -169,10 +169,10 @@ class DataConfig:
   # keyframe, so 0 makes stage 2 ~93% QA (~377k questions against ~28k keyframes) and starves the planning and
   # Nu-X targets the paper's stage 2 is for. Epochs count over drive keyframes either way (train.loop.total_steps).
   max_qa_per_keyframe: int = 1
-  # Synthetic world used when prepared_dir is missing (tiny configs, demo, tests).
-  synth_if_missing: bool = False
+  synth_if_missing: bool = False  # a synthetic world when prepared_dir is missing (tiny configs, demo, tests)
   synth_scenes: int = 40
   synth_seed: int = 0
+  synth_recovery: int = 0  # recovery samples per train scene (data/synth/recovery.py); 0 = none
   synth_cache_dir: str = ""  # "" = $MVLAD_CACHE or ~/.cache/mvlad_jax
   # How the ego state (command, speed, acceleration, yaw rate, past waypoints) reaches the model: "text" (decimal
   # text cut by the tokenizer: the paper's), "digits" (one token per digit, sign and point: the in-process tokenizer
