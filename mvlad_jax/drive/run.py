@@ -51,6 +51,17 @@ def check_checkpoint(path: str | Path, config, world: World, *, vision: bool) ->
                      config.data.max_instruction_tokens)):
     if a != b:  # another token layout than the one the model was trained on
       raise ConfigError(f"{path}: trained with {key}={a}, the config has {b}")
+  for key, a, b in (("action.mode", stored.action.mode, config.action.mode),
+                    ("action.num_codes", stored.action.num_codes, config.action.num_codes),
+                    ("data.ego_state", stored.data.ego_state, config.data.ego_state)):
+    if a != b:
+      raise ConfigError(f"{path}: trained with {key}={a}, the config has {b}")
+  # Both planners decode with the config's codebook and tokenizer: a checkpoint trained with others (a twin from
+  # another world) would read its tokens through the wrong codes, silently.
+  for key, a, b in (("action.codebook_path", stored.action.codebook_path, config.action.codebook_path),
+                    ("data.tokenizer_dir", stored.data.tokenizer_dir, config.data.tokenizer_dir)):
+    if not same_content(a, b):
+      raise ConfigError(f"{path}: trained with {key}={a}, which differs from the config's {b}")
   if stored.vision.enabled != vision:
     raise ConfigError(f"{path}: vision.enabled is {stored.vision.enabled}, expected {vision} for this planner")
   if not vision:
@@ -65,6 +76,20 @@ def check_checkpoint(path: str | Path, config, world: World, *, vision: bool) ->
   missing = [c for c in config.vision.cameras if c not in world.cameras]
   if missing:
     raise ConfigError(f"{path}: camera {missing[0]} is not in the world's rig ({', '.join(world.cameras)})")
+
+
+def same_content(a: str, b: str) -> bool:
+  """Whether two config paths name the same data: the same path, or files (folders: every file) with equal bytes."""
+  if a == b:
+    return True
+  pa, pb = Path(a), Path(b)
+  if pa.is_file() and pb.is_file():
+    return pa.read_bytes() == pb.read_bytes()
+  if pa.is_dir() and pb.is_dir():
+    files = sorted(p.relative_to(pa) for p in pa.rglob("*") if p.is_file())
+    return files == sorted(p.relative_to(pb) for p in pb.rglob("*") if p.is_file()) and all(
+        (pa / f).read_bytes() == (pb / f).read_bytes() for f in files)
+  return False
 
 
 def world_of(config) -> World:

@@ -142,3 +142,22 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(setup, capsys, extra, m
   err = capsys.readouterr().err.strip()
   assert message in err and len(err.splitlines()) == 1
   assert not out.exists()
+
+
+def test_a_twin_trained_with_another_codebook_is_refused(setup, capsys):
+  """The twin decodes with the config's codebook: one trained with other codes (another world) is a one-line error."""
+  import dataclasses
+
+  from mvlad_jax.actions.codebook import load_codebook
+
+  tmp, _, config, common = setup
+  save_codebook(Codebook(load_codebook(tmp / "CODEBOOK.npz").centroids + 1.0), tmp / "OTHER.npz")
+  twin = blind_config(config)
+  twin = dataclasses.replace(twin, action=dataclasses.replace(twin.action, codebook_path=str(tmp / "OTHER.npz")))
+  save_checkpoint(tmp / "blind_other", twin, MVLAD(twin, rngs=nnx.Rngs(2)), kind="mvlad")
+  out = tmp / "bad_twin"
+  args = ["drive", *common, "--vision-blind-checkpoint", str(tmp / "blind_other"), "--scenes", "2", "--out", str(out)]
+  assert cli.main(args) == 2
+  err = capsys.readouterr().err.strip()
+  assert "trained with action.codebook_path=" in err and len(err.splitlines()) == 1
+  assert not out.exists()
