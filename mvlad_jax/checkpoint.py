@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -24,8 +23,7 @@ import numpy as np
 from flax import nnx
 
 from mvlad_jax.config import Config, read_config_json, save_config
-from mvlad_jax.convert.safetensors_io import (DTYPES, TensorInfo, allocate, group_by_size, header_bytes,
-                                              pwrite_all, read_header, read_tensor)
+from mvlad_jax.convert.safetensors_io import DTYPES, TensorInfo, Writer, group_by_size, read_header, read_tensor
 from mvlad_jax.errors import CheckpointError, ConfigError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
@@ -60,12 +58,13 @@ BUILDERS: dict[str, Callable[[Config, nnx.Rngs], nnx.Module]] = {
     "llada": _build_llada, "mvlad": _build_mvlad, "siglip": _build_siglip}
 
 
-class StateWriter:
+class StateWriter(Writer):
   """Writes ``state/`` at ``directory`` (must not exist) for arrays ``specs`` [(path, shape, dtype)], in any order.
 
   Every part's header is written first (all shapes are known), then ``write(path, value, layer)`` puts an array, or
-  one layer (index on axis 0) of a stacked one, at its place in its part; nothing is held in memory. ``close()``
-  checks that every array was written in full, fsyncs and lists the parts; use it as a context manager.
+  one layer (index on axis 0) of a stacked one, at its place in its part (``copy`` does the same from another
+  safetensors file, file to file); nothing is held in memory, and writes may come from several threads.
+  ``close()`` checks that every array was written in full, fsyncs and lists the parts; use it as a context manager.
   """
 
   def __init__(self, directory: Path, specs: list[tuple[str, tuple[int, ...], np.dtype]],
@@ -73,57 +72,19 @@ class StateWriter:
     self.directory = Path(directory).absolute()
     self.directory.mkdir(parents=True)
     self.parts = group_by_size(specs, PART_BYTES if part_bytes is None else part_bytes)
-    self.fds: list[int] = []
-    self.where: dict[str, tuple[int, int, tuple[int, ...], np.dtype]] = {}
-    self.written: dict[str, set] = {path: set() for path, _, _ in specs}
-    for i, part in enumerate(self.parts):
-      path = self.directory / PART_NAME.format(i)
-      fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-      self.fds.append(fd)
-      head, offsets = header_bytes(part, {"format": "mvlad"})
-      key, shape, dtype = part[-1]
-      self._io(path, allocate, fd, offsets[-1] + int(np.prod(shape)) * np.dtype(dtype).itemsize)
-      self._io(path, pwrite_all, fd, np.frombuffer(head, np.uint8), 0)
-      for (key, shape, dtype), offset in zip(part, offsets):
-        self.where[key] = (fd, offset, tuple(shape), np.dtype(dtype))
-
-  def _io(self, path, fn, *args):
-    try:
-      return fn(*args)
-    except OSError as e:
-      raise CheckpointError(f"{path}: write failed ({e.strerror or e})") from None
+    super().__init__([(self.directory / PART_NAME.format(i), part) for i, part in enumerate(self.parts)],
+                     {"format": "mvlad"})
 
   def write(self, path: str, value: np.ndarray, layer: int | None = None) -> None:
-    fd, offset, shape, dtype = self.where[path]
-    want = shape if layer is None else shape[1:]
-    if tuple(value.shape) != want:
-      raise CheckpointError(f"parameter {path!r}{'' if layer is None else f' layer {layer}'}: shape "
-                            f"{tuple(value.shape)}, expected {want}")
-    value = np.ascontiguousarray(value).astype(dtype, copy=False)
-    self._io(self.directory, pwrite_all, fd, value, offset + (0 if layer is None else layer * value.nbytes))
-    self.written[path].add(layer)
+    dtype = self.where[path][3]
+    super().write(path, np.ascontiguousarray(value).astype(dtype, copy=False), layer, layer=True)
+
+  def copy(self, path: str, source: TensorInfo, layer: int | None = None) -> None:
+    super().copy(path, source, layer, layer=True)
 
   def close(self) -> None:
-    for path, layers in self.written.items():
-      if None not in layers and len(layers) != (self.where[path][2] or (1,))[0]:
-        raise CheckpointError(f"{self.directory}: parameter {path!r} was not written")
-    for fd in self.fds:
-      self._io(self.directory, os.fsync, fd)
-    self._close_fds()
+    super().close()
     atomic_write_json(self.directory / PARTS_FILE, {"parts": [[key for key, _, _ in part] for part in self.parts]})
-
-  def _close_fds(self) -> None:
-    while self.fds:
-      os.close(self.fds.pop())
-
-  def __enter__(self) -> "StateWriter":
-    return self
-
-  def __exit__(self, kind, *_) -> None:
-    if kind is None:
-      self.close()
-    else:
-      self._close_fds()
 
 
 def write_state(directory: Path, tree: dict[str, Any], part_bytes: int | None = None) -> None:

@@ -54,6 +54,9 @@ def _convert(args: argparse.Namespace) -> int:
     step = export_workdir(args.workdir, args.out, step=args.step, merge_lora=args.merge_lora)
     print(f"wrote {args.out}: step {step} of {args.workdir}")
     return 0
+  from mvlad_jax.convert import readahead
+
+  readahead.start(readahead.convert_inputs(args.direction, getattr(args, _INPUTS[args.direction])))  # the disk reads while we import
   from mvlad_jax.convert import dispatch
 
   if args.direction == "hf-to-jax":

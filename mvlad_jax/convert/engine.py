@@ -21,10 +21,11 @@ Output folders appear only when complete (fileio.atomic_directory): a failure, a
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -32,8 +33,8 @@ from tqdm import tqdm
 from mvlad_jax import checkpoint
 from mvlad_jax.config import Config
 from mvlad_jax.convert.mapping import TRANSFORMS, Table, Transform
-from mvlad_jax.convert.safetensors_io import (DTYPES, Spec, TensorInfo, group_by_size, read_header, read_tensor,
-                                              write_safetensors)
+from mvlad_jax.convert.pipeline import Job, Scratch, run_jobs
+from mvlad_jax.convert.safetensors_io import DTYPES, Spec, TensorInfo, Writer, group_by_size, read_header, read_tensor
 from mvlad_jax.errors import CheckpointError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
@@ -172,20 +173,6 @@ def plan(tables: list[tuple[Table, int]], ours: dict[str, Any], where: str,
   return steps
 
 
-class Scratch:
-  """Two reusable arrays (read buffer, transform output) of ``nbytes`` each, the largest tensor: no fresh pages are
-  faulted in per tensor, and the working set stays two tensors."""
-
-  def __init__(self, nbytes: int):
-    self.buffers = [np.empty(nbytes, np.uint8), np.empty(nbytes, np.uint8)]
-
-  def array(self, slot: int, shape: tuple[int, ...], dtype) -> np.ndarray:
-    nbytes = math.prod(shape) * np.dtype(dtype).itemsize
-    if self.buffers[slot].nbytes < nbytes:  # not planned for: a fresh array
-      return np.empty(shape, dtype)
-    return self.buffers[slot][:nbytes].view(dtype).reshape(shape)
-
-
 def nbytes(info: TensorInfo) -> int:
   return info.end - info.begin
 
@@ -215,17 +202,10 @@ def import_folder(job: ImportPlan, out: str | Path, where: str, progress: bool =
   specs = [(path, tuple(v.shape), np.dtype(v.dtype)) for path, v in job.ours.items()]
   scratch = Scratch(max([nbytes(job.tensors[s.key]) for s in job.steps], default=0))
   with checkpoint.checkpoint_folder(out, job.config, job.kind) as tmp:
-    with checkpoint.StateWriter(tmp / checkpoint.STATE_DIR, specs) as writer:
-      for step in tqdm(job.steps, desc="hf-to-jax", unit="tensor", disable=not progress):
-        info = job.tensors[step.key]
-        value = read_tensor(info, scratch.array(0, info.shape, DTYPES[info.dtype]))
-        rows = step.transform.hf_shape(step.shape)[0] if step.extra else None
-        main = value if rows is None else value[:rows]
-        writer.write(step.path, step.transform.to_ours(main, step.shape, scratch.array(1, step.shape, value.dtype)),
-                     step.layer)
-        if step.extra:
-          writer.write(step.extra, step.transform.to_ours(
-              value[rows:], step.extra_shape, scratch.array(1, step.extra_shape, value.dtype)))
+    with checkpoint.StateWriter(tmp / checkpoint.STATE_DIR, specs) as writer, \
+         tqdm(total=len(job.steps), desc="hf-to-jax", unit="tensor", disable=not progress) as bar:
+      run_jobs([import_job(step, job.tensors[step.key], np.dtype(job.ours[step.path].dtype), writer)
+                for step in job.steps], scratch, bar)
       for path, make in job.generated.items():
         writer.write(path, make(tuple(job.ours[path].shape), np.dtype(job.ours[path].dtype)))
     if job.passthrough:
@@ -233,11 +213,30 @@ def import_folder(job: ImportPlan, out: str | Path, where: str, progress: bool =
   return job.config
 
 
+def import_job(step: Step, info: TensorInfo, dtype: np.dtype, writer: checkpoint.StateWriter) -> Job:
+  """HF tensor ``info`` -> our parameter ``step.path`` (its layer) and, with ``step.extra``, the rows past ours."""
+  if step.transform.same_bytes and step.extra is None and DTYPES.get(info.dtype) == dtype:
+    return Job(copy=functools.partial(writer.copy, step.path, info, step.layer), source=info)
+  rows = step.transform.hf_shape(step.shape)[0] if step.extra else None
+
+  def main(value, buffer):
+    return step.transform.to_ours(value if rows is None else value[:rows], step.shape, buffer(step.shape, value.dtype))
+
+  outputs = [(main, functools.partial(writer.write, step.path, layer=step.layer))]
+  if step.extra:
+    outputs.append((lambda value, buffer: step.transform.to_ours(value[rows:], step.extra_shape,
+                                                                 buffer(step.extra_shape, value.dtype)),
+                    functools.partial(writer.write, step.extra)))
+  return Job(read=lambda buffer: read_tensor(info, buffer(info.shape, DTYPES[info.dtype])), outputs=outputs,
+             source=info)
+
+
 def copy_tensors(path: Path, tensors: dict[str, TensorInfo], renames: dict[str, str]) -> None:
-  """Copies tensors byte for byte (renamed ``renames[key]``) into one safetensors file at ``path``."""
+  """Copies tensors byte for byte (renamed ``renames[key]``), file to file, into one safetensors file at ``path``."""
   specs = [(renames[k], tensors[k].shape, DTYPES[tensors[k].dtype]) for k in renames]
-  source = {new: old for old, new in renames.items()}
-  write_safetensors(path, specs, lambda key: read_tensor(tensors[source[key]]))
+  with Writer([(path, specs)]) as writer:
+    for key, new in renames.items():
+      writer.copy(new, tensors[key])
 
 
 # ---------------------------------------------------------------------------------------------------- ours -> HF
@@ -292,11 +291,11 @@ def checkpoint_kind(checkpoint_dir: str | Path) -> str:
   return checkpoint.read_meta(Path(checkpoint_dir))[1]
 
 
-def export_folder(out: str | Path, specs: list[Spec], produce: Callable[[str], Any], hf_config: dict,
+def export_folder(out: str | Path, specs: list[Spec], fill: Callable[[Writer], None], hf_config: dict,
                   max_shard_bytes: int = DEFAULT_SHARD_BYTES) -> None:
   """Writes ``out`` (atomically): safetensors shards of at most ``max_shard_bytes`` (``model.safetensors`` when one
-  suffices, else ``model-0000i-of-0000n.safetensors`` + index), each filled by ``produce(key)`` in order, and
-  config.json."""
+  suffices, else ``model-0000i-of-0000n.safetensors`` + index) holding ``specs``, which ``fill(writer)`` writes
+  (safetensors_io.Writer: by position, in any order), and config.json."""
   if max_shard_bytes <= 0:
     raise CheckpointError(f"the largest shard must be positive, not {max_shard_bytes} bytes")
   groups = group_by_size(specs, max_shard_bytes)
@@ -304,8 +303,8 @@ def export_folder(out: str | Path, specs: list[Spec], produce: Callable[[str], A
            if len(groups) > 1 else [SINGLE_FILE])
   try:
     with atomic_directory(out) as tmp:
-      for name, group in zip(names, groups):
-        write_safetensors(tmp / name, group, produce)
+      with Writer([(tmp / name, group) for name, group in zip(names, groups)], {"format": "pt"}) as writer:
+        fill(writer)
       atomic_write_json(tmp / "config.json", hf_config)
       if len(groups) > 1:
         total = sum(math.prod(s[1]) * np.dtype(s[2]).itemsize for s in specs)
@@ -321,30 +320,42 @@ def export_checkpoint(source: Source, out: str | Path, steps: list[Step], hf_con
   """Writes ``steps`` from ``source`` (every tensor cast to ``dtype``) and the carried tensors as a HF folder."""
   dtype = np.dtype(dtype)
   kept = source.kept
-  by_key = {step.key: step for step in steps}
   specs = [(step.key, step.hf_shape, dtype) for step in steps]
   specs += [(key, info.shape, DTYPES[info.dtype]) for key, info in sorted(kept.items())]
   scratch = Scratch(max([nbytes(source.info(s.path, s.layer)) for s in steps] +
                          [nbytes(source.info(s.extra)) for s in steps if s.extra] + [0]))
-  bar = tqdm(total=len(specs), desc="jax-to-hf", unit="tensor", disable=not progress)
-
-  def pieces(step: Step) -> Iterator[np.ndarray]:
-    for path, layer, shape in [(step.path, step.layer, step.shape)] + ([(step.extra, None, step.extra_shape)]
-                                                                       if step.extra else []):
-      info = source.info(path, layer)
-      value = source.read(path, layer, scratch.array(0, info.shape, DTYPES[info.dtype]))
-      out = scratch.array(1, tuple(step.transform.hf_shape(shape)), value.dtype)
-      yield step.transform.to_hf(value, shape, out).astype(dtype, copy=False)
-
-  def produce(key: str):
-    bar.update(1)
-    return read_tensor(kept[key]) if key in kept else pieces(by_key[key])
-
   unused = sorted(set(source.stored) - {s.path for s in steps} - {s.extra for s in steps if s.extra}
                   - {p for s in steps for p in (source.lora(s.path) or ())})
   if unused:
     raise CheckpointError(f"{source.dir}: parameter {unused[0]!r} has no place in the Hugging Face layout")
-  try:
-    export_folder(out, specs, produce, hf_config, max_shard_bytes)
-  finally:
-    bar.close()
+
+  def fill(writer: Writer) -> None:
+    jobs = [job for step in steps for job in export_jobs(source, step, dtype, writer)]
+    jobs += [Job(copy=functools.partial(writer.copy, key, kept[key]), source=kept[key]) for key in sorted(kept)]
+    with tqdm(total=len(jobs), desc="jax-to-hf", unit="tensor", disable=not progress) as bar:
+      run_jobs(jobs, scratch, bar)
+
+  export_folder(out, specs, fill, hf_config, max_shard_bytes)
+
+
+def export_jobs(source: Source, step: Step, dtype: np.dtype, writer: Writer) -> list[Job]:
+  """Our parameter ``step.path`` (its layer; LoRA merged) -> HF tensor ``step.key``, and the extra rows after it."""
+  pieces = [(step.path, step.layer, step.shape, None if step.extra is None else 0)]
+  if step.extra:
+    pieces.append((step.extra, None, step.extra_shape, step.transform.hf_shape(step.shape)[0]))
+  jobs = []
+  for path, layer, shape, row in pieces:
+    info = source.info(path, layer)
+    if step.transform.same_bytes and source.lora(path) is None and DTYPES.get(info.dtype) == dtype:
+      jobs.append(Job(copy=functools.partial(writer.copy, step.key, info, row), source=info))
+      continue
+    hf_shape = tuple(step.transform.hf_shape(shape))
+
+    def read(buffer, path=path, layer=layer, info=info):
+      return source.read(path, layer, buffer(info.shape, DTYPES[info.dtype]))
+
+    def to_hf(value, buffer, shape=shape, hf_shape=hf_shape):
+      return step.transform.to_hf(value, shape, buffer(hf_shape, value.dtype)).astype(dtype, copy=False)
+
+    jobs.append(Job(read=read, outputs=[(to_hf, functools.partial(writer.write, step.key, row=row))], source=info))
+  return jobs

@@ -16,21 +16,46 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterator
 
 import numpy as np
 
 LAYER = "{layer}"
 _BLOCK = 256  # rows/columns per tile of a 2-D transpose: a tile pair stays in cache (3-5x np.ascontiguousarray(w.T))
+_PARALLEL_BYTES = 4 * 1024 ** 2  # a transpose this large is split between two threads
+_helper: list[ThreadPoolExecutor] = []  # the second thread, started at the first large transpose
+
+
+def _as_bits(a: np.ndarray) -> np.ndarray:
+  """``a`` viewed as unsigned integers of its item size: numpy copies those in plain loops that release the GIL
+  (a custom dtype such as ml_dtypes.bfloat16 may not), and a transpose only moves bits."""
+  return a.view(f"u{a.itemsize}") if a.itemsize in (1, 2, 4, 8) else a
+
+
+def _tiles(w: np.ndarray, out: np.ndarray, begin: int, end: int) -> None:
+  """out[begin:end] = w[:, begin:end].T, tile by tile."""
+  for j in range(begin, end, _BLOCK):
+    stop = min(j + _BLOCK, end)
+    for i in range(0, w.shape[0], _BLOCK):
+      out[j:stop, i:i + _BLOCK] = w[i:i + _BLOCK, j:stop].T
 
 
 def transpose(w: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-  """``w.T`` of a 2-D array as a C-contiguous array (into ``out`` when given), copied tile by tile."""
+  """``w.T`` of a 2-D array as a C-contiguous array (into ``out`` when given), copied tile by tile; a large one in
+  two halves of ``out``'s rows at once, on this thread and a helper thread."""
   rows, cols = w.shape
   out = np.empty((cols, rows), w.dtype) if out is None else out
-  for i in range(0, rows, _BLOCK):
-    for j in range(0, cols, _BLOCK):
-      out[j:j + _BLOCK, i:i + _BLOCK] = w[i:i + _BLOCK, j:j + _BLOCK].T
+  src, dst = _as_bits(w), _as_bits(out)
+  half = cols // 2 // _BLOCK * _BLOCK
+  if w.nbytes < _PARALLEL_BYTES or half == 0:
+    _tiles(src, dst, 0, cols)
+    return out
+  if not _helper:
+    _helper.append(ThreadPoolExecutor(1, thread_name_prefix="mvlad-transpose"))
+  first = _helper[0].submit(_tiles, src, dst, 0, half)
+  _tiles(src, dst, half, cols)
+  first.result()
   return out
 
 
@@ -47,6 +72,7 @@ class Transform:
   hf_shape: Callable[[tuple[int, ...]], tuple[int, ...]]
   to_ours: Callable[[np.ndarray, tuple[int, ...], np.ndarray | None], np.ndarray]
   to_hf: Callable[[np.ndarray, tuple[int, ...], np.ndarray | None], np.ndarray]
+  same_bytes: bool = False  # both layouts hold the same bytes (only the shape differs): copied file to file
 
 
 def linear(num_in_dims: int) -> Transform:
@@ -69,7 +95,8 @@ def _reshaped(w, shape, out=None):
   return np.ascontiguousarray(w).reshape(shape)
 
 
-SAME = Transform(hf_shape=tuple, to_ours=_reshaped, to_hf=lambda w, shape, out=None: np.ascontiguousarray(w))
+SAME = Transform(hf_shape=tuple, to_ours=_reshaped, to_hf=lambda w, shape, out=None: np.ascontiguousarray(w),
+                 same_bytes=True)
 
 # torch Conv2d weight [out, channels, patch, patch] <-> our patch kernel [patch, patch, channels, out].
 CONV_HWIO = Transform(

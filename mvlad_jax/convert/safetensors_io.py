@@ -16,6 +16,7 @@ import json
 import math
 import os
 import struct
+import threading
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -155,33 +156,143 @@ def pwrite_all(fd: int, array: np.ndarray, offset: int) -> None:
     done += os.pwrite(fd, buffer[done:], offset + done)
 
 
+def copy_range(source: TensorInfo, fd: int, offset: int) -> None:
+  """Copies ``source``'s bytes into file descriptor ``fd`` at ``offset`` inside the kernel (copy_file_range: no
+  user-space buffer, one copy instead of a read and a write); falls back to a read and a write where unsupported."""
+  size, done = source.end - source.begin, 0
+  src = os.open(source.file, os.O_RDONLY)
+  try:
+    while done < size:
+      try:
+        n = os.copy_file_range(src, fd, size - done, source.begin + done, offset + done)
+      except OSError as e:
+        if e.errno not in (errno.EXDEV, errno.ENOSYS, errno.EOPNOTSUPP, errno.EINVAL):
+          raise
+        n = 0
+      if n == 0:  # unsupported here, or the source is shorter than its header says: the plain way checks
+        rest = TensorInfo(source.file, "U8", (size - done,), source.begin + done, source.end)
+        pwrite_all(fd, read_tensor(rest), offset + done)
+        return
+      done += n
+  finally:
+    os.close(src)
+
+
+def start_writeback(fd: int, offset: int, size: int) -> None:
+  """Starts writing a finished range back to the disk now (asynchronously), so that the closing fsync does not wait
+  for the whole file; the pages stay cached until written."""
+  try:
+    os.posix_fadvise(fd, offset, size, os.POSIX_FADV_DONTNEED)
+  except OSError:
+    pass
+
+
+class Writer:
+  """Safetensors files written by position: each file's header first (every shape is known up front), then each
+  tensor, one layer (index on axis 0) of it, or a run of its rows, at its place, in any order and from any thread;
+  nothing is held in memory. ``close()`` checks that every tensor was written in full and fsyncs. Files are created
+  new (an existing path is an error); their sizes are reserved up front (``allocate``)."""
+
+  def __init__(self, files: Sequence[tuple[Path, Sequence[Spec]]], metadata: dict[str, str] | None = None):
+    self.files: list[tuple[int, Path]] = []  # (open file descriptor, its path)
+    self.where: dict[str, tuple[int, int, tuple[int, ...], np.dtype, Path]] = {}
+    self.done: dict[str, int] = {}
+    self.lock = threading.Lock()
+    for path, specs in files:
+      path = Path(path)
+      try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        self.files.append((fd, path))
+        head, offsets = header_bytes(specs, metadata)
+        end = offsets[-1] + math.prod(specs[-1][1]) * np.dtype(specs[-1][2]).itemsize if specs else len(head)
+        allocate(fd, end)
+        pwrite_all(fd, np.frombuffer(head, np.uint8), 0)
+      except OSError as e:
+        self._close_fds()
+        raise CheckpointError(f"{path}: write failed ({e.strerror or e})") from None
+      for (key, shape, dtype), offset in zip(specs, offsets):
+        self.where[key] = (fd, offset, tuple(shape), np.dtype(dtype), path)
+        self.done[key] = 0
+
+  def _place(self, key: str, shape: tuple[int, ...], dtype, row: int | None, layer: bool) -> tuple[int, int, Path]:
+    """(fd, byte offset) of ``shape``-shaped data of ``key`` at row ``row`` (None: the whole tensor; ``layer``: the
+    data is one index of axis 0, else a run of rows), after checking it fits."""
+    fd, offset, want, want_dtype, path = self.where[key]
+    if row is None:
+      ok, rows = tuple(shape) == want, 0
+    elif layer:
+      ok, rows = tuple(shape) == want[1:] and 0 <= row < want[0], row
+    else:
+      ok, rows = tuple(shape[1:]) == want[1:] and 0 <= row and row + shape[0] <= want[0], row
+    if not ok or np.dtype(dtype) != want_dtype:
+      where = "" if row is None else f" {'layer' if layer else 'row'} {row}"
+      raise CheckpointError(f"{path.name}: tensor {key!r}{where} came out {tuple(shape)} {np.dtype(dtype)}, "
+                            f"expected {want} {want_dtype}")
+    row_bytes = math.prod(want[1:]) * want_dtype.itemsize if want else 0
+    return fd, offset + rows * row_bytes, path
+
+  def _io(self, path: Path, fn, *args) -> None:
+    try:
+      fn(*args)
+    except OSError as e:
+      raise CheckpointError(f"{path}: write failed ({e.strerror or e})") from None
+
+  def _count(self, key: str, nbytes: int) -> None:
+    with self.lock:
+      self.done[key] += nbytes
+
+  def write(self, key: str, value: np.ndarray, row: int | None = None, layer: bool = False) -> None:
+    """Writes ``value`` as tensor ``key`` (``row`` None), as its index ``row`` on axis 0 (``layer``), or as its rows
+    from ``row`` on."""
+    fd, offset, path = self._place(key, value.shape, value.dtype, row, layer)
+    self._io(path, pwrite_all, fd, value, offset)
+    start_writeback(fd, offset, value.nbytes)
+    self._count(key, value.nbytes)
+
+  def copy(self, key: str, source: TensorInfo, row: int | None = None, layer: bool = False) -> None:
+    """Like ``write``, with the bytes of ``source`` (same shape and dtype) copied file to file (``copy_range``)."""
+    if source.dtype not in DTYPES:
+      raise CheckpointError(f"{source.file}: unsupported safetensors dtype {source.dtype}")
+    fd, offset, path = self._place(key, source.shape, DTYPES[source.dtype], row, layer)
+    self._io(path, copy_range, source, fd, offset)
+    start_writeback(fd, offset, source.end - source.begin)
+    self._count(key, source.end - source.begin)
+
+  def close(self) -> None:
+    for key, (fd, _, shape, dtype, path) in self.where.items():
+      if self.done[key] != math.prod(shape) * dtype.itemsize:
+        raise CheckpointError(f"{path}: tensor {key!r} was not written in full")
+    for fd, path in self.files:
+      self._io(path, os.fsync, fd)
+    self._close_fds()
+
+  def _close_fds(self) -> None:
+    while self.files:
+      os.close(self.files.pop()[0])
+
+  def __enter__(self) -> "Writer":
+    return self
+
+  def __exit__(self, kind, *_) -> None:
+    if kind is None:
+      self.close()
+    else:
+      self._close_fds()
+
+
 def write_safetensors(path: Path, specs: Sequence[Spec],
                       produce: Callable[[str], np.ndarray | Iterable[np.ndarray]],
                       metadata: dict[str, str] | None = None) -> None:
-  """Writes tensors ``specs`` (key, shape, dtype) in order, then fsyncs. ``produce(key)`` gives the tensor, or its
-  pieces along axis 0 one after another (each is written before the next is asked for, so a producer may reuse
-  one scratch array); the pieces must add up to the spec's shape and have its dtype."""
-  head, offsets = header_bytes(specs, metadata)
-  try:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-    try:
-      allocate(fd, offsets[-1] + math.prod(specs[-1][1]) * np.dtype(specs[-1][2]).itemsize if specs else len(head))
-      pwrite_all(fd, np.frombuffer(head, np.uint8), 0)
-      for (key, shape, dtype), offset in zip(specs, offsets):
-        pieces = produce(key)
-        whole = isinstance(pieces, np.ndarray)
-        rows = 0
-        for piece in [pieces] if whole else pieces:
-          if (piece.shape != tuple(shape) if whole else piece.shape[1:] != tuple(shape[1:])
-              or rows + len(piece) > shape[0]) or piece.dtype != np.dtype(dtype):
-            raise CheckpointError(f"{path.name}: tensor {key!r} came out {piece.shape} {piece.dtype}, "
-                                  f"expected {tuple(shape)} {np.dtype(dtype)}")
-          pwrite_all(fd, piece, offset + (rows * piece[:1].nbytes if piece.ndim else 0))
-          rows += len(piece) if piece.ndim else 1
-        if rows != (shape[0] if shape else 1):
-          raise CheckpointError(f"{path.name}: tensor {key!r} came out with {rows} rows, expected {tuple(shape)}")
-      os.fsync(fd)
-    finally:
-      os.close(fd)
-  except OSError as e:
-    raise CheckpointError(f"{path}: write failed ({e.strerror or e})") from None
+  """Writes a new safetensors file of tensors ``specs`` (key, shape, dtype), then fsyncs. ``produce(key)`` gives
+  the tensor, or its pieces along axis 0 one after another (each is written before the next is asked for, so a
+  producer may reuse one scratch array)."""
+  with Writer([(Path(path), specs)], metadata) as writer:
+    for key, shape, _ in specs:
+      pieces = produce(key)
+      if isinstance(pieces, np.ndarray):
+        writer.write(key, pieces)
+        continue
+      rows = 0
+      for piece in pieces:
+        writer.write(key, piece, rows)
+        rows += len(piece)
