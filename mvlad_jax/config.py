@@ -46,7 +46,7 @@ class LLaDAConfig:
   compute_dtype: str = "bfloat16"  # matmul dtype; norms, softmax and logits are always float32
   scan_layers: bool = True
   remat: str = "full"  # none | full | dots_saveable | dots_with_no_batch_dims_saveable
-  attention: str = "xla"  # xla (einsum softmax) | cudnn (jax.nn.dot_product_attention, GPU)
+  attention: str = "xla"  # xla (einsum softmax) | cudnn (jax.nn.dot_product_attention, GPU) | splash (Pallas, TPU)
   # xla attention runs queries in blocks of this many (0 = all at once): the [heads, block, keys] scores of a block
   # stay in cache (about 2x faster at 1,024 tokens on CPU) and only one block's scores is live at a time.
   attention_query_chunk: int = 256

@@ -50,7 +50,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
 
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.param_dtype": DTYPES, "model.compute_dtype": DTYPES, "model.remat": REMATS,
-    "model.attention": ("xla", "cudnn"), "lora.dtype": DTYPES,
+    "model.attention": ("xla", "cudnn", "splash"), "lora.dtype": DTYPES,
     "vision.param_dtype": DTYPES, "vision.compute_dtype": DTYPES, "vision.remat": REMATS,
     "action.mode": ("waypoint", "displacement"),
     "decode.policy": ("action_priority", "global_confidence", "semi_ar"), "decode.schedule": ("fixed", "threshold"),

@@ -94,14 +94,24 @@ def constrain_batch(x: jax.Array) -> jax.Array:
   activations split by batch; from the weights alone it shards the activations' embed dim instead and keeps the
   whole global batch on every device (the 8B plan held [32, 1470, 12288] fp32 MLP activations per device).
   """
-  mesh, rules = getattr(_activation_context, "value", (None, None))
-  if mesh is None or x.ndim == 0:
+  found = batch_axis(x.shape[0]) if x.ndim else None
+  if found is None:
     return x
-  axis = logical_to_spec(("batch",), rules, x.shape[:1], mesh)[0]
-  if axis is None or mesh.shape[axis] == 1:
-    return x
+  mesh, axis = found
   spec = PartitionSpec(axis, *([PartitionSpec.UNCONSTRAINED] * (x.ndim - 1)))
   return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+
+
+def batch_axis(batch: int) -> tuple[Mesh, str] | None:
+  """(mesh, the mesh axis "batch" maps to) inside ``activations`` when that axis splits a batch of ``batch`` over
+  more than one device; None otherwise (e.g. for models.attention's splash kernel, run per device under it)."""
+  mesh, rules = getattr(_activation_context, "value", (None, None))
+  if mesh is None:
+    return None
+  axis = logical_to_spec(("batch",), rules, (batch,), mesh)[0]
+  if axis is None or mesh.shape[axis] == 1:
+    return None
+  return mesh, axis
 
 
 @contextlib.contextmanager

@@ -7,8 +7,9 @@ mapping tables (mapping.Table, each with its layer count); the engine does the r
   shape checked against the HF header or our model before anything is written.
 - ``import_folder``: reads HF tensors one at a time into a reused scratch array (safetensors_io: positioned reads),
   transforms each into a second scratch array and writes it straight into its place in our checkpoint's parts
-  (checkpoint.StateWriter), one layer of a stacked parameter at a time. The working set is two arrays the size of the
-  largest HF tensor, whatever the checkpoint size.
+  (checkpoint.StateWriter), one layer of a stacked parameter at a time; a tensor whose bytes do not change is copied
+  file to file. The working set is two arrays the size of the largest HF tensor, whatever the checkpoint size; reads,
+  transposes and writes overlap on two threads (convert.pipeline).
 - ``export_checkpoint``: reads our arrays one layer at a time (LoRA merged per layer), transforms them back and
   streams them into safetensors shards of at most ``max_shard_bytes`` (default ``DEFAULT_SHARD_BYTES``), with an
   index when there is more than one shard.

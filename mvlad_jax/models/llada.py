@@ -146,8 +146,8 @@ class LLaDA(nnx.Module):
     if config.d_model % config.num_heads or config.num_heads % config.num_kv_heads or config.head_dim % 2:
       raise ConfigError(f"model: d_model {config.d_model}, num_heads {config.num_heads}, num_kv_heads "
                         f"{config.num_kv_heads} must divide evenly with an even head_dim")
-    if config.attention not in ("xla", "cudnn"):
-      raise ConfigError(f"model.attention: unknown kind {config.attention!r} (xla | cudnn)")
+    if config.attention not in ("xla", "cudnn", "splash"):
+      raise ConfigError(f"model.attention: unknown kind {config.attention!r} (xla | cudnn | splash)")
     if config.remat not in REMAT_POLICIES and config.remat != "none":
       raise ConfigError(f"model.remat: unknown policy {config.remat!r} (none | {' | '.join(REMAT_POLICIES)})")
     self.config = config

@@ -1,4 +1,4 @@
-"""`mvlad plan-memory --config FILE --devices N [--target cpu|tpu-v5p|tpu-v5e|tpu-v6e] [--json]`.
+"""`mvlad plan-memory --config FILE --devices N [--target cpu|tpu-v5p|tpu-v5e|tpu-v6e] [--json] [--no-cost]`.
 
 Compiles the real train step ahead of time for N devices, with abstract state and batch (ShapeDtypeStructs carrying
 their NamedShardings: no weight is materialised), and prints XLA's per-device memory analysis: arguments (state +
@@ -39,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--devices", type=int, required=True, help="number of devices (chips) to plan for")
   parser.add_argument("--target", choices=TARGETS, default="cpu", help="what to compile for (default cpu)")
   parser.add_argument("--json", action="store_true", help="end with one JSON line (per_device_bytes, ...)")
+  parser.add_argument("--no-cost", action="store_true",
+                      help="memory only: skip the FLOPs / step-time estimate (three more compiles of 1-2 layer variants)")
 
 
 def target_devices(target: str, count: int) -> list:
@@ -180,7 +182,7 @@ def main(args: argparse.Namespace) -> int:
     import jax
     jax.config.update("jax_num_cpu_devices", max(args.devices, 1))
   config = load_config(args.config, args.config_overrides)
-  result = plan(config, target_devices(args.target, args.devices), args.target)
+  result = plan(config, target_devices(args.target, args.devices), args.target, cost=not args.no_cost)
   result["target"] = args.target
   if args.target in HBM_BYTES:
     result["hbm_bytes"] = HBM_BYTES[args.target]
