@@ -185,8 +185,11 @@ def kmeans_plus_plus(points: jax.Array, weights: jax.Array, key: jax.Array, num_
   Default trials 4 ln(N) (20 at N = 256), more than sklearn's 2 + ln(N): on 250k resampled real waypoints, N = 256,
   20 Lloyd updates, 7 trials ended 1.4% above sklearn's inertia on average over seeds, 20 trials within 0.6%.
   With a ``mesh`` of several devices the trials' potentials (~90% of the work) are computed row by row on the
-  devices' shares of the rows (shard_map over ``axis``); the per-row sums are gathered and added in the same order
-  as on one device, so the centres are the same bits either way.
+  devices' shares of the rows (shard_map over ``axis``); the per-row sums are gathered and added as on one device.
+  The centres are not the same bits as the one-device program's (XLA fuses the two programs' float arithmetic
+  differently, and one flipped near-tie between trials changes every later centre), but the same draw in
+  distribution: on 1M benchmark points, 256 codes, 3 seeds, the inertia after 20 Lloyd updates moved -0.07%,
+  -0.65%, -0.79%.
   """
   trials = num_trials or max(2, 4 * int(math.log(num_codes)))
   m = points.shape[0]
