@@ -118,13 +118,15 @@ def run_child(args: list[str]) -> tuple[float, float, float]:
 
 
 def direction(name: str, source: Path, args: list[str], total: int, largest: int) -> None:
+  load = os.getloadavg()[0]
   drop_cache(source)
   read_s, read_bytes = raw_read(source)
   drop_cache(source)
   seconds, cpu, rss = run_child(args)
   raw, ours = read_bytes / 1e6 / read_s, total / 1e6 / seconds
   bound = 1024 + 2 * largest / 1024 ** 2
-  print(f"{name}: {seconds:.1f} s, {ours:.0f} MB/s = {ours / raw:.2f}x the raw read of its input "
+  print(f"{name} (load average {load:.1f}{', under load' if load > 1.5 else ''}): {seconds:.1f} s, {ours:.0f} MB/s = "
+        f"{ours / raw:.2f}x the raw read of its input "
         f"({raw:.0f} MB/s, {read_bytes / 1e9:.2f} GB in {read_s:.1f} s); the child's CPU time {cpu:.1f} s "
         f"({total / 1e6 / cpu:.0f} MB per CPU second, start-up included); peak RSS {rss:.0f} MiB "
         f"({rss * 1024 ** 2 / total:.2f}x the checkpoint; bound 1 GiB + 2 x largest = {bound:.0f} MiB)")
