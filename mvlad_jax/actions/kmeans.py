@@ -174,9 +174,9 @@ def _argmin_axis1(d2: jax.Array, index: jax.Array) -> tuple[jax.Array, jax.Array
 # Initialisation
 
 
-@functools.partial(jax.jit, static_argnames=("num_codes", "num_trials", "mesh", "axis"))
+@functools.partial(jax.jit, static_argnames=("num_codes", "num_trials"))
 def kmeans_plus_plus(points: jax.Array, weights: jax.Array, key: jax.Array, num_codes: int,
-                     num_trials: int | None = None, mesh: Mesh | None = None, axis: str = "data") -> jax.Array:
+                     num_trials: int | None = None) -> jax.Array:
   """Greedy k-means++: each new centre is the best of ``num_trials`` D^2-weighted samples.
 
   points float32 [M, 2], weights float32 [M] -> centres float32 [num_codes, 2]. The points are laid out as
@@ -184,17 +184,10 @@ def kmeans_plus_plus(points: jax.Array, weights: jax.Array, key: jax.Array, num_
   step costs two passes over the points plus one tile pass for all trials (no cumsum over all M).
   Default trials 4 ln(N) (20 at N = 256), more than sklearn's 2 + ln(N): on 250k resampled real waypoints, N = 256,
   20 Lloyd updates, 7 trials ended 1.4% above sklearn's inertia on average over seeds, 20 trials within 0.6%.
-  With a ``mesh`` of several devices the trials' potentials (~90% of the work) are computed row by row on the
-  devices' shares of the rows (shard_map over ``axis``); the per-row sums are gathered and added as on one device.
-  The centres are not the same bits as the one-device program's (XLA fuses the two programs' float arithmetic
-  differently, and one flipped near-tie between trials changes every later centre), but the same draw in
-  distribution: on 1M benchmark points, 256 codes, 3 seeds, the inertia after 20 Lloyd updates moved -0.07%,
-  -0.65%, -0.79%.
   """
   trials = num_trials or max(2, 4 * int(math.log(num_codes)))
   m = points.shape[0]
   chunk = min(DENSE_CHUNK, m)
-  shards = 1 if mesh is None else mesh.shape[axis]
   padded = -(-m // chunk) * chunk
   xs = jnp.pad(points[:, 0], (0, padded - m)).reshape(-1, chunk)  # [R, C]
   ys = jnp.pad(points[:, 1], (0, padded - m)).reshape(-1, chunk)
@@ -218,31 +211,12 @@ def kmeans_plus_plus(points: jax.Array, weights: jax.Array, key: jax.Array, num_
   closest = distances_to(first)  # [R, C] squared distance to the nearest centre so far
   centres = jnp.zeros((num_codes, 2), jnp.float32).at[0].set(first)
 
-  def row_potentials(xs, ys, ws, closest, trial_points):  # rows [r, C] -> [r, T]
+  def trial_potentials(closest, trial_points):  # -> [T] total weighted potential if each trial were added
     def row(args):
       x, y, w, c = args  # [C] each
       d2 = (x[None] - trial_points[:, 0, None]) ** 2 + (y[None] - trial_points[:, 1, None]) ** 2  # [T, C]
       return jnp.sum(w[None] * jnp.minimum(c[None], d2), axis=1)
-    return jax.lax.map(row, (xs, ys, ws, closest))
-
-  num_rows = xs.shape[0]
-
-  def pad_rows(a):  # [R, C] -> a whole number of rows per device (zero weight: these rows add 0)
-    return jnp.pad(a, ((0, -num_rows % shards), (0, 0)))
-
-  split_rows = () if shards == 1 else tuple(jax.reshard(pad_rows(a), NamedSharding(mesh, P(axis)))
-                                            for a in (xs, ys, ws))
-
-  def trial_potentials(closest, trial_points):  # -> [T] total weighted potential if each trial were added
-    if shards == 1:
-      return jnp.sum(row_potentials(xs, ys, ws, closest, trial_points), axis=0)
-
-    def shard(xs, ys, ws, closest, trial_points):  # this device's rows; every device adds all rows in order
-      per_row = jax.lax.all_gather(row_potentials(xs, ys, ws, closest, trial_points), axis, tiled=True)
-      return jnp.sum(per_row[:num_rows], axis=0)  # the same [R, T] sum as on one device
-    rows, replicated = NamedSharding(mesh, P(axis)), NamedSharding(mesh, P())
-    return jax.shard_map(shard, mesh=mesh, in_specs=(P(axis),) * 4 + (P(),), out_specs=P(), check_vma=False)(
-        *split_rows, jax.reshard(pad_rows(closest), rows), jax.reshard(trial_points, replicated))
+    return jnp.sum(jax.lax.map(row, (xs, ys, ws, closest)), axis=0)
 
   def step(i, carry):
     centres, closest, key = carry
@@ -354,16 +328,15 @@ def fit_kmeans(points, num_codes: int, *, seed: int = 0, max_iter: int = 300, to
   variance = np.average((points - mean) ** 2, axis=0, weights=weights)
   tol_abs = float(tol * np.mean(variance))
   centred = (points - mean).astype(np.float32)  # centring keeps the float32 sums accurate
-  mesh = mesh or default_mesh(axis=axis)
   if init is None:
-    init_centroids = kmeans_plus_plus(jnp.asarray(centred), jnp.asarray(weights), jax.random.key(seed), num_codes,
-                                      mesh=mesh if mesh.shape[axis] > 1 else None, axis=axis)
+    init_centroids = kmeans_plus_plus(jnp.asarray(centred), jnp.asarray(weights), jax.random.key(seed), num_codes)
   else:
     init = np.asarray(init, np.float32)
     if init.shape != (num_codes, 2) or not np.all(np.isfinite(init)):
       raise DataError(f"{where}: initial centroids must be finite [{num_codes}, 2], got {list(init.shape)}")
     init_centroids = jnp.asarray(init - mean.astype(np.float32))
 
+  mesh = mesh or default_mesh(axis=axis)
   shards = mesh.shape[axis]
   num_blocks, group = block_layout(points.shape[0], block, shards, group)
   order = spatial_order(centred, block, num_blocks)
