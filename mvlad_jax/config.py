@@ -23,7 +23,7 @@ from mvlad_jax.errors import ConfigError
 # The choices of the enum-like fields; config_checks.check_config refuses any other value at load time.
 Dtype = Literal["float32", "bfloat16", "float16"]
 Remat = Literal["none", "full", "dots_saveable", "dots_with_no_batch_dims_saveable"]
-Attention = Literal["xla", "cudnn"]  # xla (einsum softmax) | cudnn (jax.nn.dot_product_attention, GPU)
+Attention = Literal["xla", "cudnn", "splash"]  # xla (einsum) | cudnn (GPU) | splash (Pallas, TPU)
 LoRATarget = Literal["q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out"]
 ActionMode = Literal["waypoint", "displacement", "residual"]  # the paper: waypoint; ablation: displacement; beyond: residual
 EmbeddingScale = Literal["text_rows", "none"]

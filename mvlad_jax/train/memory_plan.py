@@ -1,4 +1,4 @@
-"""`mvlad plan-memory --config FILE --devices N [--target cpu|tpu-v5p|tpu-v5e|tpu-v6e] [--json]` (plan_memory_cli.py).
+"""`mvlad plan-memory --config FILE --devices N [--target cpu|tpu-v5p|tpu-v5e|tpu-v6e] [--json] [--no-cost]` (plan_memory_cli.py).
 
 Compiles the real train step ahead of time for N devices, with abstract state and batch (ShapeDtypeStructs carrying
 their NamedShardings: no weight is materialised), and prints XLA's per-device memory analysis: arguments (state +
