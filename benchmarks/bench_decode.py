@@ -277,7 +277,9 @@ def main() -> None:
                                          (tiny, 8, 16, args.repeats), (tiny, 8, 64, args.repeats), (mid, 16, 4, 2)):
       ref = bench.torch_model()
       batch = make_batch(bench.setup, size, seed=4)
-      config = DecodeConfig(policy="action_priority", steps=steps_)
+      # The peer splits the steps between the stages in proportion to their targets (LLaDA's rule): so does ours
+      # here (action_steps=-1); the default since issue 13 (action_steps=0) gives every action its own step.
+      config = DecodeConfig(policy="action_priority", steps=steps_, action_steps=-1)
       fns = {"ours": lambda: bench.run(config, batch)}
       for threads in (1, 2):
         fns[f"torch x{threads}"] = (lambda t: lambda: (torch.set_num_threads(t),
