@@ -50,16 +50,5 @@ def copy_into(model: LLaDA, ref: LlamaForCausalLM) -> None:
   model.lm_head[...] = jnp.asarray(sd["lm_head.weight"].T)
 
 
-def reference_logits(ref: LlamaForCausalLM, ids: np.ndarray, key_mask: np.ndarray | None = None) -> np.ndarray:
-  """Bidirectional Llama: a 4-D additive mask of zeros (or -inf-like on padded keys)."""
-  b, length = ids.shape
-  additive = torch.zeros(b, 1, length, length)
-  if key_mask is not None:
-    pad_keys = torch.from_numpy(~key_mask)[:, None, None, :].expand(b, 1, length, length)
-    additive = additive.masked_fill(pad_keys, torch.finfo(torch.float32).min)
-  with torch.no_grad():
-    return ref(input_ids=torch.from_numpy(ids).long(), attention_mask=additive).logits.numpy()
-
-
 def random_ids(shape, vocab, seed=0):
   return np.random.default_rng(seed).integers(0, vocab, size=shape).astype(np.int32)

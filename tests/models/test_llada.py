@@ -17,7 +17,8 @@ from mvlad_jax.config import LLaDAConfig, LoRAConfig, MeshConfig
 from mvlad_jax.models.attention import attention, fused_attention
 from mvlad_jax.models.llada import LLaDA, count_params
 from mvlad_jax.models.lora import LoRAParam
-from tests.helpers.llama import copy_into, random_ids, reference_logits, torch_llama
+from tests.helpers.hf import reference_logits
+from tests.helpers.llama import copy_into, random_ids, torch_llama
 
 TINY = LLaDAConfig(vocab_size=96, d_model=32, num_layers=2, num_heads=4, num_kv_heads=4, mlp_hidden_size=48,
                    rope_theta=500000.0, rms_norm_eps=1e-5, param_dtype="float32", compute_dtype="float32",
