@@ -79,10 +79,11 @@ def check_checkpoint(path: str | Path, config, world: World, *, vision: bool) ->
 
 
 def same_content(a: str, b: str) -> bool:
-  """Whether two config paths name the same data: the same path, or files (folders: every file) with equal bytes."""
-  if a == b:
-    return True
+  """Whether two config paths name the same data: the same path, or files (folders: every file) with equal bytes.
+  A stored path that no longer exists (the files were moved) cannot be compared and passes."""
   pa, pb = Path(a), Path(b)
+  if a == b or not pa.exists():
+    return True
   if pa.is_file() and pb.is_file():
     return pa.read_bytes() == pb.read_bytes()
   if pa.is_dir() and pb.is_dir():
