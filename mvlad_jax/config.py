@@ -25,7 +25,7 @@ Dtype = Literal["float32", "bfloat16", "float16"]
 Remat = Literal["none", "full", "dots_saveable", "dots_with_no_batch_dims_saveable"]
 Attention = Literal["xla", "cudnn", "splash"]  # xla (einsum) | cudnn (GPU) | splash (Pallas, TPU)
 LoRATarget = Literal["q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out"]
-ActionMode = Literal["waypoint", "displacement", "residual"]  # the paper: waypoint; ablation: displacement; beyond: residual
+ActionMode = Literal["waypoint", "displacement"]  # the paper: waypoint; its ablation: displacement
 EmbeddingScale = Literal["text_rows", "none"]
 EgoState = Literal["text", "digits", "embed"]
 TrainableGroup = Literal["action_rows", "backbone", "vision", "projector", "camera_embed", "ego_encoder"]
@@ -266,9 +266,8 @@ class DecodeConfig:
   prefix_cache: bool = False  # reuse the condition's keys/values across steps (approximate)
   prefix_cache_refresh: bool = True  # recompute the cached keys/values when a stage (block) begins (Fast-dLLM)
   batch_size: int = 8
-  # How a committed action position becomes a waypoint: "code" (its code's centroid: the paper) or "centroid"
-  # (beyond the paper: the probability-weighted mean of the centroids under the code distribution it was committed
-  # with; waypoint and residual codebooks only).
+  # How a committed action position becomes a waypoint: "code" (its code's centroid: the paper) or "centroid" (beyond
+  # the paper: the probability-weighted mean of the centroids under the code distribution it was committed with).
   action_readout: Readout = "code"
 
 

@@ -86,8 +86,7 @@ def action_embeddings(config: Config, path: Path, steps: int, progress: bool = T
 
   action = dataclasses.replace(config.action, embed_steps=steps)
   codebook = load_codebook(action.codebook_path)
-  trajectories, ego = train_trajectories(config, with_ego=True)
-  points = trajectory_steps(trajectories, codebook.mode, ego).reshape(-1, 2)
+  points = trajectory_steps(train_trajectories(config), codebook.mode).reshape(-1, 2)
   result = train_action_embeddings(codebook, points, action, action.embed_dim or config.model.d_model,
                                    seed=config.train.seed, progress=progress)
   report = {k: v for k, v in result.report.items() if k != "history"}
@@ -95,17 +94,13 @@ def action_embeddings(config: Config, path: Path, steps: int, progress: bool = T
   return report
 
 
-def train_trajectories(config: Config, with_ego: bool = False):
-  """The train split's fully valid future trajectories, float32 [M, 6, 2]; with_ego: (trajectories, their ego
-  state), what a residual codebook codes relative to (actions.codebook.constant_velocity)."""
-  from mvlad_jax.actions.codebook import EGO_KEYS
+def train_trajectories(config: Config) -> np.ndarray:
+  """The train split's fully valid future trajectories, float32 [M, 6, 2]."""
   from mvlad_jax.data.store import Store
 
   store = Store(Path(config.data.prepared_dir) / f"{config.data.train_split}.store")
   future, valid = store.column("future_waypoints"), store.column("future_valid")
-  keep = valid.min(axis=1) > 0
-  trajectories = np.asarray(future[keep], np.float32)
-  return (trajectories, {key: store.column(key)[keep] for key in EGO_KEYS}) if with_ego else trajectories
+  return np.asarray(future[valid.min(axis=1) > 0], np.float32)
 
 
 def constant_velocity_predictions(config: Config, split: str) -> dict[str, np.ndarray]:
@@ -198,8 +193,7 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
   with atomic_directory(out) as tmp:
     say("codebook report and geometry-aware action embeddings")
     codebook = load_codebook(config.action.codebook_path)
-    trajectories, ego = train_trajectories(config, with_ego=True)
-    codebook_report = write_report(codebook, trajectories, tmp / "figures" / "codebook", ego)
+    codebook_report = write_report(codebook, train_trajectories(config), tmp / "figures" / "codebook")
     embedding_report = action_embeddings(config, tmp / "action_embeddings.npz", settings.embed_steps, progress)
     config = dataclasses.replace(config, action=dataclasses.replace(config.action,
                                                                     embedding_path=str(tmp / "action_embeddings.npz")))

@@ -137,7 +137,6 @@ class Planner:
            "action_codes": np.zeros(num_actions, np.int64),
            "has_nux": bool(self.builder.layout.reasoning_tokens), "narration": "", "reasoning": ""}
     sample = self.builder.build_drive(row)
-    sample.update({key: row[key] for key in ("past_waypoints", "past_valid", "ego_state")})  # as pipeline rows
     if self.uses_images:
       if images is None:
         raise DataError(f"images: this model needs cameras {', '.join(self.cameras)}")
@@ -149,7 +148,7 @@ class Planner:
     """Plans a batch of prepared-style samples (``sample()`` outputs or pipeline rows)."""
     import jax
 
-    from mvlad_jax.actions.codebook import EGO_KEYS, read_trajectory
+    from mvlad_jax.actions.codebook import decode_trajectory
     from mvlad_jax.evaluate.decoding import DECODE_KEYS
 
     if not samples:
@@ -161,9 +160,7 @@ class Planner:
     timed = self.decoder(batch, key, plan_only=not explain)
     n = len(samples)
     codes = np.asarray(timed.output["action_codes"][:n], np.int32)
-    ego = ({key: np.stack([np.asarray(row[key]) for row in samples]) for key in EGO_KEYS}
-           if self.codebook.mode == "residual" else None)  # residual codes are relative to the ego's velocity
-    waypoints = read_trajectory(self.codebook, codes, ego=ego)
+    waypoints = np.asarray(decode_trajectory(self.codebook, codes), np.float32)
     explanations = None
     if explain:
       explanations = [self.builder.decode_reasoning(ids) for ids in timed.output["token_ids"][:n]]

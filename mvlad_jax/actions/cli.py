@@ -82,9 +82,6 @@ def main(args: argparse.Namespace) -> int:
 def _points_for(data, mode: str):
   from mvlad_jax.actions.codebook import trajectory_steps
 
-  if mode == "residual":
-    raise DataError("a residual codebook's points need each trajectory's ego state, which FILE.npy lacks: "
-                    "build it from a prepared split (mvlad train builds action.codebook_path itself)")
   if data.ndim == 2:
     if mode == "displacement":
       raise DataError("displacement mode needs trajectories [T, S, 2], got waypoints [M, 2]")

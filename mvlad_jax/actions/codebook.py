@@ -5,11 +5,6 @@ Modes:
   displacement  centroids are per-step displacements (the paper's ablation); decoding is the cumulative sum of the
                 centroids. Encoding is closed-loop: step t quantises w_t minus the *decoded* position of step t-1,
                 so quantisation errors do not accumulate along the horizon.
-  residual      (beyond the paper) centroids are residuals of each waypoint to the constant-velocity extrapolation
-                of the ego's current state (constant_velocity); decoding adds the extrapolation back. Encoding and
-                decoding need the ego state (``ego``: a mapping with past_waypoints, past_valid, ego_state, as
-                prepared samples and batches hold them), so every path from codes to metres goes through
-                read_trajectory / decode_trajectory with it.
 
 CODEBOOK.npz holds ``centroids`` float32 [N, 2], ``mode`` (string) and ``metadata`` (a JSON string: seed, inertia,
 iterations, number of points, ...). Encode/decode take numpy or JAX arrays and return the same kind.
@@ -32,9 +27,7 @@ from mvlad_jax.actions.kmeans import nearest_centroid
 from mvlad_jax.errors import DataError
 from mvlad_jax.fileio import atomic_file
 
-MODES = ("waypoint", "displacement", "residual")
-EGO_KEYS = ("past_waypoints", "past_valid", "ego_state")  # what constant_velocity reads
-STEP_SECONDS = 0.5  # keyframes are 2 Hz: one waypoint per 0.5 s
+MODES = ("waypoint", "displacement")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,48 +114,10 @@ def load_waypoints(path: str | Path) -> np.ndarray:
   return array
 
 
-def constant_velocity(ego: Mapping[str, Any], num_steps: int) -> np.ndarray:
-  """The constant-velocity extrapolation of the ego's current state: float32 [..., num_steps, 2], ego frame.
-
-  ``ego`` holds past_waypoints float [..., P, 2] (oldest first, the current position, the origin, excluded),
-  past_valid [..., P] and ego_state [..., 3] (speed, acceleration, yaw rate). The velocity is the last observed step
-  (origin minus the last past waypoint, per 0.5 s) when that waypoint is valid, else the speed along +x (the
-  heading); step k is k times it. Neither known (no valid last pose, non-finite speed): standing still.
-  """
-  for key in EGO_KEYS:
-    if key not in ego:
-      raise DataError(f"residual codebook: the ego state needs {key!r} (has {', '.join(sorted(ego)) or 'nothing'})")
-  past = np.asarray(ego["past_waypoints"], np.float64)
-  last = past[..., -1, :]
-  last_ok = np.asarray(ego["past_valid"])[..., -1].astype(bool) & np.all(np.isfinite(last), axis=-1)
-  speed = np.asarray(ego["ego_state"], np.float64)[..., 0]
-  speed_step = np.stack([np.where(np.isfinite(speed), speed, 0.0) * STEP_SECONDS, np.zeros_like(speed)], axis=-1)
-  step = np.where(last_ok[..., None], -np.where(np.isfinite(last), last, 0.0), speed_step)  # [..., 2]
-  k = np.arange(1, num_steps + 1, dtype=np.float64)[:, None]
-  return (k * step[..., None, :]).astype(np.float32)
-
-
-def _offset(codebook_mode: str, ego: Mapping[str, Any] | None, shape: tuple[int, ...]) -> np.ndarray | None:
-  """What codes of ``shape`` [..., T] are relative to: the CV extrapolation [..., T, 2] in residual mode, else None."""
-  if codebook_mode != "residual":
-    return None
-  if ego is None:
-    raise DataError("residual codebook: encoding or decoding needs the ego state (past_waypoints, past_valid, "
-                    "ego_state) for the constant-velocity extrapolation")
-  offset = constant_velocity(ego, shape[-1])
-  if offset.shape[:-1] != tuple(shape):
-    raise DataError(f"residual codebook: ego state for trajectories {list(offset.shape[:-2])}, codes "
-                    f"{list(shape[:-1])}")
-  return offset
-
-
-def trajectory_steps(trajectories: np.ndarray, mode: str, ego: Mapping[str, Any] | None = None) -> np.ndarray:
-  """What the codebook clusters: the waypoints themselves, per-step displacements (start at the ego origin), or
-  the residuals to the constant-velocity extrapolation of ``ego`` (residual mode)."""
+def trajectory_steps(trajectories: np.ndarray, mode: str) -> np.ndarray:
+  """What the codebook clusters: the waypoints themselves or per-step displacements (start at the ego origin)."""
   if mode == "waypoint":
     return trajectories
-  if mode == "residual":
-    return trajectories - _offset(mode, ego, trajectories.shape[:-1])
   if mode == "displacement":
     previous = np.concatenate([np.zeros_like(trajectories[..., :1, :]), trajectories[..., :-1, :]], axis=-2)
     return trajectories - previous
@@ -185,7 +140,7 @@ def dequantize(centroids: jax.Array, codes: jax.Array) -> jax.Array:
 
 @functools.partial(jax.jit, static_argnames=("mode",))
 def _encode(centroids, waypoints, mode: str):
-  if mode in ("waypoint", "residual"):  # residual: the caller passed waypoints minus the CV extrapolation
+  if mode == "waypoint":
     return quantize(centroids, waypoints)
   position = jnp.zeros(waypoints.shape[:-2] + (2,), jnp.float32)
   codes = []
@@ -202,41 +157,31 @@ def _decode(centroids, codes, mode: str):
   return jnp.cumsum(steps, axis=-2) if mode == "displacement" else steps
 
 
-def encode_trajectory(codebook: Codebook, waypoints, ego: Mapping[str, Any] | None = None):
-  """Waypoints float [..., T, 2] (ego frame) -> codes int32 [..., T]; numpy in, numpy out. ``ego``: the samples'
-  ego state (see constant_velocity), needed in residual mode only."""
+def encode_trajectory(codebook: Codebook, waypoints):
+  """Waypoints float [..., T, 2] (ego frame) -> codes int32 [..., T]; numpy in, numpy out."""
   if waypoints.ndim < 2 or waypoints.shape[-1] != 2:
     raise DataError(f"trajectory: expected waypoints [..., T, 2], got shape {list(waypoints.shape)}")
-  points = jnp.asarray(waypoints, jnp.float32)
-  offset = _offset(codebook.mode, ego, waypoints.shape[:-1])
-  if offset is not None:
-    points = points - jnp.asarray(offset)
-  codes = _encode(codebook.centroids, points, codebook.mode)
+  codes = _encode(codebook.centroids, jnp.asarray(waypoints, jnp.float32), codebook.mode)
   return np.asarray(codes) if isinstance(waypoints, np.ndarray) else codes
 
 
-def decode_trajectory(codebook: Codebook, codes, ego: Mapping[str, Any] | None = None):
-  """Codes int [..., T] -> ego-frame waypoints float32 [..., T, 2]; numpy in, numpy out. ``ego`` as for
-  encode_trajectory (residual mode only: the CV extrapolation is added back)."""
+def decode_trajectory(codebook: Codebook, codes):
+  """Codes int [..., T] -> ego-frame waypoints float32 [..., T, 2]; numpy in, numpy out."""
   waypoints = _decode(codebook.centroids, jnp.asarray(codes, jnp.int32), codebook.mode)
-  offset = _offset(codebook.mode, ego, tuple(codes.shape))
-  if offset is not None:
-    waypoints = waypoints + jnp.asarray(offset)
   return np.asarray(waypoints) if isinstance(codes, np.ndarray) else waypoints
 
 
 def read_trajectory(codebook: Codebook, codes: np.ndarray, probs: np.ndarray | None = None,
-                    readout: str = "code", ego: Mapping[str, Any] | None = None) -> np.ndarray:
+                    readout: str = "code") -> np.ndarray:
   """The ego-frame waypoints float32 [..., T, 2] of decoded actions: the one read from codes to metres.
 
   readout "code": the codes' centroids (decode_trajectory; the paper). "centroid" (beyond the paper): each step is
   the probability-weighted mean of the centroids, sum_j p_j c_j, under the code distribution ``probs`` [..., T, V]
   (V >= N; rows past N, extra vocabulary rows no code uses, are dropped and the rest renormalised) it was committed
-  with; then summed along the horizon in displacement mode, as decode_trajectory does. In residual mode ``ego``
-  (the decoded samples' past_waypoints, past_valid, ego_state) gives the CV extrapolation added to either readout.
+  with; then summed along the horizon in displacement mode, as decode_trajectory does.
   """
   if readout == "code":
-    return np.asarray(decode_trajectory(codebook, np.asarray(codes), ego), np.float32)
+    return np.asarray(decode_trajectory(codebook, np.asarray(codes)), np.float32)
   if readout != "centroid":
     raise DataError(f"action readout {readout!r} is not one of code, centroid")
   if probs is None:
@@ -246,7 +191,4 @@ def read_trajectory(codebook: Codebook, codes: np.ndarray, probs: np.ndarray | N
   steps = p @ codebook.centroids.astype(np.float64)  # [..., T, 2]
   if codebook.mode == "displacement":
     steps = np.cumsum(steps, axis=-2)
-  offset = _offset(codebook.mode, ego, steps.shape[:-1])
-  if offset is not None:
-    steps = steps + offset
   return steps.astype(np.float32)

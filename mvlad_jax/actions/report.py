@@ -14,13 +14,13 @@ from mvlad_jax.fileio import atomic_directory, atomic_write_json
 STEP_SECONDS = 0.5
 
 
-def quantization_errors(codebook: Codebook, data: np.ndarray, ego=None) -> dict:
+def quantization_errors(codebook: Codebook, data: np.ndarray) -> dict:
   """Euclidean error (m) of decode(encode(.)) per horizon for trajectories [T, S, 2], or overall for points [M, 2].
 
   Returns mean / median / p95 per horizon (key "0.5s", "1.0s", ...) and "all"; displacement mode needs trajectories.
   """
   if data.ndim == 3:
-    decoded = decode_trajectory(codebook, encode_trajectory(codebook, data, ego), ego)
+    decoded = decode_trajectory(codebook, encode_trajectory(codebook, data))
     errors = np.linalg.norm(decoded - data, axis=-1)  # [T, S]
     per_horizon = {f"{(s + 1) * STEP_SECONDS:.1f}s": _summary(errors[:, s]) for s in range(errors.shape[1])}
     return {**per_horizon, "all": _summary(errors.reshape(-1))}
@@ -35,15 +35,14 @@ def _summary(errors: np.ndarray) -> dict:
           "p95_m": float(np.percentile(errors, 95)), "max_m": float(errors.max())}
 
 
-def code_usage(codebook: Codebook, data: np.ndarray, ego=None) -> np.ndarray:
+def code_usage(codebook: Codebook, data: np.ndarray) -> np.ndarray:
   """How many of the data's steps each code takes: int64 [N] (codes as encode_trajectory assigns them)."""
-  codes = encode_trajectory(codebook, data, ego) if data.ndim == 3 else np.asarray(quantize(codebook.centroids, data))
+  codes = encode_trajectory(codebook, data) if data.ndim == 3 else np.asarray(quantize(codebook.centroids, data))
   return np.bincount(np.asarray(codes).reshape(-1), minlength=codebook.num_codes)
 
 
-def build_report(codebook: Codebook, data: np.ndarray, ego=None) -> dict:
-  """``ego``: the trajectories' ego state (actions.codebook.constant_velocity), for a residual codebook."""
-  usage = code_usage(codebook, data, ego)
+def build_report(codebook: Codebook, data: np.ndarray) -> dict:
+  usage = code_usage(codebook, data)
   share = usage / max(usage.sum(), 1)
   entropy = -float(np.sum(share[share > 0] * np.log(share[share > 0])))
   return {
@@ -51,7 +50,7 @@ def build_report(codebook: Codebook, data: np.ndarray, ego=None) -> dict:
       "num_codes": codebook.num_codes,
       "num_trajectories": int(data.shape[0]) if data.ndim == 3 else None,
       "num_steps": int(np.prod(data.shape[:-1])),
-      "quantization_error": quantization_errors(codebook, data, ego),
+      "quantization_error": quantization_errors(codebook, data),
       "unused_codes": int(np.sum(usage == 0)),
       "usage_perplexity": float(np.exp(entropy)),  # = N when every code is used equally
       "usage": usage.tolist(),
@@ -59,13 +58,13 @@ def build_report(codebook: Codebook, data: np.ndarray, ego=None) -> dict:
   }
 
 
-def _centroid_figure(codebook: Codebook, data: np.ndarray, ego=None) -> bytes:
+def _centroid_figure(codebook: Codebook, data: np.ndarray) -> bytes:
   import matplotlib
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  points = trajectory_steps(data, codebook.mode, ego).reshape(-1, 2) if data.ndim == 3 else data
+  points = trajectory_steps(data, codebook.mode).reshape(-1, 2) if data.ndim == 3 else data
   if len(points) > 50_000:
     points = points[np.random.default_rng(0).choice(len(points), 50_000, replace=False)]
   figure, axis = plt.subplots(figsize=(7, 7))
@@ -104,11 +103,11 @@ def _png(figure) -> bytes:
   return buffer.getvalue()
 
 
-def write_report(codebook: Codebook, data: np.ndarray, out_dir: str | Path, ego=None) -> dict:
+def write_report(codebook: Codebook, data: np.ndarray, out_dir: str | Path) -> dict:
   """Writes DIR/report.json, DIR/centroids.png and DIR/usage.png (the folder appears complete or not at all)."""
-  report = build_report(codebook, data, ego)
+  report = build_report(codebook, data)
   with atomic_directory(out_dir) as tmp:
     atomic_write_json(tmp / "report.json", report)
-    (tmp / "centroids.png").write_bytes(_centroid_figure(codebook, data, ego))
+    (tmp / "centroids.png").write_bytes(_centroid_figure(codebook, data))
     (tmp / "usage.png").write_bytes(_usage_figure(np.asarray(report["usage"])))
   return report

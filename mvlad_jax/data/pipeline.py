@@ -74,12 +74,7 @@ class PreparedSource:
   def encode_actions(self, encoder) -> None:
     """Encodes every keyframe's future once, here in the main process (the codebook's encoder may run JAX, which
     data workers must not touch: on an accelerator host they would claim the device)."""
-    future = np.asarray(self.store.column("future_waypoints"), np.float32)
-    if getattr(encoder, "needs_ego", False):  # residual codebook: codes relative to each keyframe's ego state
-      ego = {key: self.store.column(key) for key in ("past_waypoints", "past_valid", "ego_state")}
-      self.action_codes = np.asarray(encoder(future, ego))
-    else:
-      self.action_codes = np.asarray(encoder(future))
+    self.action_codes = np.asarray(encoder(np.asarray(self.store.column("future_waypoints"), np.float32)))
 
   def __len__(self) -> int:
     return len(self.items)

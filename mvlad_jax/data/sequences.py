@@ -45,14 +45,9 @@ class CodebookEncoder:
   def __init__(self, codebook):
     self.codebook = codebook
 
-  @property
-  def needs_ego(self) -> bool:
-    """A residual codebook codes relative to the ego's constant velocity: callers pass the ego state as well."""
-    return self.codebook.mode == "residual"
-
-  def __call__(self, waypoints: np.ndarray, ego: Optional[dict] = None) -> np.ndarray:
+  def __call__(self, waypoints: np.ndarray) -> np.ndarray:
     from mvlad_jax.actions.codebook import encode_trajectory
-    return np.asarray(encode_trajectory(self.codebook, waypoints, ego))
+    return np.asarray(encode_trajectory(self.codebook, waypoints))
 
 
 def instruction_text(command: int, speed: float, acceleration: float, yaw_rate: float, past_waypoints: np.ndarray,
@@ -209,14 +204,7 @@ class SequenceBuilder:
     if self.layout.reasoning_tokens and reasoning is None:
       raise DataError(f"keyframe {row.get('sample_token')}: stage 2 needs its Nu-X narration and reasoning")
     return self.add_ego(self.build(instruction, row["future_waypoints"], row["future_valid"], reasoning, TASK_DRIVE,
-                                   self.row_codes(row)), row)
-
-  def row_codes(self, row: dict) -> Optional[np.ndarray]:
-    """A store row's precomputed action codes; else, for an encoder that needs the ego state (a residual codebook),
-    its codes from the row's own ego state; else None (build encodes the waypoints)."""
-    if row.get("action_codes") is None and getattr(self.encode_actions, "needs_ego", False):
-      return self.encode_actions(np.asarray(row["future_waypoints"], np.float32), row)
-    return row.get("action_codes")
+                                   row.get("action_codes")), row)
 
   def build_qa(self, row: dict, question: str, answer: str) -> dict[str, np.ndarray]:
     """A QA sample: the drive instruction followed by the question, the keyframe's actions, the answer as the
@@ -226,7 +214,7 @@ class SequenceBuilder:
       raise DataError("QA samples need the stage-2 layout (a reasoning slot for the answer)")
     instruction = f"{self.drive_instruction(row)} {qa.question_text(question)}"
     return self.add_ego(self.build(instruction, row["future_waypoints"], row["future_valid"],
-                                   qa.normalize_answer(answer), TASK_QA, self.row_codes(row)), row)
+                                   qa.normalize_answer(answer), TASK_QA, row.get("action_codes")), row)
 
   def decode_reasoning(self, token_ids: np.ndarray) -> str:
     """The text of a (decoded) sequence's reasoning slot up to its first EOS."""

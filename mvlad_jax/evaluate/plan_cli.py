@@ -82,7 +82,7 @@ def front_camera(nuscenes_root: Path, version: str, token: str):
 
 
 def main(args: argparse.Namespace) -> int:
-  from mvlad_jax.actions.codebook import EGO_KEYS, load_codebook, read_trajectory
+  from mvlad_jax.actions.codebook import decode_trajectory, load_codebook
   from mvlad_jax.config import load_config
   from mvlad_jax.data.pipeline import PreparedSource, SampleTransform, builder_from_config
   from mvlad_jax.evaluate import plots
@@ -114,8 +114,7 @@ def main(args: argparse.Namespace) -> int:
   plan = decoder(batch, key, plan_only=True)
   full = decoder(batch, key, plan_only=False)
   codes = full.output["action_codes"][0]
-  ego = {key: np.asarray(raw[key])[None] for key in EGO_KEYS}
-  trajectory = read_trajectory(codebook, codes[None], ego=ego)[0]  # [6, 2]
+  trajectory = np.asarray(decode_trajectory(codebook, codes[None]))[0]  # [6, 2]
   explanation = builder.decode_reasoning(full.output["token_ids"][0]) if config.train.stage == 2 else ""
   ground_truth, valid = np.asarray(raw["future_waypoints"]), np.asarray(raw["future_valid"], bool)
 

@@ -37,7 +37,7 @@ LIDAR_FORWARD_OFFSET = 0.985793  # nuScenes LIDAR_TOP ahead of the ego origin (e
 EGO_FRAME_COLLISION = collision.CollisionConfig(ego_center_offset=0.5 + LIDAR_FORWARD_OFFSET)
 # The host fields of a batch that the metrics read (gathered from every process with the decoded rows).
 HOST_KEYS = ("is_padding", "task", "sample_index", "qa_index", "future_waypoints", "future_valid", "gt_boxes",
-             "gt_box_valid", "skipped_bad_image", "past_waypoints", "past_valid", "ego_state")
+             "gt_box_valid", "skipped_bad_image")
 
 
 @dataclasses.dataclass
@@ -91,7 +91,7 @@ def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict],
     outputs.skipped_bad_images += int(np.asarray(batch.get("skipped_bad_image", False), bool).sum())
     outputs.samples_timed += int(real.sum())
     waypoints = read_trajectory(codebook, decoded["action_codes"], decoded.get("action_probs"),
-                                config.decode.action_readout, batch)  # float32 [b, 6, 2]
+                                config.decode.action_readout)  # float32 [b, 6, 2]
     for row in np.flatnonzero(real):
       task, keyframe = int(batch["task"][row]), int(batch["sample_index"][row])
       token_ids = decoded["token_ids"][row]

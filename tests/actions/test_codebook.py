@@ -1,4 +1,4 @@
-"""Codebook file format, trajectory encode/decode in the three modes (against numpy transcriptions), bad files."""
+"""Codebook file format, trajectory encode/decode in both modes (against numpy transcriptions), bad files."""
 
 import zipfile
 
@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mvlad_jax.actions.codebook import (Codebook, constant_velocity, decode_trajectory, dequantize, encode_trajectory,
-                                        load_codebook, load_waypoints, quantize, read_trajectory, save_codebook,
+from mvlad_jax.actions.codebook import (Codebook, decode_trajectory, dequantize, encode_trajectory,
+                                        load_codebook, load_waypoints, quantize, save_codebook,
                                         trajectory_steps)
 from mvlad_jax.errors import DataError
 
@@ -65,61 +65,6 @@ def test_displacement_mode_is_closed_loop_and_decodes_by_cumulative_sum():
   closed_error = np.linalg.norm(decoded[:, -1] - trajectories[:, -1], axis=-1).mean()
   open_error = np.linalg.norm(open_loop[:, -1] - trajectories[:, -1], axis=-1).mean()
   assert closed_error < open_error
-
-
-def _ego_of_trajectories(trajectories: np.ndarray, seed: int) -> dict:
-  """Past poses continuing each trajectory backwards (the previous step mirrored), some with the last pose missing."""
-  rng = np.random.default_rng(seed)
-  n = len(trajectories)
-  past = -trajectories[:, 3::-1] * rng.uniform(0.8, 1.2, (n, 1, 1))  # [n, 4, 2], oldest first, last = -w_1
-  valid = np.ones((n, 4), np.int32)
-  valid[::5, -1] = 0  # no last pose: the speed along +x is the velocity
-  speed = np.linalg.norm(trajectories[:, 0], axis=-1) / 0.5 * rng.uniform(0.9, 1.1, n)
-  speed[::15] = np.nan  # neither known: standing still
-  return {"past_waypoints": past.astype(np.float32), "past_valid": valid,
-          "ego_state": np.stack([speed, np.zeros(n), np.zeros(n)], 1).astype(np.float32)}
-
-
-def _numpy_cv(ego: dict, steps: int) -> np.ndarray:
-  """Constant velocity transcribed sample by sample: k * (origin - last past pose), else k * (speed * 0.5 s, 0)."""
-  out = np.zeros((len(ego["past_waypoints"]), steps, 2))
-  for i, (past, valid, state) in enumerate(zip(ego["past_waypoints"], ego["past_valid"], ego["ego_state"])):
-    if valid[-1]:
-      step = -past[-1].astype(np.float64)
-    elif np.isfinite(state[0]):
-      step = np.array([state[0] * 0.5, 0.0])
-    else:
-      step = np.zeros(2)
-    out[i] = np.arange(1, steps + 1)[:, None] * step
-  return out
-
-
-def test_residual_mode_codes_the_residual_to_constant_velocity_and_decodes_to_metres():
-  trajectories = _trajectories(180, 4)
-  ego = _ego_of_trajectories(trajectories, 5)
-  cv = _numpy_cv(ego, 6)
-  np.testing.assert_allclose(constant_velocity(ego, 6), cv, atol=1e-5)
-  residuals = trajectory_steps(trajectories, "residual", ego)
-  np.testing.assert_allclose(residuals, trajectories - cv, atol=1e-4)
-  codebook = Codebook(residuals.reshape(-1, 2)[::6][:40], "residual")
-  codes = encode_trajectory(codebook, trajectories, ego)
-  np.testing.assert_array_equal(codes, _brute_codes(codebook.centroids, (trajectories - cv).astype(np.float32)))
-  decoded = decode_trajectory(codebook, codes, ego)
-  np.testing.assert_allclose(decoded, codebook.centroids[codes] + cv, atol=1e-4)
-  np.testing.assert_allclose(read_trajectory(codebook, codes, ego=ego), decoded, atol=1e-6)
-  # round trip: re-encoding the decoded trajectory gives the same codes; its error is the residual's quantisation
-  np.testing.assert_array_equal(encode_trajectory(codebook, decoded, ego), codes)
-  np.testing.assert_allclose(np.linalg.norm(decoded - trajectories, axis=-1),
-                             np.linalg.norm(codebook.centroids[codes] - residuals, axis=-1), atol=1e-4)
-  # the centroid readout adds the same extrapolation to the probability-weighted residual
-  probs = np.random.default_rng(6).dirichlet(np.ones(42), size=(180, 6))  # V = N + 2 extra rows, dropped
-  p = probs[..., :40] / probs[..., :40].sum(-1, keepdims=True)
-  np.testing.assert_allclose(read_trajectory(codebook, codes, probs, "centroid", ego),
-                             p @ codebook.centroids.astype(np.float64) + cv, atol=1e-4)
-  with pytest.raises(DataError, match="needs the ego state"):
-    decode_trajectory(codebook, codes)
-  with pytest.raises(DataError, match="'ego_state'"):
-    encode_trajectory(codebook, trajectories, {k: v for k, v in ego.items() if k != "ego_state"})
 
 
 def test_quantize_dequantize_any_leading_shape():

@@ -58,16 +58,14 @@ def _say(message: str, quiet: bool) -> None:
 
 def build_codebook(config: Config, prepared_dir: Path, path: Path) -> None:
   """K-Means codebook (action.num_codes, action.mode) of the train split's fully valid future waypoints."""
-  from mvlad_jax.actions.codebook import EGO_KEYS, Codebook, save_codebook, trajectory_steps
+  from mvlad_jax.actions.codebook import Codebook, save_codebook, trajectory_steps
   from mvlad_jax.actions.kmeans import fit_kmeans
   from mvlad_jax.data.store import Store
 
   store = Store(prepared_dir / "train.store")
   future, valid = store.column("future_waypoints"), store.column("future_valid")
-  keep = valid.min(axis=1) > 0
-  trajectories = np.asarray(future[keep], np.float32)  # [M, T, 2]
-  ego = {key: store.column(key)[keep] for key in EGO_KEYS}  # residual mode: codes relative to constant velocity
-  points = trajectory_steps(trajectories, config.action.mode, ego).reshape(-1, 2)
+  trajectories = np.asarray(future[valid.min(axis=1) > 0], np.float32)  # [M, T, 2]
+  points = trajectory_steps(trajectories, config.action.mode).reshape(-1, 2)
   result = fit_kmeans(points, config.action.num_codes, seed=config.data.synth_seed)
   save_codebook(Codebook(result.centroids, config.action.mode,
                          {"source": str(prepared_dir / "train.store"), "points": int(points.shape[0]),
