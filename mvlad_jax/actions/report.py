@@ -9,6 +9,7 @@ import numpy as np
 
 from mvlad_jax.actions.codebook import Codebook, decode_trajectory, encode_trajectory, quantize, trajectory_steps
 from mvlad_jax.errors import DataError
+from mvlad_jax.evaluate.plots import pyplot
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
 STEP_SECONDS = 0.5
@@ -60,15 +61,10 @@ def build_report(codebook: Codebook, data: np.ndarray, ego=None) -> dict:
 
 
 def _centroid_figure(codebook: Codebook, data: np.ndarray, ego=None) -> bytes:
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
   points = trajectory_steps(data, codebook.mode, ego).reshape(-1, 2) if data.ndim == 3 else data
   if len(points) > 50_000:
     points = points[np.random.default_rng(0).choice(len(points), 50_000, replace=False)]
-  figure, axis = plt.subplots(figsize=(7, 7))
+  figure, axis = pyplot().subplots(figsize=(7, 7))
   # Ego frame: x forward drawn up, y left drawn left (BEV convention).
   axis.scatter(-points[:, 1], points[:, 0], s=1, c="0.7", label="data", rasterized=True)
   axis.scatter(-codebook.centroids[:, 1], codebook.centroids[:, 0], s=8, c="tab:red", label="centroids")
@@ -81,12 +77,7 @@ def _centroid_figure(codebook: Codebook, data: np.ndarray, ego=None) -> bytes:
 
 
 def _usage_figure(usage: np.ndarray) -> bytes:
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
-  figure, axis = plt.subplots(figsize=(8, 3))
+  figure, axis = pyplot().subplots(figsize=(8, 3))
   axis.bar(np.arange(len(usage)), usage, width=1.0, color="tab:blue")
   axis.set_xlabel("code")
   axis.set_ylabel("steps")
@@ -95,12 +86,10 @@ def _usage_figure(usage: np.ndarray) -> bytes:
 
 
 def _png(figure) -> bytes:
-  import matplotlib.pyplot as plt
-
   buffer = io.BytesIO()
   figure.tight_layout()
   figure.savefig(buffer, format="png", dpi=110)
-  plt.close(figure)
+  pyplot().close(figure)
   return buffer.getvalue()
 
 
