@@ -22,11 +22,11 @@ import numpy as np
 from tqdm import tqdm
 
 import mvlad_jax.data.synth.tables as T
-from mvlad_jax.data.synth.cameras import rig
+from mvlad_jax.data.synth.cameras import global_to_ego, rig
 from mvlad_jax.data.synth.drive import KEYFRAME_STEPS
 from mvlad_jax.data.synth.recovery import Clip, recovery_clips
-from mvlad_jax.data.synth.render import ground_quads, prepare_cuboids, render, scene_cuboids
-from mvlad_jax.data.synth.road import LEFT_EDGE, RIGHT_EDGE
+from mvlad_jax.data.synth.render import ground_quads, prepare_cuboids, render, scene_cuboids, strip_quads
+from mvlad_jax.data.synth.road import LEFT_EDGE, RIGHT_EDGE, Strip
 from mvlad_jax.data.synth.text import ANSWERS, SeenObject, narration_and_reasoning, questions
 from mvlad_jax.data.synth.world import Scene, build_scene
 from mvlad_jax.errors import ConfigError, DataError
@@ -167,19 +167,12 @@ def synthesize(out_root: str | Path, num_scenes: int, seed: int, *, name: str = 
 
 
 def _near_path_road(scene: Scene) -> np.ndarray:
-  """Road quads [n, 4, 2] of the route stretch the ego drives plus the view range (local coordinates)."""
-  s = scene.ego.route_s
-  lo, hi = max(0.0, s.min() - 40.0), min(scene.route.length, s.max() + 80.0)
-  grid = np.arange(lo, hi + 1e-6, 4.0)
-  right = scene.route.point(grid, np.full_like(grid, RIGHT_EDGE))
-  left = scene.route.point(grid, np.full_like(grid, LEFT_EDGE))
-  quads = [np.stack([right[:-1], right[1:], left[1:], left[:-1]], axis=1)]
+  """Road quads [n, 4, 2] of the route stretch the ego drives plus the view range, and of each junction's crossing
+  road and box (local coordinates)."""
+  s, edges = scene.ego.route_s, (RIGHT_EDGE, LEFT_EDGE)
+  quads = [strip_quads(Strip(scene.route, (0.0, scene.route.length)), s.min() - 40.0, s.max() + 80.0, 4.0, edges)]
   for junction in scene.intersections:
-    line = junction.crossing.line
-    g = np.arange(0.0, line.length + 1e-6, 4.0)
-    r, l_ = line.point(g, np.full_like(g, RIGHT_EDGE)), line.point(g, np.full_like(g, LEFT_EDGE))
-    quads.append(np.stack([r[:-1], r[1:], l_[1:], l_[:-1]], axis=1))
-    quads.append(junction.box.corners()[None])
+    quads += [strip_quads(junction.crossing, *junction.crossing.s_range, 4.0, edges), junction.box.corners()[None]]
   return np.concatenate(quads)
 
 
@@ -243,9 +236,8 @@ def _write_scene(tmp: Path, tables, text, facts, scene: Scene, index: int, name:
           "translation": centre.tolist(), "size": [w, l, h], "rotation": T.yaw_quaternion(float(track.yaw[step])),
           "num_lidar_pts": count, "num_radar_pts": 0})
       boxes.append((centre - np.array([*offset, 0.0]), float(track.yaw[step]), track.size, count))
-      rel = track.xy[step] - ego_xy
-      c, s = np.cos(ego_yaw), np.sin(ego_yaw)
-      seen.append(SeenObject(track.kind, status, (float(c * rel[0] + s * rel[1]), float(-s * rel[0] + c * rel[1]))))
+      x, y, _ = global_to_ego(np.array([*track.xy[step], 0.0]), ego_xy, ego_yaw)
+      seen.append(SeenObject(track.kind, status, (float(x), float(y))))
     filename = f"samples/LIDAR_TOP/{logfile}__LIDAR_TOP__{timestamp}.pcd.bin"
     (tmp / filename).parent.mkdir(parents=True, exist_ok=True)
     (tmp / filename).write_bytes(T.lidar_file(rng, boxes, ego_xy, ego_yaw))

@@ -37,7 +37,8 @@ class Cuboid:
   colour: tuple[int, int, int]
 
 
-def _strip_quads(strip: road.Strip, lo: float, hi: float, step: float, offsets: tuple[float, float]) -> np.ndarray:
+def strip_quads(strip: road.Strip, lo: float, hi: float, step: float, offsets: tuple[float, float]) -> np.ndarray:
+  """Quads [n, 4, 2] (x, y) covering lateral ``offsets`` (right, left) of ``strip`` over arc [lo, hi], ``step`` long."""
   s = np.arange(max(lo, strip.s_range[0]), min(hi, strip.s_range[1]) + 1e-6, step)
   if len(s) < 2:
     return np.zeros((0, 4, 2))
@@ -62,30 +63,29 @@ def ground_quads(scene) -> tuple[np.ndarray, np.ndarray]:
   for strip in strips:
     for offsets in ((road.RIGHT_EDGE - road.SIDEWALK_WIDTH, road.RIGHT_EDGE),
                     (road.LEFT_EDGE, road.LEFT_EDGE + road.SIDEWALK_WIDTH)):
-      quads = _strip_quads(strip, *strip.s_range, 4.0, offsets)
+      quads = strip_quads(strip, *strip.s_range, 4.0, offsets)
       layers.append((quads[_outside_boxes(quads, boxes)], SIDEWALK))
   for strip in strips:
-    layers.append((_strip_quads(strip, *strip.s_range, 4.0, (road.RIGHT_EDGE, road.LEFT_EDGE)), ROAD))
+    layers.append((strip_quads(strip, *strip.s_range, 4.0, (road.RIGHT_EDGE, road.LEFT_EDGE)), ROAD))
   route_strip = road.Strip(scene.route, (0.0, scene.route.length))
   for start, end, _ in scene.zones:
-    layers.append((_strip_quads(route_strip, start, end, 2.0, (road.RIGHT_EDGE, road.CENTRE_LINE)), SLOW_ZONE))
+    layers.append((strip_quads(route_strip, start, end, 2.0, (road.RIGHT_EDGE, road.CENTRE_LINE)), SLOW_ZONE))
   for box in boxes:
     layers.append((box.corners()[None], ROAD))
   for strip in strips:
     for offset, kind in road.MARKINGS:
       half = 0.1 if kind != "centre" else 0.15
-      quads = _strip_quads(strip, *strip.s_range, 2.0 if kind != "dashed" else 3.0, (offset - half, offset + half))
+      quads = strip_quads(strip, *strip.s_range, 2.0 if kind != "dashed" else 3.0, (offset - half, offset + half))
       keep = _outside_boxes(quads, boxes)
       if kind == "dashed":
         keep &= np.arange(len(quads)) % 3 == 0  # 3 m dashes, 6 m gaps
       layers.append((quads[keep], YELLOW if kind == "centre" else WHITE))
   for j in scene.intersections:
-    layers.append((_strip_quads(road.Strip(scene.route, (0.0, scene.route.length)), j.s_stop - 0.5, j.s_stop, 0.5,
-                                (road.RIGHT_EDGE, road.CENTRE_LINE)), WHITE))
+    layers.append((strip_quads(route_strip, j.s_stop - 0.5, j.s_stop, 0.5, (road.RIGHT_EDGE, road.CENTRE_LINE)), WHITE))
   for crosswalk in scene.crosswalks:
     lo, hi = crosswalk.s - crosswalk.width / 2, crosswalk.s + crosswalk.width / 2
     for lateral in np.arange(road.RIGHT_EDGE + 0.4, road.LEFT_EDGE - 0.3, 1.2):
-      layers.append((_strip_quads(road.Strip(scene.route, (lo, hi)), lo, hi, hi - lo, (lateral, lateral + 0.6)),
+      layers.append((strip_quads(road.Strip(scene.route, (lo, hi)), lo, hi, hi - lo, (lateral, lateral + 0.6)),
                      WHITE))
   quads = np.concatenate([q for q, _ in layers if len(q)])
   colours = np.concatenate([np.tile(np.array(c, np.uint8), (len(q), 1)) for q, c in layers if len(q)])
@@ -261,10 +261,7 @@ def render(camera: Camera, ego_xy: np.ndarray, ego_yaw: float, ground: tuple[np.
   keep = (depth <= VIEW_RADIUS) & (corners_cam[..., 2].max(axis=1) >= NEAR)
   order = np.flatnonzero(keep)[np.argsort(-depth[keep], kind="stable")]  # far to near
   faces = corners_cam[order][:, _FACES]  # [m, 6, 4, 3]
-  c, s = np.cos(ego_yaw), np.sin(ego_yaw)
-  n = cuboids.normals[order]
-  normals_ego = np.stack([c * n[..., 0] + s * n[..., 1], -s * n[..., 0] + c * n[..., 1], n[..., 2]], axis=-1)
-  normals_cam = normals_ego @ camera.rotation_matrix
+  normals_cam = global_to_ego(cuboids.normals[order], np.zeros(2), ego_yaw) @ camera.rotation_matrix  # rotated only
   facing = np.einsum("mfk,mfk->mf", normals_cam, faces.mean(axis=2)) < 0  # back faces culled
   _draw(draw, camera, faces[facing], cuboids.colours[order][facing])
   return image
