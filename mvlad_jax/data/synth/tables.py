@@ -101,17 +101,13 @@ def map_png(road_quads: list[np.ndarray], extent: tuple[float, float]) -> bytes:
 
 
 def calibrated_sensor_rows(seed: int, scene_index: int, cameras: list[Camera]) -> dict[str, dict]:
-  """channel -> calibrated_sensor record of one scene's rig."""
+  """channel -> calibrated_sensor record of one scene's rig (the six cameras, then the lidar)."""
+  sensors = [(c.channel, c.translation, c.rotation, c.intrinsic.tolist()) for c in cameras]
   rows = {}
-  for c in cameras:
-    rows[c.channel] = {"token": make_token(seed, "calibrated_sensor", scene_index, c.channel),
-                       "sensor_token": make_token(seed, "sensor", c.channel),
-                       "translation": list(c.translation), "rotation": list(c.rotation),
-                       "camera_intrinsic": c.intrinsic.tolist()}
-  rows["LIDAR_TOP"] = {"token": make_token(seed, "calibrated_sensor", scene_index, "LIDAR_TOP"),
-                       "sensor_token": make_token(seed, "sensor", "LIDAR_TOP"),
-                       "translation": list(LIDAR_TRANSLATION), "rotation": list(LIDAR_ROTATION),
-                       "camera_intrinsic": []}
+  for channel, translation, rotation, intrinsic in sensors + [("LIDAR_TOP", LIDAR_TRANSLATION, LIDAR_ROTATION, [])]:
+    rows[channel] = {"token": make_token(seed, "calibrated_sensor", scene_index, channel),
+                     "sensor_token": make_token(seed, "sensor", channel), "translation": list(translation),
+                     "rotation": list(rotation), "camera_intrinsic": intrinsic}
   return rows
 
 
