@@ -23,11 +23,3 @@ from mvlad_jax.data.synth.generate import (FACTS_FILE, GENERATOR_VERSION, TABLES
 from mvlad_jax.data.synth.render import GRASS, GREEN, RED, ground_quads, prepare_cuboids, render, scene_cuboids
 from mvlad_jax.data.synth.setup_data import cache_root, ensure_data, synth_folder
 from mvlad_jax.data.synth.world import Scene, build_scene
-
-__all__ = [
-    "road", "tables", "FULL_WIDTH", "Camera", "image_size", "rig", "yaw_quaternion", "EGO_FRONT", "EGO_SIZE",
-    "KEYFRAME_STEPS", "MAX_STEER", "SIM_DT", "STEER_RATE", "WHEELBASE", "DriverParams", "EgoPath", "Track",
-    "FACTS_FILE", "GENERATOR_VERSION", "TABLES", "add_arguments_synth", "main_synth", "synthesize", "GRASS", "GREEN",
-    "RED", "ground_quads", "prepare_cuboids", "render", "scene_cuboids", "cache_root", "ensure_data", "synth_folder",
-    "Scene", "build_scene",
-]
