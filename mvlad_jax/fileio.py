@@ -27,18 +27,14 @@ def require_local(value: str, what: str) -> None:
                       "host (e.g. gcsfuse, or a shared filesystem) and pass the mounted path")
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-  """Writes ``data`` to ``path`` so that a crash leaves either the old file or the new one, never a part."""
-  with atomic_file(path, "wb") as f:
-    f.write(data)
-
-
 def atomic_write_text(path: str | Path, text: str) -> None:
-  atomic_write_bytes(path, text.encode("utf-8"))
+  """Writes ``text`` to ``path`` so that a crash leaves either the old file or the new one, never a part."""
+  with atomic_file(path, "wb") as f:
+    f.write(text.encode("utf-8"))
 
 
-def atomic_write_json(path: str | Path, obj: Any, indent: int | None = 2) -> None:
-  atomic_write_text(path, json.dumps(obj, indent=indent) + "\n")
+def atomic_write_json(path: str | Path, obj: Any) -> None:
+  atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
 @contextlib.contextmanager
