@@ -16,7 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 import jax
 import numpy as np
@@ -37,26 +37,19 @@ PART_BYTES = 256 * 1024 ** 2
 FORMAT_VERSION = 2  # 1: orbax parts (before the streaming converter); not read any more
 
 
-def _build_llada(config: Config, rngs: nnx.Rngs) -> nnx.Module:
-  from mvlad_jax.models.llada import LLaDA
-
-  return LLaDA(config.model, config.lora, rngs=rngs)
+KINDS = ("llada", "mvlad", "siglip")
 
 
-def _build_mvlad(config: Config, rngs: nnx.Rngs) -> nnx.Module:
+def build_model(config: Config, kind: str, rngs: nnx.Rngs) -> nnx.Module:
+  """A fresh model of checkpoint ``kind`` (one of KINDS, see the module docstring)."""
+  if kind == "llada":
+    from mvlad_jax.models.llada import LLaDA
+    return LLaDA(config.model, config.lora, rngs=rngs)
+  if kind == "siglip":
+    from mvlad_jax.models.vision import SiglipVisionTower
+    return SiglipVisionTower(config.vision, rngs=rngs)
   from mvlad_jax.models.mvlad import MVLAD
-
   return MVLAD(config, rngs=rngs)
-
-
-def _build_siglip(config: Config, rngs: nnx.Rngs) -> nnx.Module:
-  from mvlad_jax.models.vision import SiglipVisionTower
-
-  return SiglipVisionTower(config.vision, rngs=rngs)
-
-
-BUILDERS: dict[str, Callable[[Config, nnx.Rngs], nnx.Module]] = {
-    "llada": _build_llada, "mvlad": _build_mvlad, "siglip": _build_siglip}
 
 
 class StateWriter(Writer):
@@ -151,8 +144,8 @@ def restore_state(directory: Path, target: dict[str, Any]) -> dict[str, Any]:
 def checkpoint_folder(path: str | Path, config: Config, kind: str) -> Iterator[Path]:
   """Yields a temp folder holding config.json + checkpoint.json, for the caller to add ``STATE_DIR``; it becomes
   ``path`` (atomically) only if the block succeeds."""
-  if kind not in BUILDERS:
-    raise CheckpointError(f"unknown checkpoint kind {kind!r} ({', '.join(BUILDERS)})")
+  if kind not in KINDS:
+    raise CheckpointError(f"unknown checkpoint kind {kind!r} ({', '.join(KINDS)})")
   try:
     with atomic_directory(path) as tmp:
       save_config(config, tmp / CONFIG_FILE)
@@ -162,15 +155,11 @@ def checkpoint_folder(path: str | Path, config: Config, kind: str) -> Iterator[P
     raise CheckpointError(f"{path}: write failed ({e.strerror or e})") from None
 
 
-def write_checkpoint_folder(path: str | Path, config: Config, tree: dict[str, Any], kind: str = "llada") -> None:
-  """Atomically writes ``path`` = config.json + checkpoint.json + state/ from a nested dict of arrays."""
-  with checkpoint_folder(path, config, kind) as tmp:
-    write_state(tmp / STATE_DIR, tree)
-
-
 def save_checkpoint(path: str | Path, config: Config, model: nnx.Module, kind: str = "llada") -> None:
-  """Saves ``model``'s parameters (all nnx.Param, LoRA included) with ``config``."""
-  write_checkpoint_folder(path, config, nnx.to_pure_dict(nnx.state(model, nnx.Param)), kind)
+  """Atomically writes ``path`` = config.json + checkpoint.json + state/ holding ``model``'s parameters (all
+  nnx.Param, LoRA included)."""
+  with checkpoint_folder(path, config, kind) as tmp:
+    write_state(tmp / STATE_DIR, nnx.to_pure_dict(nnx.state(model, nnx.Param)))
 
 
 def read_meta(path: Path) -> tuple[Config, str]:
@@ -184,8 +173,8 @@ def read_meta(path: Path) -> tuple[Config, str]:
   except json.JSONDecodeError as e:
     raise CheckpointError(f"{path / META_FILE}: malformed JSON ({e})") from None
   kind = meta.get("kind") if isinstance(meta, dict) else None
-  if kind not in BUILDERS:
-    raise CheckpointError(f"{path / META_FILE}: unknown kind {kind!r} ({', '.join(BUILDERS)})")
+  if kind not in KINDS:
+    raise CheckpointError(f"{path / META_FILE}: unknown kind {kind!r} ({', '.join(KINDS)})")
   if meta.get("format") != FORMAT_VERSION:
     raise CheckpointError(f"{path / META_FILE}: checkpoint format {meta.get('format')!r}, this version reads "
                           f"{FORMAT_VERSION} (format 1 was orbax parts: convert the source again)")
@@ -198,7 +187,7 @@ def read_meta(path: Path) -> tuple[Config, str]:
 
 def abstract_model(config: Config, kind: str = "llada") -> nnx.Module:
   """The model for ``config`` with ShapeDtypeStruct leaves (no memory allocated)."""
-  return nnx.eval_shape(lambda: BUILDERS[kind](config, nnx.Rngs(0)))
+  return nnx.eval_shape(lambda: build_model(config, kind, nnx.Rngs(0)))
 
 
 def load_checkpoint(path: str | Path, *, mesh: jax.sharding.Mesh | None = None,
