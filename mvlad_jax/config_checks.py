@@ -66,11 +66,9 @@ def check_config(config: Any, where: str = "config") -> None:
     value = _get(config, key)
     if isinstance(value, float) and not math.isfinite(value):
       raise ConfigError(f"{where}: config key {key!r} must be finite, got {value}")
-    if low is not None and value < low:
+    if (low is not None and value < low) or (high is not None and value > high):
       bound = f">= {low}" if high is None else f"in [{low}, {high}]"
       raise ConfigError(f"{where}: config key {key!r} must be {bound}, got {value}")
-    if high is not None and value > high:
-      raise ConfigError(f"{where}: config key {key!r} must be in [{low}, {high}], got {value}")
   check_choices(config, where)
 
 
