@@ -28,10 +28,13 @@ from typing import Any, Optional
 
 import numpy as np
 
+from mvlad_jax.data import nux, qa
 from mvlad_jax.data.images import load_image
-from mvlad_jax.data.sequences import TASK_DRIVE, TASK_QA, SequenceBuilder
+from mvlad_jax.data.sequences import TASK_DRIVE, TASK_QA, CodebookEncoder, SequenceBuilder, instruction_text
 from mvlad_jax.data.store import Store
+from mvlad_jax.data.tokenizer import load_tokenizer
 from mvlad_jax.errors import ConfigError, DataError
+from mvlad_jax.layout import SequenceLayout
 
 
 class PreparedSource:
@@ -175,25 +178,20 @@ class SampleTransform:
     return sample
 
 
-def builder_from_config(config, encode_actions=None, stage: Optional[int] = None) -> SequenceBuilder:
-  """The SequenceBuilder of a config: its tokenizer folder and (unless given) its action codebook."""
-  from mvlad_jax.data.sequences import CodebookEncoder
-  from mvlad_jax.layout import SequenceLayout
-  from mvlad_jax.data.tokenizer import load_tokenizer
+def builder_from_config(config) -> SequenceBuilder:
+  """The SequenceBuilder of a config: its tokenizer folder and its action codebook."""
+  from mvlad_jax.actions.codebook import load_codebook
 
   if not config.data.tokenizer_dir:
     raise ConfigError("data.tokenizer_dir is not set (a local Hugging Face tokenizer folder)")
-  if encode_actions is None:
-    if not config.action.codebook_path:
-      raise ConfigError("action.codebook_path is not set (CODEBOOK.npz from `mvlad codebook build`)")
-    from mvlad_jax.actions.codebook import load_codebook
-    codebook = load_codebook(config.action.codebook_path)
-    if len(codebook.centroids) != config.action.num_codes:
-      raise DataError(f"{config.action.codebook_path}: {len(codebook.centroids)} codes, but config "
-                      f"action.num_codes is {config.action.num_codes}")
-    encode_actions = CodebookEncoder(codebook)
-  return SequenceBuilder(load_tokenizer(config.data.tokenizer_dir, config.model),
-                         SequenceLayout.from_config(config, stage), encode_actions)
+  if not config.action.codebook_path:
+    raise ConfigError("action.codebook_path is not set (CODEBOOK.npz from `mvlad codebook build`)")
+  codebook = load_codebook(config.action.codebook_path)
+  if len(codebook.centroids) != config.action.num_codes:
+    raise DataError(f"{config.action.codebook_path}: {len(codebook.centroids)} codes, but config "
+                    f"action.num_codes is {config.action.num_codes}")
+  return SequenceBuilder(load_tokenizer(config.data.tokenizer_dir, config.model), SequenceLayout.from_config(config),
+                         CodebookEncoder(codebook))
 
 
 def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, process_index: Optional[int] = None,
@@ -256,9 +254,6 @@ def restore_iterator(iterator, state: bytes) -> None:
 def corpus_from_prepared(prepared_dir: str | Path, split: str) -> list[str]:
   """Every text a prepared split puts into sequences (instructions, Nu-X targets, questions, answers): the corpus to
   train an in-process tokenizer on (tokenizer.train_tokenizer) for a dataset without LLaDA's tokenizer."""
-  from mvlad_jax.data import nux, qa
-  from mvlad_jax.data.sequences import instruction_text
-
   store = Store(Path(prepared_dir) / f"{split}.store")
   state, command = store.column("ego_state"), store.column("command")
   past, past_valid, has_nux = store.column("past_waypoints"), store.column("past_valid"), store.column("has_nux")
