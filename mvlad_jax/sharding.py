@@ -65,21 +65,13 @@ def logical_to_spec(logical_axes: Sequence[str | None], rules: Sequence[tuple[st
   return PartitionSpec(*spec)
 
 
-def variable_axes(variable: nnx.Variable) -> tuple[str | None, ...] | None:
-  """The logical axis names a Variable was annotated with (None when it has none)."""
-  metadata = variable.get_metadata() if hasattr(variable, "get_metadata") else {}
-  names = metadata.get("out_sharding") or metadata.get("sharding_names") or metadata.get("sharding")
-  return tuple(names) if names else None
-
-
 def tree_shardings(tree: Any, mesh: Mesh, rules) -> Any:
   """NamedShardings for every leaf of a tree holding nnx Variables (by their axis names) and plain arrays
   (replicated). Variables become one NamedSharding each, a valid prefix for jit's in/out_shardings."""
 
   def one(leaf):
-    if isinstance(leaf, nnx.Variable):
-      names = variable_axes(leaf)
-      value = leaf.get_value() if hasattr(leaf, "get_value") else leaf.value
+    if isinstance(leaf, nnx.Variable):  # its logical axis names: the out_sharding it was annotated with
+      names, value = leaf.get_metadata().get("out_sharding"), leaf.get_value()
       if names and len(names) == np.ndim(value):
         return NamedSharding(mesh, logical_to_spec(names, rules, np.shape(value), mesh))
     return NamedSharding(mesh, PartitionSpec())
