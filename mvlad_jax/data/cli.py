@@ -24,9 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   add_force_argument(prepare)
   add_progress_argument(prepare)
   prepare.set_defaults(_run=_main_prepare)
+  from mvlad_jax.data.synth import add_arguments_synth, main_synth
   synth = subparsers.add_parser("synth", help="write a synthetic nuScenes-format world")
-  synth.set_defaults(_run=_main_synth)
-  from mvlad_jax.data.synth import add_arguments_synth
+  synth.set_defaults(_run=main_synth)
   add_arguments_synth(synth)
 
 
@@ -58,8 +58,3 @@ def _main_prepare(args: argparse.Namespace) -> int:
   print(format_summary(summary))
   print(f"wrote {args.out}/{args.split}.jsonl and {args.split}.store")
   return 0
-
-
-def _main_synth(args: argparse.Namespace) -> int:
-  from mvlad_jax.data.synth import main_synth
-  return int(main_synth(args) or 0)
