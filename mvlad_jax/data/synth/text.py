@@ -113,8 +113,8 @@ def narration_and_reasoning(scene, step: int) -> tuple[str, str]:
 def questions(objects: list[SeenObject], rng: np.random.Generator) -> list[dict]:
   """Five questions, one per template type, each zero- or one-hop at random; answers from ANSWERS."""
   out = []
+  # The objects whose fields (category, status, direction) equal the given values.
   by = lambda **kw: [o for o in objects if all(getattr(o, k) == v for k, v in kw.items())]  # noqa: E731
-  direction_of = lambda o: o.direction  # noqa: E731
 
   def pick(seq):
     return seq[int(rng.integers(len(seq)))]
@@ -122,9 +122,6 @@ def questions(objects: list[SeenObject], rng: np.random.Generator) -> list[dict]
   def add(template, hop, question, answer):
     assert answer in ANSWERS, answer
     out.append({"question": question, "answer": answer, "num_hop": hop, "template_type": template})
-
-  def count(n):
-    return str(min(n, 10))
 
   # exist
   category = pick(CATEGORIES)
@@ -134,29 +131,29 @@ def questions(objects: list[SeenObject], rng: np.random.Generator) -> list[dict]
         else "no")
   else:
     direction = pick(DIRECTIONS)
-    found = [o for o in by(category=category) if direction_of(o) == direction]
+    found = by(category=category, direction=direction)
     add("exist", 1, f"Are there any {PLURAL[category]} to the {direction} of the ego car?", "yes" if found else "no")
-  # count
+  # count (answers above 10 are "10")
   category = pick(CATEGORIES)
   if rng.random() < 0.5:
-    add("count", 0, f"How many {PLURAL[category]} are there?", count(len(by(category=category))))
+    add("count", 0, f"How many {PLURAL[category]} are there?", str(min(len(by(category=category)), 10)))
   else:
     status, direction = pick(STATUSES[category]), pick(DIRECTIONS)
-    found = [o for o in by(category=category, status=status) if direction_of(o) == direction]
-    add("count", 1, f"How many {status} {PLURAL[category]} are to the {direction} of the ego car?", count(len(found)))
+    found = by(category=category, status=status, direction=direction)
+    add("count", 1, f"How many {status} {PLURAL[category]} are to the {direction} of the ego car?",
+        str(min(len(found), 10)))
   # object: only asked when the answer is unique
   candidates = []
   for status in ("moving", "stopped", "parked", "standing"):
-    cats = {o.category for o in objects if o.status == status}
+    cats = {o.category for o in by(status=status)}
     if len(cats) == 1:
       candidates.append((0, f"What is the {status} thing?", cats.pop()))
     for direction in DIRECTIONS:
-      cats = {o.category for o in objects if o.status == status and direction_of(o) == direction}
+      cats = {o.category for o in by(status=status, direction=direction)}
       if len(cats) == 1:
         candidates.append((1, f"What is the {status} thing to the {direction} of the ego car?", cats.pop()))
   if candidates:
-    hop, question, answer = pick(candidates)
-    add("object", hop, question, answer)
+    add("object", *pick(candidates))
   # status: only asked about an object that is the only one of its kind (in its direction)
   candidates = []
   for category in CATEGORIES:
@@ -164,12 +161,11 @@ def questions(objects: list[SeenObject], rng: np.random.Generator) -> list[dict]
     if len(same) == 1:
       candidates.append((0, f"What status is the {category}?", same[0].status))
     for direction in DIRECTIONS:
-      here = [o for o in same if direction_of(o) == direction]
+      here = by(category=category, direction=direction)
       if len(here) == 1:
         candidates.append((1, f"What status is the {category} to the {direction} of the ego car?", here[0].status))
   if candidates:
-    hop, question, answer = pick(candidates)
-    add("status", hop, question, answer)
+    add("status", *pick(candidates))
   # comparison
   if rng.random() < 0.5:
     a, b = rng.choice(len(CATEGORIES), size=2, replace=False)
@@ -178,9 +174,8 @@ def questions(objects: list[SeenObject], rng: np.random.Generator) -> list[dict]
         "yes" if len(by(category=ca)) == len(by(category=cb)) else "no")
   else:
     category = pick(CATEGORIES)
-    d1, d2 = rng.choice(len(DIRECTIONS), size=2, replace=False)
-    n1 = sum(direction_of(o) == DIRECTIONS[int(d1)] for o in by(category=category))
-    n2 = sum(direction_of(o) == DIRECTIONS[int(d2)] for o in by(category=category))
-    add("comparison", 1, f"Are there more {PLURAL[category]} to the {DIRECTIONS[int(d1)]} of the ego car than to the "
-        f"{DIRECTIONS[int(d2)]}?", "yes" if n1 > n2 else "no")
+    d1, d2 = (DIRECTIONS[int(d)] for d in rng.choice(len(DIRECTIONS), size=2, replace=False))
+    more = len(by(category=category, direction=d1)) > len(by(category=category, direction=d2))
+    add("comparison", 1, f"Are there more {PLURAL[category]} to the {d1} of the ego car than to the {d2}?",
+        "yes" if more else "no")
   return out
