@@ -50,10 +50,6 @@ class Clip:
   heading: float  # psi, degrees (left positive), the slope's angle at k0
   return_time: float  # seconds
 
-  @property
-  def centre(self) -> int:
-    return self.keyframes.index(self.keyframe)
-
 
 def _hermite(u: np.ndarray, p0: float, m0: float, p1: float, m1: float) -> np.ndarray:
   """Quintic Hermite on u in [0, 1] with values p, first derivatives m (per unit u) and zero second derivatives."""
