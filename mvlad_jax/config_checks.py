@@ -53,23 +53,30 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
 }
 
 
-def _get(config: Any, dotted: str) -> Any:
-  value = config
-  for part in dotted.split("."):
-    value = getattr(value, part)
-  return value
+def leaf_fields(obj: Any, prefix: str = ""):
+  """(dotted key, value, type hint) of every field of a config that is not a section, depth first."""
+  hints = typing.get_type_hints(type(obj))
+  for field in dataclasses.fields(obj):
+    value = getattr(obj, field.name)
+    if dataclasses.is_dataclass(value):
+      yield from leaf_fields(value, f"{prefix}{field.name}.")
+    else:
+      yield prefix + field.name, value, hints[field.name]
 
 
 def check_config(config: Any, where: str = "config") -> None:
-  """Raises ConfigError for the first value out of its range or choices (``where`` names the config file)."""
+  """Raises ConfigError for the first value out of its range, then for the first outside its choices (every
+  ``Literal`` field: ``decode.policy``, ``train.trainable``, ...); ``where`` names the config file."""
+  fields = {key: (value, hint) for key, value, hint in leaf_fields(config)}
   for key, (low, high) in RANGES.items():
-    value = _get(config, key)
+    value = fields[key][0]
     if isinstance(value, float) and not math.isfinite(value):
       raise ConfigError(f"{where}: config key {key!r} must be finite, got {value}")
     if (low is not None and value < low) or (high is not None and value > high):
       bound = f">= {low}" if high is None else f"in [{low}, {high}]"
       raise ConfigError(f"{where}: config key {key!r} must be {bound}, got {value}")
-  check_choices(config, where)
+  for key, (value, hint) in fields.items():
+    check_choice(value, hint, key, where)
 
 
 def choices(hint: Any) -> tuple | None:
@@ -98,16 +105,6 @@ def check_choice(value: Any, hint: Any, key: str, where: str = "") -> None:
     raise ConfigError(f"{prefix}config key {key!r} must be one of {', '.join(allowed)}, got {value!r}")
 
 
-def check_choices(config: Any, where: str = "config") -> None:
-  """Every ``Literal`` field of every section (``decode.policy``, ``train.trainable``, ...) holds an allowed value."""
-  for section in dataclasses.fields(config):
-    value = getattr(config, section.name)
-    if dataclasses.is_dataclass(value):
-      hints = typing.get_type_hints(type(value))
-      for field in dataclasses.fields(value):
-        check_choice(getattr(value, field.name), hints[field.name], f"{section.name}.{field.name}", where)
-
-
 def check_values(config: Any) -> None:
   """The cross-field checks a config file must pass at load time (ConfigError naming the field)."""
   if config.model.extra_vocab_size > config.action.num_codes:
@@ -119,16 +116,13 @@ def check_values(config: Any) -> None:
     raise ConfigError(f"data.ego_slots must be in [1, data.max_instruction_tokens), got {data.ego_slots}")
 
 
-def check_local_paths(obj: Any, prefix: str = "") -> None:
+def check_local_paths(config: Any) -> None:
   """Every path field (``*_dir``, ``*_path``, ``*_root``, ``*checkpoint``) must be a local or mounted path, not a URL."""
   from mvlad_jax.fileio import require_local
 
-  for field in dataclasses.fields(obj):
-    value = getattr(obj, field.name)
-    if dataclasses.is_dataclass(value):
-      check_local_paths(value, f"{prefix}{field.name}.")
-    elif field.name.endswith(("_dir", "_path", "_root", "checkpoint")):
-      require_local(value, prefix + field.name)
+  for key, value, _ in leaf_fields(config):
+    if key.endswith(("_dir", "_path", "_root", "checkpoint")):
+      require_local(value, key)
 
 
 # ----------------------------------------------------------------------------------------------------------------------
