@@ -12,8 +12,6 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
-from mvlad_jax.fileio import atomic_file
-
 BASELINES = ("constant_velocity", "vision_blind")
 TABLE_KEYS = ("l2_at_1s", "l2_at_2s", "l2_at_3s", "l2_at_avg", "l2_cumulative_3s", "l2_cumulative_avg")
 TABLE_ROWS = (("model", "MVLAD (tiny, with CAM_FRONT)"), ("vision_blind", "same model, trained without images"),
@@ -74,10 +72,9 @@ def summary_line(metrics: Mapping[str, Any]) -> str:
 
 def loss_curves(path: str | Path, runs: Mapping[str, Sequence[Mapping[str, Any]]]) -> None:
   """Training loss against step, one line per run (stage 2 continues after stage 1 on the x axis)."""
-  from mvlad_jax.evaluate.plots import pyplot
+  from mvlad_jax.evaluate.plots import pyplot, save_png
 
-  plt = pyplot()
-  figure, axes = plt.subplots(figsize=(7, 4), dpi=100)
+  figure, axes = pyplot().subplots(figsize=(7, 4), dpi=100)
   offsets: dict[str, int] = {}
   for name, records in runs.items():
     if not records:
@@ -91,11 +88,7 @@ def loss_curves(path: str | Path, runs: Mapping[str, Sequence[Mapping[str, Any]]
   axes.grid(alpha=0.3)
   axes.legend(fontsize=8)
   figure.tight_layout()
-  try:
-    with atomic_file(path) as f:
-      figure.savefig(f, format="png")
-  finally:
-    plt.close(figure)
+  save_png(figure, path, 100)
 
 
 def pick_tokens(ground_truth: Mapping[str, Mapping[str, Any]], count: int) -> list[str]:

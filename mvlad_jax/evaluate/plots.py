@@ -86,7 +86,7 @@ def save_camera_plot(path: str | Path, image: np.ndarray, camera: CameraCalibrat
   if title:
     axes.text(0.01, 0.98, title, transform=axes.transAxes, va="top", color="white",
               fontsize=float(np.clip(width / 100, 3, 10)))  # small images get small text
-  _save(figure, path, dpi)
+  save_png(figure, path, dpi)
   return drawn
 
 
@@ -123,10 +123,11 @@ def save_bev_plot(path: str | Path, predicted: np.ndarray, ground_truth: Optiona
   if title:
     axes.set_title(title, fontsize=9)
   figure.tight_layout()
-  _save(figure, path, 100)
+  save_png(figure, path, 100)
 
 
-def _save(figure, path: str | Path, dpi: int) -> None:
+def save_png(figure, path: str | Path, dpi: int) -> None:
+  """Writes ``figure`` to ``path`` as a PNG (atomically) and closes it."""
   plt = pyplot()
   try:
     with atomic_file(path) as f:
