@@ -287,8 +287,7 @@ def _traffic(rng: np.random.Generator, route: road.Route, intersections, crosswa
     s = np.clip(s0 - v * times, 0.0, route.length)
     if not _clear_of(s.min(), s.max(), intersections, crosswalks, 8.0):
       continue  # background traffic has no signals to obey: it never drives through junctions or crosswalks
-    tracks.append(_route_track(route, kind, "oncoming", _size(rng, kind), colour(), np.clip(s, 0.0, route.length),
-                               lane, True))
+    tracks.append(_route_track(route, kind, "oncoming", _size(rng, kind), colour(), s, lane, True))
   if theme not in ("lane_change", "turn"):
     other = road.LANE_WIDTH if ego_offset < 0.5 * road.LANE_WIDTH else 0.0
     for _ in range(int(rng.integers(0, 3))):
@@ -298,8 +297,7 @@ def _traffic(rng: np.random.Generator, route: road.Route, intersections, crosswa
                   route.length)
       if not _clear_of(s.min(), s.max(), intersections, crosswalks, 8.0):
         continue
-      tracks.append(_route_track(route, kind, "same_direction", _size(rng, kind), colour(),
-                                 s, other, False))
+      tracks.append(_route_track(route, kind, "same_direction", _size(rng, kind), colour(), s, other, False))
   for _ in range(int(rng.integers(0, 5))):
     s = float(rng.uniform(START_S - 20.0, last_s))
     if not _clear_of(s, s, intersections, crosswalks, 12.0):
