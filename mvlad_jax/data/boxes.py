@@ -14,7 +14,6 @@ import dataclasses
 import numpy as np
 
 BOX_FIELDS = ("x", "y", "width", "length", "yaw")
-BOX_CLASSES = ("vehicle", "pedestrian")
 
 
 @dataclasses.dataclass(frozen=True)
