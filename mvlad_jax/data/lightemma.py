@@ -31,13 +31,16 @@ class RealTrajectories:
     return RealTrajectories(*(getattr(self, f.name)[mask] for f in dataclasses.fields(self)))
 
 
+FIELDS = (("obs_positions", (8, 2)), ("obs_actions", (6, 2)), ("gt_positions", (6, 2)))  # ego_info's arrays
+
+
 def load_lightemma(output_dir: str | Path) -> RealTrajectories:
   """Reads every ``scene-*.json`` in ``output_dir``; a frame with a missing or malformed field is an error."""
   output_dir = Path(output_dir)
   files = sorted(output_dir.glob("scene-*.json"))
   if not files:
     raise DataError(f"no scene-*.json files in {output_dir}")
-  scenes, tokens, past, actions, future = [], [], [], [], []
+  rows = []  # (scene name, sample token, past positions, past actions, future positions) per frame
   for path in files:
     try:
       doc = json.loads(path.read_text())
@@ -49,20 +52,14 @@ def load_lightemma(output_dir: str | Path) -> RealTrajectories:
       where = f"{path}: frame {i}"
       if not isinstance(ego, dict):
         raise DataError(f"{where}: field ego_info missing or not an object")
-      try:
-        p = np.asarray(ego["obs_positions"], np.float64)
-        a = np.asarray(ego["obs_actions"], np.float64)
-        f = np.asarray(ego["gt_positions"], np.float64)
-      except KeyError as e:
-        raise DataError(f"{where}: field ego_info.{e.args[0]} missing") from None
-      for field, arr, shape in (("obs_positions", p, (8, 2)), ("obs_actions", a, (6, 2)), ("gt_positions", f, (6, 2))):
+      if missing := [field for field, _ in FIELDS if field not in ego]:
+        raise DataError(f"{where}: field ego_info.{missing[0]} missing")
+      arrays = [np.asarray(ego[field], np.float64) for field, _ in FIELDS]
+      for (field, shape), arr in zip(FIELDS, arrays):
         if arr.shape != shape or not np.all(np.isfinite(arr)):
           raise DataError(f"{where}: ego_info.{field} has shape {arr.shape} or non-finite values, expected {shape}")
-      scenes.append(name)
-      tokens.append(frame.get("sample_token", f"{name}:{i}"))
-      past.append(p)
-      actions.append(a)
-      future.append(f)
+      rows.append((name, frame.get("sample_token", f"{name}:{i}"), *arrays))
+  scenes, tokens, past, actions, future = zip(*rows)
   return RealTrajectories(np.asarray(scenes), np.asarray(tokens), np.stack(past), np.stack(actions), np.stack(future))
 
 
