@@ -51,6 +51,10 @@ def scene_events(scene: Scene) -> list[dict]:
     idx = np.flatnonzero(mask & (times >= start - 1e-9))
     return float(times[idx[0]]) if len(idx) else None
 
+  def add(kind, cause_time, reaction_time, position):
+    events.append({"kind": kind, "cause_time": float(cause_time), "reaction_time": reaction_time,
+                   "object_position": position})
+
   reason = np.array(ego.reason)
   for junction in scene.intersections:
     for t_from, state in junction.signal or ():
@@ -61,32 +65,23 @@ def scene_events(scene: Scene) -> list[dict]:
       else:
         released = np.concatenate([[False], (reason[:-1] == "red_light") & (reason[1:] != "red_light")])
         reaction = first(released, t_from)
-      events.append({"kind": f"light_{state}", "cause_time": float(t_from), "reaction_time": reaction,
-                     "object_position": list(junction.signal_position)})
-  for track in scene.tracks:
+      add(f"light_{state}", t_from, reaction, list(junction.signal_position))
+  for track in scene.tracks:  # np.argmax of a mask: its first True step (0 if none)
+    top = lambda i: [*track.xy[i].tolist(), 0.5 * track.size[2]]  # noqa: E731
     if track.role == "lead" and track.braking.any():
-      i = int(np.flatnonzero(track.braking)[0])
-      reaction = first(ego.accel < ego.accel[i] - 0.3, times[i])
-      events.append({"kind": "lead_brake", "cause_time": float(times[i]), "reaction_time": reaction,
-                     "object_position": [*track.xy[i].tolist(), 0.5 * track.size[2]]})
+      i = int(np.argmax(track.braking))
+      add("lead_brake", times[i], first(ego.accel < ego.accel[i] - 0.3, times[i]), top(i))
     elif track.role == "crossing_pedestrian":
-      i = int(np.flatnonzero(track.speed > 0)[0]) if (track.speed > 0).any() else 0
-      events.append({"kind": "pedestrian_crossing", "cause_time": float(times[i]),
-                     "reaction_time": first(reason == "pedestrian", times[i]),
-                     "object_position": [*track.xy[i].tolist(), 0.5 * track.size[2]]})
+      i = int(np.argmax(track.speed > 0))
+      add("pedestrian_crossing", times[i], first(reason == "pedestrian", times[i]), top(i))
     elif track.role == "blocker":
-      ahead = track.route_s[0] - ego.route_s
-      i = int(np.flatnonzero(ahead < 100.0)[0]) if (ahead < 100.0).any() else 0
-      events.append({"kind": "blocked_lane", "cause_time": float(times[i]), "reaction_time": ego.lane_change_start,
-                     "object_position": [*track.xy[i].tolist(), 0.5 * track.size[2]]})
+      i = int(np.argmax(track.route_s[0] - ego.route_s < 100.0))
+      add("blocked_lane", times[i], ego.lane_change_start, top(i))
   for start, _, _ in scene.zones:
     ahead = start - (ego.route_s + 3.6)
-    if not (ahead < 80.0).any():
-      continue
-    i = int(np.flatnonzero(ahead < 80.0)[0])  # the gate is in view from 80 m
-    events.append({"kind": "slow_zone", "cause_time": float(times[i]),
-                   "reaction_time": first(reason == "zone", times[i]),
-                   "object_position": [*scene.route.point(start).tolist(), 0.0]})
+    if (ahead < 80.0).any():
+      i = int(np.argmax(ahead < 80.0))  # the gate is in view from 80 m
+      add("slow_zone", times[i], first(reason == "zone", times[i]), [*scene.route.point(start).tolist(), 0.0])
   return events
 
 
