@@ -105,10 +105,8 @@ def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | 
     rows = [{"sample_token": q.sample_token, "keyframe_row": row_of_token[q.sample_token], "question": q.question,
              "answer": q.answer, "num_hop": q.num_hop, "template_type": q.template_type} for q in questions]
     write_store(out_dir / f"{split}.qa.store",
-                {"keyframe_row": np.asarray([r["keyframe_row"] for r in rows], np.int32).reshape(-1),
-                 "num_hop": np.asarray([r["num_hop"] for r in rows], np.int32).reshape(-1)},
-                {"question": [q.question for q in questions], "answer": [q.answer for q in questions],
-                 "template_type": [q.template_type for q in questions]}, info)
+                {key: np.asarray([r[key] for r in rows], np.int32) for key in ("keyframe_row", "num_hop")},
+                {key: [r[key] for r in rows] for key in ("question", "answer", "template_type")}, info)
     atomic_write_text(out_dir / f"{split}.qa.jsonl", _jsonl(rows))
   atomic_write_json(out_dir / f"{split}.summary.json", summary)
   return summary
