@@ -123,10 +123,9 @@ def drive(scene, p: DriverParams, steps: int, start_s: float, start_offset: floa
     ego_lane = offset_at(s + EGO_FRONT)
     desired = p.desired_speed * speed_factor[i]
     terms = {"free": p.max_accel * (1.0 - (v / desired) ** 4)}
-    v_curve = _curve_speed(route, s, v, desired, p)
-    terms["curve"] = p.max_accel * (1.0 - (v / max(v_curve, 0.5)) ** 4) - terms["free"]
-    v_zone = _zone_speed(scene.zones, s, desired, p)
-    terms["zone"] = p.max_accel * (1.0 - (v / max(v_zone, 0.5)) ** 4) - terms["free"]
+    limits = {"curve": _curve_speed(route, s, v, desired, p), "zone": _zone_speed(scene.zones, s, desired, p)}
+    for name, limit in limits.items():
+      terms[name] = p.max_accel * (1.0 - (v / max(limit, 0.5)) ** 4) - terms["free"]
     # Vehicles ahead in the ego's lane (blockers only until the ego decides to change lanes around them).
     for track in scene.tracks:
       if track.route_s is None or track.role in ("oncoming", "parked", "crossing"):
