@@ -58,25 +58,20 @@ def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | 
              "skips": dict(extraction.skips), "notes": dict(extraction.notes),
              "ego_incomplete": ego_incomplete(records, options.past_steps)}
 
-  narrations, reasonings = [""] * len(records), [""] * len(records)
-  has_nux = np.zeros(len(records), bool)
+  path = nux.split_file(nux_dir, "Nu_X_{}.json", split) if nux_dir else None
+  entries = nux.load_nux(path) if nux_dir else {}
+  for record in records:
+    record["has_nux"] = record["sample_token"] in entries
+    if record["has_nux"]:
+      record["narration"], record["reasoning"] = entries[record["sample_token"]]
+  has_nux = np.array([r["has_nux"] for r in records], bool)
+  matched = int(has_nux.sum())
+  if entries and not matched:
+    raise DataError(f"{path}: none of its {len(entries)} sample tokens is a keyframe of split {split!r} "
+                    f"(is it the file of another split or dataset?)")
   if nux_dir:
-    path = nux.split_file(nux_dir, "Nu_X_{}.json", split)
-    entries = nux.load_nux(path)
-    for token, (narration, reasoning) in entries.items():
-      row = row_of_token.get(token)
-      if row is not None:
-        narrations[row], reasonings[row], has_nux[row] = narration, reasoning, True
-    if entries and not has_nux.any():
-      raise DataError(f"{path}: none of its {len(entries)} sample tokens is a keyframe of split {split!r} "
-                      f"(is it the file of another split or dataset?)")
-    summary["nux"] = {"file": str(path), "entries": len(entries), "matched": int(has_nux.sum()),
-                      "unmatched_entries": len(entries) - int(has_nux.sum()),
-                      "keyframes_without_nux": len(records) - int(has_nux.sum())}
-  for record, narration, reasoning, flag in zip(records, narrations, reasonings, has_nux):
-    record["has_nux"] = bool(flag)
-    if flag:
-      record["narration"], record["reasoning"] = narration, reasoning
+    summary["nux"] = {"file": str(path), "entries": len(entries), "matched": matched,
+                      "unmatched_entries": len(entries) - matched, "keyframes_without_nux": len(records) - matched}
 
   questions: list[qa.Question] = []
   if qa_dir:
@@ -95,8 +90,7 @@ def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | 
   info = {"nuscenes_root": str(root), "version": version, "split": split, "cameras": list(options.cameras),
           "past_steps": options.past_steps, "future_steps": options.future_steps,
           "max_boxes": options.boxes.max_boxes, "bev_range": options.boxes.bev_range}
-  texts = {"sample_token": [r["sample_token"] for r in records], "scene_name": [r["scene_name"] for r in records],
-           "narration": narrations, "reasoning": reasonings}
+  texts = {key: [r.get(key, "") for r in records] for key in ("sample_token", "scene_name", "narration", "reasoning")}
   for channel in options.cameras:
     texts[f"camera_{channel}"] = [r["cameras"][channel] for r in records]
   write_store(out_dir / f"{split}.store", {**extraction.arrays, "has_nux": has_nux}, texts, info)
