@@ -259,8 +259,7 @@ def corpus_from_prepared(prepared_dir: str | Path, split: str) -> list[str]:
   past, past_valid, has_nux = store.column("past_waypoints"), store.column("past_valid"), store.column("has_nux")
   texts = []
   for row in range(len(store)):
-    speed, acceleration, yaw_rate = (float(v) for v in state[row])
-    texts.append(instruction_text(int(command[row]), speed, acceleration, yaw_rate, past[row], past_valid[row]))
+    texts.append(instruction_text(int(command[row]), *map(float, state[row]), past[row], past_valid[row]))
     if has_nux[row]:
       texts.append(nux.target_text(store.text("narration", row), store.text("reasoning", row)))
   qa_path = Path(prepared_dir) / f"{split}.qa.store"

@@ -187,8 +187,7 @@ class SequenceBuilder:
     ego_state "embed": the numbers go through the ego encoder)."""
     if self.layout.ego_state == "embed":
       return f"Command: {COMMAND_TEXT[int(row['command'])]}."
-    speed, acceleration, yaw_rate = (float(v) for v in row["ego_state"])
-    return instruction_text(row["command"], speed, acceleration, yaw_rate, row["past_waypoints"], row["past_valid"])
+    return instruction_text(row["command"], *map(float, row["ego_state"]), row["past_waypoints"], row["past_valid"])
 
   def add_ego(self, sample: dict, row: dict) -> dict:
     """ego_features / ego_valid of a keyframe row into ``sample`` ("embed" only); incomplete ones are counted."""
