@@ -110,13 +110,10 @@ def format_summary(summary: dict) -> str:
   """A few lines for the terminal: what was written and every counted skip."""
   lines = [f"{summary['split']}: {summary['keyframes']} keyframes from {summary['scenes']} scenes "
            f"({summary['full_future']} with all future steps valid)"]
-  if summary["skips"]:
-    lines.append("skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["skips"].items())))
-  if summary["notes"]:
-    lines.append("notes: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["notes"].items())))
   incomplete = {k: v for k, v in summary.get("ego_incomplete", {}).items() if v}
-  if incomplete:
-    lines.append("incomplete ego state: " + ", ".join(f"{k} {v}" for k, v in sorted(incomplete.items())))
+  for label, counts in (("skipped", summary["skips"]), ("notes", summary["notes"]), ("incomplete ego state", incomplete)):
+    if counts:
+      lines.append(f"{label}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
   for key in ("nux", "qa"):
     if key in summary:
       lines.append(f"{key}: " + ", ".join(f"{k} {v}" for k, v in summary[key].items() if k != "file"))
