@@ -192,12 +192,8 @@ def save_action_embeddings(path: str | Path, embeddings: np.ndarray, projection:
     np.savez(f, **arrays)
 
 
-def load_action_embeddings(path: str | Path, d_model: int, *, num_codes: int | None = None,
-                           target_std: float | None = None) -> np.ndarray:
-  """float32 [N, d_model] from E.npz (``embeddings`` [N, D], and ``projection`` [D, d_model] when D != d_model).
-
-  ``target_std`` rescales the rows so that their entries have this standard deviation (e.g. that of the text rows).
-  """
+def load_action_embeddings(path: str | Path, d_model: int, *, num_codes: int | None = None) -> np.ndarray:
+  """float32 [N, d_model] from E.npz (``embeddings`` [N, D], and ``projection`` [D, d_model] when D != d_model)."""
   path = Path(path)
   arrays = read_npz(path, ("embeddings",))
   table = np.asarray(arrays["embeddings"], np.float32)
@@ -214,8 +210,6 @@ def load_action_embeddings(path: str | Path, d_model: int, *, num_codes: int | N
     raise DataError(f"{path}: embeddings are {table.shape[1]}-d, d_model is {d_model}, and there is no 'projection'")
   if not np.all(np.isfinite(table)):
     raise DataError(f"{path}: embeddings are not all finite")
-  if target_std is not None:
-    table = table * (target_std / max(float(table.std()), 1e-12))
   return table.astype(np.float32)
 
 

@@ -110,7 +110,7 @@ def test_load_action_embeddings_with_and_without_projection(tmp_path):
   table, projection = RNG.normal(size=(8, 4)).astype(np.float32), RNG.normal(size=(4, 16)).astype(np.float32)
   E.save_action_embeddings(tmp_path / "p.npz", table, projection, {"note": 1})
   np.testing.assert_allclose(E.load_action_embeddings(tmp_path / "p.npz", 16), table @ projection, rtol=1e-6)
-  scaled = E.load_action_embeddings(tmp_path / "p.npz", 16, target_std=0.02)
+  scaled = E.match_statistics(E.load_action_embeddings(tmp_path / "p.npz", 16), 0.0, 0.02)  # initial_action_rows
   assert scaled.std() == pytest.approx(0.02, rel=1e-4)
   E.save_action_embeddings(tmp_path / "e.npz", table, None, {})
   np.testing.assert_array_equal(E.load_action_embeddings(tmp_path / "e.npz", 4, num_codes=8), table)
