@@ -19,6 +19,7 @@ from typing import Any, Literal, Optional
 
 from mvlad_jax import config_checks
 from mvlad_jax.errors import ConfigError
+from mvlad_jax.fileio import atomic_write_json, read_json
 
 # The choices of the enum-like fields; config_checks.check_config refuses any other value at load time.
 Dtype = Literal["float32", "bfloat16", "float16"]
@@ -301,10 +302,7 @@ def load_config(path: str | Path, overrides: typing.Sequence[str] = ()) -> Confi
     path = path / "config.json"
   if not path.is_file():
     raise ConfigError(f"config file not found: {path}")
-  if path.suffix == ".json":  # the config a run or a checkpoint recorded (save_config)
-    config = read_config_json(path)
-  else:
-    config = config_from_file(path, arg)
+  config = read_config_json(path) if path.suffix == ".json" else config_from_file(path, arg)
   config = apply_overrides(config, overrides)
   config_checks.check_local_paths(config)
   config_checks.check_values(config)
@@ -391,10 +389,8 @@ def from_dict(cls: type, data: dict, where: str = "config") -> Any:
 
 
 def save_config(config: Config, path: str | Path) -> None:
-  from mvlad_jax.fileio import atomic_write_text
-  atomic_write_text(path, json.dumps(to_dict(config), indent=2) + "\n")
+  atomic_write_json(path, to_dict(config))
 
 
 def read_config_json(path: str | Path) -> Config:
-  from mvlad_jax.fileio import read_json
   return from_dict(Config, read_json(path, "config", ConfigError), str(path))

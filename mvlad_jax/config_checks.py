@@ -18,6 +18,7 @@ import typing
 from typing import Any, Literal
 
 from mvlad_jax.errors import ConfigError
+from mvlad_jax.fileio import require_local
 
 POSITIVE = (1, None)  # an int >= 1
 NON_NEGATIVE = (0, None)
@@ -118,8 +119,6 @@ def check_values(config: Any) -> None:
 
 def check_local_paths(config: Any) -> None:
   """Every path field (``*_dir``, ``*_path``, ``*_root``, ``*checkpoint``) must be a local or mounted path, not a URL."""
-  from mvlad_jax.fileio import require_local
-
   for key, value, _ in leaf_fields(config):
     if key.endswith(("_dir", "_path", "_root", "checkpoint")):
       require_local(value, key)
