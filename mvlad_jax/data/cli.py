@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 
-from mvlad_jax.errors import ConfigError
+from mvlad_jax.cli import add_config_argument, add_progress_argument
+from mvlad_jax.data.synth import add_arguments_synth, main_synth
+from mvlad_jax.fileio import add_force_argument, check_output, mark_output
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  from mvlad_jax.cli import add_config_argument, add_progress_argument
-  from mvlad_jax.fileio import add_force_argument
-
   subparsers = parser.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
   prepare = subparsers.add_parser("prepare", help="extract keyframes of one split into DIR/SPLIT.{jsonl,store}")
   prepare.add_argument("--nuscenes-root", required=True, help="folder holding VERSION/ (the 13 tables) and samples/")
@@ -24,7 +23,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   add_force_argument(prepare)
   add_progress_argument(prepare)
   prepare.set_defaults(_run=_main_prepare)
-  from mvlad_jax.data.synth import add_arguments_synth, main_synth
   synth = subparsers.add_parser("synth", help="write a synthetic nuScenes-format world")
   synth.set_defaults(_run=main_synth)
   add_arguments_synth(synth)
@@ -38,7 +36,6 @@ def _main_prepare(args: argparse.Namespace) -> int:
   from mvlad_jax.data.boxes import BoxOptions
   from mvlad_jax.data.nuscenes import ExtractOptions
   from mvlad_jax.data.prepare import format_summary, prepare
-  from mvlad_jax.fileio import check_output, mark_output
 
   # The folder may hold other splits (earlier runs): only this split's files are replaced, with --force.
   split_files = tuple(f"{args.split}{suffix}" for suffix in (".jsonl", ".store", ".qa.jsonl", ".qa.store",
