@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
+from mvlad_jax.cli import add_config_argument, add_progress_argument
 from mvlad_jax.config import apply_overrides, load_config
 from mvlad_jax.demo import DEFAULT_CONFIG, QUICK, QUICK_SCENES, DemoSettings, run_demo
 from mvlad_jax.errors import ConfigError
@@ -12,8 +13,6 @@ from mvlad_jax.fileio import add_force_argument, check_output, mark_output
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  from mvlad_jax.cli import add_config_argument, add_progress_argument
-
   parser.add_argument("--out", required=True, help="output folder (replaced atomically when the demo completes)")
   add_config_argument(parser, default=str(DEFAULT_CONFIG), missing="default: configs/demo.py")
   parser.add_argument("--quick", action="store_true", help="a few steps and scenes: checks the plumbing only")
