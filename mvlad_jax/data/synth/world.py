@@ -127,10 +127,8 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
       if forced_variant not in options:
         raise ConfigError(f"unknown variant {forced_variant!r} of synth theme {theme!r} (known: {', '.join(options)})")
       variant = forced_variant
-    elif theme == "light":
-      variant = str(rng.choice(options, p=[0.4, 0.3, 0.3]))
     else:
-      variant = str(rng.choice(options))
+      variant = str(rng.choice(options, p=[0.4, 0.3, 0.3] if theme == "light" else None))
     turn = "straight"
     if theme == "turn" or (variant == "green" and rng.random() < 0.5):
       turn = str(rng.choice(["left", "right"])) if theme == "light" else variant
