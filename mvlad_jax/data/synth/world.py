@@ -263,10 +263,8 @@ def _gentle(rng: np.random.Generator, length: float) -> list[tuple[float, float,
 
 def _clear_of(s_lo: float, s_hi: float, intersections, crosswalks, margin: float) -> bool:
   """Whether the route interval [s_lo, s_hi] stays ``margin`` metres away from every junction and crosswalk."""
-  for j in intersections:
-    if s_lo <= j.s_exit + margin and s_hi >= j.s_stop - margin:
-      return False
-  return all(s_hi < c.s - margin or s_lo > c.s + margin for c in crosswalks)
+  return (not any(s_lo <= j.s_exit + margin and s_hi >= j.s_stop - margin for j in intersections)
+          and all(s_hi < c.s - margin or s_lo > c.s + margin for c in crosswalks))
 
 
 def _traffic(rng: np.random.Generator, route: road.Route, intersections, crosswalks, theme: str, ego_offset: float,
