@@ -100,7 +100,7 @@ def straight_route(start_xy: np.ndarray, heading: float, length: float) -> Route
 
 @dataclasses.dataclass(frozen=True)
 class Strip:
-  """A road: a reference line with the standard cross-section; markings are not painted inside ``no_marking_boxes``."""
+  """A road: a reference line with the standard cross-section (no markings inside a junction box, render.py)."""
 
   line: Route
   s_range: tuple[float, float]  # the drawn arc-length interval
@@ -143,13 +143,10 @@ class Intersection:
   signal_heading: float  # the direction the lights face (towards the approaching ego)
 
   def signal_state(self, t: float) -> str | None:
+    """The signal's state at time ``t``: that of its last phase begun by then (the first before any)."""
     if self.signal is None:
       return None
-    state = self.signal[0][1]
-    for t_from, s in self.signal:
-      if t >= t_from:
-        state = s
-    return state
+    return next((state for t_from, state in reversed(self.signal) if t >= t_from), self.signal[0][1])
 
 
 @dataclasses.dataclass(frozen=True)
