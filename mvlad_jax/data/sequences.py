@@ -157,30 +157,24 @@ class SequenceBuilder:
   def build(self, instruction: str, future_waypoints: np.ndarray, future_valid: np.ndarray,
             reasoning: Optional[str], task: int, codes: Optional[np.ndarray] = None) -> dict[str, np.ndarray]:
     """The sequence arrays for one sample (reasoning is ignored in stage-1 layouts)."""
-    layout = self.layout
-    token_ids = np.full(layout.length, self.ids.eos, np.int32)
-    attention_mask = np.ones(layout.length, bool)
-    condition_mask = np.zeros(layout.length, bool)
-    action_mask = np.zeros(layout.length, bool)
-    reasoning_mask = np.zeros(layout.length, bool)
-    prompt = self.prompt_ids(instruction)
-    token_ids[:len(prompt)] = prompt
-    condition_mask[:len(prompt)] = True
-    attention_mask[len(prompt):layout.instruction_tokens] = False
+    layout, prompt = self.layout, self.prompt_ids(instruction)
+    positions = np.arange(layout.length)
+    condition_mask = positions < len(prompt)
     if layout.ego_slots:  # the ego encoder's positions: attended condition (their EOS embedding is replaced)
-      ego = slice(layout.instruction_tokens - layout.ego_slots, layout.instruction_tokens)
-      attention_mask[ego] = True
-      condition_mask[ego] = True
+      condition_mask |= (positions >= layout.instruction_tokens - layout.ego_slots) & (positions < layout.action_start)
+    token_ids = np.full(layout.length, self.ids.eos, np.int32)
+    token_ids[:len(prompt)] = prompt
     token_ids[layout.action_start:layout.reasoning_start] = self.action_ids(future_waypoints, future_valid, codes)
-    action_mask[layout.action_start:layout.reasoning_start] = True
     if layout.reasoning_tokens:
       if reasoning is None:
         raise DataError("stage-2 layout needs a reasoning target for every sample")
       ids = self.reasoning_ids(reasoning)
       token_ids[layout.reasoning_start:layout.reasoning_start + len(ids)] = ids
-      reasoning_mask[layout.reasoning_start:] = True
-    return {"token_ids": token_ids, "attention_mask": attention_mask, "condition_mask": condition_mask,
-            "action_mask": action_mask, "reasoning_mask": reasoning_mask, "task": np.int32(task)}
+    # Only the instruction slot's padding is not attended; the reasoning slot's EOS padding is (a target).
+    return {"token_ids": token_ids, "attention_mask": condition_mask | (positions >= layout.action_start),
+            "condition_mask": condition_mask,
+            "action_mask": (positions >= layout.action_start) & (positions < layout.reasoning_start),
+            "reasoning_mask": positions >= layout.reasoning_start, "task": np.int32(task)}
 
   def drive_instruction(self, row: dict) -> str:
     """The drive instruction of a keyframe store row: command, ego state, past waypoints (only the command with
