@@ -70,6 +70,9 @@ class Store:
     self._texts: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
 
   def _open(self) -> None:
+    """Opens the columns' memory maps on first use (in each process: they are not pickled)."""
+    if self._arrays is not None:
+      return
     arrays, texts = {}, {}
     for name, (dtype, shape) in self.meta["arrays"].items():
       file = self.path / f"{name}.npy"
@@ -97,23 +100,20 @@ class Store:
     return self.num_rows
 
   def column(self, name: str) -> np.ndarray:
-    if self._arrays is None:
-      self._open()
+    self._open()
     if name not in self._arrays:
       raise DataError(f"{self.path}: no column {name!r} (has {', '.join(self.array_names)})")
     return self._arrays[name]
 
   def text(self, name: str, index: int) -> str:
-    if self._texts is None:
-      self._open()
+    self._open()
     offsets, blob = self._texts[name]
     return bytes(blob[offsets[index]:offsets[index + 1]]).decode("utf-8")
 
   def __getitem__(self, index: int) -> dict[str, Any]:
     if not 0 <= index < self.num_rows:
       raise IndexError(f"row {index} out of range for {self.num_rows} rows in {self.path}")
-    if self._arrays is None:
-      self._open()
+    self._open()
     row = {name: np.asarray(array[index]) for name, array in self._arrays.items()}
     row.update({name: self.text(name, index) for name in self.text_names})
     return row
