@@ -84,8 +84,7 @@ def ego_vector(command: int, ego_state: np.ndarray, past_waypoints: np.ndarray, 
   state_ok = np.isfinite(state)
   scaled = np.where(state_ok, state, 0.0) / np.array([EGO_SCALES["speed"], EGO_SCALES["acceleration"],
                                                        EGO_SCALES["yaw_rate"]])
-  onehot = np.zeros(3)
-  onehot[int(command)] = 1.0
+  onehot = np.eye(3)[int(command)]
   past = np.asarray(past_waypoints, np.float64).reshape(-1, 2)
   past_ok = np.asarray(past_valid, bool).reshape(-1) & np.all(np.isfinite(past), axis=1)
   points = np.where(past_ok[:, None], past, 0.0) / EGO_SCALES["position"]
