@@ -84,12 +84,11 @@ def enable() -> Path | None:
       "jax_persistent_cache_min_compile_time_secs": MIN_COMPILE_SECONDS,
   }
   if "jax" in sys.modules:
-    import jax
-
+    jax_config = sys.modules["jax"].config
     for name, value in settings.items():
-      if os.environ.get(name.upper()) or (name == "jax_compilation_cache_dir" and jax.config.jax_compilation_cache_dir):
+      if os.environ.get(name.upper()) or (name == "jax_compilation_cache_dir" and jax_config.jax_compilation_cache_dir):
         continue  # the user's environment wins; JAX opens the cache only once (an earlier folder stays)
-      jax.config.update(name, value)
+      jax_config.update(name, value)
   else:
     for name, value in settings.items():
       os.environ.setdefault(name.upper(), str(value))
