@@ -35,14 +35,11 @@ CHAT_TEMPLATE = (
 
 @dataclasses.dataclass(frozen=True)
 class SpecialIds:
-  """Ids of the tokens the sequence layout uses."""
+  """Ids of the special tokens the sequence arrays hold or the model config names."""
 
   bos: int
   eos: int
   mask: int
-  start_header: int
-  end_header: int
-  eot: int
 
 
 def train_tokenizer(texts: Iterable[str], vocab_size: int, out_dir: str | Path, split_digits: bool = False) -> Path:
@@ -107,12 +104,12 @@ def load_tokenizer(tokenizer_dir: str | Path, model: Optional[LLaDAConfig] = Non
 
 
 def special_ids(tokenizer, where: str | Path = "tokenizer") -> SpecialIds:
-  """The ids of the layout's special tokens; a tokenizer that lacks one is an error naming it."""
-  values = {}
-  for field, token in (("bos", BOS), ("eos", EOS), ("mask", MASK), ("start_header", START_HEADER),
-                       ("end_header", END_HEADER), ("eot", EOT)):
+  """The ids of BOS, EOS and the mask token; a tokenizer that lacks one of them or of the chat template's header
+  tokens (which the prompt text holds) is an error naming it."""
+  ids = []
+  for token in (BOS, EOS, MASK, START_HEADER, END_HEADER, EOT):
     token_id = tokenizer.convert_tokens_to_ids(token)
     if token_id is None or token_id == tokenizer.unk_token_id and tokenizer.unk_token != token:
       raise DataError(f"{where}: tokenizer has no {token} token")
-    values[field] = int(token_id)
-  return SpecialIds(**values)
+    ids.append(int(token_id))
+  return SpecialIds(*ids[:3])
