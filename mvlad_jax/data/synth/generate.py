@@ -199,10 +199,8 @@ def _write_scene(tmp: Path, tables, text, facts, scene: Scene, index: int, name:
     timestamp = base + k * 500_000
     sample_token = tok("sample", index, k)
     samples.append({"token": sample_token, "timestamp": timestamp, "scene_token": scene_token})
-    if clip is None:
-      ego_xy, ego_yaw = scene.ego.xy[step], float(scene.ego.yaw[step])
-    else:
-      ego_xy, ego_yaw = clip[1].xy[row], float(clip[1].yaw[row])
+    poses, at = (scene.ego, step) if clip is None else (clip[1], row)  # a clip holds its poses per keyframe
+    ego_xy, ego_yaw = poses.xy[at], float(poses.yaw[at])
     rendered = clip is None or k == clip[1].keyframe  # a clip's other keyframes hold only its poses (LIDAR_TOP)
     if rendered:
       cuboids = prepare_cuboids(scene_cuboids(scene, step))
