@@ -42,12 +42,13 @@ class EmbedResult:
   report: dict
 
 
-def curriculum_k(step: int, action: ActionConfig) -> int:
-  """Active neighbours at ``step``: linear from soft_topk_start to soft_topk_end over DECAY_FRACTION of the
-  embed_steps, then soft_topk_end."""
-  decay_steps = max(1, int(DECAY_FRACTION * action.embed_steps))
-  frac = min(1.0, step / decay_steps)
-  return int(round(action.soft_topk_start + (action.soft_topk_end - action.soft_topk_start) * frac))
+def curriculum_k(step, action: ActionConfig) -> jax.Array:
+  """Active neighbours at ``step`` (int32; a Python int or the jitted steps' traced one, in the same float32
+  arithmetic): linear from soft_topk_start to soft_topk_end over DECAY_FRACTION of the embed_steps, then
+  soft_topk_end."""
+  frac = jnp.minimum(1.0, jnp.asarray(step, jnp.int32) / max(1, int(DECAY_FRACTION * action.embed_steps)))
+  start, end = action.soft_topk_start, action.soft_topk_end
+  return jnp.round(start + (end - start) * frac).astype(jnp.int32)
 
 
 @functools.partial(jax.jit, static_argnames=("k",))
@@ -94,7 +95,6 @@ def train_action_embeddings(codebook: Codebook, waypoints: np.ndarray, action: A
 
   graphdef, state = nnx.split((model, optimizer))
   base_key = jax.random.key(seed)
-  decay_steps = max(1, int(DECAY_FRACTION * action.embed_steps))
 
   @functools.partial(jax.jit, static_argnames=("count",), donate_argnums=(0,))
   def run_steps(state, first_step, count: int):
@@ -103,9 +103,7 @@ def train_action_embeddings(codebook: Codebook, waypoints: np.ndarray, action: A
     def one_step(step, carry):
       state, _ = carry
       model, optimizer = nnx.merge(graphdef, state)
-      frac = jnp.minimum(1.0, step / decay_steps)
-      start, end = action.soft_topk_start, action.soft_topk_end
-      active_k = jnp.round(start + (end - start) * frac).astype(jnp.int32)
+      active_k = curriculum_k(step, action)
       batch = jax.random.randint(jax.random.fold_in(base_key, step), (batch_size,), 0, train_points.shape[0])
 
       def loss_fn(model):
@@ -126,7 +124,7 @@ def train_action_embeddings(codebook: Codebook, waypoints: np.ndarray, action: A
       count = min(chunk, action.embed_steps - first)
       state, (loss, terms) = run_steps(state, jnp.int32(first), count)
       last = first + count - 1
-      record = {"step": last, "k": curriculum_k(last, action), "loss": float(loss),
+      record = {"step": last, "k": int(curriculum_k(last, action)), "loss": float(loss),
                 **{name: float(value) for name, value in terms.items()}}
       history.append(record)
       bar.update(count)

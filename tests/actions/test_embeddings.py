@@ -91,7 +91,7 @@ def test_weighted_sum_and_gradients_stay_finite_with_identical_hard_embeddings()
 
 def test_curriculum_decays_from_16_to_1_and_holds():
   settings = ActionConfig(embed_steps=1000)
-  ks = [curriculum_k(s, settings) for s in range(1000)]
+  ks = [int(curriculum_k(s, settings)) for s in range(1000)]
   assert ks[0] == 16 and ks[-1] == 1 and ks[800] == 1
   assert all(a >= b for a, b in zip(ks, ks[1:]))
   assert len(set(ks)) == 16
