@@ -14,6 +14,8 @@ import functools
 
 import numpy as np
 
+from mvlad_jax.data.images import NUSCENES_CAMERAS
+
 FULL_WIDTH, FULL_HEIGHT = 1600, 900
 
 # channel: (translation, rotation wxyz, (fx, cx, cy)) at 1600x900.
@@ -39,8 +41,6 @@ _NOMINAL = {
 }
 LIDAR_TRANSLATION = (0.985793, 0.0, 1.84019)
 LIDAR_ROTATION = (0.706749235646644, -0.015300993788500868, 0.01739745181256607, -0.7070846669051719)
-# The order of mvlad_jax.config.VisionConfig.cameras.
-CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 
 
 def quaternion_matrix(q) -> np.ndarray:
@@ -83,7 +83,7 @@ def rig(scale: float) -> list[Camera]:
   """The six cameras with intrinsics scaled by ``scale`` (0.125: 1600x900 -> 200x113)."""
   width, height = image_size(scale)
   cameras = []
-  for channel in CAMERA_CHANNELS:
+  for channel in NUSCENES_CAMERAS:  # the order of VisionConfig.cameras
     translation, rotation, (f, cx, cy) = _NOMINAL[channel]
     intrinsic = np.array([[f * scale, 0.0, cx * scale], [0.0, f * scale, cy * scale], [0.0, 0.0, 1.0]])
     cameras.append(Camera(channel, translation, rotation, intrinsic, width, height))
