@@ -250,9 +250,8 @@ def render(camera: Camera, ego_xy: np.ndarray, ego_yaw: float, ground: tuple[np.
   near = np.linalg.norm(quads[:, 0, :2] - ego_xy, axis=-1) < VIEW_RADIUS
   big = 400.0
   ego_ground = np.array([[big, big, 0.0], [-big, big, 0.0], [-big, -big, 0.0], [big, -big, 0.0]])
-  draw_list = [np.concatenate([ego_ground[None], global_to_ego(quads[near], ego_xy, ego_yaw)])]
-  _draw(draw, camera, camera.ego_to_camera(draw_list[0]),
-        np.concatenate([np.array([GRASS], np.uint8), colours[near]]))
+  polys = np.concatenate([ego_ground[None], global_to_ego(quads[near], ego_xy, ego_yaw)])
+  _draw(draw, camera, camera.ego_to_camera(polys), np.concatenate([np.array([GRASS], np.uint8), colours[near]]))
   cuboids = cuboids if isinstance(cuboids, CuboidSet) else prepare_cuboids(cuboids)
   if len(cuboids.corners) == 0:
     return image
