@@ -33,9 +33,8 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _main_prepare(args: argparse.Namespace) -> int:
-  from mvlad_jax.data.boxes import BoxOptions
   from mvlad_jax.data.nuscenes import ExtractOptions
-  from mvlad_jax.data.prepare import format_summary, prepare
+  from mvlad_jax.data.prepare import extract_options, format_summary, prepare
 
   # The folder may hold other splits (earlier runs): only this split's files are replaced, with --force.
   split_files = tuple(f"{args.split}{suffix}" for suffix in (".jsonl", ".store", ".qa.jsonl", ".qa.store",
@@ -45,10 +44,7 @@ def _main_prepare(args: argparse.Namespace) -> int:
   options = ExtractOptions(check_images=not args.no_image_check)
   if args.config:
     from mvlad_jax.config import load_config
-    config = load_config(args.config, args.config_overrides)
-    options = ExtractOptions(past_steps=config.data.past_steps, future_steps=config.data.future_steps,
-                             cameras=tuple(config.vision.cameras), boxes=BoxOptions(max_boxes=config.data.max_boxes),
-                             check_images=not args.no_image_check)
+    options = extract_options(load_config(args.config, args.config_overrides), check_images=not args.no_image_check)
   summary = prepare(args.nuscenes_root, args.version, args.split, args.out, options,
                     nux_dir=args.nux_dir or None, qa_dir=args.qa_dir or None, progress=not args.no_progress)
   mark_output(args.out, "data prepare")

@@ -21,6 +21,7 @@ import numpy as np
 
 from mvlad_jax.data import nuscenes as nus
 from mvlad_jax.data import nux, qa
+from mvlad_jax.data.boxes import BoxOptions
 from mvlad_jax.data.store import write_store
 from mvlad_jax.errors import DataError
 from mvlad_jax.fileio import atomic_write_json, atomic_write_text
@@ -38,6 +39,13 @@ def ego_incomplete(records: list[dict], past_steps: int) -> dict[str, int]:
   return {"no_can_bus": sum(r["ego_state_source"] != "can_bus" for r in records),
           "no_ego_state": sum(r["ego_state_source"] == "unavailable" for r in records),
           "short_past": sum(sum(r["past_valid"]) < past_steps for r in records)}
+
+
+def extract_options(config, check_images: bool = True) -> nus.ExtractOptions:
+  """What a config asks of the extraction: its data section's past / future steps and boxes, its vision cameras."""
+  return nus.ExtractOptions(past_steps=config.data.past_steps, future_steps=config.data.future_steps,
+                            cameras=tuple(config.vision.cameras), boxes=BoxOptions(max_boxes=config.data.max_boxes),
+                            check_images=check_images)
 
 
 def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | Path,
@@ -111,7 +119,8 @@ def format_summary(summary: dict) -> str:
   lines = [f"{summary['split']}: {summary['keyframes']} keyframes from {summary['scenes']} scenes "
            f"({summary['full_future']} with all future steps valid)"]
   incomplete = {k: v for k, v in summary.get("ego_incomplete", {}).items() if v}
-  for label, counts in (("skipped", summary["skips"]), ("notes", summary["notes"]), ("incomplete ego state", incomplete)):
+  for label, counts in (("skipped", summary["skips"]), ("notes", summary["notes"]),
+                        ("incomplete ego state", incomplete)):
     if counts:
       lines.append(f"{label}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
   for key in ("nux", "qa"):

@@ -100,13 +100,10 @@ def ensure_data(config: Config, *, quiet: bool = False) -> Config:
                  recovery=data.synth_recovery, progress=not quiet)
     for split in SPLITS:
       if not (prepared / f"{split}.store").is_dir():
-        from mvlad_jax.data.boxes import BoxOptions
-        from mvlad_jax.data.nuscenes import ExtractOptions
-        from mvlad_jax.data.prepare import prepare
+        from mvlad_jax.data.prepare import extract_options, prepare
         _say(f"preparing the {split} split into {prepared}", quiet)
-        options = ExtractOptions(past_steps=data.past_steps, future_steps=data.future_steps,
-                                 cameras=tuple(config.vision.cameras), boxes=BoxOptions(max_boxes=data.max_boxes))
-        prepare(world, version, split, prepared, options, nux_dir=world, qa_dir=world, progress=not quiet)
+        prepare(world, version, split, prepared, extract_options(config), nux_dir=world, qa_dir=world,
+                progress=not quiet)
     if not (tokenizer_dir / "tokenizer_config.json").is_file():
       from mvlad_jax.data.pipeline import corpus_from_prepared
       from mvlad_jax.data.tokenizer import train_tokenizer
