@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 
-from mvlad_jax.errors import ConfigError
+from mvlad_jax.cli import add_config_argument, add_progress_argument
+from mvlad_jax.data.synth import add_arguments_synth, main_synth
+from mvlad_jax.fileio import add_force_argument, check_output, mark_output
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  from mvlad_jax.cli import add_config_argument, add_progress_argument
-  from mvlad_jax.fileio import add_force_argument
-
   subparsers = parser.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
   prepare = subparsers.add_parser("prepare", help="extract keyframes of one split into DIR/SPLIT.{jsonl,store}")
   prepare.add_argument("--nuscenes-root", required=True, help="folder holding VERSION/ (the 13 tables) and samples/")
@@ -25,8 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   add_progress_argument(prepare)
   prepare.set_defaults(_run=_main_prepare)
   synth = subparsers.add_parser("synth", help="write a synthetic nuScenes-format world")
-  synth.set_defaults(_run=_main_synth)
-  from mvlad_jax.data.synth import add_arguments_synth
+  synth.set_defaults(_run=main_synth)
   add_arguments_synth(synth)
 
 
@@ -35,10 +33,8 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _main_prepare(args: argparse.Namespace) -> int:
-  from mvlad_jax.data.boxes import BoxOptions
   from mvlad_jax.data.nuscenes import ExtractOptions
-  from mvlad_jax.data.prepare import format_summary, prepare
-  from mvlad_jax.fileio import check_output, mark_output
+  from mvlad_jax.data.prepare import extract_options, format_summary, prepare
 
   # The folder may hold other splits (earlier runs): only this split's files are replaced, with --force.
   split_files = tuple(f"{args.split}{suffix}" for suffix in (".jsonl", ".store", ".qa.jsonl", ".qa.store",
@@ -48,18 +44,10 @@ def _main_prepare(args: argparse.Namespace) -> int:
   options = ExtractOptions(check_images=not args.no_image_check)
   if args.config:
     from mvlad_jax.config import load_config
-    config = load_config(args.config, args.config_overrides)
-    options = ExtractOptions(past_steps=config.data.past_steps, future_steps=config.data.future_steps,
-                             cameras=tuple(config.vision.cameras), boxes=BoxOptions(max_boxes=config.data.max_boxes),
-                             check_images=not args.no_image_check)
+    options = extract_options(load_config(args.config, args.config_overrides), check_images=not args.no_image_check)
   summary = prepare(args.nuscenes_root, args.version, args.split, args.out, options,
                     nux_dir=args.nux_dir or None, qa_dir=args.qa_dir or None, progress=not args.no_progress)
   mark_output(args.out, "data prepare")
   print(format_summary(summary))
   print(f"wrote {args.out}/{args.split}.jsonl and {args.split}.store")
   return 0
-
-
-def _main_synth(args: argparse.Namespace) -> int:
-  from mvlad_jax.data.synth import main_synth
-  return int(main_synth(args) or 0)
