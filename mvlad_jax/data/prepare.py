@@ -21,6 +21,7 @@ import numpy as np
 
 from mvlad_jax.data import nuscenes as nus
 from mvlad_jax.data import nux, qa
+from mvlad_jax.data.boxes import BoxOptions
 from mvlad_jax.data.store import write_store
 from mvlad_jax.errors import DataError
 from mvlad_jax.fileio import atomic_write_json, atomic_write_text
@@ -38,6 +39,13 @@ def ego_incomplete(records: list[dict], past_steps: int) -> dict[str, int]:
   return {"no_can_bus": sum(r["ego_state_source"] != "can_bus" for r in records),
           "no_ego_state": sum(r["ego_state_source"] == "unavailable" for r in records),
           "short_past": sum(sum(r["past_valid"]) < past_steps for r in records)}
+
+
+def extract_options(config, check_images: bool = True) -> nus.ExtractOptions:
+  """What a config asks of the extraction: its data section's past / future steps and boxes, its vision cameras."""
+  return nus.ExtractOptions(past_steps=config.data.past_steps, future_steps=config.data.future_steps,
+                            cameras=tuple(config.vision.cameras), boxes=BoxOptions(max_boxes=config.data.max_boxes),
+                            check_images=check_images)
 
 
 def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | Path,
@@ -58,25 +66,20 @@ def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | 
              "skips": dict(extraction.skips), "notes": dict(extraction.notes),
              "ego_incomplete": ego_incomplete(records, options.past_steps)}
 
-  narrations, reasonings = [""] * len(records), [""] * len(records)
-  has_nux = np.zeros(len(records), bool)
+  path = nux.split_file(nux_dir, "Nu_X_{}.json", split) if nux_dir else None
+  entries = nux.load_nux(path) if nux_dir else {}
+  for record in records:
+    record["has_nux"] = record["sample_token"] in entries
+    if record["has_nux"]:
+      record["narration"], record["reasoning"] = entries[record["sample_token"]]
+  has_nux = np.array([r["has_nux"] for r in records], bool)
+  matched = int(has_nux.sum())
+  if entries and not matched:
+    raise DataError(f"{path}: none of its {len(entries)} sample tokens is a keyframe of split {split!r} "
+                    f"(is it the file of another split or dataset?)")
   if nux_dir:
-    path = nux.split_file(nux_dir, "Nu_X_{}.json", split)
-    entries = nux.load_nux(path)
-    for token, (narration, reasoning) in entries.items():
-      row = row_of_token.get(token)
-      if row is not None:
-        narrations[row], reasonings[row], has_nux[row] = narration, reasoning, True
-    if entries and not has_nux.any():
-      raise DataError(f"{path}: none of its {len(entries)} sample tokens is a keyframe of split {split!r} "
-                      f"(is it the file of another split or dataset?)")
-    summary["nux"] = {"file": str(path), "entries": len(entries), "matched": int(has_nux.sum()),
-                      "unmatched_entries": len(entries) - int(has_nux.sum()),
-                      "keyframes_without_nux": len(records) - int(has_nux.sum())}
-  for record, narration, reasoning, flag in zip(records, narrations, reasonings, has_nux):
-    record["has_nux"] = bool(flag)
-    if flag:
-      record["narration"], record["reasoning"] = narration, reasoning
+    summary["nux"] = {"file": str(path), "entries": len(entries), "matched": matched,
+                      "unmatched_entries": len(entries) - matched, "keyframes_without_nux": len(records) - matched}
 
   questions: list[qa.Question] = []
   if qa_dir:
@@ -95,8 +98,7 @@ def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | 
   info = {"nuscenes_root": str(root), "version": version, "split": split, "cameras": list(options.cameras),
           "past_steps": options.past_steps, "future_steps": options.future_steps,
           "max_boxes": options.boxes.max_boxes, "bev_range": options.boxes.bev_range}
-  texts = {"sample_token": [r["sample_token"] for r in records], "scene_name": [r["scene_name"] for r in records],
-           "narration": narrations, "reasoning": reasonings}
+  texts = {key: [r.get(key, "") for r in records] for key in ("sample_token", "scene_name", "narration", "reasoning")}
   for channel in options.cameras:
     texts[f"camera_{channel}"] = [r["cameras"][channel] for r in records]
   write_store(out_dir / f"{split}.store", {**extraction.arrays, "has_nux": has_nux}, texts, info)
@@ -105,10 +107,8 @@ def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | 
     rows = [{"sample_token": q.sample_token, "keyframe_row": row_of_token[q.sample_token], "question": q.question,
              "answer": q.answer, "num_hop": q.num_hop, "template_type": q.template_type} for q in questions]
     write_store(out_dir / f"{split}.qa.store",
-                {"keyframe_row": np.asarray([r["keyframe_row"] for r in rows], np.int32).reshape(-1),
-                 "num_hop": np.asarray([r["num_hop"] for r in rows], np.int32).reshape(-1)},
-                {"question": [q.question for q in questions], "answer": [q.answer for q in questions],
-                 "template_type": [q.template_type for q in questions]}, info)
+                {key: np.asarray([r[key] for r in rows], np.int32) for key in ("keyframe_row", "num_hop")},
+                {key: [r[key] for r in rows] for key in ("question", "answer", "template_type")}, info)
     atomic_write_text(out_dir / f"{split}.qa.jsonl", _jsonl(rows))
   atomic_write_json(out_dir / f"{split}.summary.json", summary)
   return summary
@@ -118,13 +118,11 @@ def format_summary(summary: dict) -> str:
   """A few lines for the terminal: what was written and every counted skip."""
   lines = [f"{summary['split']}: {summary['keyframes']} keyframes from {summary['scenes']} scenes "
            f"({summary['full_future']} with all future steps valid)"]
-  if summary["skips"]:
-    lines.append("skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["skips"].items())))
-  if summary["notes"]:
-    lines.append("notes: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["notes"].items())))
   incomplete = {k: v for k, v in summary.get("ego_incomplete", {}).items() if v}
-  if incomplete:
-    lines.append("incomplete ego state: " + ", ".join(f"{k} {v}" for k, v in sorted(incomplete.items())))
+  for label, counts in (("skipped", summary["skips"]), ("notes", summary["notes"]),
+                        ("incomplete ego state", incomplete)):
+    if counts:
+      lines.append(f"{label}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
   for key in ("nux", "qa"):
     if key in summary:
       lines.append(f"{key}: " + ", ".join(f"{k} {v}" for k, v in summary[key].items() if k != "file"))

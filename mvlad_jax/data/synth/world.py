@@ -127,10 +127,8 @@ def build_scene(rng: np.random.Generator, num_keyframes: int, theme: str | None 
       if forced_variant not in options:
         raise ConfigError(f"unknown variant {forced_variant!r} of synth theme {theme!r} (known: {', '.join(options)})")
       variant = forced_variant
-    elif theme == "light":
-      variant = str(rng.choice(options, p=[0.4, 0.3, 0.3]))
     else:
-      variant = str(rng.choice(options))
+      variant = str(rng.choice(options, p=[0.4, 0.3, 0.3] if theme == "light" else None))
     turn = "straight"
     if theme == "turn" or (variant == "green" and rng.random() < 0.5):
       turn = str(rng.choice(["left", "right"])) if theme == "light" else variant
@@ -265,10 +263,8 @@ def _gentle(rng: np.random.Generator, length: float) -> list[tuple[float, float,
 
 def _clear_of(s_lo: float, s_hi: float, intersections, crosswalks, margin: float) -> bool:
   """Whether the route interval [s_lo, s_hi] stays ``margin`` metres away from every junction and crosswalk."""
-  for j in intersections:
-    if s_lo <= j.s_exit + margin and s_hi >= j.s_stop - margin:
-      return False
-  return all(s_hi < c.s - margin or s_lo > c.s + margin for c in crosswalks)
+  return (not any(s_lo <= j.s_exit + margin and s_hi >= j.s_stop - margin for j in intersections)
+          and all(s_hi < c.s - margin or s_lo > c.s + margin for c in crosswalks))
 
 
 def _traffic(rng: np.random.Generator, route: road.Route, intersections, crosswalks, theme: str, ego_offset: float,
@@ -287,8 +283,7 @@ def _traffic(rng: np.random.Generator, route: road.Route, intersections, crosswa
     s = np.clip(s0 - v * times, 0.0, route.length)
     if not _clear_of(s.min(), s.max(), intersections, crosswalks, 8.0):
       continue  # background traffic has no signals to obey: it never drives through junctions or crosswalks
-    tracks.append(_route_track(route, kind, "oncoming", _size(rng, kind), colour(), np.clip(s, 0.0, route.length),
-                               lane, True))
+    tracks.append(_route_track(route, kind, "oncoming", _size(rng, kind), colour(), s, lane, True))
   if theme not in ("lane_change", "turn"):
     other = road.LANE_WIDTH if ego_offset < 0.5 * road.LANE_WIDTH else 0.0
     for _ in range(int(rng.integers(0, 3))):
@@ -298,8 +293,7 @@ def _traffic(rng: np.random.Generator, route: road.Route, intersections, crosswa
                   route.length)
       if not _clear_of(s.min(), s.max(), intersections, crosswalks, 8.0):
         continue
-      tracks.append(_route_track(route, kind, "same_direction", _size(rng, kind), colour(),
-                                 s, other, False))
+      tracks.append(_route_track(route, kind, "same_direction", _size(rng, kind), colour(), s, other, False))
   for _ in range(int(rng.integers(0, 5))):
     s = float(rng.uniform(START_S - 20.0, last_s))
     if not _clear_of(s, s, intersections, crosswalks, 12.0):
