@@ -173,7 +173,6 @@ class DataConfig:
   synth_if_missing: bool = False  # a synthetic world when prepared_dir is missing (tiny configs, demo, tests)
   synth_scenes: int = 40
   synth_seed: int = 0
-  synth_recovery: int = 0  # recovery samples per train scene (data/synth/recovery.py); 0 = none
   synth_cache_dir: str = ""  # "" = $MVLAD_CACHE or ~/.cache/mvlad_jax
   # How the ego state (command, speed, acceleration, yaw rate, past waypoints) reaches the model: "text" (decimal
   # text cut by the tokenizer: the paper's), "digits" (one token per digit, sign and point: the in-process tokenizer

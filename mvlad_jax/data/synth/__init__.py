@@ -9,7 +9,6 @@ Modules, each used from outside this package only through the names exported her
   render.py    camera images by projection and the painter's algorithm;
   text.py      narration, reasoning and QA from the scene's facts;
   tables.py    the 13 nuScenes tables, lidar files and the map;
-  recovery.py  opt-in recovery samples (train only): the ego moved off the expert's line, its future steering back;
   generate.py  ``synthesize`` (the world on disk) and `mvlad data synth`;
   setup_data.py  ``ensure_data``: a config's world, prepared splits, tokenizer and codebook in the cache folder.
 """

@@ -24,7 +24,6 @@ from tqdm import tqdm
 import mvlad_jax.data.synth.tables as T
 from mvlad_jax.data.synth.cameras import global_to_ego, rig
 from mvlad_jax.data.synth.drive import KEYFRAME_STEPS
-from mvlad_jax.data.synth.recovery import Clip, recovery_clips
 from mvlad_jax.data.synth.render import ground_quads, prepare_cuboids, render, scene_cuboids, strip_quads
 from mvlad_jax.data.synth.road import LEFT_EDGE, RIGHT_EDGE, Strip
 from mvlad_jax.data.synth.text import ANSWERS, SeenObject, narration_and_reasoning, questions
@@ -39,7 +38,6 @@ FACTS_FILE = "synth_facts.json"
 GENERATOR_VERSION = 1
 MAP_MARGIN = 60.0  # metres of map around the roads near every ego path
 BASE_TIMESTAMP = 1_600_000_000_000_000  # microseconds
-RECOVERY_TIME = 10 ** 12  # recovery clips' timestamps start this much (microseconds) after the scenes'
 
 
 def scene_events(scene: Scene) -> list[dict]:
@@ -93,19 +91,14 @@ def _check_replaceable(root: Path, name: str) -> None:
 
 def synthesize(out_root: str | Path, num_scenes: int, seed: int, *, name: str = "synth", num_keyframes: int = 40,
                image_scale: float = 0.125, val_fraction: float = 0.2, jpeg_quality: int = 90,
-               themes: tuple[str, ...] = (), recovery: int = 0, progress: bool = False) -> Path:
+               themes: tuple[str, ...] = (), progress: bool = False) -> Path:
   """Writes a synthetic nuScenes-format world of ``num_scenes`` scenes (``num_keyframes`` keyframes each) to
   ``out_root`` atomically and returns ``out_root``.
 
   ``themes`` (cycled over the scenes) forces each scene's theme, e.g. ("light/turns_red", "lead"); empty = random.
-  ``recovery`` > 0 adds up to that many recovery samples per train scene (recovery.py): each is an extra train
-  scene ``synth-recovery-IIIIKK`` of 11 keyframes around keyframe KK of scene IIII with the ego moved off the
-  expert's line; only its keyframe KK has cameras (the others carry the LIDAR_TOP poses of its past and future, and
-  `mvlad data prepare` counts them under missing_camera_channel). 0 writes exactly the world of earlier versions.
   """
-  if num_scenes < 1 or num_keyframes < 2 or recovery < 0:
-    raise ConfigError(f"synth needs scenes >= 1, keyframes >= 2 and recovery >= 0 "
-                      f"(got {num_scenes}, {num_keyframes}, {recovery})")
+  if num_scenes < 1 or num_keyframes < 2:
+    raise ConfigError(f"synth needs scenes >= 1 and keyframes >= 2 (got {num_scenes}, {num_keyframes})")
   if not 0.0 < image_scale <= 1.0 or not 0.0 <= val_fraction < 1.0:
     raise ConfigError(f"synth: image_scale must be in (0, 1] and val_fraction in [0, 1) "
                       f"(got {image_scale}, {val_fraction})")
@@ -137,13 +130,6 @@ def synthesize(out_root: str | Path, num_scenes: int, seed: int, *, name: str = 
       split = "val" if names[i] in val_names else "train"
       _write_scene(tmp, tables, text[split], facts, scene, i, names[i], seed, cameras, offset, map_token,
                    jpeg_quality)
-      if recovery and split == "train":  # never in val: the held-out scenes stay the expert's log
-        for j, clip in enumerate(recovery_clips(scene, recovery, np.random.default_rng([seed, i, 11]))):
-          clip_name = f"synth-recovery-{i:04d}{clip.keyframe:02d}"
-          splits["train"].append(clip_name)
-          _write_scene(tmp, tables, text["train"], facts, scene, i, clip_name, seed, cameras, offset, map_token,
-                       jpeg_quality, clip=(j, clip))
-    splits["train"].sort()
     (tmp / "maps").mkdir()
     (tmp / "maps" / f"{map_token}.png").write_bytes(T.map_png([q[..., :2] + offset for q in road_quads],
                                                               tuple(hi - lo)))
@@ -172,46 +158,37 @@ def _near_path_road(scene: Scene) -> np.ndarray:
 
 
 def _write_scene(tmp: Path, tables, text, facts, scene: Scene, index: int, name: str, seed: int, cameras, offset,
-                 map_token: str, jpeg_quality: int, clip: tuple[int, Clip] | None = None) -> None:
-  """Writes one scene's rows and files; with ``clip`` = (j, Clip), the scene's j-th recovery clip instead: its own
-  scene, samples, poses and annotations (tokens under ("recovery", j)), sharing the scene's log and calibration."""
-  prefix = () if clip is None else ("recovery", clip[0])
-  tok = lambda *parts: T.make_token(seed, *prefix, *parts)  # noqa: E731
-  log_token, scene_token = T.make_token(seed, "log", index), tok("scene", index)
-  logfile = f"synth-{seed}-{index:04d}" + ("" if clip is None else f"-recovery{clip[1].keyframe:02d}")
+                 map_token: str, jpeg_quality: int) -> None:
+  """Writes one scene's rows and files."""
+  tok = lambda *parts: T.make_token(seed, *parts)  # noqa: E731
+  log_token, scene_token = tok("log", index), tok("scene", index)
+  logfile = f"synth-{seed}-{index:04d}"
   calibration = T.calibrated_sensor_rows(seed, index, cameras)
-  if clip is None:
-    tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": "synth-ego",
-                          "date_captured": "2026-01-01", "location": "synth-town"})
-    tables["calibrated_sensor"] += list(calibration.values())
+  tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": "synth-ego",
+                        "date_captured": "2026-01-01", "location": "synth-town"})
+  tables["calibrated_sensor"] += list(calibration.values())
   channels = [c.channel for c in cameras] + ["LIDAR_TOP"]
   ground = ground_quads(scene)
-  keyframes = range(scene.steps // KEYFRAME_STEPS + 1) if clip is None else clip[1].keyframes
   samples, chains = [], {channel: [] for channel in channels}
   annotations: dict[int, list[dict]] = {}
-  category_token = {short: T.make_token(seed, "category", full) for short, full in T.CATEGORY_NAMES.items()}
-  rng = np.random.default_rng([seed, index, 7] + ([] if clip is None else [clip[1].keyframe]))
+  category_token = {short: tok("category", full) for short, full in T.CATEGORY_NAMES.items()}
+  rng = np.random.default_rng([seed, index, 7])
   nux, qa = text
-  base = BASE_TIMESTAMP + (index * 100_000_000 if clip is None else
-                          RECOVERY_TIME + index * 10 ** 9 + clip[1].keyframe * 5_000_000)
-  for row, k in enumerate(keyframes):
+  for k in range(scene.steps // KEYFRAME_STEPS + 1):
     step = k * KEYFRAME_STEPS
-    timestamp = base + k * 500_000
+    timestamp = BASE_TIMESTAMP + index * 100_000_000 + k * 500_000
     sample_token = tok("sample", index, k)
     samples.append({"token": sample_token, "timestamp": timestamp, "scene_token": scene_token})
-    poses, at = (scene.ego, step) if clip is None else (clip[1], row)  # a clip holds its poses per keyframe
-    ego_xy, ego_yaw = poses.xy[at], float(poses.yaw[at])
-    rendered = clip is None or k == clip[1].keyframe  # a clip's other keyframes hold only its poses (LIDAR_TOP)
-    if rendered:
-      cuboids = prepare_cuboids(scene_cuboids(scene, step))
-      for camera in cameras:
-        filename = f"samples/{camera.channel}/{logfile}__{camera.channel}__{timestamp}.jpg"
-        path = tmp / filename
-        path.parent.mkdir(parents=True, exist_ok=True)
-        render(camera, ego_xy, ego_yaw, ground, cuboids).save(path, format="JPEG", quality=jpeg_quality)
-        chains[camera.channel].append(_sample_data(tables, tok, index, k, camera.channel, sample_token, timestamp,
-                                                   calibration, ego_xy + offset, ego_yaw, filename, "jpg",
-                                                   camera.width, camera.height))
+    ego_xy, ego_yaw = scene.ego.xy[step], float(scene.ego.yaw[step])
+    cuboids = prepare_cuboids(scene_cuboids(scene, step))
+    for camera in cameras:
+      filename = f"samples/{camera.channel}/{logfile}__{camera.channel}__{timestamp}.jpg"
+      path = tmp / filename
+      path.parent.mkdir(parents=True, exist_ok=True)
+      render(camera, ego_xy, ego_yaw, ground, cuboids).save(path, format="JPEG", quality=jpeg_quality)
+      chains[camera.channel].append(_sample_data(tables, tok, index, k, camera.channel, sample_token, timestamp,
+                                                 calibration, ego_xy + offset, ego_yaw, filename, "jpg",
+                                                 camera.width, camera.height))
     boxes, seen = [], []
     for t_index, track in enumerate(scene.tracks):
       distance = float(np.linalg.norm(track.xy[step] - ego_xy))
@@ -225,7 +202,7 @@ def _write_scene(tmp: Path, tables, text, facts, scene: Scene, index: int, name:
       annotations.setdefault(t_index, []).append({
           "token": tok("sample_annotation", index, t_index, k), "sample_token": sample_token,
           "instance_token": tok("instance", index, t_index), "visibility_token": T.visibility_token(distance),
-          "attribute_tokens": [T.make_token(seed, "attribute", f"{group}.{status}")],
+          "attribute_tokens": [tok("attribute", f"{group}.{status}")],
           "translation": centre.tolist(), "size": [w, l, h], "rotation": T.yaw_quaternion(float(track.yaw[step])),
           "num_lidar_pts": count, "num_radar_pts": 0})
       boxes.append((centre - np.array([*offset, 0.0]), float(track.yaw[step]), track.size, count))
@@ -236,11 +213,10 @@ def _write_scene(tmp: Path, tables, text, facts, scene: Scene, index: int, name:
     (tmp / filename).write_bytes(T.lidar_file(rng, boxes, ego_xy, ego_yaw))
     chains["LIDAR_TOP"].append(_sample_data(tables, tok, index, k, "LIDAR_TOP", sample_token, timestamp, calibration,
                                             ego_xy + offset, ego_yaw, filename, "pcd", 0, 0))
-    if rendered:
-      narration, reasoning = narration_and_reasoning(scene, step)
-      nux[sample_token] = {"narration": narration, "reasoning": reasoning}
-      for question in questions(seen, rng):
-        qa.append({**question, "sample_token": sample_token})
+    narration, reasoning = narration_and_reasoning(scene, step)
+    nux[sample_token] = {"narration": narration, "reasoning": reasoning}
+    for question in questions(seen, rng):
+      qa.append({**question, "sample_token": sample_token})
   T.link(samples)
   tables["sample"] += samples
   for chain in chains.values():
@@ -255,15 +231,7 @@ def _write_scene(tmp: Path, tables, text, facts, scene: Scene, index: int, name:
                                "last_annotation_token": rows[-1]["token"]})
   tables["scene"].append({"token": scene_token, "log_token": log_token, "nbr_samples": len(samples),
                           "first_sample_token": samples[0]["token"], "last_sample_token": samples[-1]["token"],
-                          "name": name, "description": f"{scene.theme}: {scene.variant}" + (
-                              "" if clip is None else " (recovery)")})
-  if clip is not None:
-    c = clip[1]
-    facts.setdefault("recovery", []).append({
-        "name": name, "token": scene_token, "source": f"synth-{index:04d}", "keyframe": c.keyframe,
-        "sample_token": tok("sample", index, c.keyframe), "offset": c.offset, "heading": c.heading,
-        "return_time": c.return_time})
-    return
+                          "name": name, "description": f"{scene.theme}: {scene.variant}"})
   events = scene_events(scene)
   for event in events:
     event["object_position"] = [event["object_position"][0] + float(offset[0]),
@@ -292,16 +260,13 @@ def add_arguments_synth(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--val-fraction", type=float, default=0.2, help="share of scenes in the val split")
   parser.add_argument("--themes", default="", help="comma-separated themes cycled over the scenes (default random): "
                       "light[/turns_red|red_then_green|green], lead, pedestrian, curve, turn[/left|right], lane_change")
-  parser.add_argument("--recovery", type=int, default=0, help="recovery samples per train scene: the ego moved off "
-                      "the expert's line, its future steering back (default 0: none)")
 
 
 def main_synth(args: argparse.Namespace) -> int:
   start = time.perf_counter()
   root = synthesize(args.out, args.scenes, args.seed, name=args.name, num_keyframes=args.keyframes,
                     image_scale=args.image_scale, val_fraction=args.val_fraction,
-                    themes=tuple(t.strip() for t in args.themes.split(",") if t.strip()), recovery=args.recovery,
-                    progress=True)
+                    themes=tuple(t.strip() for t in args.themes.split(",") if t.strip()), progress=True)
   splits = json.loads((root / f"v1.0-{args.name}" / "splits.json").read_text())
   print(f"wrote {root}/v1.0-{args.name}: {args.scenes} scenes x {args.keyframes} keyframes "
         f"({len(splits['train'])} train / {len(splits['val'])} val) in {time.perf_counter() - start:.1f} s")

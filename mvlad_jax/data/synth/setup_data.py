@@ -2,9 +2,9 @@
 an in-process tokenizer and the action codebook, all in one cache folder.
 
 Cache folder: data.synth_cache_dir, else $MVLAD_CACHE, else ~/.cache/mvlad_jax; inside it
-``synth-<version>-<scenes>scenes-seed<seed>-gen<generator version>[-recovery<N>]/`` (N = data.synth_recovery, when
-set) holds world/ (nuScenes format + Nu-X + QA), prepared/ (train and val), tokenizer/ and CODEBOOK.npz. Each piece is built only when absent (each write is atomic; a lock file serialises
-concurrent callers), so the second call is instant. Used by `mvlad train` and the demo.
+``synth-<version>-<scenes>scenes-seed<seed>-gen<generator version>/`` holds world/ (nuScenes format + Nu-X + QA),
+prepared/ (train and val), tokenizer/ and CODEBOOK.npz. Each piece is built only when absent (each write is atomic;
+a lock file serialises concurrent callers), so the second call is instant. Used by `mvlad train` and the demo.
 """
 
 from __future__ import annotations
@@ -35,9 +35,8 @@ def cache_root(config: Config) -> Path:
 def synth_folder(config: Config) -> Path:
   """The cache folder of a config's world: named by version, scene count, seed and the generator's version."""
   d = config.data
-  recovery = f"-recovery{d.synth_recovery}" if d.synth_recovery else ""  # none: the folder of before the option
   return cache_root(config) / (f"synth-{d.version.removeprefix('v1.0-')}-{d.synth_scenes}scenes-seed{d.synth_seed}"
-                               f"-gen{GENERATOR_VERSION}{recovery}")
+                               f"-gen{GENERATOR_VERSION}")
 
 
 @contextlib.contextmanager
@@ -94,8 +93,7 @@ def ensure_data(config: Config, *, quiet: bool = False) -> Config:
     if not (world / version).is_dir():
       _say(f"dataset missing: synthesising a {data.synth_scenes}-scene world into {world} (cached for next time)",
            quiet)
-      synthesize(world, data.synth_scenes, data.synth_seed, name=version.removeprefix("v1.0-"),
-                 recovery=data.synth_recovery, progress=not quiet)
+      synthesize(world, data.synth_scenes, data.synth_seed, name=version.removeprefix("v1.0-"), progress=not quiet)
     for split in SPLITS:
       if not (prepared / f"{split}.store").is_dir():
         from mvlad_jax.data.prepare import extract_options, prepare
