@@ -275,3 +275,23 @@ def test_cli_synth_and_bad_input(tmp_path, capsys):
   assert cli_main(["data", "synth", "--out", str(tmp_path / "x"), "--scenes", "0"]) == 2
   assert cli_main(["data", "synth", "--out", str(tmp_path / "x"), "--scenes", "1", "--themes", "rain"]) == 2
   assert "unknown synth theme 'rain'" in capsys.readouterr().err
+
+
+# sha256 of every file but the JPEGs (their bytes depend on the Pillow build) of synthesize(ROOT, 3, 5, **PINNED),
+# computed with the generator of main at 03e37b2. A change to the generator that changes this must bump
+# GENERATOR_VERSION (caches are keyed on it) and the digest together.
+PINNED = dict(num_keyframes=14, image_scale=0.05, val_fraction=0.34, themes=("curve", "lane_change", "curve"))
+PINNED_DIGEST = "f3128174ef82c78c8fa92a03458bf674c00aaf19e01d64520108648da53ae21a"
+
+
+def test_the_world_of_a_seed_is_pinned(tmp_path):
+  import hashlib
+
+  from mvlad_jax.data.synth import GENERATOR_VERSION
+  root = synthesize(tmp_path / "world", 3, 5, **PINNED)
+  h = hashlib.sha256()
+  for path in sorted(root.rglob("*")):
+    if path.is_file() and path.suffix != ".jpg":
+      h.update(str(path.relative_to(root)).encode())
+      h.update(path.read_bytes())
+  assert (GENERATOR_VERSION, h.hexdigest()) == (1, PINNED_DIGEST)
