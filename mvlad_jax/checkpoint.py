@@ -18,15 +18,16 @@ import json
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-import jax
 import numpy as np
-from flax import nnx
 
 from mvlad_jax.config import Config, read_config_json, save_config
-from mvlad_jax.convert.safetensors_io import DTYPES, TensorInfo, Writer, group_by_size, read_header, read_tensor
+from mvlad_jax.convert import safetensors_io
+from mvlad_jax.convert.safetensors_io import (NUMPY_NAMES, TensorInfo, Writer, cast, dtype_name, group_by_size,
+                                              read_header, read_tensor)
 from mvlad_jax.errors import CheckpointError, ConfigError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
-from mvlad_jax.tree_paths import nest
+
+# jax and flax are imported where they are used: `mvlad convert` reads and writes checkpoints without them.
 
 CONFIG_FILE = "config.json"
 META_FILE = "checkpoint.json"
@@ -77,8 +78,7 @@ class StateWriter(Writer):
                      {"format": "mvlad"})
 
   def write(self, path: str, value: np.ndarray, layer: int | None = None) -> None:
-    dtype = self.where[path][3]
-    super().write(path, np.ascontiguousarray(value).astype(dtype, copy=False), layer, layer=True)
+    super().write(path, cast(np.ascontiguousarray(value), self.where[path][3]), layer, layer=True)
 
   def copy(self, path: str, source: TensorInfo, layer: int | None = None) -> None:
     super().copy(path, source, layer, layer=True)
@@ -90,6 +90,8 @@ class StateWriter(Writer):
 
 def write_state(directory: Path, tree: dict[str, Any], part_bytes: int | None = None) -> None:
   """Writes a nested dict of arrays (numpy or jax, fully addressable) at ``directory`` (must not exist), in parts."""
+  import jax
+
   leaves = [("/".join(map(str, keys)), leaf) for keys, leaf in _leaves(tree)]
   specs = [(path, tuple(np.shape(leaf)), np.dtype(leaf.dtype)) for path, leaf in leaves]
   with StateWriter(directory, specs, part_bytes) as writer:
@@ -116,21 +118,21 @@ def open_state(directory: Path) -> dict[str, TensorInfo]:
   return stored
 
 
-def stored_shapes(stored: dict[str, TensorInfo]) -> dict[str, jax.ShapeDtypeStruct]:
-  """Shape and dtype of every stored array (for ``check_tree_matches``); an unknown dtype is refused by name."""
-  out = {}
+def stored_shapes(stored: dict[str, TensorInfo]) -> dict[str, TensorInfo]:
+  """``stored`` (shape and dtype of every array, for ``check_tree_matches``) once no dtype is unknown."""
   for path, info in stored.items():
-    if info.dtype not in DTYPES:
+    if info.dtype not in NUMPY_NAMES:
       raise CheckpointError(f"{info.file}: parameter {path!r} has unsupported dtype {info.dtype}")
-    out[path] = jax.ShapeDtypeStruct(info.shape, DTYPES[info.dtype])
-  return out
+  return stored
 
 
 def _read_into_sharding(info: TensorInfo, target: jax.ShapeDtypeStruct) -> jax.Array:
   """One stored array as a jax.Array in ``target.sharding``; each device reads only its slice when sharded."""
+  import jax
+
   if target.sharding is None or target.sharding.is_fully_replicated or not info.shape:
     return jax.device_put(read_tensor(info), target.sharding)
-  mapped = np.memmap(info.file, DTYPES[info.dtype], "r", offset=info.begin, shape=info.shape)
+  mapped = np.memmap(info.file, safetensors_io.DTYPES[info.dtype], "r", offset=info.begin, shape=info.shape)
   try:
     return jax.make_array_from_callback(info.shape, target.sharding, lambda index: np.array(mapped[index]))
   finally:
@@ -140,6 +142,8 @@ def _read_into_sharding(info: TensorInfo, target: jax.ShapeDtypeStruct) -> jax.A
 def restore_state(directory: Path, target: dict[str, Any]) -> dict[str, Any]:
   """Restores ``write_state``'s arrays into ``target`` (nested dict of ShapeDtypeStruct with shardings), one array
   at a time; a missing, unexpected or differently shaped parameter is a CheckpointError naming it."""
+  from mvlad_jax.tree_paths import nest
+
   directory = Path(directory).absolute()
   wanted = {"/".join(map(str, keys)): (keys, leaf) for keys, leaf in _leaves(target)}
   stored = open_state(directory)
@@ -170,6 +174,8 @@ def write_checkpoint_folder(path: str | Path, config: Config, tree: dict[str, An
 
 def save_checkpoint(path: str | Path, config: Config, model: nnx.Module, kind: str = "llada") -> None:
   """Saves ``model``'s parameters (all nnx.Param, LoRA included) with ``config``."""
+  from flax import nnx
+
   write_checkpoint_folder(path, config, nnx.to_pure_dict(nnx.state(model, nnx.Param)), kind)
 
 
@@ -198,6 +204,8 @@ def read_meta(path: Path) -> tuple[Config, str]:
 
 def abstract_model(config: Config, kind: str = "llada") -> nnx.Module:
   """The model for ``config`` with ShapeDtypeStruct leaves (no memory allocated)."""
+  from flax import nnx
+
   return nnx.eval_shape(lambda: BUILDERS[kind](config, nnx.Rngs(0)))
 
 
@@ -209,6 +217,9 @@ def load_checkpoint(path: str | Path, *, mesh: jax.sharding.Mesh | None = None,
   ``config.mesh.logical_axis_rules``; otherwise onto the first device. ``config`` overrides the stored one (it must
   describe the same parameters, e.g. other dtypes of computation or remat policy).
   """
+  import jax
+  from flax import nnx
+
   from mvlad_jax import sharding
 
   path = Path(path)
@@ -254,5 +265,6 @@ def check_tree_matches(stored: dict[str, Any], wanted: dict[str, Any], where: st
     if have_shape != tuple(want.shape):
       raise CheckpointError(f"{where}: parameter {key!r} has shape {have_shape}, expected {tuple(want.shape)}")
     have_dtype = getattr(have, "dtype", None)
-    if have_dtype is not None and np.dtype(have_dtype) != np.dtype(want.dtype):
-      raise CheckpointError(f"{where}: parameter {key!r} has dtype {np.dtype(have_dtype)}, expected {want.dtype}")
+    if have_dtype is not None and dtype_name(have_dtype) != dtype_name(want.dtype):
+      raise CheckpointError(f"{where}: parameter {key!r} has dtype {NUMPY_NAMES[dtype_name(have_dtype)]}, "
+                            f"expected {want.dtype}")

@@ -45,9 +45,6 @@ def main(args: argparse.Namespace) -> int:
   # An export may go inside its training workdir (WORKDIR/export); a converted folder never inside its source.
   check_output(args.out, command, inputs=() if args.direction == "export" else (source,),
                roots=(source,) if args.direction == "export" else (), force=args.force)
-  if args.direction != "export":  # the disk reads the input ahead while the converter imports jax
-    from mvlad_jax.convert import readahead
-    readahead.start(readahead.convert_inputs(args.direction, source))
   code = args._run(args)
   mark_output(args.out, command)
   return code

@@ -33,9 +33,11 @@ from tqdm import tqdm
 
 from mvlad_jax import checkpoint
 from mvlad_jax.config import Config
-from mvlad_jax.convert.mapping import TRANSFORMS, Table, Transform
+from mvlad_jax.convert import safetensors_io
+from mvlad_jax.convert.mapping import TRANSFORMS, Table, Transform, llada_params
 from mvlad_jax.convert.pipeline import Job, Scratch, run_jobs
-from mvlad_jax.convert.safetensors_io import DTYPES, Spec, TensorInfo, Writer, group_by_size, read_header, read_tensor
+from mvlad_jax.convert.safetensors_io import (Spec, TensorInfo, Writer, as_values, bits, cast, dtype_name,
+                                              group_by_size, phase, read_header, read_tensor)
 from mvlad_jax.errors import CheckpointError
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
@@ -142,7 +144,10 @@ class Step:
 
 
 def abstract_params(config: Config, kind: str) -> dict[str, Any]:
-  """Our parameters for ``config`` and checkpoint ``kind``: "/"-joined path -> ShapeDtypeStruct-like variable."""
+  """Our parameters for ``config`` and checkpoint ``kind``: "/"-joined path -> ShapeDtypeStruct-like variable
+  (a "llada" model's from mapping.llada_params, without jax; the others' from the abstract model)."""
+  if kind == "llada":
+    return llada_params(config.model, config.lora)
   from flax import nnx
 
   model = checkpoint.abstract_model(config, kind)
@@ -200,41 +205,46 @@ def import_folder(job: ImportPlan, out: str | Path, where: str, progress: bool =
   unfilled = sorted(set(job.ours) - filled)
   if unfilled:
     raise CheckpointError(f"{where}: the {job.kind} layout does not provide parameter {unfilled[0]!r}")
-  specs = [(path, tuple(v.shape), np.dtype(v.dtype)) for path, v in job.ours.items()]
+  specs = [(path, tuple(v.shape), v.dtype) for path, v in job.ours.items()]
   scratch = Scratch(max([nbytes(job.tensors[s.key]) for s in job.steps], default=0))
   with checkpoint.checkpoint_folder(out, job.config, job.kind) as tmp:
     with checkpoint.StateWriter(tmp / checkpoint.STATE_DIR, specs) as writer, \
          tqdm(total=len(job.steps), desc="hf-to-jax", unit="tensor", disable=not progress) as bar:
-      run_jobs([import_job(step, job.tensors[step.key], np.dtype(job.ours[step.path].dtype), writer)
-                for step in job.steps], scratch, bar)
+      run_jobs([import_job(step, job.tensors[step.key], job.ours, writer) for step in job.steps], scratch, bar)
       for path, make in job.generated.items():
-        writer.write(path, make(tuple(job.ours[path].shape), np.dtype(job.ours[path].dtype)))
+        writer.write(path, make(tuple(job.ours[path].shape),
+                                safetensors_io.DTYPES[dtype_name(job.ours[path].dtype)]))
     if job.passthrough:
       copy_tensors(tmp / PASSTHROUGH_FILE, job.tensors, job.passthrough)
   return job.config
 
 
-def import_job(step: Step, info: TensorInfo, dtype: np.dtype, writer: checkpoint.StateWriter) -> Job:
-  """HF tensor ``info`` -> our parameter ``step.path`` (its layer) and, with ``step.extra``, the rows past ours."""
-  if step.transform.same_bytes and step.extra is None and DTYPES.get(info.dtype) == dtype:
-    return Job(copy=functools.partial(writer.copy, step.path, info, step.layer), source=info)
+def import_job(step: Step, info: TensorInfo, ours: dict[str, Any], writer: checkpoint.StateWriter) -> Job:
+  """HF tensor ``info`` -> our parameter ``step.path`` (its layer) and, with ``step.extra``, the rows past ours
+  (``ours``: our parameters' shapes and dtypes). Values move as their bits, cast only where the dtypes differ."""
+  if step.transform.same_bytes and step.extra is None and info.dtype == dtype_name(ours[step.path].dtype):
+    return Job(copy=functools.partial(writer.copy, step.path, info, step.layer))
   rows = step.transform.hf_shape(step.shape)[0] if step.extra else None
 
-  def main(value, buffer):
-    return step.transform.to_ours(value if rows is None else value[:rows], step.shape, buffer(step.shape, value.dtype))
+  def output(path, shape, part, layer=None):
+    want, at = dtype_name(ours[path].dtype), phase(writer.offset(path, layer))
 
-  outputs = [(main, functools.partial(writer.write, step.path, layer=step.layer))]
+    def transform(value, buffer):
+      out = step.transform.to_ours(value[part], shape, buffer(shape, value.dtype, at))
+      return cast(out, want, info.dtype)
+
+    return transform, functools.partial(writer.write, path, layer=layer)
+
+  outputs = [output(step.path, step.shape, slice(rows), step.layer)]
   if step.extra:
-    outputs.append((lambda value, buffer: step.transform.to_ours(value[rows:], step.extra_shape,
-                                                                 buffer(step.extra_shape, value.dtype)),
-                    functools.partial(writer.write, step.extra)))
-  return Job(read=lambda buffer: read_tensor(info, buffer(info.shape, DTYPES[info.dtype])), outputs=outputs,
-             source=info)
+    outputs.append(output(step.extra, step.extra_shape, slice(rows, None)))
+  return Job(read=lambda buffer: read_tensor(info, buffer(info.shape, bits(info.dtype), phase(info.begin))),
+             outputs=outputs)
 
 
 def copy_tensors(path: Path, tensors: dict[str, TensorInfo], renames: dict[str, str]) -> None:
   """Copies tensors byte for byte (renamed ``renames[key]``), file to file, into one safetensors file at ``path``."""
-  specs = [(renames[k], tensors[k].shape, DTYPES[tensors[k].dtype]) for k in renames]
+  specs = [(renames[k], tensors[k].shape, tensors[k].dtype) for k in renames]
   with Writer([(path, specs)]) as writer:
     for key, new in renames.items():
       writer.copy(new, tensors[key])
@@ -275,8 +285,8 @@ class Source:
     rank = a.shape[-1]
     delta = a.reshape(-1, rank) @ b.reshape(rank, -1)
     delta *= self.config.lora.alpha / rank
-    delta += value.reshape(delta.shape)  # fp32: kernel + scale * (a @ b), in place
-    return delta.reshape(value.shape).astype(value.dtype)
+    delta += as_values(value, info.dtype).reshape(delta.shape)  # fp32: kernel + scale * (a @ b), in place
+    return cast(delta.reshape(value.shape), info.dtype)
 
 
 def open_checkpoint(checkpoint_dir: str | Path, kind: str) -> Source:
@@ -308,7 +318,7 @@ def export_folder(out: str | Path, specs: list[Spec], fill: Callable[[Writer], N
         fill(writer)
       atomic_write_json(tmp / "config.json", hf_config)
       if len(groups) > 1:
-        total = sum(math.prod(s[1]) * np.dtype(s[2]).itemsize for s in specs)
+        total = sum(math.prod(s[1]) * bits(dtype_name(s[2])).itemsize for s in specs)
         weight_map = {spec[0]: name for name, group in zip(names, groups) for spec in group}
         atomic_write_json(tmp / INDEX_FILE, {"metadata": {"total_size": total},
                                              "weight_map": dict(sorted(weight_map.items()))})
@@ -319,10 +329,10 @@ def export_folder(out: str | Path, specs: list[Spec], fill: Callable[[Writer], N
 def export_checkpoint(source: Source, out: str | Path, steps: list[Step], hf_config: dict, dtype: str,
                       max_shard_bytes: int = DEFAULT_SHARD_BYTES, progress: bool = True) -> None:
   """Writes ``steps`` from ``source`` (every tensor cast to ``dtype``) and the carried tensors as a HF folder."""
-  dtype = np.dtype(dtype)
+  dtype = dtype_name(dtype)
   kept = source.kept
   specs = [(step.key, step.hf_shape, dtype) for step in steps]
-  specs += [(key, info.shape, DTYPES[info.dtype]) for key, info in sorted(kept.items())]
+  specs += [(key, info.shape, info.dtype) for key, info in sorted(kept.items())]
   scratch = Scratch(max([nbytes(source.info(s.path, s.layer)) for s in steps] +
                          [nbytes(source.info(s.extra)) for s in steps if s.extra] + [0]))
   unused = sorted(set(source.stored) - {s.path for s in steps} - {s.extra for s in steps if s.extra}
@@ -332,14 +342,14 @@ def export_checkpoint(source: Source, out: str | Path, steps: list[Step], hf_con
 
   def fill(writer: Writer) -> None:
     jobs = [job for step in steps for job in export_jobs(source, step, dtype, writer)]
-    jobs += [Job(copy=functools.partial(writer.copy, key, kept[key]), source=kept[key]) for key in sorted(kept)]
+    jobs += [Job(copy=functools.partial(writer.copy, key, kept[key])) for key in sorted(kept)]
     with tqdm(total=len(jobs), desc="jax-to-hf", unit="tensor", disable=not progress) as bar:
       run_jobs(jobs, scratch, bar)
 
   export_folder(out, specs, fill, hf_config, max_shard_bytes)
 
 
-def export_jobs(source: Source, step: Step, dtype: np.dtype, writer: Writer) -> list[Job]:
+def export_jobs(source: Source, step: Step, dtype: str, writer: Writer) -> list[Job]:
   """Our parameter ``step.path`` (its layer; LoRA merged) -> HF tensor ``step.key``, and the extra rows after it."""
   pieces = [(step.path, step.layer, step.shape, None if step.extra is None else 0)]
   if step.extra:
@@ -347,16 +357,16 @@ def export_jobs(source: Source, step: Step, dtype: np.dtype, writer: Writer) -> 
   jobs = []
   for path, layer, shape, row in pieces:
     info = source.info(path, layer)
-    if step.transform.same_bytes and source.lora(path) is None and DTYPES.get(info.dtype) == dtype:
-      jobs.append(Job(copy=functools.partial(writer.copy, step.key, info, row), source=info))
+    if step.transform.same_bytes and source.lora(path) is None and info.dtype == dtype:
+      jobs.append(Job(copy=functools.partial(writer.copy, step.key, info, row)))
       continue
     hf_shape = tuple(step.transform.hf_shape(shape))
 
     def read(buffer, path=path, layer=layer, info=info):
-      return source.read(path, layer, buffer(info.shape, DTYPES[info.dtype]))
+      return source.read(path, layer, buffer(info.shape, bits(info.dtype), phase(info.begin)))
 
-    def to_hf(value, buffer, shape=shape, hf_shape=hf_shape):
-      return step.transform.to_hf(value, shape, buffer(hf_shape, value.dtype)).astype(dtype, copy=False)
+    def to_hf(value, buffer, shape=shape, hf_shape=hf_shape, at=phase(writer.offset(step.key, row)), info=info):
+      return cast(step.transform.to_hf(value, shape, buffer(hf_shape, value.dtype, at)), dtype, info.dtype)
 
-    jobs.append(Job(read=read, outputs=[(to_hf, functools.partial(writer.write, step.key, row=row))], source=info))
+    jobs.append(Job(read=read, outputs=[(to_hf, functools.partial(writer.write, step.key, row=row))]))
   return jobs

@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Iterator
+from typing import Callable, Iterator, NamedTuple
 
 import numpy as np
 
@@ -193,6 +193,34 @@ LAYOUTS: dict[str, tuple[Table, ...]] = {"llada": (LLADA_BACKBONE,), "llama": (L
 
 # Our parameters that hold extra (action) rows HF stores appended to another tensor's rows (HF axis 0).
 EXTRA_ROWS = {"text_embed": "extra_embed", "lm_head": "extra_head"}
+
+
+class Param(NamedTuple):
+  shape: tuple[int, ...]
+  dtype: str  # numpy's name, e.g. "bfloat16"
+
+
+def llada_params(model, lora) -> dict[str, Param]:
+  """Every parameter of models.llada.LLaDA(model, lora) (a LLaDAConfig and a LoRAConfig), "/"-joined path -> Param,
+  as the model builds them (tests/convert/test_param_table.py checks it against nnx.eval_shape) but without jax:
+  `mvlad convert` of a "llada" checkpoint never imports it (~1 CPU second at start-up)."""
+  d, h, kv, m, n, base = (model.d_model, model.num_heads, model.num_kv_heads, model.mlp_hidden_size,
+                          model.num_layers, model.param_dtype)
+  hd = d // h
+  out = {"text_embed": Param((model.vocab_size, d), base), "final_norm/scale": Param((d,), base),
+         "lm_head": Param((d, model.vocab_size), base), "layers/attn_norm/scale": Param((n, d), base),
+         "layers/ff_norm/scale": Param((n, d), base)}
+  if model.extra_vocab_size:  # the action rows train in fp32
+    out["extra_embed"] = Param((model.extra_vocab_size, d), "float32")
+    out["extra_head"] = Param((d, model.extra_vocab_size), "float32")
+  for name, ins, outs in (("q_proj", (d,), (h, hd)), ("k_proj", (d,), (kv, hd)), ("v_proj", (d,), (kv, hd)),
+                          ("attn_out", (h, hd), (d,)), ("ff_proj", (d,), (m,)), ("up_proj", (d,), (m,)),
+                          ("ff_out", (m,), (d,))):
+    out[f"layers/{name}/kernel"] = Param((n, *ins, *outs), base)
+    if lora.enabled and name in lora.targets:
+      out[f"layers/{name}/lora_a"] = Param((n, *ins, lora.rank), lora.dtype)
+      out[f"layers/{name}/lora_b"] = Param((n, lora.rank, *outs), lora.dtype)
+  return dict(sorted(out.items()))
 
 
 def detect_layout(keys: set[str]) -> str | None:

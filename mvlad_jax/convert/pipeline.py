@@ -1,5 +1,6 @@
 """The conversion's inner loop: tensor jobs run over two reused scratch arrays, with reads, transforms and writes
-overlapping on two threads while the working set stays two tensors (used by mvlad_jax.convert.engine).
+overlapping on two threads while the working set stays two tensors (used by mvlad_jax.convert.engine). Each array
+is placed at the ``phase`` its file position asks for, so that safetensors_io moves it with O_DIRECT.
 
 A ``Job`` moves one tensor: ``read`` it into a scratch array, then for each output ``transform`` it (into the other
 array, or as a view of the input) and ``write`` the result where it belongs; or ``copy`` it file to file. The
@@ -12,14 +13,11 @@ import dataclasses
 import functools
 import math
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
-from mvlad_jax.convert import readahead
-from mvlad_jax.convert.safetensors_io import TensorInfo
-
-READ_AHEAD_BYTES = 256 * 1024 ** 2  # the page cache is asked for the next tensors' bytes up to this many ahead
+from mvlad_jax.convert.safetensors_io import ALIGN
 
 
 class Scratch:
@@ -27,20 +25,22 @@ class Scratch:
   tensor, and the working set stays two tensors."""
 
   def __init__(self, nbytes: int):
-    self.buffers = [np.empty(nbytes, np.uint8), np.empty(nbytes, np.uint8)]
+    self.buffers = [np.empty(nbytes + ALIGN, np.uint8), np.empty(nbytes + ALIGN, np.uint8)]
 
-  def array(self, slot: int, shape: tuple[int, ...], dtype) -> np.ndarray:
+  def array(self, slot: int, shape: tuple[int, ...], dtype, phase: int = 0) -> np.ndarray:
+    """A ``shape`` array in slot ``slot``, starting ``phase`` bytes into a 4 KiB page."""
     nbytes = math.prod(shape) * np.dtype(dtype).itemsize
-    if self.buffers[slot].nbytes < nbytes:  # not planned for: a fresh array
+    start = (phase - self.buffers[slot].ctypes.data) % ALIGN
+    if self.buffers[slot].nbytes < start + nbytes:  # not planned for: a fresh array
       return np.empty(shape, dtype)
-    return self.buffers[slot][:nbytes].view(dtype).reshape(shape)
+    return self.buffers[slot][start:start + nbytes].view(dtype).reshape(shape)
 
   def slot_of(self, value: np.ndarray) -> int | None:
     """The slot whose memory ``value`` lives in, or None (a fresh array)."""
     return next((i for i, b in enumerate(self.buffers) if b.nbytes and np.may_share_memory(value, b)), None)
 
 
-Buffer = Callable[[tuple[int, ...], Any], np.ndarray]  # (shape, dtype) -> a scratch array to fill
+Buffer = Callable[..., np.ndarray]  # (shape, dtype, phase=0) -> a scratch array to fill
 
 
 @dataclasses.dataclass
@@ -52,7 +52,6 @@ class Job:
   outputs: list[tuple[Callable[[np.ndarray, Buffer], np.ndarray], Callable[[np.ndarray], None]]] = \
       dataclasses.field(default_factory=list)
   copy: Callable[[], None] | None = None
-  source: TensorInfo | None = None  # the bytes it reads, to read ahead
 
 
 def run_jobs(jobs: list[Job], scratch: Scratch, bar) -> None:
@@ -60,11 +59,6 @@ def run_jobs(jobs: list[Job], scratch: Scratch, bar) -> None:
   written while tensor i+1 is read into the other array (large transposes are split over two threads themselves,
   mapping.transpose), so reading, transforming and writing overlap on two cores with the same working set: two
   tensors. File-to-file copies hold no array and run beside the next read."""
-  ahead, window = 0, 0  # jobs[:ahead] were read ahead (readahead.advise); the bytes of those not yet run
-
-  def size(job: Job) -> int:
-    return job.source.end - job.source.begin if job.source else 0
-
   with ThreadPoolExecutor(1, thread_name_prefix="mvlad-write") as writes:
     pending: list = []  # [(future, the slot its result lives in or None)], at most one
 
@@ -72,13 +66,7 @@ def run_jobs(jobs: list[Job], scratch: Scratch, bar) -> None:
       if pending and (slot == -1 or pending[0][1] == slot):
         pending.pop()[0].result()
 
-    for i, job in enumerate(jobs):
-      while ahead < len(jobs) and (ahead <= i or window + size(jobs[ahead]) <= READ_AHEAD_BYTES):
-        if jobs[ahead].source is not None:
-          readahead.advise(jobs[ahead].source.file, jobs[ahead].source.begin, size(jobs[ahead]))
-        window += size(jobs[ahead])
-        ahead += 1
-      window -= size(job)
+    for job in jobs:
       if job.copy is not None:
         settle()
         pending.append((writes.submit(job.copy), None))

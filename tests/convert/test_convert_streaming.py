@@ -2,7 +2,8 @@
 
 A ~300 MB bf16 LLaDA folder whose largest tensor is 40 MiB (the embedding; our stacked ff_proj is 56 MiB) is
 converted both ways in one child process, after a tiny folder went through the same code paths (imports, tracing);
-each direction's peak RSS (VmHWM, reset through /proc/self/clear_refs) is compared with the RSS it started from.
+each direction's peak RSS (VmHWM, reset through /proc/self/clear_refs) is compared with the RSS it started from,
+and the child must not have imported jax, flax or ml_dtypes.
 Loading everything, as the converter did before, would add ~300 MB.
 """
 
@@ -76,6 +77,7 @@ for name, args in (("hf-to-jax", ("--hf-dir", big, "--out", f"{work}/big-ck")),
   before = kib("VmRSS")
   run(name, *args)
   print("growth", name, (kib("VmHWM") - before) / 1024)
+print("imported", *[m for m in ("jax", "flax", "ml_dtypes") if m in sys.modules])
 """
 
 
@@ -91,6 +93,8 @@ def test_peak_rss_is_bounded_by_the_largest_tensor(tmp_path):
   assert done.returncode == 0, done.stderr[-2000:]
   growth = {line.split()[1]: float(line.split()[2]) for line in done.stdout.splitlines() if line.startswith("growth")}
   assert sorted(growth) == ["hf-to-jax", "jax-to-hf"], done.stdout
+  # A "llada" conversion needs neither jax nor ml_dtypes (their imports were most of its start-up).
+  assert "imported\n" in done.stdout, done.stdout
   for direction, mib in growth.items():  # each direction's peak above the RSS it started from
     assert mib <= 2 * largest / MIB + SLACK_MIB, (direction, growth)
   # What was bounded is the real conversion: the round trip is exact (two of the tensors checked).
