@@ -112,10 +112,11 @@ def main() -> None:
     if "codebook" in jobs:
       sys.path.insert(0, str(REPO / "benchmarks"))
       import numpy as np
-      from bench_kmeans import benchmark_points
+      from bench_kmeans import benchmark_points, inertia
 
       data = tmp / "points.npy"
-      np.save(data, benchmark_points(args.points))
+      points = benchmark_points(args.points)
+      np.save(data, points)
       cold_and_warm("codebook", lambda tag: mvlad_cmd(
           "codebook", "build", "--waypoints", str(data), "--num-codes", "256", "--seed", "0", "--max-iter", "20",
           "--tol", "0", "--out", str(tmp / f"codebook-{tag}.npz")), cache, stats, results)
@@ -128,6 +129,10 @@ def main() -> None:
       results["codebook"]["sklearn_process_s"] = round(sk, 2)
       for tag in ("cold", "warm"):
         results["codebook"][f"speedup_vs_sklearn_{tag}"] = round(sk / results["codebook"][tag]["wall_s"], 2)
+      # The same clustering quality: final inertia of the warm run's codebook against sklearn's (float64 numpy).
+      ours_inertia, sk_inertia = (inertia(points, np.load(tmp / name)["centroids"])
+                                  for name in ("codebook-warm.npz", "sk.npz"))
+      results["codebook"]["inertia_vs_sklearn"] = round(ours_inertia / sk_inertia, 5)
       print("codebook", json.dumps(results["codebook"]), flush=True)
     world = [f"--config.data.synth_cache_dir={tmp / 'world'}", "--config.data.synth_scenes=4"]
     train_args = lambda workdir: ["train", "--config", "configs/tiny.py", "--workdir", str(workdir),  # noqa: E731

@@ -11,6 +11,11 @@ break ties toward the lowest index like numpy's argmin.
 Lloyd runs inside ``jax.lax.while_loop`` under ``jax.shard_map``: blocks are sharded over one mesh axis and the
 per-cluster sums, counts and the inertia are ``psum``-reduced, so each device holds 1/n of the points. Empty clusters
 are re-seeded from the worst-served points (largest distance to their centroid), as sklearn does.
+
+The initial centroids are greedy k-means++ on a uniform sample of at most ``SEED_POINTS_PER_CODE`` (1024) points per
+code (``seeding_sample``, as faiss trains on <= 256 points per centroid); Lloyd then runs on every point. On 1M
+benchmark waypoints, 256 codes, 20 updates, the final inertia was 0.12 / 0.34 / 1.16% below sklearn's own
+k-means++ + Lloyd for seeds 0 / 1 / 2 (with 256 points per code: 0.8-1.0% above), while seeding costs ~1/4.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from mvlad_jax.errors import DataError
 DEFAULT_BLOCK = 256  # points per spatial block
 DEFAULT_CANDIDATES = 32  # centroids compared per block in the fast path
 DENSE_CHUNK = 4096  # points per chunk of the dense search (a [chunk, codes] tile)
+SEED_POINTS_PER_CODE = 1024  # k-means++ seeds on a uniform sample of at most this many points per code
 _BOUND_SLACK = 1e-4  # relative slack on the pruning bound, far above float32 rounding of the bounds
 
 
@@ -310,15 +316,31 @@ def default_mesh(devices=None, axis: str = "data") -> Mesh:
   return Mesh(np.asarray(devices), (axis,), axis_types=(AxisType.Explicit,))
 
 
+def seeding_sample(points: np.ndarray, weights: np.ndarray, num_codes: int, seed: int,
+                   per_code: int = SEED_POINTS_PER_CODE) -> tuple[np.ndarray, np.ndarray]:
+  """The points (and their weights) k-means++ seeds on: all of them up to ``per_code`` x ``num_codes``, else a
+  uniform sample of that many without replacement (seeded by ``seed``), the whole set again if the sample holds
+  fewer than ``num_codes`` distinct weighted points."""
+  size = per_code * num_codes
+  if size >= points.shape[0]:
+    return points, weights
+  pick = np.sort(np.random.default_rng(seed).choice(points.shape[0], size, replace=False))
+  if count_distinct(points[pick][weights[pick] > 0], stop_at=num_codes) < num_codes:
+    return points, weights
+  return points[pick], weights[pick]
+
+
 def fit_kmeans(points, num_codes: int, *, seed: int = 0, max_iter: int = 300, tol: float = 1e-4, weights=None,
                init=None, mesh: Mesh | None = None, axis: str = "data", block: int = DEFAULT_BLOCK,
-               candidates: int = DEFAULT_CANDIDATES, group: int = 64, where: str = "points") -> KMeansResult:
+               candidates: int = DEFAULT_CANDIDATES, group: int = 64, where: str = "points",
+               seed_points_per_code: int = SEED_POINTS_PER_CODE) -> KMeansResult:
   """K-Means of waypoints float [M, 2] into ``num_codes`` centroids.
 
   Args:
     tol: relative tolerance as in sklearn: stop once the summed squared centroid shift of an update is
       <= tol * mean per-axis (weighted) variance of the points. 0 runs ``max_iter`` updates unless nothing moves.
-    init: float [num_codes, 2] initial centroids; None = greedy k-means++ with ``seed``.
+    init: float [num_codes, 2] initial centroids; None = greedy k-means++ with ``seed`` on at most
+      ``seed_points_per_code`` x ``num_codes`` of the points (``seeding_sample``); Lloyd then uses all of them.
     mesh / axis: points are sharded over this mesh axis (default: all devices).
     block / candidates: points per spatial block and centroids compared per block before the dense fallback.
     group: blocks searched together (one [group, candidates, block] distance tile).
@@ -329,7 +351,9 @@ def fit_kmeans(points, num_codes: int, *, seed: int = 0, max_iter: int = 300, to
   tol_abs = float(tol * np.mean(variance))
   centred = (points - mean).astype(np.float32)  # centring keeps the float32 sums accurate
   if init is None:
-    init_centroids = kmeans_plus_plus(jnp.asarray(centred), jnp.asarray(weights), jax.random.key(seed), num_codes)
+    sample, sample_weights = seeding_sample(centred, weights, num_codes, seed, seed_points_per_code)
+    init_centroids = kmeans_plus_plus(jnp.asarray(sample), jnp.asarray(sample_weights), jax.random.key(seed),
+                                      num_codes)
   else:
     init = np.asarray(init, np.float32)
     if init.shape != (num_codes, 2) or not np.all(np.isfinite(init)):

@@ -97,6 +97,17 @@ def test_kmeans_plus_plus_is_deterministic_per_seed_and_picks_distinct_data_poin
   assert _inertia(points, a) < 0.7 * _inertia(points, uniform)
 
 
+def test_seeding_on_a_sample_is_as_good_as_sklearn_seeding_on_all_points():
+  # 60k points, 32 codes: k-means++ sees a uniform sample of 1024 x 32 = 32768 points (seeding_sample), Lloyd all
+  # of them. Final inertia after 20 updates, mean over 4 seeds, against sklearn's own k-means++ on every point.
+  points = _waypoint_cloud(60_000, 3)
+  sample, _ = kmeans.seeding_sample(points, np.ones(len(points), np.float32), 32, seed=0)
+  assert sample.shape == (32768, 2) and len(np.unique(sample, axis=0)) == 32768
+  ours = [fit_kmeans(points, 32, seed=s, max_iter=20, tol=0.0).inertia for s in range(4)]
+  ref = [KMeans(32, n_init=1, max_iter=20, tol=0.0, random_state=s).fit(points).inertia_ for s in range(4)]
+  assert np.mean(ours) <= np.mean(ref) * 1.005, (ours, ref)
+
+
 def test_empty_clusters_are_reseeded_from_the_worst_served_points():
   points = _waypoint_cloud(2000, 8)
   init = np.concatenate([points[:4], np.full((12, 2), 1e4, np.float32) + np.arange(12)[:, None]])  # 12 far away
