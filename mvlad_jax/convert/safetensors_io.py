@@ -4,13 +4,11 @@ Layout: an unsigned little-endian 64-bit header length N, N bytes of JSON ({key:
 [begin, end]}, "__metadata__": {...}}), then the raw little-endian data, offsets relative to its start.
 Reading uses positioned reads (os.preadv) into an array the caller may reuse, not a memory map, so the pages of
 tensors already copied out do not stay resident in this process and no fresh pages are faulted in per tensor.
-Data is moved as its bits (``bits``: bfloat16 as uint16), so the converter never imports ml_dtypes (0.6 CPU seconds
-at start-up); ``DTYPES``, the numpy dtypes that compute with the values, imports it on first use.
-Large transfers (reads and writes) move their 4 KiB-aligned middle with O_DIRECT, between the array and the disk,
-when the array's address has the same offset within a 4 KiB page as the file position (``phase``; the converter's
-scratch arrays are placed so): on this machine's virtual disk that costs ~0.1 kernel CPU seconds per 2 GB instead
-of 1-3 through the page cache, and the data is on the disk when the write returns. The unaligned ends, small
-tensors, other arrays and file systems without O_DIRECT go through the page cache.
+Data moves as its bits (``bits``: bfloat16 as uint16), so the converter never imports ml_dtypes (0.6 CPU s);
+``DTYPES`` (numpy dtypes to compute with) imports it on first use. A transfer of >= 1 MiB moves its 4 KiB-aligned
+middle with O_DIRECT when the array starts at its file position's offset within a page (``phase``; the converter's
+scratch arrays are placed so): ~0.1 kernel CPU s per 2 GB here instead of 1-3 through the page cache. The rest,
+and file systems without O_DIRECT, go through the page cache.
 A header is checked (its length against the file and a 100 MiB cap, every byte range against its shape and the file
 size) before anything is allocated for it.
 """
