@@ -22,11 +22,11 @@ import numpy as np
 from tqdm import tqdm
 
 import mvlad_jax.data.synth.tables as T
-from mvlad_jax.data.synth.cameras import rig
+from mvlad_jax.data.synth.cameras import global_to_ego, rig
 from mvlad_jax.data.synth.drive import KEYFRAME_STEPS
 from mvlad_jax.data.synth.recovery import Clip, recovery_clips
-from mvlad_jax.data.synth.render import ground_quads, prepare_cuboids, render, scene_cuboids
-from mvlad_jax.data.synth.road import LEFT_EDGE, RIGHT_EDGE
+from mvlad_jax.data.synth.render import ground_quads, prepare_cuboids, render, scene_cuboids, strip_quads
+from mvlad_jax.data.synth.road import LEFT_EDGE, RIGHT_EDGE, Strip
 from mvlad_jax.data.synth.text import ANSWERS, SeenObject, narration_and_reasoning, questions
 from mvlad_jax.data.synth.world import Scene, build_scene
 from mvlad_jax.errors import ConfigError, DataError
@@ -51,6 +51,10 @@ def scene_events(scene: Scene) -> list[dict]:
     idx = np.flatnonzero(mask & (times >= start - 1e-9))
     return float(times[idx[0]]) if len(idx) else None
 
+  def add(kind, cause_time, reaction_time, position):
+    events.append({"kind": kind, "cause_time": float(cause_time), "reaction_time": reaction_time,
+                   "object_position": position})
+
   reason = np.array(ego.reason)
   for junction in scene.intersections:
     for t_from, state in junction.signal or ():
@@ -61,32 +65,23 @@ def scene_events(scene: Scene) -> list[dict]:
       else:
         released = np.concatenate([[False], (reason[:-1] == "red_light") & (reason[1:] != "red_light")])
         reaction = first(released, t_from)
-      events.append({"kind": f"light_{state}", "cause_time": float(t_from), "reaction_time": reaction,
-                     "object_position": list(junction.signal_position)})
-  for track in scene.tracks:
+      add(f"light_{state}", t_from, reaction, list(junction.signal_position))
+  for track in scene.tracks:  # np.argmax of a mask: its first True step (0 if none)
+    top = lambda i: [*track.xy[i].tolist(), 0.5 * track.size[2]]  # noqa: E731
     if track.role == "lead" and track.braking.any():
-      i = int(np.flatnonzero(track.braking)[0])
-      reaction = first(ego.accel < ego.accel[i] - 0.3, times[i])
-      events.append({"kind": "lead_brake", "cause_time": float(times[i]), "reaction_time": reaction,
-                     "object_position": [*track.xy[i].tolist(), 0.5 * track.size[2]]})
+      i = int(np.argmax(track.braking))
+      add("lead_brake", times[i], first(ego.accel < ego.accel[i] - 0.3, times[i]), top(i))
     elif track.role == "crossing_pedestrian":
-      i = int(np.flatnonzero(track.speed > 0)[0]) if (track.speed > 0).any() else 0
-      events.append({"kind": "pedestrian_crossing", "cause_time": float(times[i]),
-                     "reaction_time": first(reason == "pedestrian", times[i]),
-                     "object_position": [*track.xy[i].tolist(), 0.5 * track.size[2]]})
+      i = int(np.argmax(track.speed > 0))
+      add("pedestrian_crossing", times[i], first(reason == "pedestrian", times[i]), top(i))
     elif track.role == "blocker":
-      ahead = track.route_s[0] - ego.route_s
-      i = int(np.flatnonzero(ahead < 100.0)[0]) if (ahead < 100.0).any() else 0
-      events.append({"kind": "blocked_lane", "cause_time": float(times[i]), "reaction_time": ego.lane_change_start,
-                     "object_position": [*track.xy[i].tolist(), 0.5 * track.size[2]]})
+      i = int(np.argmax(track.route_s[0] - ego.route_s < 100.0))
+      add("blocked_lane", times[i], ego.lane_change_start, top(i))
   for start, _, _ in scene.zones:
     ahead = start - (ego.route_s + 3.6)
-    if not (ahead < 80.0).any():
-      continue
-    i = int(np.flatnonzero(ahead < 80.0)[0])  # the gate is in view from 80 m
-    events.append({"kind": "slow_zone", "cause_time": float(times[i]),
-                   "reaction_time": first(reason == "zone", times[i]),
-                   "object_position": [*scene.route.point(start).tolist(), 0.0]})
+    if (ahead < 80.0).any():
+      i = int(np.argmax(ahead < 80.0))  # the gate is in view from 80 m
+      add("slow_zone", times[i], first(reason == "zone", times[i]), [*scene.route.point(start).tolist(), 0.0])
   return events
 
 
@@ -167,19 +162,12 @@ def synthesize(out_root: str | Path, num_scenes: int, seed: int, *, name: str = 
 
 
 def _near_path_road(scene: Scene) -> np.ndarray:
-  """Road quads [n, 4, 2] of the route stretch the ego drives plus the view range (local coordinates)."""
-  s = scene.ego.route_s
-  lo, hi = max(0.0, s.min() - 40.0), min(scene.route.length, s.max() + 80.0)
-  grid = np.arange(lo, hi + 1e-6, 4.0)
-  right = scene.route.point(grid, np.full_like(grid, RIGHT_EDGE))
-  left = scene.route.point(grid, np.full_like(grid, LEFT_EDGE))
-  quads = [np.stack([right[:-1], right[1:], left[1:], left[:-1]], axis=1)]
+  """Road quads [n, 4, 2] of the route stretch the ego drives plus the view range, and of each junction's crossing
+  road and box (local coordinates)."""
+  s, edges = scene.ego.route_s, (RIGHT_EDGE, LEFT_EDGE)
+  quads = [strip_quads(Strip(scene.route, (0.0, scene.route.length)), s.min() - 40.0, s.max() + 80.0, 4.0, edges)]
   for junction in scene.intersections:
-    line = junction.crossing.line
-    g = np.arange(0.0, line.length + 1e-6, 4.0)
-    r, l_ = line.point(g, np.full_like(g, RIGHT_EDGE)), line.point(g, np.full_like(g, LEFT_EDGE))
-    quads.append(np.stack([r[:-1], r[1:], l_[1:], l_[:-1]], axis=1))
-    quads.append(junction.box.corners()[None])
+    quads += [strip_quads(junction.crossing, *junction.crossing.s_range, 4.0, edges), junction.box.corners()[None]]
   return np.concatenate(quads)
 
 
@@ -211,10 +199,8 @@ def _write_scene(tmp: Path, tables, text, facts, scene: Scene, index: int, name:
     timestamp = base + k * 500_000
     sample_token = tok("sample", index, k)
     samples.append({"token": sample_token, "timestamp": timestamp, "scene_token": scene_token})
-    if clip is None:
-      ego_xy, ego_yaw = scene.ego.xy[step], float(scene.ego.yaw[step])
-    else:
-      ego_xy, ego_yaw = clip[1].xy[row], float(clip[1].yaw[row])
+    poses, at = (scene.ego, step) if clip is None else (clip[1], row)  # a clip holds its poses per keyframe
+    ego_xy, ego_yaw = poses.xy[at], float(poses.yaw[at])
     rendered = clip is None or k == clip[1].keyframe  # a clip's other keyframes hold only its poses (LIDAR_TOP)
     if rendered:
       cuboids = prepare_cuboids(scene_cuboids(scene, step))
@@ -243,9 +229,8 @@ def _write_scene(tmp: Path, tables, text, facts, scene: Scene, index: int, name:
           "translation": centre.tolist(), "size": [w, l, h], "rotation": T.yaw_quaternion(float(track.yaw[step])),
           "num_lidar_pts": count, "num_radar_pts": 0})
       boxes.append((centre - np.array([*offset, 0.0]), float(track.yaw[step]), track.size, count))
-      rel = track.xy[step] - ego_xy
-      c, s = np.cos(ego_yaw), np.sin(ego_yaw)
-      seen.append(SeenObject(track.kind, status, (float(c * rel[0] + s * rel[1]), float(-s * rel[0] + c * rel[1]))))
+      x, y, _ = global_to_ego(np.array([*track.xy[step], 0.0]), ego_xy, ego_yaw)
+      seen.append(SeenObject(track.kind, status, (float(x), float(y))))
     filename = f"samples/LIDAR_TOP/{logfile}__LIDAR_TOP__{timestamp}.pcd.bin"
     (tmp / filename).parent.mkdir(parents=True, exist_ok=True)
     (tmp / filename).write_bytes(T.lidar_file(rng, boxes, ego_xy, ego_yaw))
