@@ -25,7 +25,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from mvlad_jax.evaluate.planning import HORIZONS_S, STEPS_PER_SECOND
+from mvlad_jax.evaluate.planning import NUM_FUTURE_STEPS, horizon_means
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,18 +117,12 @@ def collision_metrics(predicted: Sequence[np.ndarray], ground_truth: Sequence[np
     collision_at_{1,2,3}s, collision_at_avg, collision_cumulative_{1,2,3}s, collision_cumulative_avg, and
     gt_collision_rate (the fraction of GT steps that collide, excluded from the rates); None with no sample.
   """
-  keys = [f"collision_at_{s}s" for s in HORIZONS_S] + ["collision_at_avg"]
-  keys += [f"collision_cumulative_{s}s" for s in HORIZONS_S] + ["collision_cumulative_avg", "gt_collision_rate"]
   if len(predicted) == 0:
-    return {key: None for key in keys}
+    return {**horizon_means(np.zeros((0, NUM_FUTURE_STEPS)), "collision"), "gt_collision_rate": None}
   rows, gt_rows = [], []
   for prediction, target, boxes in zip(predicted, ground_truth, agent_boxes, strict=True):
     gt_collided = trajectory_collisions(target, boxes, initial_heading, config)
     rows.append(trajectory_collisions(prediction, boxes, initial_heading, config) & ~gt_collided)
     gt_rows.append(gt_collided)
   collided = np.stack(rows).astype(np.float64)  # [n, T]
-  at = [float(collided[:, s * STEPS_PER_SECOND - 1].mean()) for s in HORIZONS_S]
-  cumulative = [float(collided[:, :s * STEPS_PER_SECOND].mean()) for s in HORIZONS_S]
-  values = at + [float(np.mean(at))] + cumulative + [float(np.mean(cumulative))]
-  values.append(float(np.stack(gt_rows).mean()))
-  return dict(zip(keys, values))
+  return {**horizon_means(collided, "collision"), "gt_collision_rate": float(np.stack(gt_rows).mean())}

@@ -25,10 +25,24 @@ HORIZONS_S = (1, 2, 3)
 STEPS_PER_SECOND = 2
 NUM_FUTURE_STEPS = 6
 
-METRIC_KEYS = (
-    "l2_at_1s", "l2_at_2s", "l2_at_3s", "l2_at_avg",
-    "l2_cumulative_1s", "l2_cumulative_2s", "l2_cumulative_3s", "l2_cumulative_avg",
-)
+
+def horizon_keys(prefix: str) -> list[str]:
+  """{prefix}_at_{1,2,3}s, {prefix}_at_avg, {prefix}_cumulative_{1,2,3}s, {prefix}_cumulative_avg."""
+  return ([f"{prefix}_at_{s}s" for s in HORIZONS_S] + [f"{prefix}_at_avg"]
+          + [f"{prefix}_cumulative_{s}s" for s in HORIZONS_S] + [f"{prefix}_cumulative_avg"])
+
+
+METRIC_KEYS = tuple(horizon_keys("l2"))
+
+
+def horizon_means(per_step: np.ndarray, prefix: str) -> dict[str, Optional[float]]:
+  """The horizon_keys(prefix) figures of per-sample, per-step values float [n, T >= 6] (0.5 s steps): the mean at the
+  step at t seconds, the mean over the steps up to t seconds, and the mean of each over 1, 2 and 3 s; None when n = 0."""
+  if len(per_step) == 0:
+    return dict.fromkeys(horizon_keys(prefix))
+  at = [float(per_step[:, s * STEPS_PER_SECOND - 1].mean()) for s in HORIZONS_S]
+  cumulative = [float(per_step[:, :s * STEPS_PER_SECOND].mean()) for s in HORIZONS_S]
+  return dict(zip(horizon_keys(prefix), at + [float(np.mean(at))] + cumulative + [float(np.mean(cumulative))]))
 
 
 def l2_errors(predicted: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -45,20 +59,7 @@ def l2_metrics(errors: np.ndarray) -> dict[str, Optional[float]]:
   errors = np.asarray(errors, np.float64)
   if errors.ndim != 2 or errors.shape[1] < STEPS_PER_SECOND * max(HORIZONS_S):
     raise ValueError(f"l2_metrics wants errors [n, >=6], got {errors.shape}")
-  out: dict[str, Optional[float]] = {}
-  if errors.shape[0] == 0:
-    return {key: None for key in METRIC_KEYS}
-  at, cumulative = [], []
-  for seconds in HORIZONS_S:
-    steps = seconds * STEPS_PER_SECOND
-    at.append(float(errors[:, steps - 1].mean()))
-    cumulative.append(float(errors[:, :steps].mean()))
-    out[f"l2_at_{seconds}s"] = at[-1]
-  out["l2_at_avg"] = float(np.mean(at))
-  for seconds, value in zip(HORIZONS_S, cumulative):
-    out[f"l2_cumulative_{seconds}s"] = value
-  out["l2_cumulative_avg"] = float(np.mean(cumulative))
-  return out
+  return horizon_means(errors, "l2")
 
 
 def score(predictions: Mapping[str, Optional[np.ndarray]],
