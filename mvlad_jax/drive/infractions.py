@@ -35,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from mvlad_jax.data.synth import EGO_FRONT, EGO_SIZE, SIM_DT, road
+from mvlad_jax.evaluate.collision import box_corners
 
 PENALTIES = {"collision_pedestrian": 0.50, "collision_vehicle": 0.60, "red_light": 0.70, "crosswalk": 0.80,
              "speeding": 0.80, "off_road": 0.65}
@@ -52,17 +53,6 @@ def ego_boxes(xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
   centre = xy + EGO_CENTRE_AHEAD * np.stack([np.cos(yaw), np.sin(yaw)], -1)
   return np.concatenate([centre, np.full((len(yaw), 1), EGO_SIZE[1]), np.full((len(yaw), 1), EGO_SIZE[0]),
                          yaw[:, None]], axis=-1)
-
-
-def box_corners(boxes: np.ndarray) -> np.ndarray:
-  """(x, y, length, width, heading) [..., 5] -> corners [..., 4, 2] (counter-clockwise)."""
-  boxes = np.asarray(boxes, np.float64)
-  c, s = np.cos(boxes[..., 4]), np.sin(boxes[..., 4])
-  signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64) * 0.5
-  lx = signs[:, 0] * boxes[..., 2, None]  # [..., 4]
-  ly = signs[:, 1] * boxes[..., 3, None]
-  return np.stack([boxes[..., 0, None] + c[..., None] * lx - s[..., None] * ly,
-                   boxes[..., 1, None] + s[..., None] * lx + c[..., None] * ly], axis=-1)
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -47,12 +47,15 @@ def box_contains(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
   return (np.abs(along) <= boxes[:, 2] / 2) & (np.abs(across) <= boxes[:, 3] / 2)
 
 
-def box_corners(box: np.ndarray) -> np.ndarray:
-  """The 4 corners of one box (x, y, length, width, heading) -> float [4, 2], counter-clockwise."""
-  x, y, length, width, heading = box
-  local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64) * [length / 2, width / 2]
-  rotation = np.array([[np.cos(heading), -np.sin(heading)], [np.sin(heading), np.cos(heading)]])
-  return local @ rotation.T + [x, y]
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+  """(x, y, length, width, heading) [..., 5] -> corners [..., 4, 2] (counter-clockwise)."""
+  boxes = np.asarray(boxes, np.float64)
+  c, s = np.cos(boxes[..., 4]), np.sin(boxes[..., 4])
+  signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64) * 0.5
+  lx = signs[:, 0] * boxes[..., 2, None]  # [..., 4]
+  ly = signs[:, 1] * boxes[..., 3, None]
+  return np.stack([boxes[..., 0, None] + c[..., None] * lx - s[..., None] * ly,
+                   boxes[..., 1, None] + s[..., None] * lx + c[..., None] * ly], axis=-1)
 
 
 def cells_under_box(box: np.ndarray, config: CollisionConfig) -> np.ndarray:
