@@ -47,10 +47,15 @@ class EgoState:
                  yaw_rate: float = 0.0, past_valid: Optional[np.ndarray] = None) -> "EgoState":
     """From global planar poses (x, y, yaw): past_poses [P, 3] oldest first, pose [3] the current one."""
     past_poses, pose = np.asarray(past_poses, np.float64).reshape(-1, 3), np.asarray(pose, np.float64)
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    rel = past_poses[:, :2] - pose[:2]
-    local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], axis=-1)
+    local = to_ego_frame(past_poses[:, :2], pose[:2], pose[2])
     return cls(local, float(speed), float(acceleration), float(yaw_rate), past_valid)
+
+
+def to_ego_frame(points: np.ndarray, origin: np.ndarray, yaw) -> np.ndarray:
+  """Planar points [..., 2] in the frame of the pose (origin [..., 2], heading yaw): x forward, y left."""
+  rel = np.asarray(points) - origin
+  c, s = np.cos(yaw), np.sin(yaw)
+  return np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], axis=-1)
 
 
 @dataclasses.dataclass

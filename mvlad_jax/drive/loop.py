@@ -33,7 +33,7 @@ from mvlad_jax.data.nuscenes import command_of, pose_state
 from mvlad_jax.data.synth import KEYFRAME_STEPS, SIM_DT, yaw_quaternion
 from mvlad_jax.drive import infractions
 from mvlad_jax.drive.tracker import PLAN_DT, EgoKinematics, TrackerConfig, track
-from mvlad_jax.planner import EgoState
+from mvlad_jax.planner import EgoState, to_ego_frame
 
 COMMAND_HORIZON_STEPS = 6 * KEYFRAME_STEPS  # the log's command looks 3 s ahead (its last future waypoint)
 
@@ -90,10 +90,7 @@ def route_command(scene, step: int, ego_xy: np.ndarray, ego_yaw: float, ego_s: f
   ahead = min(step + COMMAND_HORIZON_STEPS, len(log.xy) - 1)
   advance = float(log.route_s[ahead] - log.route_s[step])
   _, lateral = scene.route.project(log.xy[ahead], float(log.route_s[ahead]), window=6.0)
-  target = scene.route.point(ego_s + advance, lateral)
-  c, s = np.cos(ego_yaw), np.sin(ego_yaw)
-  rel = target - ego_xy
-  local = np.array([[c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]]])
+  local = to_ego_frame(scene.route.point(ego_s + advance, lateral), ego_xy, ego_yaw)[None]
   return command_of(local, np.ones(1, np.int32)) if ahead > step else 2
 
 
@@ -125,9 +122,7 @@ def log_future_plans(scenes: list, num_waypoints: int) -> Callable[[Observation]
       want = step + KEYFRAME_STEPS * np.arange(1, num_waypoints + 1)
       last = len(log) - 1
       future = log[np.minimum(want, last)] + np.maximum(want - last, 0)[:, None] * (log[last] - log[last - 1])
-      rel = future - xy
-      c, s = np.cos(yaw), np.sin(yaw)
-      plans.append(np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1))
+      plans.append(to_ego_frame(future, xy, yaw))
     return np.stack(plans)
 
   return plan
@@ -196,9 +191,8 @@ def expert_drive(scene, keyframes: int) -> Drive:
   plans, commands = [], []
   for k in range(keyframes):
     step = k * KEYFRAME_STEPS
-    future = log.xy[np.minimum(step + KEYFRAME_STEPS * np.arange(1, 7), len(log.xy) - 1)] - log.xy[step]
-    c, s = np.cos(log.yaw[step]), np.sin(log.yaw[step])
-    plans.append(np.stack([c * future[:, 0] + s * future[:, 1], -s * future[:, 0] + c * future[:, 1]], -1))
+    future = log.xy[np.minimum(step + KEYFRAME_STEPS * np.arange(1, 7), len(log.xy) - 1)]
+    plans.append(to_ego_frame(future, log.xy[step], log.yaw[step]))
     commands.append(route_command(scene, step, log.xy[step], float(log.yaw[step]), float(log.route_s[step])))
   return Drive(xy=log.xy[:end + 1].copy(), yaw=log.yaw[:end + 1].copy(), speed=log.speed[:end + 1].copy(),
                plans=plans, commands=commands)

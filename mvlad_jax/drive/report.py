@@ -20,6 +20,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from mvlad_jax.drive import infractions
+from mvlad_jax.planner import to_ego_frame
 
 PLANNER_LABELS = {"model": "MVLAD (cameras)", "vision_blind": "vision-blind twin", "constant_velocity":
                   "constant velocity", "tracker_oracle": "tracker oracle (log future tracked)",
@@ -144,8 +145,7 @@ def bev_gif(path: Path, scene, renderer, drive, log, label: str, events: Sequenc
     c, s = np.cos(yaw), np.sin(yaw)
 
     def pixels(points: np.ndarray) -> list[tuple[float, float]]:
-      rel = np.asarray(points, np.float64).reshape(-1, 2) - xy
-      fwd, left = c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]
+      fwd, left = to_ego_frame(np.asarray(points, np.float64).reshape(-1, 2), xy, yaw).T
       return list(zip((size / 2 - left * scale).tolist(), (size * 0.7 - fwd * scale).tolist()))
 
     image = Image.new("RGB", (size, size), GRASS)

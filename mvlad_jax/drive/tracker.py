@@ -30,6 +30,7 @@ import numpy as np
 
 from mvlad_jax.data.synth import MAX_STEER, SIM_DT, STEER_RATE, WHEELBASE
 from mvlad_jax.errors import ConfigError
+from mvlad_jax.planner import to_ego_frame
 
 PLAN_DT = 0.5  # seconds between waypoints
 MIN_SEGMENT = 0.25  # m: shorter plan segments (a stop's jitter) give the path no heading of their own
@@ -153,14 +154,11 @@ def track(state: EgoKinematics, plan: np.ndarray, seconds: float, config: Tracke
     raise ValueError(f"plan must be [{len(state.xy)}, N, 2], got {plan.shape}")
   steps = int(round(seconds / SIM_DT))
   origin, origin_yaw = state.xy.copy(), state.yaw.copy()
-  c0, s0 = np.cos(origin_yaw), np.sin(origin_yaw)
   paths = [_PlanPath(row) for row in plan]
   current = state.copy()
   out = []
   for step in range(steps):
-    # The ego in the plan's frame.
-    rel = current.xy - origin
-    pos = np.stack([c0 * rel[:, 0] + s0 * rel[:, 1], -s0 * rel[:, 0] + c0 * rel[:, 1]], axis=-1)
+    pos = to_ego_frame(current.xy, origin, origin_yaw)  # the ego in the plan's frame
     heading = current.yaw - origin_yaw
     v = current.speed
     # The constant acceleration that reaches the plan's point ``preview_time`` from now (along the heading).
