@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import operator
 from pathlib import Path
 from typing import Any, Optional
 
@@ -17,9 +18,6 @@ from mvlad_jax.drive import loop, report
 from mvlad_jax.drive.tracker import TrackerConfig
 from mvlad_jax.drive.world import SceneRenderer, World, held_out_scenes, load_scene, open_world
 from mvlad_jax.errors import CheckpointError, ConfigError
-
-PLANNERS = ("model", "vision_blind", "constant_velocity", "tracker_oracle", "expert")
-
 
 @dataclasses.dataclass(frozen=True)
 class DriveSettings:
@@ -46,22 +44,18 @@ def check_checkpoint(path: str | Path, config, world: World, *, vision: bool) ->
   if not path.exists():
     raise CheckpointError(f"checkpoint not found: {path}")
   stored = stored_config(path)
-  for key, a, b in (("train.stage", stored.train.stage, config.train.stage),
-                    ("data.max_instruction_tokens", stored.data.max_instruction_tokens,
-                     config.data.max_instruction_tokens)):
-    if a != b:  # another token layout than the one the model was trained on
-      raise ConfigError(f"{path}: trained with {key}={a}, the config has {b}")
-  for key, a, b in (("action.mode", stored.action.mode, config.action.mode),
-                    ("action.num_codes", stored.action.num_codes, config.action.num_codes),
-                    ("data.ego_state", stored.data.ego_state, config.data.ego_state)):
-    if a != b:
-      raise ConfigError(f"{path}: trained with {key}={a}, the config has {b}")
+
+  def check(keys, same=operator.eq, differs="the config has"):
+    for key in keys:
+      was, now = (operator.attrgetter(key)(c) for c in (stored, config))
+      if not same(was, now):
+        raise ConfigError(f"{path}: trained with {key}={was}, {differs} {now}")
+
+  # Another token layout, or other meanings of the codes, than the model was trained on.
+  check(("train.stage", "data.max_instruction_tokens", "action.mode", "action.num_codes", "data.ego_state"))
   # Both planners decode with the config's codebook and tokenizer: a checkpoint trained with others (a twin from
   # another world) would read its tokens through the wrong codes, silently.
-  for key, a, b in (("action.codebook_path", stored.action.codebook_path, config.action.codebook_path),
-                    ("data.tokenizer_dir", stored.data.tokenizer_dir, config.data.tokenizer_dir)):
-    if not same_content(a, b):
-      raise ConfigError(f"{path}: trained with {key}={a}, which differs from the config's {b}")
+  check(("action.codebook_path", "data.tokenizer_dir"), same_content, "which differs from the config's")
   if stored.vision.enabled != vision:
     raise ConfigError(f"{path}: vision.enabled is {stored.vision.enabled}, expected {vision} for this planner")
   if not vision:
@@ -69,10 +63,7 @@ def check_checkpoint(path: str | Path, config, world: World, *, vision: bool) ->
   if tuple(stored.vision.cameras) != tuple(config.vision.cameras):
     raise ConfigError(f"{path}: trained on cameras {', '.join(stored.vision.cameras)}, the config names "
                       f"{', '.join(config.vision.cameras)}")
-  for key, a, b in (("vision.image_size", stored.vision.image_size, config.vision.image_size),
-                    ("data.image_size", stored.data.image_size, config.data.image_size)):
-    if a != b:
-      raise ConfigError(f"{path}: trained with {key}={a}, the config has {b}")
+  check(("vision.image_size", "data.image_size"))
   missing = [c for c in config.vision.cameras if c not in world.cameras]
   if missing:
     raise ConfigError(f"{path}: camera {missing[0]} is not in the world's rig ({', '.join(world.cameras)})")
@@ -102,9 +93,8 @@ def world_of(config) -> World:
 
 
 def prepare_drive(config, checkpoint: str | Path, blind_checkpoint: Optional[str | Path], settings: DriveSettings):
-  """Every check on the inputs; returns (world, scene names, keyframes to drive)."""
-  if settings.split:
-    config = dataclasses.replace(config, data=dataclasses.replace(config.data, eval_split=settings.split))
+  """Every check on the inputs (``config`` reads settings.split as its eval split); returns (world, scene names,
+  keyframes to drive)."""
   world = world_of(config)
   names = held_out_scenes(world, config.data.eval_split, list(settings.names), settings.scenes)
   check_checkpoint(checkpoint, config, world, vision=bool(config.vision.enabled and config.data.use_images))
@@ -143,10 +133,9 @@ def drive(config, checkpoint: str | Path, blind_checkpoint: Optional[str | Path]
     progress(f"{name}: driving {len(names)} scenes x {keyframes * 0.5:g} s")
     planner = Planner.from_checkpoint(path, planner_config)
     timings = collections.defaultdict(list)
-    needs_images = planner.uses_images
     drives[name] = loop.run_closed_loop(scenes, renderers, loop.model_plans(planner, settings.seed, timings),
                                         keyframes=keyframes, past_steps=past_steps, tracker=settings.tracker,
-                                        needs_images=needs_images, timings=timings)
+                                        needs_images=planner.uses_images, timings=timings)
     timing[name] = dict(timings)
   timings = collections.defaultdict(list)
   num_waypoints = config.action.num_waypoints
