@@ -69,15 +69,11 @@ def _quaternion(yaw: float):
 def ego_state(poses_xy: np.ndarray, poses_yaw: np.ndarray, past_steps: int, log_xy=None, log_yaw=None) -> EgoState:
   """The EgoState at the last of the driven keyframe poses [k + 1, 2] / [k + 1] (see the module docstring)."""
   k = len(poses_xy) - 1
-  times = np.arange(k + 1) * PLAN_DT
-  if k == 0:  # the log's first pose: the log's own (forward-difference) state
-    poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in zip(log_xy, log_yaw)]
-    state, _ = pose_state(poses, np.arange(len(poses)) * PLAN_DT, 0)
-  else:
-    poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in zip(poses_xy, poses_yaw)]
-    state, _ = pose_state(poses, times, k)
-  first = k - past_steps
-  past_idx = np.arange(first, k)
+  # At the log's first pose (k = 0) the state is the log's own (forward differences over its poses).
+  source = zip(log_xy, log_yaw) if k == 0 else zip(poses_xy, poses_yaw)
+  poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in source]
+  state, _ = pose_state(poses, np.arange(len(poses)) * PLAN_DT, k)
+  past_idx = np.arange(k - past_steps, k)
   valid = (past_idx >= 0).astype(np.int32)
   past_poses = np.stack([np.append(poses_xy[max(j, 0)], poses_yaw[max(j, 0)]) for j in past_idx])
   ego = EgoState.from_poses(past_poses, np.append(poses_xy[k], poses_yaw[k]), *state, past_valid=valid)
@@ -97,16 +93,9 @@ def route_command(scene, step: int, ego_xy: np.ndarray, ego_yaw: float, ego_s: f
 def constant_velocity_plans(obs: Observation, num_waypoints: int) -> np.ndarray:
   """[b, N, 2]: the last driven step (the newest valid past waypoint to the origin) repeated; without a driven past
   the ego's speed straight ahead."""
-  plans = []
   k = np.arange(1, num_waypoints + 1, dtype=np.float64)[:, None]
-  for ego in obs.ego:
-    valid = np.asarray(ego.past_valid) > 0
-    if valid[-1]:
-      step = -np.asarray(ego.past_waypoints[-1], np.float64)
-    else:
-      step = np.array([ego.speed * PLAN_DT, 0.0])
-    plans.append(k * step)
-  return np.stack(plans)
+  return np.stack([k * (-np.asarray(ego.past_waypoints[-1], np.float64) if np.asarray(ego.past_valid)[-1] > 0
+                        else np.array([ego.speed * PLAN_DT, 0.0])) for ego in obs.ego])
 
 
 def log_future_plans(scenes: list, num_waypoints: int) -> Callable[[Observation], np.ndarray]:
