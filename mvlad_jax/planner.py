@@ -99,9 +99,6 @@ class Planner:
     self.codebook = load_codebook(config.action.codebook_path)
     self.builder = builder_from_config(config)
     self.decoder = BatchDecoder(config, model, mesh)
-    import jax
-    # Rows per batch must split over the batch axis's shards (as decoding.batch_spec counts them).
-    self.shards = int(np.prod([mesh.shape[a] for a in jax.tree.leaves(tuple(self.decoder.spec))], dtype=np.int64))
     self.uses_images = bool(config.vision.enabled and config.data.use_images)
     self.cameras = tuple(config.vision.cameras)
 
@@ -160,7 +157,7 @@ class Planner:
     if not samples:
       raise DataError("plan: no inputs")
     rows = list(samples)
-    rows += [rows[-1]] * (-len(rows) % self.shards)
+    rows += [rows[-1]] * (-len(rows) % self.decoder.shards)
     batch = {key: np.stack([np.asarray(row[key]) for row in rows]) for key in DECODE_KEYS if key in rows[0]}
     key = jax.random.key(seed) if rng is None else rng
     timed = self.decoder(batch, key, plan_only=not explain)

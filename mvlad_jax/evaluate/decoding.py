@@ -42,9 +42,10 @@ class TimedOutput:
   seconds: float  # wall clock from dispatch to the result on the host
 
 
-def batch_spec(config: Config, mesh: jax.sharding.Mesh) -> PartitionSpec:
-  """The leading-axis spec of a batch (logical "batch" by the config's rules); checks that it splits the batch across
-  processes, so that each process's own rows make up its part of the global batch."""
+def batch_spec(config: Config, mesh: jax.sharding.Mesh) -> tuple[PartitionSpec, int]:
+  """The leading-axis spec of a batch (logical "batch" by the config's rules) and its number of shards (rows per batch
+  must split over them); checks that it splits the batch across processes, so that each process's own rows make up
+  its part of the global batch."""
   spec = logical_to_spec(("batch",), config.mesh.logical_axis_rules)
   shards = int(np.prod([mesh.shape[a] for a in jax.tree.leaves(tuple(spec))], dtype=np.int64))
   if config.decode.batch_size % shards:
@@ -57,7 +58,7 @@ def batch_spec(config: Config, mesh: jax.sharding.Mesh) -> PartitionSpec:
     if len(mine) * jax.process_count() != shards:
       raise ConfigError(f"the batch axis {tuple(spec)} of the mesh {dict(mesh.shape)} does not split the batch "
                         f"evenly across the {jax.process_count()} processes (config.mesh.logical_axis_rules 'batch')")
-  return spec
+  return spec, shards
 
 
 def gather_rows(tree: Any) -> Any:
@@ -80,7 +81,7 @@ class BatchDecoder:
     self._decoders = {
         plan_only: make_decoder(build, dataclasses.replace(config.decode, plan_only=plan_only), layout)
         for plan_only in (False, True)}
-    self.spec = batch_spec(config, mesh)
+    self.spec, self.shards = batch_spec(config, mesh)
 
   def put(self, batch: Mapping[str, np.ndarray]) -> dict[str, jax.Array]:
     """The decoder's entries of this process's rows of a batch, as global arrays split over the batch axis."""
