@@ -63,14 +63,13 @@ class RunCheckpoints:
   def latest_step(self) -> int | None:
     return self.manager.latest_step()
 
-  def _seal(self) -> None:
+  def wait(self) -> None:
     """Waits for the save in flight, then records its files' sizes."""
+    step, self._unsealed = self._unsealed, None
     try:
       self.manager.wait_until_finished()
     except Exception as e:  # the background write failed (a full disk, a lost mount): say so in one line
-      step, self._unsealed = self._unsealed, None
       raise self._failed(step, e) from None
-    step, self._unsealed = self._unsealed, None
     folder = self.directory / str(step) if step is not None else None
     if self.primary and folder is not None and folder.is_dir():
       sizes = {str(p.relative_to(folder)): p.stat().st_size for p in sorted(folder.rglob("*")) if p.is_file()}
@@ -138,7 +137,7 @@ class RunCheckpoints:
 
   def save(self, step: int, state: Any, iterator_state: Any, config: Config) -> None:
     """Starts saving (async): returns once the arrays are copied off the devices."""
-    self._seal()  # orbax would wait for the previous save here anyway
+    self.wait()  # orbax would wait for the previous save here anyway
     self._unsealed = step
     try:
       self.manager.save(step, args=ocp.args.Composite(
@@ -153,9 +152,8 @@ class RunCheckpoints:
     cause = error
     while cause.__cause__ is not None or cause.__context__ is not None:  # the OSError under orbax's wrappers
       cause = cause.__cause__ or cause.__context__
-    try:
-      raise_if_disk_full(cause, self.directory / str(step))
-    except OSError as full:
+    full = disk_full_error(cause, self.directory / str(step))
+    if full is not None:
       return full
     first = (str(cause).splitlines() or [""])[0][:200]
     return CheckpointError(f"{self.directory}: saving checkpoint {step} failed ({type(cause).__name__}: {first}); "
@@ -174,12 +172,9 @@ class RunCheckpoints:
     config = from_dict(Config, restored["config"], str(self.directory / str(step) / "config"))
     return restored["state"], decode_iterator_state(restored["data"]), config
 
-  def wait(self) -> None:
-    self._seal()
-
   def close(self) -> None:
     try:
-      self._seal()
+      self.wait()
     finally:
       self.manager.close()
 
@@ -224,8 +219,8 @@ class WorkdirLock:
     self.release()
 
 
-def raise_if_disk_full(error: BaseException, where: Path) -> None:
-  """Orbax/tensorstore report a full disk (or RLIMIT_FSIZE) as ValueError text; make it the OSError it is."""
+def disk_full_error(error: BaseException, where: Path) -> OSError | None:
+  """Orbax/tensorstore report a full disk (or RLIMIT_FSIZE) as ValueError text: the OSError it is (None if not)."""
   import errno
   import re
 
@@ -233,5 +228,4 @@ def raise_if_disk_full(error: BaseException, where: Path) -> None:
   code = re.search(r"os_error_code='?(\d+)", text)
   number = int(code.group(1)) if code else (errno.ENOSPC if "No space left" in text else
                                             errno.EFBIG if "File too large" in text else None)
-  if number in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
-    raise OSError(number, os.strerror(number), str(where)) from None
+  return OSError(number, os.strerror(number), str(where)) if number in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT) else None
