@@ -31,7 +31,7 @@ from mvlad_jax.config import LLaDAConfig, LoRAConfig
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.attention import attention
 from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, dtype_of
-from mvlad_jax.models.lora import Projection, check_lora_config, merge_lora
+from mvlad_jax.models.lora import Projection, check_lora_config
 from mvlad_jax.sharding import sharding_context
 
 
@@ -229,10 +229,6 @@ class LLaDA(nnx.Module):
     if self.extra_head is not None:
       logits = jnp.concatenate([logits, self.action_logits(hidden)], axis=-1)
     return logits
-
-  def merge_lora(self) -> "LLaDA":
-    """Folds every LoRA adapter into its kernel (in place); returns self."""
-    return merge_lora(self)
 
 
 def count_params(model: nnx.Module, variable_type=nnx.Param) -> int:

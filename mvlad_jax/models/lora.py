@@ -98,25 +98,17 @@ class Projection(nnx.Module):
     self.compute_dtype = compute_dtype
     self.lora_scale = float(lora_alpha) / lora_rank if lora_rank else 0.0
     with sharding_context():
-      self._build(in_names, out_names, param_dtype, lora_rank, lora_dtype, init_std, rngs)
-
-  def _build(self, in_names, out_names, param_dtype, lora_rank, lora_dtype, init_std, rngs) -> None:
-    init = nnx.with_partitioning(nnx.initializers.normal(init_std), tuple(in_names) + tuple(out_names))
-    self.kernel = nnx.Param(init(rngs.params(), self.in_shape + self.out_shape, param_dtype))
-    if lora_rank:
-      fan_in = math.prod(self.in_shape)
-      bound = 1.0 / math.sqrt(fan_in)  # peft's kaiming-uniform bound for A
-
-      def a_uniform(key, shape, dtype):
-        return jax.random.uniform(key, shape, dtype, -bound, bound)
-
-      a_init = nnx.with_partitioning(a_uniform, tuple(in_names) + (rank_axis(in_names),))
-      b_init = nnx.with_partitioning(nnx.initializers.zeros, (rank_axis(out_names),) + tuple(out_names))
-      self.lora_a = LoRAParam(a_init(rngs.params(), self.in_shape + (lora_rank,), lora_dtype))
-      self.lora_b = LoRAParam(b_init(rngs.params(), (lora_rank,) + self.out_shape, lora_dtype))
-    else:
-      self.lora_a = None
-      self.lora_b = None
+      init = nnx.with_partitioning(nnx.initializers.normal(init_std), tuple(in_names) + tuple(out_names))
+      self.kernel = nnx.Param(init(rngs.params(), self.in_shape + self.out_shape, param_dtype))
+      if lora_rank:
+        bound = 1.0 / math.sqrt(math.prod(self.in_shape))  # peft's kaiming-uniform bound for A
+        a_uniform = lambda key, shape, dtype: jax.random.uniform(key, shape, dtype, -bound, bound)  # noqa: E731
+        a_init = nnx.with_partitioning(a_uniform, tuple(in_names) + (rank_axis(in_names),))
+        b_init = nnx.with_partitioning(nnx.initializers.zeros, (rank_axis(out_names),) + tuple(out_names))
+        self.lora_a = LoRAParam(a_init(rngs.params(), self.in_shape + (lora_rank,), lora_dtype))
+        self.lora_b = LoRAParam(b_init(rngs.params(), (lora_rank,) + self.out_shape, lora_dtype))
+      else:
+        self.lora_a = self.lora_b = None
 
   def __call__(self, x: jax.Array) -> jax.Array:
     """x [..., *in_shape] -> [..., *out_shape] in the compute dtype."""
@@ -139,8 +131,7 @@ class Projection(nnx.Module):
     b = self.lora_b[...].astype(jnp.float32).reshape(lead + (a.shape[-1], math.prod(self.out_shape)))
     delta = jnp.matmul(a, b).reshape(kernel.shape)
     self.kernel[...] = (kernel.astype(jnp.float32) + self.lora_scale * delta).astype(kernel.dtype)
-    self.lora_a = None
-    self.lora_b = None
+    self.lora_a = self.lora_b = None
 
 
 def merge_lora(model: nnx.Module) -> nnx.Module:

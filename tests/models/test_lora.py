@@ -12,7 +12,7 @@ from flax import nnx
 from mvlad_jax.config import LLaDAConfig, LoRAConfig
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.llada import LLaDA
-from mvlad_jax.models.lora import LoRAParam, Projection
+from mvlad_jax.models.lora import LoRAParam, Projection, merge_lora
 from mvlad_jax.train.optimizer import groups_filter as trainable_filter
 
 TINY = LLaDAConfig(vocab_size=64, d_model=32, num_layers=2, num_heads=4, num_kv_heads=4, mlp_hidden_size=48,
@@ -83,7 +83,7 @@ def test_merged_equals_unmerged_and_leaves_plain_weights():
   randomise_lora_b(model)
   before = np.asarray(model(IDS))
   assert model.layers.k_proj.lora_a is None and model.layers.q_proj.lora_a is not None
-  model.merge_lora()
+  merge_lora(model)
   assert not jax.tree.leaves(nnx.state(model, LoRAParam))
   np.testing.assert_allclose(np.asarray(model(IDS)), before, atol=1e-5)
 
