@@ -67,10 +67,7 @@ def to_declared(params: Any, declared: Any) -> Any:
 
 def with_shardings(abstract: Any, shardings: Any) -> Any:
   """``abstract`` with each ShapeDtypeStruct carrying its NamedSharding (a restore target for orbax)."""
-  leaves, treedef = jax.tree.flatten(abstract)
-  sharding_leaves = jax.tree.leaves(shardings)
-  return jax.tree.unflatten(treedef, [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s)
-                                      for x, s in zip(leaves, sharding_leaves, strict=True)])
+  return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shardings)
 
 
 def abstract_model(model_factory: Callable[[nnx.Rngs], nnx.Module], mesh: Mesh, rules) -> nnx.Module:
