@@ -80,17 +80,15 @@ def total_steps(config: Config, drive_keyframes: int | None) -> int:
 
 def _truncate_metrics(path: Path, last_step: int) -> None:
   """Keeps the complete metrics.jsonl lines with step <= last_step (a killed run may leave later or partial ones)."""
-  if not path.exists():
-    return
-  kept = []
-  for line in path.read_text().splitlines():
+  def kept(line: str) -> bool:
     try:
       record = json.loads(line)
     except json.JSONDecodeError:
-      continue
-    if isinstance(record, dict) and record.get("step", math.inf) <= last_step:
-      kept.append(line)
-  atomic_write_text(path, "".join(line + "\n" for line in kept))
+      return False
+    return isinstance(record, dict) and record.get("step", math.inf) <= last_step
+
+  if path.exists():
+    atomic_write_text(path, "".join(line + "\n" for line in path.read_text().splitlines() if kept(line)))
 
 
 class MetricsLog:
@@ -152,13 +150,13 @@ def _train(config: Config, workdir: Path, batches: BatchIterator, dataset_size: 
   tx = make_optimizer(config.train, steps)
   trainable = trainable_filter(config)
   factory = model_factory or (lambda rngs: MVLAD(config, rngs=rngs))
-  checkpoints = RunCheckpoints(workdir, keep=config.train.keep_checkpoints, primary=jax.process_index() == 0,
-                               cleanup=True)
+  primary = jax.process_index() == 0
+  checkpoints = RunCheckpoints(workdir, keep=config.train.keep_checkpoints, primary=primary, cleanup=True)
   metrics_path = workdir / "metrics.jsonl"
   restored = None
   if checkpoints.latest_step() is not None:
     graphdef, abstract, shardings = abstract_train_state(factory, trainable, tx, mesh, rules)
-    say = (lambda line: print(line, file=sys.stderr, flush=True)) if jax.process_index() == 0 else (lambda line: None)
+    say = (lambda line: print(line, file=sys.stderr, flush=True)) if primary else (lambda line: None)
     restored = checkpoints.restore_latest(abstract, warn=say, sync=_sync)
   latest = restored[0] if restored is not None else None
   if latest is None:
@@ -169,25 +167,25 @@ def _train(config: Config, workdir: Path, batches: BatchIterator, dataset_size: 
       state = init_from(config.train.init_checkpoint, state, abstract, tx, mesh)
     state = overlay_action_embeddings(config, state, fresh_rows)  # E.npz after the weights it is scaled to
     start = 0
-    if jax.process_index() == 0:
+    if primary:
       atomic_write_text(metrics_path, "")
   else:
     _, state, iterator_state, _ = restored
     batches.set_state(iterator_state)
     start = latest
-    if jax.process_index() == 0:
+    if primary:
       _truncate_metrics(metrics_path, latest)
       print(f"mvlad train: resuming {workdir} from step {latest}")
-  if jax.process_index() == 0:
+  if primary:
     save_config(config, workdir / "config.json")
   step_fn = make_train_step(config, graphdef, trainable, tx, mesh, shardings, steps)
   n_trainable, n_frozen = count_parameters(state)
   log = MetricsLog(workdir, config.train.tensorboard)
   peak = flops.device_peak_flops() or flops.measure_matmul_peak(seconds=0.2)
   result = RunResult(start, start, {})
-  bar = tqdm(total=steps, initial=start, desc=f"train {config.name}", disable=not progress or jax.process_index(),
-             unit="step", dynamic_ncols=True)
-  if progress and jax.process_index() == 0:
+  bar = tqdm(total=steps, initial=start, desc=f"train {config.name}", disable=not (progress and primary), unit="step",
+             dynamic_ncols=True)
+  if progress and primary:
     bar.write(f"mvlad train: {n_trainable:,} trainable / {n_frozen:,} frozen parameters, {steps} steps, "
               f"mesh {dict(mesh.shape)}")
   last_saved = latest
