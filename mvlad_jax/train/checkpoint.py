@@ -228,4 +228,5 @@ def disk_full_error(error: BaseException, where: Path) -> OSError | None:
   code = re.search(r"os_error_code='?(\d+)", text)
   number = int(code.group(1)) if code else (errno.ENOSPC if "No space left" in text else
                                             errno.EFBIG if "File too large" in text else None)
-  return OSError(number, os.strerror(number), str(where)) if number in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT) else None
+  full = number in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+  return OSError(number, os.strerror(number), str(where)) if full else None
