@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -183,17 +182,13 @@ def format_dry_run(r: dict[str, Any]) -> str:
 
 
 def main(config: Config, args: argparse.Namespace) -> int:
-  from mvlad_jax.train.memory_plan import TARGETS
+  from mvlad_jax.train.memory_plan import TARGETS, request_cpu_devices
 
   target = args.target or "cpu"
   if target not in TARGETS:
     raise ConfigError(f"--target must be one of {', '.join(TARGETS)}, got {target!r}")
   devices = args.devices or DEFAULT_DEVICES
-  if devices < 1:
-    raise ConfigError(f"--devices must be >= 1, got {devices}")
-  if target == "cpu" and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    import jax
-    jax.config.update("jax_num_cpu_devices", devices)
+  request_cpu_devices(target, devices)
   result = dry_run(config, target=target, devices=devices, quiet=args.json or args.no_progress)
   print(json.dumps(result) if args.json else format_dry_run(result))
   return 0

@@ -15,6 +15,7 @@ reports the same figures through ``plan``.
 
 from __future__ import annotations
 
+import os
 import time
 
 from mvlad_jax.config import Config
@@ -29,6 +30,16 @@ TOPOLOGIES = {
     "tpu-v5e": {1: "v5e:1x1", 4: "v5e:2x2", 8: "v5e:2x4", 16: "v5e:4x4", 32: "v5e:4x8", 64: "v5e:8x8"},
     "tpu-v6e": {1: "v6e:1x1", 4: "v6e:2x2", 8: "v6e:2x4", 16: "v6e:4x4", 32: "v6e:4x8", 64: "v6e:8x8"},
 }
+
+
+def request_cpu_devices(target: str, count: int) -> None:
+  """Checks --devices and, for the cpu target, has JAX start that many CPU devices (call before its backend starts;
+  an XLA_FLAGS device count, as the tests set, wins)."""
+  if count < 1:
+    raise ConfigError(f"--devices must be >= 1, got {count}")
+  if target == "cpu" and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    import jax
+    jax.config.update("jax_num_cpu_devices", count)
 
 
 def target_devices(target: str, count: int) -> list:

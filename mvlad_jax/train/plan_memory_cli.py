@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 from mvlad_jax.config import load_config
-from mvlad_jax.errors import ConfigError
-from mvlad_jax.train.memory_plan import HBM_BYTES, TARGETS, format_plan, plan, target_devices
+from mvlad_jax.train.memory_plan import HBM_BYTES, TARGETS, format_plan, plan, request_cpu_devices, target_devices
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,11 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-  if args.devices < 1:
-    raise ConfigError(f"--devices must be >= 1, got {args.devices}")
-  if args.target == "cpu" and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    import jax
-    jax.config.update("jax_num_cpu_devices", max(args.devices, 1))
+  request_cpu_devices(args.target, args.devices)
   config = load_config(args.config, args.config_overrides)
   result = plan(config, target_devices(args.target, args.devices), args.target, cost=not args.no_cost)
   result["target"] = args.target
