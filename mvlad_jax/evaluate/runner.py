@@ -60,11 +60,8 @@ class EvalOutputs:
 
 def collision_boxes(gt_boxes: np.ndarray, gt_box_valid: np.ndarray) -> list[np.ndarray]:
   """Pipeline boxes [1 + F, m, (x, y, width, length, yaw)] + valid -> F arrays [k, (x, y, length, width, yaw)]."""
-  out = []
-  for boxes, valid in zip(gt_boxes[1:], gt_box_valid[1:]):
-    kept = np.asarray(boxes, np.float64)[np.asarray(valid, bool)]
-    out.append(kept[:, [0, 1, 3, 2, 4]])
-  return out
+  return [np.asarray(boxes, np.float64)[np.asarray(valid, bool)][:, [0, 1, 3, 2, 4]]
+          for boxes, valid in zip(gt_boxes[1:], gt_box_valid[1:])]
 
 
 def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict], store, builder, codebook,
