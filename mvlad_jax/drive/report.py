@@ -14,6 +14,7 @@ identical closed_loop.json. GIFs are written with Pillow (already a dependency):
 
 from __future__ import annotations
 
+import collections
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -42,11 +43,7 @@ def _round(obj: Any) -> Any:
 def overall(scores: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
   km = sum(s["distance_m"] for s in scores) / 1000.0
   totals = {kind: int(sum(s["infractions"][kind] for s in scores)) for kind in infractions.INFRACTION_KINDS}
-  by_agent: dict[str, int] = {}
-  for s in scores:
-    for event in s["events"]:
-      if event["kind"].startswith("collision"):
-        by_agent[event["agent_kind"]] = by_agent.get(event["agent_kind"], 0) + 1
+  by_agent = collections.Counter(e["agent_kind"] for s in scores for e in s["events"] if e["kind"].startswith("collision"))
   mean = lambda key: float(np.mean([s[key] for s in scores]))  # noqa: E731
   return {
       "driving_score": mean("driving_score"), "driving_score_std": float(np.std([s["driving_score"] for s in scores])),
@@ -97,11 +94,12 @@ def markdown(record: Mapping[str, Any], gifs: Sequence[str]) -> str:
            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   for planner, entry in record["planners"].items():
     o, n = entry["overall"], entry["overall"]["infractions"]
+    per_km = "n/a" if o["red_light_and_crosswalk_per_km"] is None else f"{o['red_light_and_crosswalk_per_km']:.2f}"
     lines.append(f"| {PLANNER_LABELS.get(planner, planner)} | "
                  f"{o['driving_score']:.1f} ± {o['driving_score_std']:.1f} | "
                  f"{o['route_completion']:.1f} | {o['infraction_penalty']:.3f} | {n['collision_pedestrian']} / "
                  f"{n['collision_vehicle']} | {n['red_light']} | {n['crosswalk']} | {n['speeding']} | "
-                 f"{n['off_road']} | {_cell(o['red_light_and_crosswalk_per_km'])} | {o['distance_km']:.2f} | "
+                 f"{n['off_road']} | {per_km} | {o['distance_km']:.2f} | "
                  f"{o['comfort']['max_abs_accel']:.2f} | {o['comfort']['max_abs_jerk']:.2f} |")
   for planner, why in record["skipped"].items():
     lines.append(f"\n{PLANNER_LABELS.get(planner, planner)}: not run ({why}).")
@@ -120,10 +118,6 @@ def markdown(record: Mapping[str, Any], gifs: Sequence[str]) -> str:
     lines += ["", "## Animated bird's-eye views (model)", ""]
     lines += [f"![{Path(g).stem}]({g})" for g in gifs]
   return "\n".join(lines) + "\n"
-
-
-def _cell(value) -> str:
-  return "n/a" if value is None else f"{value:.2f}"
 
 
 def bev_gif(path: Path, scene, renderer, drive, log, label: str, events: Sequence[Mapping[str, Any]] = (), *,
