@@ -105,16 +105,13 @@ class Planner:
   @classmethod
   def from_checkpoint(cls, path: str | Path, config=None) -> "Planner":
     """Loads a model checkpoint folder or training workdir; ``config`` defaults to the one stored with it."""
-    from mvlad_jax.evaluate.model_loading import load_model
-    from mvlad_jax.sharding import activate, make_mesh
+    from mvlad_jax.evaluate.model_loading import load_on_mesh
 
     path = Path(path)
     if not path.exists():
       raise CheckpointError(f"checkpoint not found: {path}")
     config = stored_config(path) if config is None else config
-    mesh = make_mesh(config.mesh)
-    with activate(mesh, config.mesh.logical_axis_rules):
-      model = load_model(path, config, mesh)
+    mesh, model = load_on_mesh(path, config)
     return cls(config, model, mesh)
 
   def sample(self, images: Optional[Mapping[str, np.ndarray]], ego: EgoState, command: Union[int, str]

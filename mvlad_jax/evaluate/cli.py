@@ -23,12 +23,9 @@ from mvlad_jax.fileio import atomic_write_files, mark_output
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  from mvlad_jax.cli import add_config_argument
+  from mvlad_jax.evaluate.model_loading import add_model_arguments
 
-  add_config_argument(parser, missing="default: the config --checkpoint recorded")
-  parser.add_argument("--checkpoint", required=True, help="model checkpoint folder or training workdir")
-  from mvlad_jax.fileio import add_force_argument
-  add_force_argument(parser)
+  add_model_arguments(parser)
   parser.add_argument("--split", default="", help="prepared split to evaluate (default: data.eval_split)")
   parser.add_argument("--out", required=True, help="metrics JSON to write; the decoded outputs go beside it")
   parser.add_argument("--no-latency", action="store_true", help="skip the plan-only timing pass")
@@ -62,15 +59,12 @@ def main(args: argparse.Namespace) -> int:
   import jax
 
   from mvlad_jax.config import load_config
-  from mvlad_jax.evaluate.model_loading import config_path, load_model
+  from mvlad_jax.evaluate.model_loading import config_path, load_on_mesh
   from mvlad_jax.evaluate.runner import evaluate_split
-  from mvlad_jax.sharding import activate, make_mesh
 
   config = load_config(config_path(args.config, args.checkpoint), args.config_overrides)
   split = args.split or config.data.eval_split
-  mesh = make_mesh(config.mesh)
-  with activate(mesh, config.mesh.logical_axis_rules):
-    model = load_model(args.checkpoint, config, mesh)
+  mesh, model = load_on_mesh(args.checkpoint, config)
   metrics, outputs = evaluate_split(config, model, mesh, split, measure_latency=not args.no_latency,
                                     score_captions=not args.no_captions, skip_bad_images=args.bad_images == "skip")
   metrics["checkpoint"] = str(args.checkpoint)

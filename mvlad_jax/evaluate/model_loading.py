@@ -18,6 +18,16 @@ from mvlad_jax.config import Config
 from mvlad_jax.errors import CheckpointError, ConfigError
 
 
+def add_model_arguments(parser) -> None:
+  """--config (default: the checkpoint's), --checkpoint and --force, as every command that loads a model takes them."""
+  from mvlad_jax.cli import add_config_argument
+  from mvlad_jax.fileio import add_force_argument
+
+  add_config_argument(parser, missing="default: the config --checkpoint recorded")
+  parser.add_argument("--checkpoint", required=True, help="model checkpoint folder or training workdir")
+  add_force_argument(parser)
+
+
 def config_path(config: str | None, checkpoint: str | Path) -> str:
   """--config, or the config a training workdir (or a model checkpoint folder) recorded when --config is not given."""
   if config:
@@ -47,6 +57,15 @@ def load_model(checkpoint: str | Path, config: Config, mesh: jax.sharding.Mesh) 
   if path.parent.name == "checkpoints" and path.name.isdigit():
     return load_training_step(path.parent.parent, int(path.name), config, mesh)
   raise CheckpointError(f"{path}: neither a model checkpoint (checkpoint.json) nor a training workdir (checkpoints/)")
+
+
+def load_on_mesh(checkpoint: str | Path, config: Config) -> tuple[jax.sharding.Mesh, nnx.Module]:
+  """The mesh of config.mesh and ``checkpoint``'s model sharded on it by the mesh's rules."""
+  from mvlad_jax.sharding import activate, make_mesh
+
+  mesh = make_mesh(config.mesh)
+  with activate(mesh, config.mesh.logical_axis_rules):
+    return mesh, load_model(checkpoint, config, mesh)
 
 
 def load_training_step(workdir: Path, step: int | None, config: Config, mesh: jax.sharding.Mesh) -> nnx.Module:

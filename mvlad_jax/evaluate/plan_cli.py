@@ -24,12 +24,9 @@ from mvlad_jax.fileio import atomic_write_json, check_output, mark_output
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  from mvlad_jax.cli import add_config_argument
+  from mvlad_jax.evaluate.model_loading import add_model_arguments
 
-  add_config_argument(parser, missing="default: the config --checkpoint recorded")
-  parser.add_argument("--checkpoint", required=True, help="model checkpoint folder or training workdir")
-  from mvlad_jax.fileio import add_force_argument
-  add_force_argument(parser)
+  add_model_arguments(parser)
   parser.add_argument("--sample-token", required=True, help="nuScenes sample token of the keyframe")
   parser.add_argument("--split", default="", help="prepared split holding it (default: data.eval_split)")
   parser.add_argument("--out", required=True, help="folder for plan.json and the pictures")
@@ -87,8 +84,7 @@ def main(args: argparse.Namespace) -> int:
   from mvlad_jax.data.pipeline import PreparedSource, SampleTransform, builder_from_config
   from mvlad_jax.evaluate import plots
   from mvlad_jax.evaluate.decoding import BatchDecoder
-  from mvlad_jax.evaluate.model_loading import config_path, load_model
-  from mvlad_jax.sharding import activate, make_mesh
+  from mvlad_jax.evaluate.model_loading import config_path, load_on_mesh
 
   check_output(args.out, "plan", inputs=(args.config,), roots=(args.checkpoint,), force=args.force)
   config = load_config(config_path(args.config, args.checkpoint), args.config_overrides)
@@ -101,9 +97,7 @@ def main(args: argparse.Namespace) -> int:
   transform = SampleTransform(builder, nuscenes_root, tuple(config.vision.cameras), config.data.image_size,
                               config.data.use_images and config.vision.enabled, with_boxes=True)
   row = find_row(source.store, args.sample_token)
-  mesh = make_mesh(config.mesh)
-  with activate(mesh, config.mesh.logical_axis_rules):
-    model = load_model(args.checkpoint, config, mesh)
+  mesh, model = load_on_mesh(args.checkpoint, config)
   copies = int(mesh.shape.get("data", 1))  # one sample, repeated over the data axis
   decoder = BatchDecoder(dataclasses.replace(config, decode=dataclasses.replace(config.decode, batch_size=copies)),
                          model, mesh)
