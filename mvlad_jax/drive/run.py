@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import operator
 from pathlib import Path
 from typing import Any, Optional
@@ -123,7 +124,8 @@ def drive(config, checkpoint: str | Path, blind_checkpoint: Optional[str | Path]
   uses_images = bool(config.vision.enabled and config.data.use_images)
   renderers = [SceneRenderer(world, scene, tuple(config.vision.cameras)) for scene in scenes] if uses_images \
       else [None] * len(scenes)
-  past_steps = config.data.past_steps
+  drive_all = functools.partial(loop.run_closed_loop, scenes, renderers, keyframes=keyframes,
+                                past_steps=config.data.past_steps, tracker=settings.tracker)
   drives: dict[str, list[loop.Drive]] = {}
   timing: dict[str, dict[str, list[float]]] = {}
   planners = [("model", checkpoint, config)]
@@ -133,18 +135,14 @@ def drive(config, checkpoint: str | Path, blind_checkpoint: Optional[str | Path]
     progress(f"{name}: driving {len(names)} scenes x {keyframes * 0.5:g} s")
     planner = Planner.from_checkpoint(path, planner_config)
     timings = collections.defaultdict(list)
-    drives[name] = loop.run_closed_loop(scenes, renderers, loop.model_plans(planner, settings.seed, timings),
-                                        keyframes=keyframes, past_steps=past_steps, tracker=settings.tracker,
-                                        needs_images=planner.uses_images, timings=timings)
+    drives[name] = drive_all(loop.model_plans(planner, settings.seed, timings), needs_images=planner.uses_images,
+                             timings=timings)
     timing[name] = dict(timings)
-  timings = collections.defaultdict(list)
   num_waypoints = config.action.num_waypoints
-  drives["constant_velocity"] = loop.run_closed_loop(
-      scenes, renderers, lambda obs: loop.constant_velocity_plans(obs, num_waypoints), keyframes=keyframes,
-      past_steps=past_steps, tracker=settings.tracker, needs_images=False, timings=timings)
-  drives["tracker_oracle"] = loop.run_closed_loop(
-      scenes, renderers, loop.log_future_plans(scenes, num_waypoints), keyframes=keyframes, past_steps=past_steps,
-      tracker=settings.tracker, needs_images=False, timings=collections.defaultdict(list))
+  drives["constant_velocity"] = drive_all(lambda obs: loop.constant_velocity_plans(obs, num_waypoints),
+                                          needs_images=False, timings=collections.defaultdict(list))
+  drives["tracker_oracle"] = drive_all(loop.log_future_plans(scenes, num_waypoints), needs_images=False,
+                                       timings=collections.defaultdict(list))
   drives["expert"] = [loop.expert_drive(scene, keyframes) for scene in scenes]
   progress("scoring")
   scores = {planner: [loop.score_drive(scene, d) for scene, d in zip(scenes, planner_drives)]
