@@ -87,7 +87,8 @@ class CaptionScorer:
       return {**{name: None for name in CAPTION_METRICS}, "num_captions": 0}
     # One tokenizer run (one Java start) for both sides: references under ids 2i, candidates under 2i + 1.
     keys = list(references)
-    captions = {2 * i: [{"caption": text} for text in _as_list(references[key])] for i, key in enumerate(keys)}
+    as_list = lambda text: [text] if isinstance(text, str) else list(text)  # noqa: E731
+    captions = {2 * i: [{"caption": text} for text in as_list(references[key])] for i, key in enumerate(keys)}
     captions.update({2 * i + 1: [{"caption": candidates[key]}] for i, key in enumerate(keys)})
     tokens = PTBTokenizer().tokenize(captions)
     gts_tokens = {i: tokens[2 * i] for i in range(len(keys))}
@@ -109,23 +110,13 @@ class CaptionScorer:
     The generated text is split by ``split_explanation``; tokens without an explanation are an error. Returns
     {narration_bleu_4, ..., reasoning_cider, explanation_bleu_1, ..., explanation_cider, num_explanations}.
     """
-    out: dict[str, Any] = {}
     split = {token: split_explanation(text) for token, text in explanations.items()}
-    for part in NUX_PARTS + ("explanation",):
-      if part == "explanation":
-        part_references = {token: joined_explanation(entry["narration"], entry["reasoning"])
-                           for token, entry in references.items()}
-        part_candidates = {token: joined_explanation(*parts) for token, parts in split.items()}
-      else:
-        part_references = {token: entry[part] for token, entry in references.items()}
-        part_candidates = {token: parts[NUX_PARTS.index(part)] for token, parts in split.items()}
-      for name, value in self.score(part_references, part_candidates).items():
-        if name != "num_captions":
-          out[f"{part}_{name}"] = value
-    out["num_explanations"] = len(references)
-    return out
-
-
-def _as_list(text: str | Sequence[str]) -> list[str]:
-  return [text] if isinstance(text, str) else list(text)
+    parts = {part: ({token: entry[part] for token, entry in references.items()},
+                    {token: texts[i] for token, texts in split.items()}) for i, part in enumerate(NUX_PARTS)}
+    parts["explanation"] = ({token: joined_explanation(entry["narration"], entry["reasoning"])
+                             for token, entry in references.items()},
+                            {token: joined_explanation(*texts) for token, texts in split.items()})
+    out: dict[str, Any] = {f"{part}_{name}": value for part, (part_references, candidates) in parts.items()
+                           for name, value in self.score(part_references, candidates).items() if name != "num_captions"}
+    return {**out, "num_explanations": len(references)}
 
