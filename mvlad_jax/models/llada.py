@@ -173,15 +173,15 @@ class LLaDA(nnx.Module):
     return jnp.where(is_extra[..., None], extra, x)
 
   def encode(self, inputs_embeds: jax.Array, attention_mask: jax.Array | None = None, *,
-             positions: jax.Array | None = None, prefix_kv: KVCache | None = None, return_kv: bool = False):
+             prefix_kv: KVCache | None = None, return_kv: bool = False):
     """Runs the blocks and the final norm.
 
     Args:
       inputs_embeds: [b, l, d] (cast to the compute dtype).
       attention_mask: bool [b, l], True = real token (None = all real). Masked positions are never attended.
-      positions: int32 [b, l] rotary positions; default 0.. l-1, or prefix .. prefix + l - 1 with prefix_kv.
       prefix_kv: a KVCache of an earlier ``encode(..., return_kv=True)`` of a prefix; the inputs are then the
-        suffix, attending to prefix + suffix (Fast-dLLM prefix cache).
+        suffix (rotary positions prefix .. prefix + l - 1, else 0 .. l - 1), attending to prefix + suffix (Fast-dLLM
+        prefix cache).
       return_kv: also return this call's KVCache (the inputs' keys/values only, not the prefix's).
     Returns:
       float32 hidden [b, l, d] after the final norm, and a KVCache when ``return_kv``.
@@ -190,8 +190,7 @@ class LLaDA(nnx.Module):
     x = inputs_embeds.astype(self.compute_dtype)
     mask = jnp.ones((b, length), bool) if attention_mask is None else attention_mask.astype(bool)
     offset = 0 if prefix_kv is None else prefix_kv.keys.shape[2]
-    if positions is None:
-      positions = jnp.broadcast_to(offset + jnp.arange(length, dtype=jnp.int32), (b, length))
+    positions = jnp.broadcast_to(offset + jnp.arange(length, dtype=jnp.int32), (b, length))
     key_mask = mask if prefix_kv is None else jnp.concatenate([prefix_kv.mask.astype(bool), mask], axis=1)
     prefix = None if prefix_kv is None else (prefix_kv.keys, prefix_kv.values)
     tables = rope_tables(positions, self.config.head_dim, self.config.rope_theta)
