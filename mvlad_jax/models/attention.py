@@ -60,9 +60,7 @@ def _attention(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array | None)
 def fused_attention(q, k, v, key_mask, implementation: str) -> jax.Array:
   """jax.nn.dot_product_attention with the key padding mask ("cudnn" on GPU; "xla" runs anywhere)."""
   b, lq, _, _ = q.shape
-  if key_mask is None:
-    return jax.nn.dot_product_attention(q, k, v, implementation=implementation)
-  mask = jnp.broadcast_to(key_mask[:, None, None, :], (b, 1, lq, k.shape[1]))
+  mask = None if key_mask is None else jnp.broadcast_to(key_mask[:, None, None, :], (b, 1, lq, k.shape[1]))
   return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=implementation)
 
 
