@@ -73,8 +73,7 @@ def initialize(setup: DistributedSetup) -> DistributedSetup:
 
 
 def initialize_from_args(args: argparse.Namespace) -> DistributedSetup:
-  return initialize(detect(getattr(args, "coordinator_address", None), getattr(args, "num_processes", None),
-                           getattr(args, "process_id", None)))
+  return initialize(detect(args.coordinator_address, args.num_processes, args.process_id))
 
 
 def _int_env(env: Mapping[str, str], name: str) -> int | None:
