@@ -113,18 +113,15 @@ def dry_run(config: Config, *, target: str = "cpu", devices: int = DEFAULT_DEVIC
   result: dict[str, Any] = {"config": config.name, "stage": config.train.stage, "sample_mix": mix}
   if mix is None:
     result["counts_unavailable"] = why
-  per_epoch = mix["drive"] // batch if mix else None
-  result["steps_per_epoch"] = per_epoch
+  result["steps_per_epoch"] = mix["drive"] // batch if mix else None
   if config.train.epochs > 0:
-    result["total_steps"] = total_steps(config, mix["drive"]) if mix else None
-    result["epochs"] = config.train.epochs
+    result.update(total_steps=total_steps(config, mix["drive"]) if mix else None, epochs=config.train.epochs)
   else:
     result["total_steps"] = config.train.steps
-  result["global_batch_size"] = batch
-  result["tokens_per_step"] = tokens_per_step(config)
-  result["action_decode_steps"] = action_step_budget(config.decode, layout.num_actions, layout.reasoning_tokens)
-  result["decode"] = {"policy": config.decode.policy, "steps": config.decode.steps,
-                      "action_steps": config.decode.action_steps}
+  result.update(global_batch_size=batch, tokens_per_step=tokens_per_step(config),
+                action_decode_steps=action_step_budget(config.decode, layout.num_actions, layout.reasoning_tokens),
+                decode={"policy": config.decode.policy, "steps": config.decode.steps,
+                        "action_steps": config.decode.action_steps})
   chips = target_devices(target, devices)
   memory = plan(config, chips, target)
   mesh = make_mesh(config.mesh, chips)
@@ -133,11 +130,11 @@ def dry_run(config: Config, *, target: str = "cpu", devices: int = DEFAULT_DEVIC
   _, abstract, _ = abstract_train_state(factory, trainable_filter(config), make_optimizer(config.train, 10), mesh,
                                         config.mesh.logical_axis_rules)
   result["trainable"], result["frozen"] = parameter_groups(abstract, declared)
-  for key in ("per_device_bytes", "argument_bytes", "temp_bytes", "output_bytes", "alias_bytes", "step_flops",
-              "per_device_step_flops", "per_device_bytes_accessed", "model_step_flops", "estimated_step_seconds",
-              "compute_seconds", "memory_seconds", "peak", "peak_flops", "peak_bandwidth", "peak_fraction",
-              "compile_seconds", "cost_compile_seconds", "mesh", "sequence_length"):
-    result[key] = memory[key]
+  result.update({key: memory[key] for key in (
+      "per_device_bytes", "argument_bytes", "temp_bytes", "output_bytes", "alias_bytes", "step_flops",
+      "per_device_step_flops", "per_device_bytes_accessed", "model_step_flops", "estimated_step_seconds",
+      "compute_seconds", "memory_seconds", "peak", "peak_flops", "peak_bandwidth", "peak_fraction", "compile_seconds",
+      "cost_compile_seconds", "mesh", "sequence_length")})
   result["target"], result["devices"], result["device_kind"] = target, len(mesh.devices.flat), memory["device_kind"]
   steps = result["total_steps"]
   result["estimated_total_hours"] = None if steps is None else steps * memory["estimated_step_seconds"] / 3600
