@@ -71,14 +71,12 @@ def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict],
 
   outputs = EvalOutputs()
   rng = jax.random.key(config.train.seed)
-  warm = False
   for index, batch in enumerate(tqdm(batches, total=num_batches, desc="evaluate", unit="batch")):
     key = jax.random.fold_in(rng, index)
-    if not warm:  # compile both decoders outside the timings
+    if index == 0:  # compile both decoders outside the timings
       decoder(batch, key, plan_only=False)
       if measure_latency:
         decoder(batch, key, plan_only=True)
-      warm = True
     full = decoder(batch, key, plan_only=False)
     outputs.full_seconds.append(full.seconds)
     if measure_latency:
