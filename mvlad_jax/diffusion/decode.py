@@ -123,23 +123,17 @@ class DecodeOutput:
 
 def validate_config(config: DecodeConfig) -> None:
   """Raises ConfigError naming the first bad decode.* field."""
-  if config.policy not in POLICIES:
-    raise ConfigError(f"decode.policy must be one of {', '.join(POLICIES)}, got {config.policy!r}")
-  if config.schedule not in SCHEDULES:
-    raise ConfigError(f"decode.schedule must be one of {', '.join(SCHEDULES)}, got {config.schedule!r}")
-  if config.steps < 1:
-    raise ConfigError(f"decode.steps must be >= 1, got {config.steps}")
-  if config.action_steps < -1:
-    raise ConfigError(f"decode.action_steps must be >= -1 (-1 proportional share, 0 one step per action token), got "
-                      f"{config.action_steps}")
-  if config.block_length < 1:
-    raise ConfigError(f"decode.block_length must be >= 1, got {config.block_length}")
-  if not 0.0 <= config.threshold <= 1.0:
-    raise ConfigError(f"decode.threshold must be in [0, 1], got {config.threshold}")
-  if config.temperature < 0.0:
-    raise ConfigError(f"decode.temperature must be >= 0, got {config.temperature}")
-  if config.action_readout not in READOUTS:
-    raise ConfigError(f"decode.action_readout must be one of {', '.join(READOUTS)}, got {config.action_readout!r}")
+  rules = (("policy", config.policy in POLICIES, f"one of {', '.join(POLICIES)}"),
+           ("schedule", config.schedule in SCHEDULES, f"one of {', '.join(SCHEDULES)}"),
+           ("steps", config.steps >= 1, ">= 1"),
+           ("action_steps", config.action_steps >= -1, ">= -1 (-1 proportional share, 0 one step per action token)"),
+           ("block_length", config.block_length >= 1, ">= 1"),
+           ("threshold", 0.0 <= config.threshold <= 1.0, "in [0, 1]"),
+           ("temperature", config.temperature >= 0.0, ">= 0"),
+           ("action_readout", config.action_readout in READOUTS, f"one of {', '.join(READOUTS)}"))
+  for field, ok, rule in rules:
+    if not ok:
+      raise ConfigError(f"decode.{field} must be {rule}, got {getattr(config, field)!r}")
 
 
 def make_schedule(action_mask: jax.Array, reasoning_mask: jax.Array, config: DecodeConfig) -> StageSchedule:
