@@ -78,7 +78,7 @@ def initialize_from_args(args: argparse.Namespace) -> DistributedSetup:
 
 def _int_env(env: Mapping[str, str], name: str) -> int | None:
   raw = env.get(name)
-  if raw is None or raw == "":
+  if not raw:
     return None
   try:
     return int(raw)

@@ -61,12 +61,8 @@ def step_flops(config: Config, token_region_length: int) -> float:
 
 def device_peak_flops(device: jax.Device | None = None) -> float | None:
   """Vendor peak FLOP/s of ``device`` (None when unknown, e.g. on a CPU)."""
-  device = device or jax.devices()[0]
-  kind = device.device_kind.lower()
-  for name, peak in PEAK_FLOPS.items():
-    if name in kind:
-      return peak
-  return None
+  kind = (device or jax.devices()[0]).device_kind.lower()
+  return next((peak for name, peak in PEAK_FLOPS.items() if name in kind), None)
 
 
 def measure_matmul_peak(size: int = 1024, dtype=jnp.float32, seconds: float = 0.5, device=None) -> float:
