@@ -23,6 +23,7 @@ import numpy as np
 
 from mvlad_jax.config import Config
 from mvlad_jax.errors import ConfigError, MvladError
+from mvlad_jax.layout import SequenceLayout
 
 DEFAULT_DEVICES = 4  # the paper's 4 x H100; also a valid v5p topology (2x2x1)
 
@@ -82,7 +83,6 @@ def data_counts(config: Config, quiet: bool) -> tuple[Config, dict | None, str |
 
 
 def tokens_per_step(config: Config) -> dict[str, int]:
-  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.models.mvlad import num_vision_tokens
 
   b, layout = config.train.global_batch_size, SequenceLayout.from_config(config)
@@ -97,7 +97,6 @@ def dry_run(config: Config, *, target: str = "cpu", devices: int = DEFAULT_DEVIC
   """Everything ``mvlad train --dry-run`` prints, as one dict (see the module docstring)."""
   from flax import nnx
 
-  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.diffusion.decode import action_step_budget, validate_config
   from mvlad_jax.models.mvlad import MVLAD
   from mvlad_jax.train.loop import total_steps

@@ -20,6 +20,7 @@ import time
 
 from mvlad_jax.config import Config
 from mvlad_jax.errors import ConfigError
+from mvlad_jax.layout import SequenceLayout
 
 TARGETS = ("cpu", "tpu-v5p", "tpu-v5e", "tpu-v6e")
 # Per-chip HBM, to say whether a plan fits (bytes).
@@ -67,7 +68,6 @@ def abstract_batch(config: Config, mesh) -> dict:
   import jax
   import jax.numpy as jnp
 
-  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.train.step import batch_shardings
 
   b, T = config.train.global_batch_size, SequenceLayout.from_config(config).length
@@ -105,7 +105,6 @@ def plan(config: Config, devices: list, target: str = "cpu", *, cost: bool = Tru
   """Compiles the train step for ``devices`` and returns XLA's per-device memory figures (bytes) and, with
   ``cost``, the step's FLOPs and bytes accessed from XLA's cost analysis (flops.step_cost) and the time they imply
   on ``target`` at flops.ESTIMATE_FRACTION of its peak (flops.step_time_estimate)."""
-  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.models.mvlad import num_vision_tokens
   from mvlad_jax.train import flops
   from mvlad_jax.train.state import count_parameters
