@@ -82,9 +82,8 @@ def score(predictions: Mapping[str, Optional[np.ndarray]],
       continue
     predicted_rows.append(np.asarray(prediction, np.float64))
     target_rows.append(np.asarray(ground_truth[token]["waypoints"], np.float64))
-  shape = (0, NUM_FUTURE_STEPS, 2)
-  predicted = np.stack(predicted_rows) if predicted_rows else np.zeros(shape)
-  target = np.stack(target_rows) if target_rows else np.zeros(shape)
+  predicted, target = (np.stack(rows) if rows else np.zeros((0, NUM_FUTURE_STEPS, 2))
+                       for rows in (predicted_rows, target_rows))
   counted_set = set(counted)
   result: dict[str, Any] = {
       "num_samples": len(counted),

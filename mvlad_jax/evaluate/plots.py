@@ -51,9 +51,7 @@ def project_to_image(points: np.ndarray, camera: CameraCalibration, min_depth: f
 
 def _ground_points(waypoints: np.ndarray) -> np.ndarray:
   """Waypoints [T, 2] on the ground, starting at the ego origin: [T + 1, 3]."""
-  waypoints = np.asarray(waypoints, np.float64).reshape(-1, 2)
-  points = np.concatenate([np.zeros((1, 2)), waypoints])
-  return np.concatenate([points, np.zeros((len(points), 1))], -1)
+  return np.pad(np.asarray(waypoints, np.float64).reshape(-1, 2), ((1, 0), (0, 1)))
 
 
 def save_camera_plot(path: str | Path, image: np.ndarray, camera: CameraCalibration, predicted: np.ndarray,
