@@ -18,7 +18,7 @@ from __future__ import annotations
 import contextlib
 import io
 import re
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any, Mapping, Sequence
 
 from mvlad_jax.errors import DataError
 
@@ -59,13 +59,7 @@ def shared_meteor():
 
 
 class CaptionScorer:
-  """Scores corpora of candidate captions against references with the process's METEOR (or a given one)."""
-
-  def __init__(self, meteor: Optional[Any] = None):
-    self._meteor = meteor
-
-  def _meteor_scorer(self):
-    return self._meteor if self._meteor is not None else shared_meteor()
+  """Scores corpora of candidate captions against references with the process's METEOR (shared_meteor)."""
 
   def score(self, references: Mapping[str, str | Sequence[str]], candidates: Mapping[str, str]) -> dict[str, float]:
     """Corpus scores of ``candidates`` (id -> text) against ``references`` (id -> text or list of texts).
@@ -95,7 +89,7 @@ class CaptionScorer:
     res_tokens = {i: tokens[2 * i + 1] for i in range(len(keys))}
     with contextlib.redirect_stdout(io.StringIO()):  # Bleu prints its n-gram statistics
       bleu, _ = Bleu(4).compute_score(gts_tokens, res_tokens)
-    meteor, _ = self._meteor_scorer().compute_score(gts_tokens, res_tokens)
+    meteor, _ = shared_meteor().compute_score(gts_tokens, res_tokens)
     rouge, _ = Rouge().compute_score(gts_tokens, res_tokens)
     cider, _ = Cider().compute_score(gts_tokens, res_tokens)
     values = list(bleu) + [meteor, rouge, cider]
