@@ -65,13 +65,13 @@ def collision_boxes(gt_boxes: np.ndarray, gt_box_valid: np.ndarray) -> list[np.n
 
 
 def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict], store, builder, codebook,
-                 *, stage: int, measure_latency: bool = True, num_batches: Optional[int] = None) -> EvalOutputs:
+                 *, measure_latency: bool = True) -> EvalOutputs:
   """Runs the decoder over every batch and gathers its outputs (see the module docstring)."""
   from mvlad_jax.actions.codebook import read_trajectory
 
   outputs = EvalOutputs()
   rng = jax.random.key(config.train.seed)
-  for index, batch in enumerate(tqdm(batches, total=num_batches, desc="evaluate", unit="batch")):
+  for index, batch in enumerate(tqdm(batches, desc="evaluate", unit="batch")):
     key = jax.random.fold_in(rng, index)
     if index == 0:  # compile both decoders outside the timings
       decoder(batch, key, plan_only=False)
@@ -103,7 +103,7 @@ def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict],
         outputs.agent_boxes[token] = collision_boxes(batch["gt_boxes"][row], batch["gt_box_valid"][row])
       outputs.steps_to_trajectory.append(int(decoded["steps_to_trajectory"][row]))
       outputs.total_steps.append(int(decoded["total_steps"][row]))
-      if stage == 2:
+      if config.train.stage == 2:
         outputs.explanations[token] = builder.decode_reasoning(token_ids)
         outputs.references[token] = {"narration": store.text("narration", keyframe),
                                      "reasoning": store.text("reasoning", keyframe)}
@@ -148,15 +148,13 @@ def evaluate_split(config: Config, model, mesh, split: str, *, measure_latency: 
 
   if not config.action.codebook_path:
     raise ConfigError("action.codebook_path is not set (CODEBOOK.npz the model was trained with)")
-  stage = config.train.stage
   codebook = load_codebook(config.action.codebook_path)
   builder = builder_from_config(config)
   prepared = Path(config.data.prepared_dir)
   store = Store(prepared / f"{split}.store")
   dataset = make_dataset(config, split, builder, train=False, with_boxes=True, skip_bad_images=skip_bad_images)
   decoder = BatchDecoder(config, model, mesh)
-  outputs = decode_split(config, decoder, dataset, store, builder, codebook, stage=stage,
-                         measure_latency=measure_latency)
+  outputs = decode_split(config, decoder, dataset, store, builder, codebook, measure_latency=measure_latency)
   qa_questions = None
   if outputs.qa_answers:  # the questions the pipeline produced (their keyframe qualified)
     qa_store = Store(prepared / f"{split}.qa.store")
@@ -168,7 +166,7 @@ def evaluate_split(config: Config, model, mesh, split: str, *, measure_latency: 
     from mvlad_jax.evaluate.captions import CaptionScorer
     scorer = CaptionScorer()
   metrics = compute_metrics(outputs, qa_questions=qa_questions, caption_scorer=scorer)
-  metrics = {"split": split, "stage": stage, **metrics, "decode": to_dict(config.decode),
+  metrics = {"split": split, "stage": config.train.stage, **metrics, "decode": to_dict(config.decode),
              "num_devices": int(np.prod(list(mesh.shape.values()))), "num_processes": jax.process_count(),
              "skipped_bad_images": outputs.skipped_bad_images}
   return metrics, outputs
