@@ -20,7 +20,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import jax
 import numpy as np
@@ -119,8 +119,7 @@ class MetricsLog:
 
 
 def train(config: Config, workdir: str | Path, batches: BatchIterator, *, dataset_size: int | None = None,
-          token_region_length: int | None = None, progress: bool = True,
-          model_factory: Callable | None = None) -> RunResult:
+          progress: bool = True) -> RunResult:
   """Trains ``config`` in ``workdir`` on ``batches`` (local rows of each global batch), resuming if possible.
   ``dataset_size`` is the number of drive keyframes (what train.epochs counts, see total_steps)."""
   workdir = Path(workdir)
@@ -130,7 +129,7 @@ def train(config: Config, workdir: str | Path, batches: BatchIterator, *, datase
     remove_stray_temporaries(workdir)
     remove_stray_temporaries(workdir / "checkpoints", recursive=True)
   try:
-    return _train(config, workdir, batches, dataset_size, token_region_length, progress, model_factory)
+    return _train(config, workdir, batches, dataset_size, progress)
   finally:
     if lock is not None:
       lock.release()
@@ -142,14 +141,13 @@ def _sync(name: str) -> None:
     multihost_utils.sync_global_devices(name)
 
 
-def _train(config: Config, workdir: Path, batches: BatchIterator, dataset_size: int | None,
-           token_region_length: int | None, progress: bool, model_factory: Callable | None) -> RunResult:
+def _train(config: Config, workdir: Path, batches: BatchIterator, dataset_size: int | None, progress: bool) -> RunResult:
   steps = total_steps(config, dataset_size)
   mesh = make_mesh(config.mesh)
   rules = config.mesh.logical_axis_rules
   tx = make_optimizer(config.train, steps)
   trainable = trainable_filter(config)
-  factory = model_factory or (lambda rngs: MVLAD(config, rngs=rngs))
+  factory = lambda rngs: MVLAD(config, rngs=rngs)  # noqa: E731
   primary = jax.process_index() == 0
   checkpoints = RunCheckpoints(workdir, keep=config.train.keep_checkpoints, primary=primary, cleanup=True)
   metrics_path = workdir / "metrics.jsonl"
@@ -190,7 +188,7 @@ def _train(config: Config, workdir: Path, batches: BatchIterator, dataset_size: 
               f"mesh {dict(mesh.shape)}")
   last_saved = latest
   preemption = PreemptionWatch()
-  tick = time.perf_counter()
+  tick, token_region_length = time.perf_counter(), None
   try:
     for step in range(start, steps):
       local = next(batches)
