@@ -43,7 +43,8 @@ def _round(obj: Any) -> Any:
 def overall(scores: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
   km = sum(s["distance_m"] for s in scores) / 1000.0
   totals = {kind: int(sum(s["infractions"][kind] for s in scores)) for kind in infractions.INFRACTION_KINDS}
-  by_agent = collections.Counter(e["agent_kind"] for s in scores for e in s["events"] if e["kind"].startswith("collision"))
+  by_agent = collections.Counter(e["agent_kind"] for s in scores for e in s["events"]
+                                 if e["kind"].startswith("collision"))
   mean = lambda key: float(np.mean([s[key] for s in scores]))  # noqa: E731
   return {
       "driving_score": mean("driving_score"), "driving_score_std": float(np.std([s["driving_score"] for s in scores])),

@@ -37,7 +37,7 @@ METRIC_KEYS = tuple(horizon_keys("l2"))
 
 def horizon_means(per_step: np.ndarray, prefix: str) -> dict[str, Optional[float]]:
   """The horizon_keys(prefix) figures of per-sample, per-step values float [n, T >= 6] (0.5 s steps): the mean at the
-  step at t seconds, the mean over the steps up to t seconds, and the mean of each over 1, 2 and 3 s; None when n = 0."""
+  step at t seconds, the mean over the steps up to t seconds, and the mean of each over 1, 2 and 3 s (None if n = 0)."""
   if len(per_step) == 0:
     return dict.fromkeys(horizon_keys(prefix))
   at = [float(per_step[:, s * STEPS_PER_SECOND - 1].mean()) for s in HORIZONS_S]

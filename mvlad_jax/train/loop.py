@@ -141,7 +141,8 @@ def _sync(name: str) -> None:
     multihost_utils.sync_global_devices(name)
 
 
-def _train(config: Config, workdir: Path, batches: BatchIterator, dataset_size: int | None, progress: bool) -> RunResult:
+def _train(config: Config, workdir: Path, batches: BatchIterator, dataset_size: int | None,
+           progress: bool) -> RunResult:
   steps = total_steps(config, dataset_size)
   mesh = make_mesh(config.mesh)
   rules = config.mesh.logical_axis_rules
