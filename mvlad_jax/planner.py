@@ -163,9 +163,7 @@ class Planner:
     ego = ({key: np.stack([np.asarray(row[key]) for row in samples]) for key in EGO_KEYS}
            if self.codebook.mode == "residual" else None)  # residual codes are relative to the ego's velocity
     waypoints = read_trajectory(self.codebook, codes, ego=ego)
-    explanations = None
-    if explain:
-      explanations = [self.builder.decode_reasoning(ids) for ids in timed.output["token_ids"][:n]]
+    explanations = [self.builder.decode_reasoning(ids) for ids in timed.output["token_ids"][:n]] if explain else None
     return PlanResult(waypoints=waypoints, action_codes=codes, explanations=explanations, seconds=timed.seconds)
 
   def plan(self, images, ego, command, *, explain: bool = False, seed: int = 0, rng=None) -> PlanResult:
