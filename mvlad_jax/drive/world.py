@@ -65,8 +65,7 @@ def open_world(root: str | Path, version: str) -> World:
   facts = read_json(facts_path, "synthetic world facts")
   splits = read_json(table_root / "splits.json", "splits")
   scenes = read_json(table_root / "scene.json", "nuScenes table")
-  names = [row["name"] for row in scenes]
-  index = {name: int(name.rsplit("-", 1)[1]) for name in names}
+  index = {row["name"]: int(row["name"].rsplit("-", 1)[1]) for row in scenes}
   sample_data = read_json(table_root / "sample_data.json", "nuScenes table")
   sizes = {(row["width"], row["height"]) for row in sample_data if row.get("fileformat") == "jpg"}
   if len(sizes) != 1:
