@@ -21,6 +21,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from mvlad_jax.drive import infractions
+from mvlad_jax.evaluate.collision import box_corners
 from mvlad_jax.planner import to_ego_frame
 
 PLANNER_LABELS = {"model": "MVLAD (cameras)", "vision_blind": "vision-blind twin", "constant_velocity":
@@ -156,11 +157,11 @@ def bev_gif(path: Path, scene, renderer, drive, log, label: str, events: Sequenc
     for track in scene.tracks:
       w, l, _ = track.size
       box = np.array([*track.xy[step], l, w, track.yaw[step]])
-      draw.polygon(pixels(infractions.box_corners(box)), fill=tuple(track.colour), outline=(0, 0, 0))
+      draw.polygon(pixels(box_corners(box)), fill=tuple(track.colour), outline=(0, 0, 0))
     ghost = infractions.ego_boxes(log.xy[step][None], np.array([log.yaw[step]]))[0]
-    draw.polygon(pixels(infractions.box_corners(ghost)), outline=(255, 255, 255))
+    draw.polygon(pixels(box_corners(ghost)), outline=(255, 255, 255))
     ego = infractions.ego_boxes(xy[None], np.array([yaw]))[0]
-    draw.polygon(pixels(infractions.box_corners(ego)), fill=(0, 120, 255), outline=(255, 255, 255))
+    draw.polygon(pixels(box_corners(ego)), fill=(0, 120, 255), outline=(255, 255, 255))
     plan_global = xy + np.stack([c * plan[:, 0] - s * plan[:, 1], s * plan[:, 0] + c * plan[:, 1]], -1)
     points = pixels(np.concatenate([xy[None], plan_global]))
     draw.line(points, fill=(255, 0, 200), width=2)
