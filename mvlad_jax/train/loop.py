@@ -105,9 +105,8 @@ class MetricsLog:
   def write(self, record: dict[str, float]) -> None:
     if not self.enabled:
       return
-    with open(self.path, "a") as f:
+    with open(self.path, "a") as f:  # closing flushes the line
       f.write(json.dumps(record) + "\n")
-      f.flush()
     if self.writer is not None:
       for key, value in record.items():
         if key != "step":
