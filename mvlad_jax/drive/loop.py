@@ -33,7 +33,7 @@ from mvlad_jax.data.nuscenes import command_of, pose_state
 from mvlad_jax.data.synth import KEYFRAME_STEPS, SIM_DT, yaw_quaternion
 from mvlad_jax.drive import infractions
 from mvlad_jax.drive.tracker import PLAN_DT, EgoKinematics, TrackerConfig, track
-from mvlad_jax.planner import EgoState
+from mvlad_jax.planner import EgoState, to_ego_frame
 
 COMMAND_HORIZON_STEPS = 6 * KEYFRAME_STEPS  # the log's command looks 3 s ahead (its last future waypoint)
 
@@ -69,15 +69,11 @@ def _quaternion(yaw: float):
 def ego_state(poses_xy: np.ndarray, poses_yaw: np.ndarray, past_steps: int, log_xy=None, log_yaw=None) -> EgoState:
   """The EgoState at the last of the driven keyframe poses [k + 1, 2] / [k + 1] (see the module docstring)."""
   k = len(poses_xy) - 1
-  times = np.arange(k + 1) * PLAN_DT
-  if k == 0:  # the log's first pose: the log's own (forward-difference) state
-    poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in zip(log_xy, log_yaw)]
-    state, _ = pose_state(poses, np.arange(len(poses)) * PLAN_DT, 0)
-  else:
-    poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in zip(poses_xy, poses_yaw)]
-    state, _ = pose_state(poses, times, k)
-  first = k - past_steps
-  past_idx = np.arange(first, k)
+  # At the log's first pose (k = 0) the state is the log's own (forward differences over its poses).
+  source = zip(log_xy, log_yaw) if k == 0 else zip(poses_xy, poses_yaw)
+  poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in source]
+  state, _ = pose_state(poses, np.arange(len(poses)) * PLAN_DT, k)
+  past_idx = np.arange(k - past_steps, k)
   valid = (past_idx >= 0).astype(np.int32)
   past_poses = np.stack([np.append(poses_xy[max(j, 0)], poses_yaw[max(j, 0)]) for j in past_idx])
   ego = EgoState.from_poses(past_poses, np.append(poses_xy[k], poses_yaw[k]), *state, past_valid=valid)
@@ -90,26 +86,16 @@ def route_command(scene, step: int, ego_xy: np.ndarray, ego_yaw: float, ego_s: f
   ahead = min(step + COMMAND_HORIZON_STEPS, len(log.xy) - 1)
   advance = float(log.route_s[ahead] - log.route_s[step])
   _, lateral = scene.route.project(log.xy[ahead], float(log.route_s[ahead]), window=6.0)
-  target = scene.route.point(ego_s + advance, lateral)
-  c, s = np.cos(ego_yaw), np.sin(ego_yaw)
-  rel = target - ego_xy
-  local = np.array([[c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]]])
+  local = to_ego_frame(scene.route.point(ego_s + advance, lateral), ego_xy, ego_yaw)[None]
   return command_of(local, np.ones(1, np.int32)) if ahead > step else 2
 
 
 def constant_velocity_plans(obs: Observation, num_waypoints: int) -> np.ndarray:
   """[b, N, 2]: the last driven step (the newest valid past waypoint to the origin) repeated; without a driven past
   the ego's speed straight ahead."""
-  plans = []
   k = np.arange(1, num_waypoints + 1, dtype=np.float64)[:, None]
-  for ego in obs.ego:
-    valid = np.asarray(ego.past_valid) > 0
-    if valid[-1]:
-      step = -np.asarray(ego.past_waypoints[-1], np.float64)
-    else:
-      step = np.array([ego.speed * PLAN_DT, 0.0])
-    plans.append(k * step)
-  return np.stack(plans)
+  return np.stack([k * (-np.asarray(ego.past_waypoints[-1], np.float64) if np.asarray(ego.past_valid)[-1] > 0
+                        else np.array([ego.speed * PLAN_DT, 0.0])) for ego in obs.ego])
 
 
 def log_future_plans(scenes: list, num_waypoints: int) -> Callable[[Observation], np.ndarray]:
@@ -125,9 +111,7 @@ def log_future_plans(scenes: list, num_waypoints: int) -> Callable[[Observation]
       want = step + KEYFRAME_STEPS * np.arange(1, num_waypoints + 1)
       last = len(log) - 1
       future = log[np.minimum(want, last)] + np.maximum(want - last, 0)[:, None] * (log[last] - log[last - 1])
-      rel = future - xy
-      c, s = np.cos(yaw), np.sin(yaw)
-      plans.append(np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1))
+      plans.append(to_ego_frame(future, xy, yaw))
     return np.stack(plans)
 
   return plan
@@ -196,9 +180,8 @@ def expert_drive(scene, keyframes: int) -> Drive:
   plans, commands = [], []
   for k in range(keyframes):
     step = k * KEYFRAME_STEPS
-    future = log.xy[np.minimum(step + KEYFRAME_STEPS * np.arange(1, 7), len(log.xy) - 1)] - log.xy[step]
-    c, s = np.cos(log.yaw[step]), np.sin(log.yaw[step])
-    plans.append(np.stack([c * future[:, 0] + s * future[:, 1], -s * future[:, 0] + c * future[:, 1]], -1))
+    future = log.xy[np.minimum(step + KEYFRAME_STEPS * np.arange(1, 7), len(log.xy) - 1)]
+    plans.append(to_ego_frame(future, log.xy[step], log.yaw[step]))
     commands.append(route_command(scene, step, log.xy[step], float(log.yaw[step]), float(log.route_s[step])))
   return Drive(xy=log.xy[:end + 1].copy(), yaw=log.yaw[:end + 1].copy(), speed=log.speed[:end + 1].copy(),
                plans=plans, commands=commands)

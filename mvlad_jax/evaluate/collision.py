@@ -25,7 +25,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from mvlad_jax.evaluate.planning import HORIZONS_S, STEPS_PER_SECOND
+from mvlad_jax.evaluate.planning import NUM_FUTURE_STEPS, horizon_means
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,12 +47,15 @@ def box_contains(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
   return (np.abs(along) <= boxes[:, 2] / 2) & (np.abs(across) <= boxes[:, 3] / 2)
 
 
-def box_corners(box: np.ndarray) -> np.ndarray:
-  """The 4 corners of one box (x, y, length, width, heading) -> float [4, 2], counter-clockwise."""
-  x, y, length, width, heading = box
-  local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64) * [length / 2, width / 2]
-  rotation = np.array([[np.cos(heading), -np.sin(heading)], [np.sin(heading), np.cos(heading)]])
-  return local @ rotation.T + [x, y]
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+  """(x, y, length, width, heading) [..., 5] -> corners [..., 4, 2] (counter-clockwise)."""
+  boxes = np.asarray(boxes, np.float64)
+  c, s = np.cos(boxes[..., 4]), np.sin(boxes[..., 4])
+  signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64) * 0.5
+  lx = signs[:, 0] * boxes[..., 2, None]  # [..., 4]
+  ly = signs[:, 1] * boxes[..., 3, None]
+  return np.stack([boxes[..., 0, None] + c[..., None] * lx - s[..., None] * ly,
+                   boxes[..., 1, None] + s[..., None] * lx + c[..., None] * ly], axis=-1)
 
 
 def cells_under_box(box: np.ndarray, config: CollisionConfig) -> np.ndarray:
@@ -117,18 +120,12 @@ def collision_metrics(predicted: Sequence[np.ndarray], ground_truth: Sequence[np
     collision_at_{1,2,3}s, collision_at_avg, collision_cumulative_{1,2,3}s, collision_cumulative_avg, and
     gt_collision_rate (the fraction of GT steps that collide, excluded from the rates); None with no sample.
   """
-  keys = [f"collision_at_{s}s" for s in HORIZONS_S] + ["collision_at_avg"]
-  keys += [f"collision_cumulative_{s}s" for s in HORIZONS_S] + ["collision_cumulative_avg", "gt_collision_rate"]
   if len(predicted) == 0:
-    return {key: None for key in keys}
+    return {**horizon_means(np.zeros((0, NUM_FUTURE_STEPS)), "collision"), "gt_collision_rate": None}
   rows, gt_rows = [], []
   for prediction, target, boxes in zip(predicted, ground_truth, agent_boxes, strict=True):
     gt_collided = trajectory_collisions(target, boxes, initial_heading, config)
     rows.append(trajectory_collisions(prediction, boxes, initial_heading, config) & ~gt_collided)
     gt_rows.append(gt_collided)
   collided = np.stack(rows).astype(np.float64)  # [n, T]
-  at = [float(collided[:, s * STEPS_PER_SECOND - 1].mean()) for s in HORIZONS_S]
-  cumulative = [float(collided[:, :s * STEPS_PER_SECOND].mean()) for s in HORIZONS_S]
-  values = at + [float(np.mean(at))] + cumulative + [float(np.mean(cumulative))]
-  values.append(float(np.stack(gt_rows).mean()))
-  return dict(zip(keys, values))
+  return {**horizon_means(collided, "collision"), "gt_collision_rate": float(np.stack(gt_rows).mean())}

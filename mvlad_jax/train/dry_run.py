@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +23,7 @@ import numpy as np
 
 from mvlad_jax.config import Config
 from mvlad_jax.errors import ConfigError, MvladError
+from mvlad_jax.layout import SequenceLayout
 
 DEFAULT_DEVICES = 4  # the paper's 4 x H100; also a valid v5p topology (2x2x1)
 
@@ -83,7 +83,6 @@ def data_counts(config: Config, quiet: bool) -> tuple[Config, dict | None, str |
 
 
 def tokens_per_step(config: Config) -> dict[str, int]:
-  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.models.mvlad import num_vision_tokens
 
   b, layout = config.train.global_batch_size, SequenceLayout.from_config(config)
@@ -98,7 +97,6 @@ def dry_run(config: Config, *, target: str = "cpu", devices: int = DEFAULT_DEVIC
   """Everything ``mvlad train --dry-run`` prints, as one dict (see the module docstring)."""
   from flax import nnx
 
-  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.diffusion.decode import action_step_budget, validate_config
   from mvlad_jax.models.mvlad import MVLAD
   from mvlad_jax.train.loop import total_steps
@@ -114,18 +112,15 @@ def dry_run(config: Config, *, target: str = "cpu", devices: int = DEFAULT_DEVIC
   result: dict[str, Any] = {"config": config.name, "stage": config.train.stage, "sample_mix": mix}
   if mix is None:
     result["counts_unavailable"] = why
-  per_epoch = mix["drive"] // batch if mix else None
-  result["steps_per_epoch"] = per_epoch
+  result["steps_per_epoch"] = mix["drive"] // batch if mix else None
   if config.train.epochs > 0:
-    result["total_steps"] = total_steps(config, mix["drive"]) if mix else None
-    result["epochs"] = config.train.epochs
+    result.update(total_steps=total_steps(config, mix["drive"]) if mix else None, epochs=config.train.epochs)
   else:
     result["total_steps"] = config.train.steps
-  result["global_batch_size"] = batch
-  result["tokens_per_step"] = tokens_per_step(config)
-  result["action_decode_steps"] = action_step_budget(config.decode, layout.num_actions, layout.reasoning_tokens)
-  result["decode"] = {"policy": config.decode.policy, "steps": config.decode.steps,
-                      "action_steps": config.decode.action_steps}
+  result.update(global_batch_size=batch, tokens_per_step=tokens_per_step(config),
+                action_decode_steps=action_step_budget(config.decode, layout.num_actions, layout.reasoning_tokens),
+                decode={"policy": config.decode.policy, "steps": config.decode.steps,
+                        "action_steps": config.decode.action_steps})
   chips = target_devices(target, devices)
   memory = plan(config, chips, target)
   mesh = make_mesh(config.mesh, chips)
@@ -134,11 +129,11 @@ def dry_run(config: Config, *, target: str = "cpu", devices: int = DEFAULT_DEVIC
   _, abstract, _ = abstract_train_state(factory, trainable_filter(config), make_optimizer(config.train, 10), mesh,
                                         config.mesh.logical_axis_rules)
   result["trainable"], result["frozen"] = parameter_groups(abstract, declared)
-  for key in ("per_device_bytes", "argument_bytes", "temp_bytes", "output_bytes", "alias_bytes", "step_flops",
-              "per_device_step_flops", "per_device_bytes_accessed", "model_step_flops", "estimated_step_seconds",
-              "compute_seconds", "memory_seconds", "peak", "peak_flops", "peak_bandwidth", "peak_fraction",
-              "compile_seconds", "cost_compile_seconds", "mesh", "sequence_length"):
-    result[key] = memory[key]
+  result.update({key: memory[key] for key in (
+      "per_device_bytes", "argument_bytes", "temp_bytes", "output_bytes", "alias_bytes", "step_flops",
+      "per_device_step_flops", "per_device_bytes_accessed", "model_step_flops", "estimated_step_seconds",
+      "compute_seconds", "memory_seconds", "peak", "peak_flops", "peak_bandwidth", "peak_fraction", "compile_seconds",
+      "cost_compile_seconds", "mesh", "sequence_length")})
   result["target"], result["devices"], result["device_kind"] = target, len(mesh.devices.flat), memory["device_kind"]
   steps = result["total_steps"]
   result["estimated_total_hours"] = None if steps is None else steps * memory["estimated_step_seconds"] / 3600
@@ -183,17 +178,13 @@ def format_dry_run(r: dict[str, Any]) -> str:
 
 
 def main(config: Config, args: argparse.Namespace) -> int:
-  from mvlad_jax.train.memory_plan import TARGETS
+  from mvlad_jax.train.memory_plan import TARGETS, request_cpu_devices
 
   target = args.target or "cpu"
   if target not in TARGETS:
     raise ConfigError(f"--target must be one of {', '.join(TARGETS)}, got {target!r}")
   devices = args.devices or DEFAULT_DEVICES
-  if devices < 1:
-    raise ConfigError(f"--devices must be >= 1, got {devices}")
-  if target == "cpu" and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    import jax
-    jax.config.update("jax_num_cpu_devices", devices)
+  request_cpu_devices(target, devices)
   result = dry_run(config, target=target, devices=devices, quiet=args.json or args.no_progress)
   print(json.dumps(result) if args.json else format_dry_run(result))
   return 0

@@ -15,10 +15,12 @@ reports the same figures through ``plan``.
 
 from __future__ import annotations
 
+import os
 import time
 
 from mvlad_jax.config import Config
 from mvlad_jax.errors import ConfigError
+from mvlad_jax.layout import SequenceLayout
 
 TARGETS = ("cpu", "tpu-v5p", "tpu-v5e", "tpu-v6e")
 # Per-chip HBM, to say whether a plan fits (bytes).
@@ -29,6 +31,16 @@ TOPOLOGIES = {
     "tpu-v5e": {1: "v5e:1x1", 4: "v5e:2x2", 8: "v5e:2x4", 16: "v5e:4x4", 32: "v5e:4x8", 64: "v5e:8x8"},
     "tpu-v6e": {1: "v6e:1x1", 4: "v6e:2x2", 8: "v6e:2x4", 16: "v6e:4x4", 32: "v6e:4x8", 64: "v6e:8x8"},
 }
+
+
+def request_cpu_devices(target: str, count: int) -> None:
+  """Checks --devices and, for the cpu target, has JAX start that many CPU devices (call before its backend starts;
+  an XLA_FLAGS device count, as the tests set, wins)."""
+  if count < 1:
+    raise ConfigError(f"--devices must be >= 1, got {count}")
+  if target == "cpu" and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    import jax
+    jax.config.update("jax_num_cpu_devices", count)
 
 
 def target_devices(target: str, count: int) -> list:
@@ -56,7 +68,6 @@ def abstract_batch(config: Config, mesh) -> dict:
   import jax
   import jax.numpy as jnp
 
-  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.train.step import batch_shardings
 
   b, T = config.train.global_batch_size, SequenceLayout.from_config(config).length
@@ -94,7 +105,6 @@ def plan(config: Config, devices: list, target: str = "cpu", *, cost: bool = Tru
   """Compiles the train step for ``devices`` and returns XLA's per-device memory figures (bytes) and, with
   ``cost``, the step's FLOPs and bytes accessed from XLA's cost analysis (flops.step_cost) and the time they imply
   on ``target`` at flops.ESTIMATE_FRACTION of its peak (flops.step_time_estimate)."""
-  from mvlad_jax.layout import SequenceLayout
   from mvlad_jax.models.mvlad import num_vision_tokens
   from mvlad_jax.train import flops
   from mvlad_jax.train.state import count_parameters
