@@ -47,10 +47,15 @@ class EgoState:
                  yaw_rate: float = 0.0, past_valid: Optional[np.ndarray] = None) -> "EgoState":
     """From global planar poses (x, y, yaw): past_poses [P, 3] oldest first, pose [3] the current one."""
     past_poses, pose = np.asarray(past_poses, np.float64).reshape(-1, 3), np.asarray(pose, np.float64)
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    rel = past_poses[:, :2] - pose[:2]
-    local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], axis=-1)
+    local = to_ego_frame(past_poses[:, :2], pose[:2], pose[2])
     return cls(local, float(speed), float(acceleration), float(yaw_rate), past_valid)
+
+
+def to_ego_frame(points: np.ndarray, origin: np.ndarray, yaw) -> np.ndarray:
+  """Planar points [..., 2] in the frame of the pose (origin [..., 2], heading yaw): x forward, y left."""
+  rel = np.asarray(points) - origin
+  c, s = np.cos(yaw), np.sin(yaw)
+  return np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], axis=-1)
 
 
 @dataclasses.dataclass
@@ -94,25 +99,19 @@ class Planner:
     self.codebook = load_codebook(config.action.codebook_path)
     self.builder = builder_from_config(config)
     self.decoder = BatchDecoder(config, model, mesh)
-    import jax
-    # Rows per batch must split over the batch axis's shards (as decoding.batch_spec counts them).
-    self.shards = int(np.prod([mesh.shape[a] for a in jax.tree.leaves(tuple(self.decoder.spec))], dtype=np.int64))
     self.uses_images = bool(config.vision.enabled and config.data.use_images)
     self.cameras = tuple(config.vision.cameras)
 
   @classmethod
   def from_checkpoint(cls, path: str | Path, config=None) -> "Planner":
     """Loads a model checkpoint folder or training workdir; ``config`` defaults to the one stored with it."""
-    from mvlad_jax.evaluate.model_loading import load_model
-    from mvlad_jax.sharding import activate, make_mesh
+    from mvlad_jax.evaluate.model_loading import load_on_mesh
 
     path = Path(path)
     if not path.exists():
       raise CheckpointError(f"checkpoint not found: {path}")
     config = stored_config(path) if config is None else config
-    mesh = make_mesh(config.mesh)
-    with activate(mesh, config.mesh.logical_axis_rules):
-      model = load_model(path, config, mesh)
+    mesh, model = load_on_mesh(path, config)
     return cls(config, model, mesh)
 
   def sample(self, images: Optional[Mapping[str, np.ndarray]], ego: EgoState, command: Union[int, str]
@@ -154,16 +153,14 @@ class Planner:
     if not samples:
       raise DataError("plan: no inputs")
     rows = list(samples)
-    rows += [rows[-1]] * (-len(rows) % self.shards)
+    rows += [rows[-1]] * (-len(rows) % self.decoder.shards)
     batch = {key: np.stack([np.asarray(row[key]) for row in rows]) for key in DECODE_KEYS if key in rows[0]}
     key = jax.random.key(seed) if rng is None else rng
     timed = self.decoder(batch, key, plan_only=not explain)
     n = len(samples)
     codes = np.asarray(timed.output["action_codes"][:n], np.int32)
     waypoints = np.asarray(decode_trajectory(self.codebook, codes), np.float32)
-    explanations = None
-    if explain:
-      explanations = [self.builder.decode_reasoning(ids) for ids in timed.output["token_ids"][:n]]
+    explanations = [self.builder.decode_reasoning(ids) for ids in timed.output["token_ids"][:n]] if explain else None
     return PlanResult(waypoints=waypoints, action_codes=codes, explanations=explanations, seconds=timed.seconds)
 
   def plan(self, images, ego, command, *, explain: bool = False, seed: int = 0, rng=None) -> PlanResult:

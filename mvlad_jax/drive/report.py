@@ -14,12 +14,15 @@ identical closed_loop.json. GIFs are written with Pillow (already a dependency):
 
 from __future__ import annotations
 
+import collections
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from mvlad_jax.drive import infractions
+from mvlad_jax.evaluate.collision import box_corners
+from mvlad_jax.planner import to_ego_frame
 
 PLANNER_LABELS = {"model": "MVLAD (cameras)", "vision_blind": "vision-blind twin", "constant_velocity":
                   "constant velocity", "tracker_oracle": "tracker oracle (log future tracked)",
@@ -41,11 +44,8 @@ def _round(obj: Any) -> Any:
 def overall(scores: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
   km = sum(s["distance_m"] for s in scores) / 1000.0
   totals = {kind: int(sum(s["infractions"][kind] for s in scores)) for kind in infractions.INFRACTION_KINDS}
-  by_agent: dict[str, int] = {}
-  for s in scores:
-    for event in s["events"]:
-      if event["kind"].startswith("collision"):
-        by_agent[event["agent_kind"]] = by_agent.get(event["agent_kind"], 0) + 1
+  by_agent = collections.Counter(e["agent_kind"] for s in scores for e in s["events"]
+                                 if e["kind"].startswith("collision"))
   mean = lambda key: float(np.mean([s[key] for s in scores]))  # noqa: E731
   return {
       "driving_score": mean("driving_score"), "driving_score_std": float(np.std([s["driving_score"] for s in scores])),
@@ -96,11 +96,12 @@ def markdown(record: Mapping[str, Any], gifs: Sequence[str]) -> str:
            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   for planner, entry in record["planners"].items():
     o, n = entry["overall"], entry["overall"]["infractions"]
+    per_km = "n/a" if o["red_light_and_crosswalk_per_km"] is None else f"{o['red_light_and_crosswalk_per_km']:.2f}"
     lines.append(f"| {PLANNER_LABELS.get(planner, planner)} | "
                  f"{o['driving_score']:.1f} ± {o['driving_score_std']:.1f} | "
                  f"{o['route_completion']:.1f} | {o['infraction_penalty']:.3f} | {n['collision_pedestrian']} / "
                  f"{n['collision_vehicle']} | {n['red_light']} | {n['crosswalk']} | {n['speeding']} | "
-                 f"{n['off_road']} | {_cell(o['red_light_and_crosswalk_per_km'])} | {o['distance_km']:.2f} | "
+                 f"{n['off_road']} | {per_km} | {o['distance_km']:.2f} | "
                  f"{o['comfort']['max_abs_accel']:.2f} | {o['comfort']['max_abs_jerk']:.2f} |")
   for planner, why in record["skipped"].items():
     lines.append(f"\n{PLANNER_LABELS.get(planner, planner)}: not run ({why}).")
@@ -119,10 +120,6 @@ def markdown(record: Mapping[str, Any], gifs: Sequence[str]) -> str:
     lines += ["", "## Animated bird's-eye views (model)", ""]
     lines += [f"![{Path(g).stem}]({g})" for g in gifs]
   return "\n".join(lines) + "\n"
-
-
-def _cell(value) -> str:
-  return "n/a" if value is None else f"{value:.2f}"
 
 
 def bev_gif(path: Path, scene, renderer, drive, log, label: str, events: Sequence[Mapping[str, Any]] = (), *,
@@ -144,8 +141,7 @@ def bev_gif(path: Path, scene, renderer, drive, log, label: str, events: Sequenc
     c, s = np.cos(yaw), np.sin(yaw)
 
     def pixels(points: np.ndarray) -> list[tuple[float, float]]:
-      rel = np.asarray(points, np.float64).reshape(-1, 2) - xy
-      fwd, left = c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]
+      fwd, left = to_ego_frame(np.asarray(points, np.float64).reshape(-1, 2), xy, yaw).T
       return list(zip((size / 2 - left * scale).tolist(), (size * 0.7 - fwd * scale).tolist()))
 
     image = Image.new("RGB", (size, size), GRASS)
@@ -161,11 +157,11 @@ def bev_gif(path: Path, scene, renderer, drive, log, label: str, events: Sequenc
     for track in scene.tracks:
       w, l, _ = track.size
       box = np.array([*track.xy[step], l, w, track.yaw[step]])
-      draw.polygon(pixels(infractions.box_corners(box)), fill=tuple(track.colour), outline=(0, 0, 0))
+      draw.polygon(pixels(box_corners(box)), fill=tuple(track.colour), outline=(0, 0, 0))
     ghost = infractions.ego_boxes(log.xy[step][None], np.array([log.yaw[step]]))[0]
-    draw.polygon(pixels(infractions.box_corners(ghost)), outline=(255, 255, 255))
+    draw.polygon(pixels(box_corners(ghost)), outline=(255, 255, 255))
     ego = infractions.ego_boxes(xy[None], np.array([yaw]))[0]
-    draw.polygon(pixels(infractions.box_corners(ego)), fill=(0, 120, 255), outline=(255, 255, 255))
+    draw.polygon(pixels(box_corners(ego)), fill=(0, 120, 255), outline=(255, 255, 255))
     plan_global = xy + np.stack([c * plan[:, 0] - s * plan[:, 1], s * plan[:, 0] + c * plan[:, 1]], -1)
     points = pixels(np.concatenate([xy[None], plan_global]))
     draw.line(points, fill=(255, 0, 200), width=2)
