@@ -49,7 +49,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "train.weight_decay": (0.0, None), "train.grad_clip_norm": (0.0, None), "train.adam_b1": (0.0, 1.0),
     "train.adam_b2": (0.0, 1.0), "train.mask_eps": (0.0, 1.0), "train.checkpoint_every": POSITIVE,
     "train.keep_checkpoints": POSITIVE, "train.log_every": POSITIVE,
-    "decode.steps": POSITIVE, "decode.action_steps": NON_NEGATIVE, "decode.block_length": POSITIVE,
+    "decode.steps": POSITIVE, "decode.action_steps": (-1, None), "decode.block_length": POSITIVE,
     "decode.threshold": (0.0, 1.0), "decode.temperature": (0.0, None), "decode.batch_size": POSITIVE,
 }
 

@@ -44,3 +44,10 @@ def test_a_stored_config_from_before_a_new_logical_axis_still_loads(tmp_path):
   assert rules[-1] == ("lora_rank", "fsdp") and rules[0] == ("ego_hidden", "tensor")
   assert [name for name, _ in rules].count("ego_hidden") == 1  # the stored rule, not the default as well
   assert read_config_json(tmp_path / "config.json") == load_config(tmp_path / "config.json")
+
+
+def test_decode_action_steps_takes_the_decoders_own_range():
+  # -1 is the decoder's proportional share (diffusion/decode.py), so loading must accept it; below is an error
+  assert load_config("configs/tiny.py", ["decode.action_steps=-1"]).decode.action_steps == -1
+  with pytest.raises(ConfigError, match="'decode.action_steps' must be >= -1, got -2"):
+    load_config("configs/tiny.py", ["decode.action_steps=-2"])
