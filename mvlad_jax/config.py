@@ -105,7 +105,6 @@ class VisionConfig:
   param_dtype: Dtype = "bfloat16"
   compute_dtype: Dtype = "bfloat16"
   remat: Remat = "full"
-  stem: str = "patch"  # "patch" (SigLIP's patch embedding) or "conv" (beyond the paper: models/vision.py ConvStem)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,7 +161,8 @@ class DataConfig:
   prefetch: int = 2
   shuffle_seed: int = 0
   max_boxes: int = 64  # GT agent boxes kept per time step (nearest first) for the collision metric
-  require_full_future: bool = True  # training: keyframes with all future steps valid (the rest counted)
+  # Training uses only keyframes with all future steps valid (the rest are counted); evaluation may keep them all.
+  require_full_future: bool = True
   use_qa: bool = True  # stage 2 mixes nuScenes-QA samples (task 1) in when the prepared split has them
   # The stage-2 mix: nuScenes-QA questions per drive keyframe (the first ones of each keyframe, in file order);
   # 0 = every matched question. Default 1, about one question per drive sample: real nuScenes-QA has ~13 a

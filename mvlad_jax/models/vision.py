@@ -81,12 +81,6 @@ def validate_vision_config(config: VisionConfig) -> None:
         f"vision.feature_layer {config.feature_layer} must be -1 or in 1..vision.num_layers ({config.num_layers})")
   if config.pool < 1:
     raise ConfigError(f"vision.pool must be >= 1, got {config.pool}")
-  if config.stem not in ("patch", "conv"):
-    raise ConfigError(f"vision.stem must be 'patch' or 'conv', got {config.stem!r}")
-  p = config.patch_size
-  if config.stem == "conv" and (p < 2 or p & (p - 1) or config.image_size % p):
-    raise ConfigError(f"vision.stem 'conv' needs vision.patch_size a power of 2 (got {p}) dividing vision.image_size "
-                      f"({config.image_size})")
   dtype_of(config.param_dtype, "vision.param_dtype")
   dtype_of(config.compute_dtype, "vision.compute_dtype")
 
@@ -181,33 +175,6 @@ class EncoderLayers(nnx.Module):
     return nnx.scan(layer, in_axes=(0, nnx.Carry), out_axes=nnx.Carry, transform_metadata=LAYERS)(layers, x)
 
 
-class ConvStem(nnx.Module):
-  """vision.stem="conv" (beyond the paper): log2(patch_size) 3x3 stride-2 convolutions (SAME padding, ReLU between;
-  16, 32, ... channels, the last one hidden_size) in place of the patch embedding: the same grid of
-  image_size / patch_size tokens per side, but built from local features a small random-init tower learns faster
-  from little data (a CNN of this shape reads the synthetic world's cues, benchmarks/synth_learnability.py)."""
-
-  def __init__(self, config: VisionConfig, *, rngs: nnx.Rngs):
-    n, dtype = config.patch_size.bit_length() - 1, dtype_of(config.param_dtype, "vision.param_dtype")
-    widths = [config.num_channels] + [min(16 * 2 ** i, config.hidden_size) for i in range(n - 1)] + [config.hidden_size]
-    self.kernels = nnx.List([_param(rngs, _normal(math.sqrt(2.0 / (9 * a))), (3, 3, a, b),
-                                    (None, None, None, "vision_embed" if i == n - 1 else None), dtype)
-                             for i, (a, b) in enumerate(zip(widths[:-1], widths[1:]))])
-    self.biases = nnx.List([_param(rngs, _zeros, (b,), ("vision_embed" if i == n - 1 else None,), dtype)
-                            for i, b in enumerate(widths[1:])])
-
-  def __call__(self, pixels: jax.Array, compute_dtype) -> jax.Array:
-    """pixels [b, H, W, C] -> float32 [b, H / patch, W / patch, hidden]."""
-    x = pixels.astype(compute_dtype)
-    for i, (kernel, bias) in enumerate(zip(self.kernels, self.biases)):
-      if i:
-        x = jax.nn.relu(x).astype(compute_dtype)
-      x = jax.lax.conv_general_dilated(x, kernel[...].astype(compute_dtype), (2, 2), "SAME",
-                                       dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                       preferred_element_type=jnp.float32) + bias[...].astype(jnp.float32)
-    return x
-
-
 class SiglipVisionTower(nnx.Module):
   """SigLIP ViT: pixels float32 [b, H, W, C] in [-1, 1] -> float32 [b, grid * grid, hidden] (see module docstring)."""
 
@@ -217,12 +184,9 @@ class SiglipVisionTower(nnx.Module):
     p, c, d = config.patch_size, config.num_channels, config.hidden_size
     dtype = dtype_of(config.param_dtype, "vision.param_dtype")
     # kernel [patch, patch, channels, hidden] = torch conv weight [hidden, channels, patch, patch] transposed.
-    if config.stem == "conv":
-      self.stem = ConvStem(config, rngs=rngs)
-    else:
-      self.patch_kernel = _param(rngs, _normal(1.0 / math.sqrt(p * p * c)), (p, p, c, d),
-                                 (None, None, None, "vision_embed"), dtype)
-      self.patch_bias = _param(rngs, _zeros, (d,), ("vision_embed",), dtype)
+    self.patch_kernel = _param(rngs, _normal(1.0 / math.sqrt(p * p * c)), (p, p, c, d),
+                               (None, None, None, "vision_embed"), dtype)
+    self.patch_bias = _param(rngs, _zeros, (d,), ("vision_embed",), dtype)
     self.position_embed = _param(rngs, _normal(0.02), (grid_size(config) ** 2, d), (None, "vision_embed"), dtype)
     self.encoder = EncoderLayers(config, rngs=rngs)
     self.post_norm = LayerNorm(d, dtype=dtype)
@@ -240,13 +204,10 @@ class SiglipVisionTower(nnx.Module):
     cfg = self.config
     compute_dtype = dtype_of(cfg.compute_dtype, "vision.compute_dtype")
     b, p, g = pixels.shape[0], cfg.patch_size, grid_size(cfg)
-    if cfg.stem == "conv":
-      x = self.stem(pixels, compute_dtype).reshape(b, g * g, cfg.hidden_size)
-    else:
-      patches = pixels[:, :g * p, :g * p, :].reshape(b, g, p, g, p, cfg.num_channels)  # [b, gy, py, gx, px, c]
-      x = jnp.einsum("bypxqc,pqcd->byxd", patches.astype(compute_dtype),
-                     self.patch_kernel[...].astype(compute_dtype), preferred_element_type=jnp.float32)
-      x = x.reshape(b, g * g, cfg.hidden_size) + self.patch_bias[...].astype(jnp.float32)
+    patches = pixels[:, :g * p, :g * p, :].reshape(b, g, p, g, p, cfg.num_channels)  # [b, gy, py, gx, px, c]
+    x = jnp.einsum("bypxqc,pqcd->byxd", patches.astype(compute_dtype), self.patch_kernel[...].astype(compute_dtype),
+                   preferred_element_type=jnp.float32)
+    x = x.reshape(b, g * g, cfg.hidden_size) + self.patch_bias[...].astype(jnp.float32)
     x = (x + self.position_embed[...].astype(jnp.float32)).astype(compute_dtype)  # [b, tokens, hidden]
     if cfg.feature_layer == -1:
       x = self.encoder(x, cfg.num_layers)

@@ -191,27 +191,3 @@ def test_remat_gradients_match_torch_autograd_and_bfloat16_path():
   assert got.dtype == np.float32
   # bf16 keeps 8 mantissa bits: post-layernorm outputs of unit scale land within a few 1e-2 of fp32.
   assert np.abs(got - want).max() < 0.15 and np.abs(got - want).mean() < 0.02
-
-
-def test_conv_stem_matches_torch_and_keeps_the_grid():
-  """vision.stem="conv" (beyond the paper): log2(patch) 3x3 stride-2 convolutions with TensorFlow SAME padding (one
-  extra row/column at the bottom/right for even sizes) and ReLU between, against torch; same token grid as the patch
-  embedding."""
-  config = dataclasses.replace(TINY, image_size=32, patch_size=8, stem="conv")
-  tower = vision.SiglipVisionTower(config, rngs=nnx.Rngs(0))
-  assert len(tower.stem.kernels) == 3 and not hasattr(tower, "patch_kernel")
-  pixels = np.random.default_rng(0).uniform(-1, 1, (2, 32, 32, 3)).astype(np.float32)
-  ours = np.asarray(tower.stem(jnp.asarray(pixels), jnp.float32))
-  x = torch.from_numpy(pixels).permute(0, 3, 1, 2)
-  for i, (kernel, bias) in enumerate(zip(tower.stem.kernels, tower.stem.biases)):
-    if i:
-      x = torch.relu(x)
-    weight = torch.from_numpy(np.asarray(kernel[...])).permute(3, 2, 0, 1)  # HWIO -> OIHW
-    x = torch.nn.functional.conv2d(torch.nn.functional.pad(x, (0, 1, 0, 1)), weight,
-                                   torch.from_numpy(np.asarray(bias[...])), stride=2)
-  np.testing.assert_allclose(ours, x.permute(0, 2, 3, 1).numpy(), atol=1e-5)
-  assert ours.shape == (2, 4, 4, config.hidden_size)
-  assert tower(jnp.asarray(pixels)).shape == (2, vision.grid_size(config) ** 2, config.hidden_size)
-  for bad, match in ((dict(stem="cnn"), "vision.stem"), (dict(stem="conv", patch_size=6), "power of 2")):
-    with pytest.raises(ConfigError, match=match):
-      vision.validate_vision_config(dataclasses.replace(config, **bad))
