@@ -22,7 +22,7 @@ from flax import nnx
 from mvlad_jax.config import Config
 from mvlad_jax.data.images import to_model_range
 from mvlad_jax.errors import ConfigError, DataError
-from mvlad_jax.models.ego_encoder import DROPOUT_KEY, EgoEncoder, ego_vectors, insert_ego
+from mvlad_jax.models.ego_encoder import EgoEncoder, ego_vectors, insert_ego
 from mvlad_jax.models.llada import LLaDA
 from mvlad_jax.models.vision import MultiCameraEncoder, tokens_per_camera
 
@@ -39,18 +39,6 @@ def ego_feature_count(config: Config) -> int:
   """F, the length of the ego vector (data.ego_features, or sequences.ego_vector's when 0)."""
   from mvlad_jax.data.sequences import ego_vector_size
   return config.data.ego_features or ego_vector_size(config.data.past_steps)
-
-
-def mask_ego(batch: Mapping[str, jax.Array], rate: float) -> Mapping[str, jax.Array]:
-  """data.ego_mask (beyond the paper), training only (the batch carries the train step's DROPOUT_KEY): the ego vector
-  of each sample is hidden with probability ``rate``, its features zeroed and every entry marked invalid, so the
-  encoder reads "unknown" (not "standing still") and the plan must come from the scene and the command alone; the
-  decoder's forward (diffusion/forward.py) never masks."""
-  if rate <= 0 or DROPOUT_KEY not in batch:
-    return batch
-  keep = jax.random.bernoulli(jax.random.fold_in(batch[DROPOUT_KEY], 1), 1.0 - rate, (batch["ego_valid"].shape[0], 1))
-  return dict(batch, ego_features=jnp.where(keep, batch["ego_features"], 0.0),
-              ego_valid=jnp.where(keep, batch["ego_valid"], 0.0))
 
 
 def num_vision_tokens(config: Config) -> int:
@@ -92,8 +80,6 @@ class MVLAD(nnx.Module):
 
   def __init__(self, config: Config, *, rngs: nnx.Rngs):
     check_config(config)
-    if not 0.0 <= config.data.ego_mask < 1.0:
-      raise ConfigError(f"data.ego_mask must be in [0, 1), got {config.data.ego_mask}")
     self.config = config
     self.vision = MultiCameraEncoder(config.vision, config.model.d_model, rngs=rngs) if config.vision.enabled else None
     self.backbone = LLaDA(config.model, config.lora, rngs=rngs)
@@ -110,8 +96,7 @@ class MVLAD(nnx.Module):
     model is vision-blind.
     """
     x = self.backbone.embed(batch["token_ids"])  # [b, T, d] compute dtype
-    ego = ego_vectors(self.ego_encoder, mask_ego(batch, self.config.data.ego_mask) if self.ego_encoder else batch)
-    x = insert_ego(x, ego, self.config.data.max_instruction_tokens)
+    x = insert_ego(x, ego_vectors(self.ego_encoder, batch), self.config.data.max_instruction_tokens)
     vision = vision_tokens(self, batch)  # [b, V, d]
     sequence, mask = prepend_vision(vision, x, batch["attention_mask"].astype(bool))  # [b, V + T, ...]
     return self.backbone.encode(sequence, mask)[:, vision.shape[1]:].astype(jnp.float32)

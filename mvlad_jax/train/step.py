@@ -105,9 +105,9 @@ def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax
     rng = jax.random.fold_in(base_rng, state.step)
     masked, p_mask = sample_mask(rng, batch["action_mask"] | batch["reasoning_mask"], config.train.mask_eps,
                                  config.train.action_min_mask if config.train.stage == 1 else 0.0)
-    if config.data.ego_state == "embed" and (config.data.ego_dropout > 0 or config.data.ego_mask > 0):
+    if config.data.ego_state == "embed" and config.data.ego_dropout > 0:
       if accum > 1:
-        raise ConfigError("data.ego_dropout / ego_mask > 0 is not supported with train.grad_accum_steps > 1")
+        raise ConfigError("data.ego_dropout > 0 is not supported with train.grad_accum_steps > 1")
       from mvlad_jax.models.ego_encoder import DROPOUT_KEY
       batch = dict(batch, **{DROPOUT_KEY: jax.random.fold_in(rng, 1)})
     if accum == 1:

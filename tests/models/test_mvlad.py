@@ -106,30 +106,3 @@ def test_too_few_action_rows_is_a_config_error(config):
   bad = dataclasses.replace(config, model=dataclasses.replace(config.model, extra_vocab_size=8))
   with pytest.raises(ConfigError, match="extra_vocab_size"):
     _build(bad)
-
-
-def test_ego_mask_hides_whole_samples_in_training_only():
-  """data.ego_mask: with the train step's key, each sample's ego vector is either kept as is or entirely hidden
-  (features 0, every entry invalid), at about the asked rate; without the key (decoding) nothing is hidden."""
-  import jax
-
-  from mvlad_jax.models.ego_encoder import DROPOUT_KEY
-  from mvlad_jax.models.mvlad import mask_ego
-
-  rng = np.random.default_rng(0)
-  batch = {"ego_features": rng.normal(size=(400, 14)).astype(np.float32) + 3.0,
-           "ego_valid": np.ones((400, 14), np.float32)}
-  assert mask_ego(batch, 0.3) is batch  # no key: evaluation, planning, closed loop
-  keyed = dict(batch, **{DROPOUT_KEY: jax.random.key(1)})
-  assert mask_ego(keyed, 0.0) is keyed
-  out = mask_ego(keyed, 0.3)
-  features, valid = np.asarray(out["ego_features"]), np.asarray(out["ego_valid"])
-  hidden = valid.max(axis=1) == 0
-  np.testing.assert_array_equal(features[hidden], 0.0)
-  np.testing.assert_array_equal(features[~hidden], batch["ego_features"][~hidden])
-  np.testing.assert_array_equal(valid[~hidden], 1.0)
-  assert 0.23 < hidden.mean() < 0.37  # 400 draws at p = 0.3: 4 standard deviations either side
-  other = np.asarray(mask_ego(dict(batch, **{DROPOUT_KEY: jax.random.key(2)}), 0.3)["ego_valid"]).max(axis=1) == 0
-  assert (other != hidden).any()  # a new key (the next step) hides other samples
-  with pytest.raises(ConfigError, match="data.ego_mask"):
-    MVLAD(tiny_config("data.ego_state=embed", "data.ego_mask=1.0"), rngs=nnx.Rngs(0))
