@@ -13,6 +13,10 @@ Conventions (../shared/reference/eval-conventions.md):
   has the scene (last message at or before the keyframe: |vel_xy|, accel_x, rotation_rate_z); otherwise backward
   differences of the keyframe ego poses (speed from t-1 -> t, acceleration from the two last speeds, yaw rate from
   t-1 -> t). The first keyframes of a scene use forward differences; `ego_state_source` in the index says which.
+  A value the poses cannot give is unknown, never a made-up 0 that reads as "standing still": NaN in the store's
+  ego_state column (null in the index), so the ego encoder's validity mask, the instruction text ("unknown") and the
+  constant-velocity extrapolations see it as missing: acceleration with fewer than 3 usable poses, all three with
+  neither CAN bus nor a neighbouring pose (source "unavailable").
 - Splits: official versions (v1.0-trainval/-test/-mini) use nuscenes.utils.splits (intersected with the scenes the
   version holds, so `--version v1.0-mini --split val` is mini_val). Any other version declares its splits in
   ROOT/VERSION/splits.json = {"train": [scene names], "val": [...], ...}.
@@ -234,7 +238,8 @@ def _can_state(can_bus, scene_name: str, timestamp: int, cache: dict) -> Optiona
 
 
 def pose_state(poses: list, times: np.ndarray, i: int) -> tuple[tuple[float, float, float], str]:
-  """(speed, acceleration, yaw rate) at keyframe i by backward differences, forward where the past is missing."""
+  """(speed, acceleration, yaw rate) at keyframe i by backward differences, forward where the past is missing;
+  NaN where unknown (acceleration from fewer than 3 usable poses; all three without a neighbouring pose)."""
   def speed_between(a: int, b: int) -> float:
     return float(np.linalg.norm(poses[b][0][:2] - poses[a][0][:2]) / (times[b] - times[a]))
 
@@ -247,15 +252,20 @@ def pose_state(poses: list, times: np.ndarray, i: int) -> tuple[tuple[float, flo
     yaw_rate = math.remainder(_yaw(poses[i][1]) - _yaw(poses[i - 1][1]), 2 * math.pi) / dt
     # Each difference speed sits mid-interval, so two of them are (t[b] - t[a]) / 2 apart.
     accel = (speed - speed_between(i - 2, i - 1)) / ((times[i] - times[i - 2]) / 2) if usable(i - 2) else (
-        (speed_between(i, i + 1) - speed) / ((times[i + 1] - times[i - 1]) / 2) if usable(i + 1) else 0.0)
+        (speed_between(i, i + 1) - speed) / ((times[i + 1] - times[i - 1]) / 2) if usable(i + 1) else math.nan)
     return (speed, accel, yaw_rate), "ego_pose" if usable(i - 2) else "ego_pose_forward"
   if usable(i + 1):
     speed = speed_between(i, i + 1)
     dt = times[i + 1] - times[i]
     yaw_rate = math.remainder(_yaw(poses[i + 1][1]) - _yaw(poses[i][1]), 2 * math.pi) / dt
-    accel = (speed_between(i + 1, i + 2) - speed) / ((times[i + 2] - times[i]) / 2) if usable(i + 2) else 0.0
+    accel = (speed_between(i + 1, i + 2) - speed) / ((times[i + 2] - times[i]) / 2) if usable(i + 2) else math.nan
     return (speed, accel, yaw_rate), "ego_pose_forward"
-  return (0.0, 0.0, 0.0), "unavailable"
+  return (math.nan, math.nan, math.nan), "unavailable"
+
+
+def _known(value: float, digits: int) -> Optional[float]:
+  """An index value: rounded, or None (JSON null) when unknown (NaN)."""
+  return round(value, digits) if math.isfinite(value) else None
 
 
 def extract(nusc, scene_names: list[str], options: ExtractOptions = ExtractOptions(), progress: bool = False
@@ -326,7 +336,8 @@ def extract(nusc, scene_names: list[str], options: ExtractOptions = ExtractOptio
           "timestamp": int(sample["timestamp"]), "index_in_scene": i, "cameras": cameras,
           "future_waypoints": np.round(future, 4).tolist(), "future_valid": future_valid.tolist(),
           "past_waypoints": np.round(past, 4).tolist(), "past_valid": past_valid.tolist(),
-          "ego_speed": round(state[0], 4), "ego_acceleration": round(state[1], 4), "ego_yaw_rate": round(state[2], 5),
+          "ego_speed": _known(state[0], 4), "ego_acceleration": _known(state[1], 4),
+          "ego_yaw_rate": _known(state[2], 5),
           "ego_state_source": source, "command": command, "command_name": COMMANDS[command],
           "num_boxes": int(box_valid[0].sum()),
       })

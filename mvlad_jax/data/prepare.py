@@ -33,10 +33,12 @@ def _jsonl(rows: list[dict]) -> str:
 def ego_incomplete(records: list[dict], past_steps: int) -> dict[str, int]:
   """Keyframes whose ego state the model sees only in part, by kind (a keyframe may count under several):
   no_can_bus (speed / acceleration / yaw rate from ego-pose differences, not the CAN bus), no_ego_state (neither:
-  the state is unknown), short_past (fewer than ``past_steps`` valid past poses: the scene started less than
-  past_steps keyframes ago). The ego encoder's validity mask marks the missing past poses (data/sequences.py)."""
+  the state is unknown), no_acceleration (unknown: fewer than 3 usable poses), short_past (fewer than ``past_steps``
+  valid past poses: the scene started less than past_steps keyframes ago). The ego encoder's validity mask marks the
+  unknown values (NaN in the store) and the missing past poses (data/sequences.py)."""
   return {"no_can_bus": sum(r["ego_state_source"] != "can_bus" for r in records),
           "no_ego_state": sum(r["ego_state_source"] == "unavailable" for r in records),
+          "no_acceleration": sum(r["ego_acceleration"] is None for r in records),
           "short_past": sum(sum(r["past_valid"]) < past_steps for r in records)}
 
 

@@ -59,8 +59,10 @@ def instruction_text(command: int, speed: float, acceleration: float, yaw_rate: 
                      past_valid: np.ndarray) -> str:
   """The drive instruction: command, ego state and the valid past waypoints (oldest first), two decimals."""
   points = " ".join(f"({x:.2f}, {y:.2f})" for (x, y), ok in zip(np.asarray(past_waypoints), past_valid) if ok)
-  return (f"Command: {COMMAND_TEXT[int(command)]}. Speed: {speed:.2f} m/s. Acceleration: {acceleration:.2f} m/s2. "
-          f"Yaw rate: {yaw_rate:.3f} rad/s. Past waypoints: {points or 'none'}.")
+  speed, acceleration, yaw_rate = (f"{v:.{d}f}" if np.isfinite(v) else "unknown"  # NaN: unknown (nuscenes.py)
+                                   for v, d in ((speed, 2), (acceleration, 2), (yaw_rate, 3)))
+  return (f"Command: {COMMAND_TEXT[int(command)]}. Speed: {speed} m/s. Acceleration: {acceleration} m/s2. "
+          f"Yaw rate: {yaw_rate} rad/s. Past waypoints: {points or 'none'}.")
 
 
 # ego_vector's scales: every entry O(1) for driving (m/s, m/s^2, rad/s, metres).

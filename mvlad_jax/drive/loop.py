@@ -6,8 +6,9 @@ Per keyframe k (t = 0.5 k s, simulation step 10 k) and scene:
   (world.SceneRenderer; other agents follow their scripted tracks: non-reactive);
 - ego state as `mvlad data prepare` computes it (nuscenes.pose_state: backward differences of the keyframe poses),
   over the poses the ego has driven; at k = 0 the ego is at the log's first pose and gets the log's state (the
-  prepared keyframe's forward differences); with one driven pose before (k = 1) the acceleration is 0, since the
-  forward difference training uses there would read the future;
+  prepared keyframe's forward differences); with one driven pose before (k = 1) the acceleration is unknown (NaN:
+  masked / "unknown", as in a prepared keyframe with fewer than 3 poses), since the forward difference would read
+  the future;
 - past waypoints: the driven keyframe poses of the last data.past_steps keyframes in the current ego frame (invalid
   before the start, as in the log);
 - command: VAD's rule (nuscenes.command_of) on the point the expert's log reaches 3 s later, carried over to the ego:
@@ -99,7 +100,7 @@ def route_command(scene, step: int, ego_xy: np.ndarray, ego_yaw: float, ego_s: f
 
 def constant_velocity_plans(obs: Observation, num_waypoints: int) -> np.ndarray:
   """[b, N, 2]: the last driven step (the newest valid past waypoint to the origin) repeated; without a driven past
-  the ego's speed straight ahead."""
+  the ego's speed straight ahead (unknown speed: standing still, as actions.codebook.constant_velocity)."""
   plans = []
   k = np.arange(1, num_waypoints + 1, dtype=np.float64)[:, None]
   for ego in obs.ego:
@@ -107,7 +108,7 @@ def constant_velocity_plans(obs: Observation, num_waypoints: int) -> np.ndarray:
     if valid[-1]:
       step = -np.asarray(ego.past_waypoints[-1], np.float64)
     else:
-      step = np.array([ego.speed * PLAN_DT, 0.0])
+      step = np.array([ego.speed * PLAN_DT if np.isfinite(ego.speed) else 0.0, 0.0])  # unknown: standing still
     plans.append(k * step)
   return np.stack(plans)
 

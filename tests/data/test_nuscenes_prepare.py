@@ -109,7 +109,7 @@ def test_nux_and_qa_joined_and_unmatched_counted(dataset):
   assert summary["keyframes"] == 14 and summary["full_future"] == 4
   assert summary["notes"]["scenes_shorter_than_horizon"] == 1
   # No CAN bus in this dataset; fewer than 4 past poses: scene-0001's first 4 keyframes and all 4 of scene-0003.
-  assert summary["ego_incomplete"] == {"no_can_bus": 14, "no_ego_state": 0, "short_past": 8}
+  assert summary["ego_incomplete"] == {"no_can_bus": 14, "no_ego_state": 0, "no_acceleration": 0, "short_past": 8}
   # The first 12 sample rows are scene-0001's 10 and 2 of scene-0002 (val); train matches 10 of 13 entries.
   assert summary["nux"] == {"file": summary["nux"]["file"], "entries": 13, "matched": 10, "unmatched_entries": 3,
                             "keyframes_without_nux": 4}
@@ -145,7 +145,47 @@ def test_can_bus_pose_messages_give_the_ego_state(tmp_path):
   assert [r["ego_state_source"] for r in records[5:]] == ["ego_pose_forward"] * 2 + ["ego_pose"] * 3
   # The summary counts the incomplete ego states: scene-0002 has no CAN bus (5 keyframes); the first 4 keyframes
   # of each scene have fewer than 4 past poses.
-  assert summary["ego_incomplete"] == {"no_can_bus": 5, "no_ego_state": 0, "short_past": 8}
+  assert summary["ego_incomplete"] == {"no_can_bus": 5, "no_ego_state": 0, "no_acceleration": 0, "short_past": 8}
   written = json.loads((tmp_path / "out" / "train.summary.json").read_text())
   assert written["ego_incomplete"] == summary["ego_incomplete"]
   assert "incomplete ego state: no_can_bus 5, short_past 8" in format_summary(summary)
+
+
+def test_unknown_ego_state_is_nan_and_masked_never_zero(tmp_path):
+  """No CAN bus: a one-keyframe scene has no ego state at all, a two-keyframe scene no acceleration. They are unknown
+  (NaN in the store, null in the index), not zeros that read as standing still; every consumer masks them."""
+  from mvlad_jax.actions.codebook import constant_velocity
+  from mvlad_jax.data.prepare import format_summary, prepare
+  from mvlad_jax.data.sequences import ego_vector, instruction_text
+  from mvlad_jax.drive import loop
+
+  root = write_nuscenes(tmp_path / "nus", VERSION, [driving_scene("scene-0001", 1, 1_000_000, 4.0, 0.1),
+                                                    driving_scene("scene-0002", 2, 9_000_000, 4.0, 0.1)],
+                        {"train": ["scene-0001", "scene-0002"]})
+  summary = prepare(root, VERSION, "train", tmp_path / "out")
+  records = [json.loads(line) for line in (tmp_path / "out" / "train.jsonl").read_text().splitlines()]
+  state = Store(tmp_path / "out" / "train.store").column("ego_state")
+  assert [r["ego_state_source"] for r in records] == ["unavailable", "ego_pose_forward", "ego_pose_forward"]
+  assert [records[0][k] for k in ("ego_speed", "ego_acceleration", "ego_yaw_rate")] == [None, None, None]
+  assert [r["ego_acceleration"] for r in records[1:]] == [None, None]
+  assert np.isnan(state[0]).all() and np.isnan(state[1:, 1]).all()
+  speed = np.hypot(*np.subtract(*[root_pose[1][:2] for root_pose in raw_lidar_poses(root, VERSION)["scene-0002"]]))
+  np.testing.assert_allclose(state[1:, 0], speed / 0.5, rtol=1e-4)  # the speed is known from the two poses
+  assert summary["ego_incomplete"] == {"no_can_bus": 3, "no_ego_state": 1, "no_acceleration": 3, "short_past": 3}
+  assert "no_acceleration 3" in format_summary(summary)
+  past, valid = np.zeros((4, 2), np.float32), np.zeros(4, np.int32)
+  for row in state:  # the consumers: ego encoder input, instruction text (text / digits), residual codebook's CV
+    features, mask = ego_vector(2, row, past, valid)
+    assert np.isfinite(features).all() and mask[:3].tolist() == np.isfinite(row).astype(np.float32).tolist()
+    text = instruction_text(2, *(float(v) for v in row), past, valid)
+    assert "nan" not in text.lower() and ("Acceleration: unknown" in text)
+  cv = constant_velocity({"past_waypoints": past[None].repeat(3, 0), "past_valid": valid[None].repeat(3, 0),
+                          "ego_state": state}, 6)
+  assert np.isfinite(cv).all() and not cv[0].any() and cv[1, -1, 0] > 0  # unknown speed: standing still
+  xy, yaw = np.array([[0.0, 0.0], [2.0, 0.0]]), np.zeros(2)  # the closed loop's ego state and CV planner
+  alone, second = loop.ego_state(xy[:1], yaw[:1], 4, xy[:1], yaw[:1]), loop.ego_state(xy, yaw, 4)
+  assert np.isnan([alone.speed, alone.acceleration, alone.yaw_rate]).all() and np.isnan(second.acceleration)
+  assert second.speed == pytest.approx(4.0)
+  obs = loop.Observation(images=[None, None], ego=[alone, second], command=[2, 2], rng_index=0, xy=xy, yaw=yaw)
+  plans = loop.constant_velocity_plans(obs, 6)
+  assert np.isfinite(plans).all() and not plans[0].any() and plans[1, 0].tolist() == pytest.approx([2.0, 0.0])
