@@ -120,6 +120,8 @@ def main() -> int:
   parser.add_argument("--weight-decay", type=float, default=0.0)
   parser.add_argument("--ema-decay", type=float, default=0.0,
                       help="train.ema_decay: evaluate an EMA of the trained weights (0 = the raw weights)")
+  parser.add_argument("--mirror", action="store_true",
+                      help="train on the training frames and their left-right mirror images (the ridge peer: as is)")
   parser.add_argument("--dropout", type=float, default=0.0, help="data.ego_dropout (the ego encoder's hidden units)")
   parser.add_argument("--codebook-mode", choices=("waypoint", "displacement", "residual"),
                       default="waypoint")
@@ -150,6 +152,9 @@ def main() -> int:
   data = lightemma.load_lightemma(Path(args.shared) / "data" / "LightEMMA" / "results" / "gpt-4o" / "output")
   train_part, test_part = lightemma.scene_split(data, args.test_scenes, args.split_seed)
   test_scenes = sorted(set(test_part.scene_names.tolist()))
+  ridge_part = train_part  # the ridge peer fits the training frames as they are
+  if args.mirror:
+    train_part = with_mirrored(train_part)
   print(f"real trajectories: {len(train_part)} train frames, {len(test_part)} test frames in {len(test_scenes)} "
         "held-out scenes")
 
@@ -234,9 +239,9 @@ def main() -> int:
   with atomic_file(out / "test_decoded.npz") as f:  # the decoder's outputs on the held-out frames, for readouts
     np.savez(f, codes=codes, probs=probs.astype(np.float32), truth=test_part.future_positions.astype(np.float32))
 
-  ridge = baselines.RidgeBaseline(1.0).fit(baselines.history_features(train_part.past_positions,
-                                                                      train_part.past_actions),
-                                           train_part.future_positions)
+  ridge = baselines.RidgeBaseline(1.0).fit(baselines.history_features(ridge_part.past_positions,
+                                                                      ridge_part.past_actions),
+                                           ridge_part.future_positions)
   planners = {
       "model": predicted,
       "model_centroid": centroid,
@@ -269,6 +274,18 @@ def codebook_codes(codebook, part, ego) -> np.ndarray:
   """The codes of the true futures (the training targets; decoded, the codebook's own quantisation floor)."""
   from mvlad_jax.actions.codebook import encode_trajectory
   return np.asarray(encode_trajectory(codebook, part.future_positions.astype(np.float32), ego))
+
+
+def with_mirrored(part):
+  """The frames plus their left-right mirror images (y -> -y of every position, curvature -> -curvature): twice
+  the training frames, every turn seen both ways (--mirror, a training-data augmentation beyond the paper)."""
+  flip = np.array([1.0, -1.0])
+  return lightemma.RealTrajectories(
+      np.concatenate([part.scene_names, part.scene_names]),
+      np.concatenate([part.sample_tokens, np.char.add(part.sample_tokens.astype(str), ":mirrored")]),
+      np.concatenate([part.past_positions, part.past_positions * flip]),
+      np.concatenate([part.past_actions, part.past_actions * flip]),
+      np.concatenate([part.future_positions, part.future_positions * flip]))
 
 
 def ego_of(part) -> dict:
