@@ -11,8 +11,7 @@ geometry-aware action embeddings (mvlad_jax.actions.embed_train), an in-process 
 frames: constant velocity, and a ridge regression from the same inputs (last 5 positions, 6 actions) to the 12
 future coordinates. Writes OUT/metrics.json with `test_scenes`, `model` (the paper's readout: each code's centroid),
 `model_centroid` (decode.action_readout="centroid", beyond the paper), `constant_velocity`, `ridge` (each in the L2
-keys of `mvlad score`; with --ema-decay also `model_raw_weights`: the same run decoded with its last weights instead
-of their average), and the run folders (tokenizer, codebook, embeddings, workdir) beside it.
+keys of `mvlad score`), and the run folders (tokenizer, codebook, embeddings, workdir) beside it.
 
 --ego-state text: the history as decimal text in the instruction (issue 8's setting). --ego-state embed (the
 default, beyond the paper): the same 22 numbers ridge reads, standardised with the training frames' mean and spread,
@@ -141,7 +140,7 @@ def main() -> int:
                                         SequenceLayout)
   from mvlad_jax.data.tokenizer import load_tokenizer, train_tokenizer
   from mvlad_jax.evaluate.decoding import BatchDecoder
-  from mvlad_jax.evaluate.model_loading import load_training_step
+  from mvlad_jax.evaluate.model_loading import load_model
   from mvlad_jax.sharding import activate, make_mesh
   from mvlad_jax.train.run import PipelineBatches
   from mvlad_jax.train.loop import train
@@ -217,23 +216,20 @@ def main() -> int:
 
   # Decode the held-out frames (action-priority, greedy) and score all three planners on them.
   mesh = make_mesh(config.mesh)
-
-  def decode(raw_weights: bool = False):  # (codes [N, 6], their distributions) on the held-out frames
-    with activate(mesh, config.mesh.logical_axis_rules):
-      model = load_training_step(workdir, None, config, mesh, raw_weights)
-    decoder = BatchDecoder(config, model, mesh)
-    codes, probs = [], []
-    batch_size = args.eval_batch_size
-    for start in range(0, len(test_samples), batch_size):
-      chunk = test_samples[start:start + batch_size]
-      chunk = chunk + [chunk[-1]] * (batch_size - len(chunk))
-      batch = {k: np.stack([s[k] for s in chunk]) for k in chunk[0]}
-      decoded = decoder(batch, jax.random.key(args.seed), plan_only=True)
-      codes.append(decoded.output["action_codes"])
-      probs.append(decoded.output["action_probs"])
-    return np.concatenate(codes)[:len(test_samples)], np.concatenate(probs)[:len(test_samples)]
-
-  codes, probs = decode()
+  with activate(mesh, config.mesh.logical_axis_rules):
+    model = load_model(workdir, config, mesh)
+  decoder = BatchDecoder(config, model, mesh)
+  codes, probs = [], []
+  batch_size = args.eval_batch_size
+  for start in range(0, len(test_samples), batch_size):
+    chunk = test_samples[start:start + batch_size]
+    chunk = chunk + [chunk[-1]] * (batch_size - len(chunk))
+    batch = {k: np.stack([s[k] for s in chunk]) for k in chunk[0]}
+    decoded = decoder(batch, jax.random.key(args.seed), plan_only=True)
+    codes.append(decoded.output["action_codes"])
+    probs.append(decoded.output["action_probs"])
+  codes = np.concatenate(codes)[:len(test_samples)]
+  probs = np.concatenate(probs)[:len(test_samples)]
   predicted = np.asarray(read_trajectory(codebook, codes, ego=egos["test"]), np.float64)  # [N, 6, 2]
   centroid = np.asarray(read_trajectory(codebook, codes, probs, "centroid", egos["test"]), np.float64)
   with atomic_file(out / "test_decoded.npz") as f:  # the decoder's outputs on the held-out frames, for readouts
@@ -248,9 +244,6 @@ def main() -> int:
       "constant_velocity": baselines.constant_velocity(test_part.past_positions),
       "ridge": ridge.predict(baselines.history_features(test_part.past_positions, test_part.past_actions)),
   }
-  if args.ema_decay:  # the same run's raw (last) weights: what the EMA changes, on the same training trajectory
-    planners["model_raw_weights"] = np.asarray(read_trajectory(codebook, decode(raw_weights=True)[0],
-                                                               ego=egos["test"]), np.float64)
   tokens = [f"{s}:{t}" for s, t in zip(test_part.scene_names, test_part.sample_tokens)]
   truth = {k: {"waypoints": w, "valid": np.ones(6, np.int32)} for k, w in zip(tokens, test_part.future_positions)}
   metrics = {"test_scenes": test_scenes, "num_train_frames": int(len(train_part)),

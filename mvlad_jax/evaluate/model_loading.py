@@ -49,9 +49,7 @@ def load_model(checkpoint: str | Path, config: Config, mesh: jax.sharding.Mesh) 
   raise CheckpointError(f"{path}: neither a model checkpoint (checkpoint.json) nor a training workdir (checkpoints/)")
 
 
-def load_training_step(workdir: Path, step: int | None, config: Config, mesh: jax.sharding.Mesh,
-                       raw_weights: bool = False) -> nnx.Module:
-  """The model of a workdir's step (latest: None): its weight EMA when training kept one, unless ``raw_weights``."""
+def load_training_step(workdir: Path, step: int | None, config: Config, mesh: jax.sharding.Mesh) -> nnx.Module:
   from mvlad_jax.models.mvlad import MVLAD
   from mvlad_jax.train.checkpoint import RunCheckpoints
   from mvlad_jax.train.optimizer import evaluation_params, make_optimizer, trainable_filter
@@ -72,5 +70,5 @@ def load_training_step(workdir: Path, step: int | None, config: Config, mesh: ja
   # The state holds fp32 masters of the trainable parameters: the model gets them in its declared dtypes.
   declared = nnx.split(abstract_model(lambda rngs: MVLAD(config, rngs=rngs), mesh, config.mesh.logical_axis_rules),
                        trainable_filter(config), ...)[1]
-  params = state.params if raw_weights else evaluation_params(state.opt_state, state.params)  # EMA: the average
+  params = evaluation_params(state.opt_state, state.params)  # train.ema_decay > 0: the weights' average
   return nnx.merge(graphdef, to_declared(params, pure(declared)), state.frozen)
