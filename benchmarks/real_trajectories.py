@@ -75,8 +75,7 @@ def experiment_config(args, tokenizer_dir: Path, codebook_path: Path, embedding_
                                 learning_rate=args.lr, warmup_steps=min(100, args.steps // 10),
                                 trainable=("backbone", "action_rows", "ego_encoder"), checkpoint_every=args.steps,
                                 log_every=25, seed=args.seed, tensorboard=False, action_soft_tau=args.soft_tau,
-                                action_min_mask=args.min_mask, weight_decay=args.weight_decay,
-                                ema_decay=args.ema_decay),
+                                action_min_mask=args.min_mask, weight_decay=args.weight_decay),
       decode=dataclasses.replace(base.decode, policy=args.policy, steps=6, temperature=0.0,
                                  batch_size=args.eval_batch_size),
   )
@@ -117,8 +116,6 @@ def main() -> int:
   parser.add_argument("--soft-tau", type=float, default=1.0, help="soft targets over codes, metres; 0 = one-hot")
   parser.add_argument("--min-mask", type=float, default=0.0, help="train.action_min_mask")
   parser.add_argument("--weight-decay", type=float, default=0.0)
-  parser.add_argument("--ema-decay", type=float, default=0.0,
-                      help="train.ema_decay: evaluate an EMA of the trained weights (0 = the raw weights)")
   parser.add_argument("--mirror", action="store_true",
                       help="train on the training frames and their left-right mirror images (the ridge peer: as is)")
   parser.add_argument("--dropout", type=float, default=0.0, help="data.ego_dropout (the ego encoder's hidden units)")

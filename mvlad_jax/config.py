@@ -239,15 +239,15 @@ class TrainConfig:
   log_every: int = 10
   seed: int = 0
   tensorboard: bool = True
-  # Beyond the paper (docs/benchmarks.md "Real trajectories"). action_soft_tau > 0: soft targets q_j proportional to
-  # exp(-|c_j - c_true| / tau) over the codes (tau: metres between codebook centroids); 0 = one-hot (the paper).
+  # Training signal on the action slot (beyond the paper; docs/benchmarks.md "Real trajectories" measures them).
+  # action_soft_tau > 0: geometry-aware soft targets, q_j proportional to exp(-|c_j - c_true| / tau) over the codes
+  # (tau in metres, distances between codebook centroids) instead of the one-hot code; 0 = one-hot (the paper).
   action_soft_tau: float = 0.0
   # Stage 1: p_mask of each sample at least this (more action tokens masked per sample; the 1/p_mask weight follows).
   action_min_mask: float = 0.0
   # "joint" (LLaDA: one normalisation over all N_a + R targets of a sample) or "per_modality" (the action and the
   # reasoning losses are each normalised over their own targets and summed: the plan keeps its weight in stage 2).
   loss_balance: LossBalance = "joint"
-  ema_decay: float = 0.0  # > 0: evaluation / export load an EMA of the trained weights (train/optimizer.param_ema)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -52,7 +52,7 @@ def load_model(checkpoint: str | Path, config: Config, mesh: jax.sharding.Mesh) 
 def load_training_step(workdir: Path, step: int | None, config: Config, mesh: jax.sharding.Mesh) -> nnx.Module:
   from mvlad_jax.models.mvlad import MVLAD
   from mvlad_jax.train.checkpoint import RunCheckpoints
-  from mvlad_jax.train.optimizer import evaluation_params, make_optimizer, trainable_filter
+  from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
   from mvlad_jax.train.state import abstract_model, abstract_train_state, pure, to_declared
 
   checkpoints = RunCheckpoints(workdir, keep=1, async_save=False)
@@ -60,7 +60,7 @@ def load_training_step(workdir: Path, step: int | None, config: Config, mesh: ja
     step = checkpoints.latest_step() if step is None else step
     if step is None:
       raise CheckpointError(f"{workdir}/checkpoints holds no checkpoint")
-    # The optimiser only shapes the restore target; its moments are restored and dropped (a weight EMA is kept).
+    # The optimiser only shapes the restore target; its moments are restored and dropped.
     tx = make_optimizer(config.train, max(config.train.steps, 1))
     graphdef, abstract, _ = abstract_train_state(lambda rngs: MVLAD(config, rngs=rngs), trainable_filter(config), tx,
                                                  mesh, config.mesh.logical_axis_rules)
@@ -70,5 +70,4 @@ def load_training_step(workdir: Path, step: int | None, config: Config, mesh: ja
   # The state holds fp32 masters of the trainable parameters: the model gets them in its declared dtypes.
   declared = nnx.split(abstract_model(lambda rngs: MVLAD(config, rngs=rngs), mesh, config.mesh.logical_axis_rules),
                        trainable_filter(config), ...)[1]
-  params = evaluation_params(state.opt_state, state.params)  # train.ema_decay > 0: the weights' average
-  return nnx.merge(graphdef, to_declared(params, pure(declared)), state.frozen)
+  return nnx.merge(graphdef, to_declared(state.params, pure(declared)), state.frozen)

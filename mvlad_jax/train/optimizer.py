@@ -5,19 +5,12 @@ LoRA factors (mvlad_jax.models.lora.LoRAParam) train when LoRA is enabled; Train
 is frozen: neither differentiated nor held in the optimiser state. The train state holds every trainable parameter
 as a float32 master copy (mvlad_jax.train.state.to_master), so AdamW's moments, kept in the parameter dtype, are
 float32 as well, whatever the model's param_dtype.
-
-train.ema_decay > 0 (beyond the paper; a standard recipe) appends ``param_ema``: an exponential moving average of
-the parameters after every update, held in the optimiser state (so it is sharded like the parameters, checkpointed
-with them and restored on resume). ``evaluation_params`` picks it: a training workdir evaluates and exports with the
-average (evaluate/model_loading.py), while training itself goes on from the raw weights.
 """
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Sequence
+from typing import Sequence
 
-import jax
-import jax.numpy as jnp
 import optax
 from flax import nnx
 
@@ -74,48 +67,11 @@ def learning_rate_schedule(config: TrainConfig, total_steps: int) -> optax.Sched
       decay_steps=max(total_steps, warmup + 1), end_value=config.learning_rate * config.end_learning_rate_ratio)
 
 
-class ParamEmaState(NamedTuple):
-  count: jax.Array  # int32 []: updates averaged so far
-  ema: Any  # the parameters' tree: the average
-
-
-def param_ema(decay: float) -> optax.GradientTransformation:
-  """Passes the updates through; keeps ema <- d ema + (1 - d) (params + updates) with the warm-up
-  d = min(decay, (1 + n) / (10 + n)) at update n = 1, 2, ... (the early average forgets the random init quickly).
-  Must come last in a chain (it averages the parameters that the final updates produce)."""
-  if not 0.0 <= decay < 1.0:
-    raise ConfigError(f"train.ema_decay must be in [0, 1), got {decay}")
-
-  def init(params):  # a copy (jnp.copy), never the parameters' own buffers: the train state is donated
-    return ParamEmaState(jnp.zeros((), jnp.int32), jax.tree.map(jnp.copy, params))
-
-  def update(updates, state, params=None):
-    if params is None:
-      raise ValueError("param_ema needs the parameters (tx.update(grads, state, params))")
-    count = state.count + 1
-    n = count.astype(jnp.float32)
-    d = jnp.minimum(decay, (1.0 + n) / (10.0 + n))
-    ema = jax.tree.map(lambda e, p, u: (d * e + (1.0 - d) * (p + u)).astype(e.dtype), state.ema, params, updates)
-    return updates, ParamEmaState(count, ema)
-
-  return optax.GradientTransformation(init, update)
-
-
-def evaluation_params(opt_state: Any, params: Any) -> Any:
-  """The weights to evaluate / export: the EMA of ``opt_state`` when the optimiser keeps one, else ``params``."""
-  is_ema = lambda x: isinstance(x, ParamEmaState)  # noqa: E731
-  found = [s for s in jax.tree.leaves(opt_state, is_leaf=is_ema) if is_ema(s)]
-  return found[0].ema if found else params
-
-
 def make_optimizer(config: TrainConfig, total_steps: int) -> optax.GradientTransformation:
-  """Global-norm clipping then AdamW on the trainable parameters only (fp32 moments of the fp32 masters), then
-  the parameter EMA when train.ema_decay > 0."""
+  """Global-norm clipping then AdamW on the trainable parameters only (fp32 moments of the fp32 masters)."""
   parts = []
   if config.grad_clip_norm > 0:
     parts.append(optax.clip_by_global_norm(config.grad_clip_norm))
   parts.append(optax.adamw(learning_rate_schedule(config, total_steps), b1=config.adam_b1, b2=config.adam_b2,
                            weight_decay=config.weight_decay))
-  if config.ema_decay:
-    parts.append(param_ema(config.ema_decay))
   return optax.chain(*parts)
