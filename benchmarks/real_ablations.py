@@ -5,7 +5,8 @@
 
 Every row is one benchmarks/real_trajectories.py run at the same budget (its defaults, plus the extra flags given
 after ``--``), on the same held-out scenes (--split-seed), changing one thing against the `default` row (N = 256,
-geometry-aware action embeddings, waypoint tokens, action-priority decoding, soft targets tau = 1 m):
+geometry-aware action embeddings, waypoint tokens, action-priority decoding, soft targets tau = 1 m, mirrored
+training frames):
   codes128, codes384   N = 128 / 384 codes
   random_embeddings    the action rows start from random init instead of the geometry-aware embeddings
   displacement         displacement tokens instead of waypoint tokens
@@ -13,6 +14,7 @@ geometry-aware action embeddings, waypoint tokens, action-priority decoding, sof
   global_confidence    global-confidence decoding instead of action-priority (identical to the default in this
                        stage-1 benchmark: without reasoning targets both policies rank the same action positions)
   one_hot              one-hot action targets instead of the geometry-aware soft targets (beyond the paper)
+  no_mirror            the training frames only, without their left-right mirror images (--no-mirror)
 Each (row, seed) run writes DIR/<row>/seed<s>/ (metrics.json and the run folders); DIR/ablations.json (rewritten
 after every run) holds one entry per row: its settings, and per planner (model, model_centroid, constant_velocity,
 ridge, codebook_oracle) the `mvlad score` L2 keys of every seed plus the mean and spread of L2@3s.
@@ -42,6 +44,7 @@ ROWS = {
     "residual": ["--codebook-mode", "residual"],
     "global_confidence": ["--policy", "global_confidence"],
     "one_hot": ["--soft-tau", "0"],
+    "no_mirror": ["--no-mirror"],
 }
 PLANNERS = ("model", "model_centroid", "constant_velocity", "ridge", "codebook_oracle")
 

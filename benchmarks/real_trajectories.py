@@ -20,6 +20,9 @@ empty. --soft-tau: geometry-aware soft targets over the codes (train.action_soft
 --codebook-mode residual (beyond the paper): the codes are the residuals of the future waypoints to the constant-
 velocity extrapolation of the last observed step (actions.codebook.constant_velocity, the baseline's extrapolation);
 every readout adds it back.
+--mirror (the default since issue 12's last round; --no-mirror: off; beyond the paper): the model trains on the
+training frames and their left-right mirror images (y -> -y, curvature -> -curvature; codebook and embeddings too);
+the ridge peer fits the frames as they are.
 """
 
 from __future__ import annotations
@@ -116,7 +119,7 @@ def main() -> int:
   parser.add_argument("--soft-tau", type=float, default=1.0, help="soft targets over codes, metres; 0 = one-hot")
   parser.add_argument("--min-mask", type=float, default=0.0, help="train.action_min_mask")
   parser.add_argument("--weight-decay", type=float, default=0.0)
-  parser.add_argument("--mirror", action="store_true",
+  parser.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
                       help="train on the training frames and their left-right mirror images (the ridge peer: as is)")
   parser.add_argument("--dropout", type=float, default=0.0, help="data.ego_dropout (the ego encoder's hidden units)")
   parser.add_argument("--codebook-mode", choices=("waypoint", "displacement", "residual"),
