@@ -10,7 +10,6 @@ training frames):
   codes128, codes384   N = 128 / 384 codes
   random_embeddings    the action rows start from random init instead of the geometry-aware embeddings
   displacement         displacement tokens instead of waypoint tokens
-  residual             tokens of the residual to constant velocity instead of waypoint tokens (beyond the paper)
   global_confidence    global-confidence decoding instead of action-priority (identical to the default in this
                        stage-1 benchmark: without reasoning targets both policies rank the same action positions)
   one_hot              one-hot action targets instead of the geometry-aware soft targets (beyond the paper)
@@ -41,7 +40,6 @@ ROWS = {
     "codes384": ["--num-codes", "384"],
     "random_embeddings": ["--action-embeddings", "random"],
     "displacement": ["--codebook-mode", "displacement"],
-    "residual": ["--codebook-mode", "residual"],
     "global_confidence": ["--policy", "global_confidence"],
     "one_hot": ["--soft-tau", "0"],
     "no_mirror": ["--no-mirror"],

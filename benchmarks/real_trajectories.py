@@ -17,9 +17,6 @@ keys of `mvlad score`), and the run folders (tokenizer, codebook, embeddings, wo
 default, beyond the paper): the same 22 numbers ridge reads, standardised with the training frames' mean and spread,
 through the ego encoder (mvlad_jax/models/ego_encoder.py) into 4 instruction positions; the instruction text is
 empty. --soft-tau: geometry-aware soft targets over the codes (train.action_soft_tau, metres; 0 = one-hot).
---codebook-mode residual (beyond the paper): the codes are the residuals of the future waypoints to the constant-
-velocity extrapolation of the last observed step (actions.codebook.constant_velocity, the baseline's extrapolation);
-every readout adds it back.
 --mirror (the default since issue 12's last round; --no-mirror: off; beyond the paper): the model trains on the
 training frames and their left-right mirror images (y -> -y, curvature -> -curvature; codebook and embeddings too);
 the ridge peer fits the frames as they are.
@@ -122,8 +119,7 @@ def main() -> int:
   parser.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
                       help="train on the training frames and their left-right mirror images (the ridge peer: as is)")
   parser.add_argument("--dropout", type=float, default=0.0, help="data.ego_dropout (the ego encoder's hidden units)")
-  parser.add_argument("--codebook-mode", choices=("waypoint", "displacement", "residual"),
-                      default="waypoint")
+  parser.add_argument("--codebook-mode", choices=("waypoint", "displacement"), default="waypoint")
   parser.add_argument("--action-embeddings", choices=("geometry", "random"), default="geometry")
   parser.add_argument("--policy", choices=("action_priority", "global_confidence"), default="action_priority")
   parser.add_argument("--seed", type=int, default=0)
@@ -158,9 +154,7 @@ def main() -> int:
         "held-out scenes")
 
   # Codebook and geometry-aware embeddings from the training futures only.
-  egos = {"train": ego_of(train_part), "test": ego_of(test_part)}  # what residual codes are relative to
-  train_points = trajectory_steps(train_part.future_positions.astype(np.float32), args.codebook_mode,
-                                  egos["train"]).reshape(-1, 2)
+  train_points = trajectory_steps(train_part.future_positions.astype(np.float32), args.codebook_mode).reshape(-1, 2)
   fit = fit_kmeans(train_points, args.num_codes, seed=args.seed)
   codebook = Codebook(np.asarray(fit.centroids, np.float32), args.codebook_mode,
                       {"source": "LightEMMA train scenes", "points": int(len(train_points))})
@@ -197,7 +191,7 @@ def main() -> int:
 
   def samples(part, texts, name):
     rows = []
-    part_codes = codebook_codes(codebook, part, egos[name])
+    part_codes = codebook_codes(codebook, part)
     for i, text in enumerate(texts):
       sample = builder.build(text, part.future_positions[i].astype(np.float32), np.ones(6, np.int32), None,
                              TASK_DRIVE, part_codes[i])
@@ -230,8 +224,8 @@ def main() -> int:
     probs.append(decoded.output["action_probs"])
   codes = np.concatenate(codes)[:len(test_samples)]
   probs = np.concatenate(probs)[:len(test_samples)]
-  predicted = np.asarray(read_trajectory(codebook, codes, ego=egos["test"]), np.float64)  # [N, 6, 2]
-  centroid = np.asarray(read_trajectory(codebook, codes, probs, "centroid", egos["test"]), np.float64)
+  predicted = np.asarray(read_trajectory(codebook, codes), np.float64)  # [N, 6, 2]
+  centroid = np.asarray(read_trajectory(codebook, codes, probs, "centroid"), np.float64)
   with atomic_file(out / "test_decoded.npz") as f:  # the decoder's outputs on the held-out frames, for readouts
     np.savez(f, codes=codes, probs=probs.astype(np.float32), truth=test_part.future_positions.astype(np.float32))
 
@@ -250,8 +244,7 @@ def main() -> int:
              "num_test_frames": int(len(test_part))}
   for name, trajectories in planners.items():
     metrics[name] = planning.json_safe(planning.score(dict(zip(tokens, trajectories)), truth))
-  quantised = np.asarray(read_trajectory(codebook, codebook_codes(codebook, test_part, egos["test"]),
-                                         ego=egos["test"]), np.float64)
+  quantised = np.asarray(read_trajectory(codebook, codebook_codes(codebook, test_part)), np.float64)
   metrics["codebook_oracle"] = planning.json_safe(planning.score(dict(zip(tokens, quantised)), truth))
   metrics["settings"] = {k: v for k, v in vars(args).items() if k not in ("shared", "out")}
   metrics["final_train_loss"] = result.last_metrics.get("loss")
@@ -263,10 +256,10 @@ def main() -> int:
   return 0
 
 
-def codebook_codes(codebook, part, ego) -> np.ndarray:
+def codebook_codes(codebook, part) -> np.ndarray:
   """The codes of the true futures (the training targets; decoded, the codebook's own quantisation floor)."""
   from mvlad_jax.actions.codebook import encode_trajectory
-  return np.asarray(encode_trajectory(codebook, part.future_positions.astype(np.float32), ego))
+  return np.asarray(encode_trajectory(codebook, part.future_positions.astype(np.float32)))
 
 
 def with_mirrored(part):
@@ -279,15 +272,6 @@ def with_mirrored(part):
       np.concatenate([part.past_positions, part.past_positions * flip]),
       np.concatenate([part.past_actions, part.past_actions * flip]),
       np.concatenate([part.future_positions, part.future_positions * flip]))
-
-
-def ego_of(part) -> dict:
-  """A LightEMMA part's ego state as the codebook reads it (constant_velocity): the past poses before the current
-  one (the last row, the origin), all valid; the speed of the last past action."""
-  past = part.past_positions[:, :-1].astype(np.float32)
-  return {"past_waypoints": past, "past_valid": np.ones(past.shape[:2], np.int32),
-          "ego_state": np.stack([part.past_actions[:, -1, 0], np.zeros(len(part)), np.zeros(len(part))],
-                                axis=1).astype(np.float32)}
 
 
 if __name__ == "__main__":
