@@ -154,7 +154,6 @@ def test_can_bus_pose_messages_give_the_ego_state(tmp_path):
 def test_unknown_ego_state_is_nan_and_masked_never_zero(tmp_path):
   """No CAN bus: a one-keyframe scene has no ego state at all, a two-keyframe scene no acceleration. They are unknown
   (NaN in the store, null in the index), not zeros that read as standing still; every consumer masks them."""
-  from mvlad_jax.actions.codebook import constant_velocity
   from mvlad_jax.data.prepare import format_summary, prepare
   from mvlad_jax.data.sequences import ego_vector, instruction_text
   from mvlad_jax.drive import loop
@@ -174,14 +173,11 @@ def test_unknown_ego_state_is_nan_and_masked_never_zero(tmp_path):
   assert summary["ego_incomplete"] == {"no_can_bus": 3, "no_ego_state": 1, "no_acceleration": 3, "short_past": 3}
   assert "no_acceleration 3" in format_summary(summary)
   past, valid = np.zeros((4, 2), np.float32), np.zeros(4, np.int32)
-  for row in state:  # the consumers: ego encoder input, instruction text (text / digits), residual codebook's CV
+  for row in state:  # the consumers: ego encoder input, instruction text (text / digits), the closed loop's CV
     features, mask = ego_vector(2, row, past, valid)
     assert np.isfinite(features).all() and mask[:3].tolist() == np.isfinite(row).astype(np.float32).tolist()
     text = instruction_text(2, *(float(v) for v in row), past, valid)
     assert "nan" not in text.lower() and ("Acceleration: unknown" in text)
-  cv = constant_velocity({"past_waypoints": past[None].repeat(3, 0), "past_valid": valid[None].repeat(3, 0),
-                          "ego_state": state}, 6)
-  assert np.isfinite(cv).all() and not cv[0].any() and cv[1, -1, 0] > 0  # unknown speed: standing still
   xy, yaw = np.array([[0.0, 0.0], [2.0, 0.0]]), np.zeros(2)  # the closed loop's ego state and CV planner
   alone, second = loop.ego_state(xy[:1], yaw[:1], 4, xy[:1], yaw[:1]), loop.ego_state(xy, yaw, 4)
   assert np.isnan([alone.speed, alone.acceleration, alone.yaw_rate]).all() and np.isnan(second.acceleration)
