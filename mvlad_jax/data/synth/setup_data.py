@@ -2,9 +2,9 @@
 an in-process tokenizer and the action codebook, all in one cache folder.
 
 Cache folder: data.synth_cache_dir, else $MVLAD_CACHE, else ~/.cache/mvlad_jax; inside it
-``synth-<version>-<scenes>scenes-seed<seed>-gen<generator version>[-recovery<N>]/`` (N = data.synth_recovery, when
-set) holds world/ (nuScenes format + Nu-X + QA), prepared/ (train and val), tokenizer/ and CODEBOOK.npz. Each piece is built only when absent (each write is atomic; a lock file serialises
-concurrent callers), so the second call is instant. Used by `mvlad train` and the demo.
+``synth-<version>-<scenes>scenes-seed<seed>-gen<generator version>/`` holds world/ (nuScenes format + Nu-X + QA),
+prepared/ (train and val), tokenizer/ and CODEBOOK.npz. Each piece is built only when absent (each write is atomic;
+a lock file serialises concurrent callers), so the second call is instant. Used by `mvlad train` and the demo.
 """
 
 from __future__ import annotations
@@ -35,9 +35,8 @@ def cache_root(config: Config) -> Path:
 def synth_folder(config: Config) -> Path:
   """The cache folder of a config's world: named by version, scene count, seed and the generator's version."""
   d = config.data
-  recovery = f"-recovery{d.synth_recovery}" if d.synth_recovery else ""  # none: the folder of before the option
   return cache_root(config) / (f"synth-{d.version.removeprefix('v1.0-')}-{d.synth_scenes}scenes-seed{d.synth_seed}"
-                               f"-gen{GENERATOR_VERSION}{recovery}")
+                               f"-gen{GENERATOR_VERSION}")
 
 
 @contextlib.contextmanager
@@ -58,16 +57,14 @@ def _say(message: str, quiet: bool) -> None:
 
 def build_codebook(config: Config, prepared_dir: Path, path: Path) -> None:
   """K-Means codebook (action.num_codes, action.mode) of the train split's fully valid future waypoints."""
-  from mvlad_jax.actions.codebook import EGO_KEYS, Codebook, save_codebook, trajectory_steps
+  from mvlad_jax.actions.codebook import Codebook, save_codebook, trajectory_steps
   from mvlad_jax.actions.kmeans import fit_kmeans
   from mvlad_jax.data.store import Store
 
   store = Store(prepared_dir / "train.store")
   future, valid = store.column("future_waypoints"), store.column("future_valid")
-  keep = valid.min(axis=1) > 0
-  trajectories = np.asarray(future[keep], np.float32)  # [M, T, 2]
-  ego = {key: store.column(key)[keep] for key in EGO_KEYS}  # residual mode: codes relative to constant velocity
-  points = trajectory_steps(trajectories, config.action.mode, ego).reshape(-1, 2)
+  trajectories = np.asarray(future[valid.min(axis=1) > 0], np.float32)  # [M, T, 2]
+  points = trajectory_steps(trajectories, config.action.mode).reshape(-1, 2)
   result = fit_kmeans(points, config.action.num_codes, seed=config.data.synth_seed)
   save_codebook(Codebook(result.centroids, config.action.mode,
                          {"source": str(prepared_dir / "train.store"), "points": int(points.shape[0]),
@@ -96,8 +93,7 @@ def ensure_data(config: Config, *, quiet: bool = False) -> Config:
     if not (world / version).is_dir():
       _say(f"dataset missing: synthesising a {data.synth_scenes}-scene world into {world} (cached for next time)",
            quiet)
-      synthesize(world, data.synth_scenes, data.synth_seed, name=version.removeprefix("v1.0-"),
-                 recovery=data.synth_recovery, progress=not quiet)
+      synthesize(world, data.synth_scenes, data.synth_seed, name=version.removeprefix("v1.0-"), progress=not quiet)
     for split in SPLITS:
       if not (prepared / f"{split}.store").is_dir():
         from mvlad_jax.data.prepare import extract_options, prepare
