@@ -2,15 +2,13 @@
 
 Layout: an unsigned little-endian 64-bit header length N, N bytes of JSON ({key: {dtype, shape, data_offsets:
 [begin, end]}, "__metadata__": {...}}), then the raw little-endian data, offsets relative to its start.
-Reading uses positioned reads (os.preadv) into an array the caller may reuse, not a memory map, so the pages of
-tensors already copied out do not stay resident in this process and no fresh pages are faulted in per tensor.
-Data moves as its bits (``bits``: bfloat16 as uint16), so the converter never imports ml_dtypes (0.6 CPU s);
-``DTYPES`` (numpy dtypes to compute with) imports it on first use. A transfer of >= 1 MiB moves its 4 KiB-aligned
-middle with O_DIRECT when the array starts at its file position's offset within a page (``phase``; the converter's
-scratch arrays are placed so): ~0.1 kernel CPU s per 2 GB here instead of 1-3 through the page cache. The rest,
-and file systems without O_DIRECT, go through the page cache.
-A header is checked (its length against the file and a 100 MiB cap, every byte range against its shape and the file
-size) before anything is allocated for it.
+Reads are positioned (os.preadv) into an array the caller may reuse, not a memory map: pages of tensors already
+copied out do not stay resident. Data moves as its bits (``bits``: bfloat16 as uint16), so the converter never
+imports ml_dtypes; ``DTYPES`` (numpy dtypes to compute with) imports it on first use. A transfer of >= 1 MiB moves
+its 4 KiB-aligned middle with O_DIRECT when the array starts at its file position's offset within a page
+(``phase``): ~0.1 kernel CPU s per 2 GB instead of 1-3 through the page cache, which the rest (and file systems
+without O_DIRECT) use. A header is checked (its length against the file and a 100 MiB cap, every byte range
+against its shape and the file size) before anything is allocated for it.
 """
 
 from __future__ import annotations
@@ -124,10 +122,6 @@ def read_header(path: Path) -> dict[str, TensorInfo]:
   return out
 
 
-def _bytes(array: np.ndarray) -> memoryview:
-  return memoryview(array.reshape(-1).view(np.uint8))
-
-
 def phase(offset: int) -> int:
   """Where in a 4 KiB page an array must start to move to or from file position ``offset`` with O_DIRECT."""
   return offset % ALIGN
@@ -184,7 +178,7 @@ def read_tensor(info: TensorInfo, out: np.ndarray | None = None) -> np.ndarray:
   if info.dtype not in NUMPY_NAMES:
     raise CheckpointError(f"{info.file}: unsupported safetensors dtype {info.dtype}")
   out = np.empty(info.shape, __getattr__("DTYPES")[info.dtype]) if out is None else out
-  buffer = _bytes(out)
+  buffer = memoryview(out.reshape(-1).view(np.uint8))
   try:
     fd = os.open(info.file, os.O_RDONLY)
     direct = open_direct(info.file, os.O_RDONLY) if len(buffer) >= DIRECT_BYTES else None
@@ -244,7 +238,7 @@ def allocate(fd: int, size: int) -> None:
 def pwrite_all(fd: int, array: np.ndarray, offset: int, direct: int | None = None) -> None:
   """Writes ``array``'s bytes (C order) at ``offset`` of file descriptor ``fd`` (the aligned middle through
   ``direct``, the same file opened with O_DIRECT, when possible)."""
-  _transfer(os.pwritev, fd, direct, _bytes(np.ascontiguousarray(array)), offset)
+  _transfer(os.pwritev, fd, direct, memoryview(np.ascontiguousarray(array).reshape(-1).view(np.uint8)), offset)
 
 
 def copy_range(source: TensorInfo, fd: int, offset: int) -> None:
