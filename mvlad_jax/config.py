@@ -376,6 +376,8 @@ def from_dict(cls: type, data: dict, where: str = "config") -> Any:
   hints = typing.get_type_hints(cls)
   kwargs = {}
   for key, value in data.items():
+    if config_checks.is_retired(cls.__name__, key, value, f"{where}.{key}"):
+      continue
     if key not in hints:
       raise ConfigError(f"{where}: unknown config key {key!r} in {cls.__name__}")
     hint = hints[key]

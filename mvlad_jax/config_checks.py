@@ -226,3 +226,17 @@ def with_new_axis_rules(mesh: Any, defaults: Any) -> Any:
   known = {name for name, _ in mesh.logical_axis_rules}
   extra = tuple(rule for rule in defaults.logical_axis_rules if rule[0] not in known)
   return dataclasses.replace(mesh, logical_axis_rules=tuple(mesh.logical_axis_rules) + extra) if extra else mesh
+
+
+# Keys removed from the config, with the value that meant "off": a stored config.json written before the removal
+# still loads when it holds that value (the key is dropped); any other value cannot be honoured and is an error.
+RETIRED = {("DataConfig", "synth_recovery"): 0}  # recovery samples: measured no gain on issue 17, removed
+
+
+def is_retired(cls_name: str, key: str, value: Any, where: str) -> bool:
+  if (cls_name, key) not in RETIRED:
+    return False
+  if value != RETIRED[cls_name, key]:
+    raise ConfigError(f"{where}: config key {key!r} = {value!r} was removed from mvlad_jax (only "
+                      f"{RETIRED[cls_name, key]!r}, its off value, still loads); this run needs an older version")
+  return True
