@@ -70,12 +70,12 @@ def experiment_config(args, tokenizer_dir: Path, codebook_path: Path, embedding_
       data=dataclasses.replace(base.data, use_images=False, tokenizer_dir=str(tokenizer_dir),
                                max_instruction_tokens=instruction_tokens, max_reasoning_tokens=0,
                                synth_if_missing=False, ego_state=args.ego_state, ego_slots=EGO_SLOTS,
-                               ego_features=ego_features, ego_hidden=args.ego_hidden, ego_dropout=args.dropout),
+                               ego_features=ego_features, ego_hidden=args.ego_hidden),
       train=dataclasses.replace(base.train, stage=1, steps=args.steps, global_batch_size=args.batch_size,
                                 learning_rate=args.lr, warmup_steps=min(100, args.steps // 10),
                                 trainable=("backbone", "action_rows", "ego_encoder"), checkpoint_every=args.steps,
                                 log_every=25, seed=args.seed, tensorboard=False, action_soft_tau=args.soft_tau,
-                                action_min_mask=args.min_mask, weight_decay=args.weight_decay),
+                                weight_decay=args.weight_decay),
       decode=dataclasses.replace(base.decode, policy=args.policy, steps=6, temperature=0.0,
                                  batch_size=args.eval_batch_size),
   )
@@ -114,11 +114,9 @@ def main() -> int:
   parser.add_argument("--ego-state", choices=("text", "embed"), default="embed")
   parser.add_argument("--ego-hidden", type=int, default=128)
   parser.add_argument("--soft-tau", type=float, default=1.0, help="soft targets over codes, metres; 0 = one-hot")
-  parser.add_argument("--min-mask", type=float, default=0.0, help="train.action_min_mask")
   parser.add_argument("--weight-decay", type=float, default=0.0)
   parser.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
                       help="train on the training frames and their left-right mirror images (the ridge peer: as is)")
-  parser.add_argument("--dropout", type=float, default=0.0, help="data.ego_dropout (the ego encoder's hidden units)")
   parser.add_argument("--codebook-mode", choices=("waypoint", "displacement"), default="waypoint")
   parser.add_argument("--action-embeddings", choices=("geometry", "random"), default="geometry")
   parser.add_argument("--policy", choices=("action_priority", "global_confidence"), default="action_priority")

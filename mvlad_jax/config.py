@@ -182,7 +182,6 @@ class DataConfig:
   ego_slots: int = 4  # embed: instruction positions the encoder writes
   ego_features: int = 0  # embed: length of the ego vector; 0 = sequences.ego_vector's (6 + 2 * past_steps)
   ego_hidden: int = 128  # embed: the encoder MLP's width
-  ego_dropout: float = 0.0  # embed: dropout on the encoder's hidden units in training
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -243,8 +242,6 @@ class TrainConfig:
   # action_soft_tau > 0: geometry-aware soft targets, q_j proportional to exp(-|c_j - c_true| / tau) over the codes
   # (tau in metres, distances between codebook centroids) instead of the one-hot code; 0 = one-hot (the paper).
   action_soft_tau: float = 0.0
-  # Stage 1: p_mask of each sample at least this (more action tokens masked per sample; the 1/p_mask weight follows).
-  action_min_mask: float = 0.0
   # "joint" (LLaDA: one normalisation over all N_a + R targets of a sample) or "per_modality" (the action and the
   # reasoning losses are each normalised over their own targets and summed: the plan keeps its weight in stage 2).
   loss_balance: LossBalance = "joint"

@@ -230,7 +230,8 @@ def with_new_axis_rules(mesh: Any, defaults: Any) -> Any:
 
 # Keys removed from the config, with the value that meant "off": a stored config.json written before the removal
 # still loads when it holds that value (the key is dropped); any other value cannot be honoured and is an error.
-RETIRED = {("DataConfig", "synth_recovery"): 0}  # recovery samples: measured no gain on issue 17, removed
+RETIRED = {("DataConfig", "synth_recovery"): 0,  # recovery samples: no gain on issue 17
+           ("DataConfig", "ego_dropout"): 0.0, ("TrainConfig", "action_min_mask"): 0.0}  # issue 12: lost, no effect
 
 
 def is_retired(cls_name: str, key: str, value: Any, where: str) -> bool:

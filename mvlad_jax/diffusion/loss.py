@@ -17,8 +17,7 @@ where n_target_b counts the sample's target positions (``balance="joint"``). Opt
 docs/benchmarks.md, "Real trajectories" and "Demo"): ``balance="per_modality"`` normalises the action and the
 reasoning sums each over its own targets (n_action_b, n_reasoning_b) and adds them, so that in stage 2 the plan keeps
 the weight it had in stage 1 instead of N_a / (N_a + R) of it; ``action_soft_targets`` replaces the one-hot action
-label by a row of a fixed distribution over codes (soft_target_matrix: geometry-aware, by centroid distance);
-``min_p_mask`` raises each sample's p_mask to at least that value. Logits are computed only at the (statically many:
+label by a row of a fixed distribution over codes (soft_target_matrix: geometry-aware, by centroid distance). Logits are computed only at the (statically many:
 the layout's N_a and R) target positions: hidden states are gathered there first, then action positions go through
 the action head (action vocabulary) and reasoning positions through the text head (text vocabulary), as the decoder
 reads them.
@@ -38,15 +37,15 @@ Array = jax.Array
 BALANCES = ("joint", "per_modality")
 
 
-def sample_mask(rng: Array, target_mask: Array, eps: float, min_p_mask: float = 0.0) -> tuple[Array, Array]:
-  """Draws t per sample and masks each target position with probability p_mask = max((1 - eps) t + eps, min_p_mask).
+def sample_mask(rng: Array, target_mask: Array, eps: float) -> tuple[Array, Array]:
+  """Draws t per sample and masks each target position with probability p_mask = (1 - eps) t + eps.
 
   Returns masked bool [b, T] (a subset of target_mask) and p_mask float32 [b].
   """
   t_rng, mask_rng = jax.random.split(rng)
   batch = target_mask.shape[0]
   t = jax.random.uniform(t_rng, (batch,), jnp.float32)
-  p_mask = jnp.maximum((1.0 - eps) * t + eps, min_p_mask)  # float32 [b]
+  p_mask = (1.0 - eps) * t + eps  # float32 [b]
   draws = jax.random.uniform(mask_rng, target_mask.shape, jnp.float32)
   masked = (draws < p_mask[:, None]) & target_mask
   return masked, p_mask

@@ -6,7 +6,6 @@ replaced here). Input: a float vector x [b, F] and its validity mask v [b, F] (1
 bus or a past pose before the scene start is 0, never a silent 0.0 that reads as "standing still"):
 
   h = gelu(W1 [x * v ; v] + b1)      W1 [2F, H]   logical axes ("ego_features", "ego_hidden")
-  h = dropout(h, data.ego_dropout)   training only: the train step passes batch["ego_dropout_key"]
   e = W2 h + b2 -> [b, k, d]         W2 [H, k d]  logical axes ("ego_hidden", "embed")
 
 Its parameters live under ``ego_encoder`` (their own trainable group, mvlad_jax.train.optimizer.groups_filter) and are
@@ -26,7 +25,6 @@ from flax import nnx
 from mvlad_jax.errors import DataError
 
 EGO_KEYS = ("ego_features", "ego_valid")  # batch entries: float32 [b, F] each
-DROPOUT_KEY = "ego_dropout_key"  # a PRNG key in the training batch (train/step.py) when data.ego_dropout > 0
 
 
 def _param(rngs: nnx.Rngs, std: float, shape: tuple[int, ...], axes: tuple[str, ...]) -> nnx.Param:
@@ -39,13 +37,10 @@ def _param(rngs: nnx.Rngs, std: float, shape: tuple[int, ...], axes: tuple[str, 
 class EgoEncoder(nnx.Module):
   """[x * v; v] -> GELU MLP -> k vectors of d_model."""
 
-  def __init__(self, num_features: int, hidden: int, slots: int, d_model: int, *, rngs: nnx.Rngs,
-               dropout: float = 0.0):
+  def __init__(self, num_features: int, hidden: int, slots: int, d_model: int, *, rngs: nnx.Rngs):
     if num_features < 1 or hidden < 1 or slots < 1:
       raise DataError(f"ego encoder: features {num_features}, hidden {hidden} and slots {slots} must all be >= 1")
-    if not 0.0 <= dropout < 1.0:
-      raise DataError(f"ego encoder: dropout must be in [0, 1), got {dropout} (data.ego_dropout)")
-    self.num_features, self.slots, self.d_model, self.dropout = num_features, slots, d_model, dropout
+    self.num_features, self.slots, self.d_model = num_features, slots, d_model
     self.w1 = _param(rngs, (2 * num_features) ** -0.5, (2 * num_features, hidden), ("ego_features", "ego_hidden"))
     self.b1 = _param(rngs, 0.0, (hidden,), ("ego_hidden",))
     # Output scale ~ the token embeddings' (N(0, 0.02) rows in the tiny models' init is smaller; 1/sqrt(H) keeps
@@ -53,18 +48,14 @@ class EgoEncoder(nnx.Module):
     self.w2 = _param(rngs, hidden ** -0.5, (hidden, slots * d_model), ("ego_hidden", "embed"))
     self.b2 = _param(rngs, 0.0, (slots * d_model,), ("embed",))
 
-  def __call__(self, features: jax.Array, valid: jax.Array, dropout_key: jax.Array | None = None) -> jax.Array:
-    """features, valid float [b, F] -> float32 [b, k, d]; with ``dropout_key`` (training) the hidden units are
-    dropped with probability ``dropout`` and the rest scaled by 1 / (1 - dropout)."""
+  def __call__(self, features: jax.Array, valid: jax.Array) -> jax.Array:
+    """features, valid float [b, F] -> float32 [b, k, d]."""
     if features.shape[-1] != self.num_features or valid.shape != features.shape:
       raise DataError(f"ego encoder: expected ego_features and ego_valid of shape [b, {self.num_features}], got "
                       f"{list(features.shape)} and {list(valid.shape)} (data.ego_features)")
     valid = valid.astype(jnp.float32)
     x = jnp.concatenate([features.astype(jnp.float32) * valid, valid], axis=-1)
     h = jax.nn.gelu(x @ self.w1[...] + self.b1[...], approximate=False)
-    if dropout_key is not None and self.dropout > 0:
-      keep = jax.random.bernoulli(dropout_key, 1.0 - self.dropout, h.shape)
-      h = jnp.where(keep, h / (1.0 - self.dropout), 0.0)
     e = h @ self.w2[...] + self.b2[...]
     return e.reshape(features.shape[:-1] + (self.slots, self.d_model))
 
@@ -76,7 +67,7 @@ def ego_vectors(encoder: EgoEncoder | None, batch: Mapping[str, jax.Array]) -> j
   missing = [key for key in EGO_KEYS if key not in batch]
   if missing:
     raise DataError(f"batch has no {missing[0]!r} entry but data.ego_state is 'embed'")
-  return encoder(batch["ego_features"], batch["ego_valid"], batch.get(DROPOUT_KEY))
+  return encoder(batch["ego_features"], batch["ego_valid"])
 
 
 def insert_ego(x: jax.Array, ego: jax.Array | None, condition_length: int) -> jax.Array:

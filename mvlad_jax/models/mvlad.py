@@ -84,7 +84,7 @@ class MVLAD(nnx.Module):
     self.vision = MultiCameraEncoder(config.vision, config.model.d_model, rngs=rngs) if config.vision.enabled else None
     self.backbone = LLaDA(config.model, config.lora, rngs=rngs)
     self.ego_encoder = (EgoEncoder(ego_feature_count(config), config.data.ego_hidden, config.data.ego_slots,
-                                   config.model.d_model, rngs=rngs, dropout=config.data.ego_dropout)
+                                   config.model.d_model, rngs=rngs)
                         if config.data.ego_state == "embed" else None)
     # E.npz (action.embedding_path) is not read here: construction runs under nnx.eval_shape and jit. The training
     # loop overlays it after init (mvlad_jax.train.state.overlay_action_embeddings), as init_checkpoint's weights are.

@@ -103,13 +103,7 @@ def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax
 
   def step(state: TrainState, batch: Mapping[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
     rng = jax.random.fold_in(base_rng, state.step)
-    masked, p_mask = sample_mask(rng, batch["action_mask"] | batch["reasoning_mask"], config.train.mask_eps,
-                                 config.train.action_min_mask if config.train.stage == 1 else 0.0)
-    if config.data.ego_state == "embed" and config.data.ego_dropout > 0:
-      if accum > 1:
-        raise ConfigError("data.ego_dropout > 0 is not supported with train.grad_accum_steps > 1")
-      from mvlad_jax.models.ego_encoder import DROPOUT_KEY
-      batch = dict(batch, **{DROPOUT_KEY: jax.random.fold_in(rng, 1)})
+    masked, p_mask = sample_mask(rng, batch["action_mask"] | batch["reasoning_mask"], config.train.mask_eps)
     if accum == 1:
       with activations(mesh, config.mesh.logical_axis_rules):  # batch-sharded activations (sharding.py)
         (_, metrics), grads = grad_fn(state.params, state.frozen, batch, masked, p_mask)

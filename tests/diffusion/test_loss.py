@@ -161,10 +161,3 @@ def test_soft_targets_and_per_modality_balance_equal_numpy():
   np.testing.assert_allclose(float(metrics["action_loss"]), action_part, rtol=5e-5)
   np.testing.assert_allclose(float(metrics["reasoning_loss"]), reasoning_part, rtol=5e-5)
   np.testing.assert_allclose(float(loss), action_part + reasoning_part, rtol=5e-5)
-
-
-def test_min_mask_ratio():
-  target = np.ones((512, 6), bool)
-  _, p_mask = sample_mask(jax.random.key(1), jnp.asarray(target), 1e-3, 0.5)
-  p_mask = np.asarray(p_mask)
-  assert p_mask.min() == pytest.approx(0.5) and (p_mask > 0.5).mean() == pytest.approx(0.5, abs=0.08)
