@@ -125,7 +125,7 @@ def _read_into_sharding(info: TensorInfo, target: jax.ShapeDtypeStruct) -> jax.A
 
   if target.sharding is None or target.sharding.is_fully_replicated or not info.shape:
     return jax.device_put(read_tensor(info), target.sharding)
-  mapped = np.memmap(info.file, safetensors_io.DTYPES[info.dtype], "r", offset=info.begin, shape=info.shape)
+  mapped = np.memmap(info.file, safetensors_io.numpy_dtype(info.dtype), "r", offset=info.begin, shape=info.shape)
   try:
     return jax.make_array_from_callback(info.shape, target.sharding, lambda index: np.array(mapped[index]))
   finally:

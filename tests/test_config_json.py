@@ -56,8 +56,10 @@ def test_decode_action_steps_takes_the_decoders_own_range():
 def test_a_retired_key_at_its_off_value_still_loads(tmp_path):
   # data.synth_recovery was removed; run folders written before that hold it (0 unless the run used it)
   import json
+
+  from mvlad_jax.config import to_dict
   original = load_config("configs/tiny.py")
-  stored = json.loads(json.dumps(__import__("mvlad_jax.config", fromlist=["to_dict"]).to_dict(original)))
+  stored = to_dict(original)
   stored["data"]["synth_recovery"] = 0
   (tmp_path / "config.json").write_text(json.dumps(stored))
   assert load_config(tmp_path / "config.json") == original

@@ -213,7 +213,7 @@ def import_folder(job: ImportPlan, out: str | Path, where: str, progress: bool =
       run_jobs([import_job(step, job.tensors[step.key], job.ours, writer) for step in job.steps], scratch, bar)
       for path, make in job.generated.items():
         writer.write(path, make(tuple(job.ours[path].shape),
-                                safetensors_io.DTYPES[dtype_name(job.ours[path].dtype)]))
+                                safetensors_io.numpy_dtype(dtype_name(job.ours[path].dtype))))
     if job.passthrough:
       copy_tensors(tmp / PASSTHROUGH_FILE, job.tensors, job.passthrough)
   return job.config

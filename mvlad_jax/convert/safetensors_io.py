@@ -4,7 +4,7 @@ Layout: an unsigned little-endian 64-bit header length N, N bytes of JSON ({key:
 [begin, end]}, "__metadata__": {...}}), then the raw little-endian data, offsets relative to its start.
 Reads are positioned (os.preadv) into an array the caller may reuse, not a memory map: pages of tensors already
 copied out do not stay resident. Data moves as its bits (``bits``: bfloat16 as uint16), so the converter never
-imports ml_dtypes; ``DTYPES`` (numpy dtypes to compute with) imports it on first use. A transfer of >= 1 MiB moves
+imports ml_dtypes; ``numpy_dtype`` (the dtypes to compute with) imports it on first use. A transfer of >= 1 MiB moves
 its 4 KiB-aligned middle with O_DIRECT when the array starts at its file position's offset within a page
 (``phase``): ~0.1 kernel CPU s per 2 GB instead of 1-3 through the page cache, which the rest (and file systems
 without O_DIRECT) use. A header is checked (its length against the file and a 100 MiB cap, every byte range
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import functools
 import json
 import math
 import os
@@ -37,13 +38,13 @@ DIRECT_BYTES = 1024 ** 2  # smaller transfers go through the page cache
 Spec = tuple[str, tuple[int, ...], Any]  # (key, shape, dtype: numpy dtype, its name or the safetensors name)
 
 
-def __getattr__(name: str):
-  if name == "DTYPES":  # safetensors name -> numpy dtype, bfloat16 from ml_dtypes (imported here, once)
+@functools.cache
+def numpy_dtype(name: str) -> np.dtype:
+  """The numpy dtype to compute with of safetensors dtype ``name``; bfloat16 from ml_dtypes (imported on first use)."""
+  if name == "BF16":
     import ml_dtypes
-
-    globals()["DTYPES"] = {k: np.dtype(ml_dtypes.bfloat16 if v == "bfloat16" else v) for k, v in NUMPY_NAMES.items()}
-    return globals()["DTYPES"]
-  raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return np.dtype(ml_dtypes.bfloat16)
+  return np.dtype(NUMPY_NAMES[name])
 
 
 def dtype_name(dtype) -> str:
@@ -63,7 +64,7 @@ def bits(name: str) -> np.dtype:
 
 def as_values(array: np.ndarray, name: str) -> np.ndarray:
   """``array`` (of dtype ``name``, maybe as its ``bits``) as numbers to compute with."""
-  return array.view(__getattr__("DTYPES")[name]) if name == "BF16" and array.dtype == np.uint16 else array
+  return array.view(numpy_dtype(name)) if name == "BF16" and array.dtype == np.uint16 else array
 
 
 def cast(array: np.ndarray, name: str, source: str | None = None) -> np.ndarray:
@@ -71,7 +72,7 @@ def cast(array: np.ndarray, name: str, source: str | None = None) -> np.ndarray:
   it already has those bytes (no copy)."""
   if (source or dtype_name(array.dtype)) == name or source is None and array.dtype == bits(name):
     return array
-  return as_values(array, source or "").astype(__getattr__("DTYPES")[name])
+  return as_values(array, source or "").astype(numpy_dtype(name))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,7 +178,7 @@ def read_tensor(info: TensorInfo, out: np.ndarray | None = None) -> np.ndarray:
   array of its dtype."""
   if info.dtype not in NUMPY_NAMES:
     raise CheckpointError(f"{info.file}: unsupported safetensors dtype {info.dtype}")
-  out = np.empty(info.shape, __getattr__("DTYPES")[info.dtype]) if out is None else out
+  out = np.empty(info.shape, numpy_dtype(info.dtype)) if out is None else out
   buffer = memoryview(out.reshape(-1).view(np.uint8))
   try:
     fd = os.open(info.file, os.O_RDONLY)
