@@ -116,6 +116,9 @@ class ActionConfig:
   num_waypoints: int = 6  # N_a, 0.5 s apart (3 s horizon)
   mode: ActionMode = "waypoint"
   codebook_path: str = ""  # CODEBOOK.npz from `mvlad codebook build`
+  # The synthetic world's codebook is fitted on the train futures and their left-right mirror images and made exactly
+  # symmetric about the heading (actions.codebook.symmetrize; beyond the paper); `codebook build --mirror` likewise.
+  codebook_mirror: bool = False
   embedding_path: str = ""  # E.npz from `mvlad codebook embed`; "" = random init of the action rows
   # How E's rows are scaled when they replace the fresh action rows (after init and init_checkpoint, before step 1):
   # text_rows = shifted and scaled so their entries have the mean and std of the (frozen) text embedding rows, which

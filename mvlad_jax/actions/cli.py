@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   build.add_argument("--max-iter", type=int, default=300)
   build.add_argument("--tol", type=float, default=1e-4, help="relative, as sklearn's (0 = run --max-iter updates)")
   build.add_argument("--mode", choices=("waypoint", "displacement"), default="waypoint")
+  build.add_argument("--mirror", action="store_true",
+                     help="fit on the points and their left-right mirror images (y -> -y), then make the codes exactly "
+                     "symmetric about the heading (actions.codebook.symmetrize; beyond the paper)")
   build.add_argument("--out", required=True, help="CODEBOOK.npz")
   build.set_defaults(_run=_build)
 
@@ -90,12 +93,14 @@ def _points_for(data, mode: str):
 
 
 def _build(args) -> int:
-  from mvlad_jax.actions.codebook import Codebook, load_waypoints, save_codebook
+  from mvlad_jax.actions.codebook import Codebook, load_waypoints, save_codebook, symmetrize, with_mirror_images
   from mvlad_jax.actions.kmeans import fit_kmeans
 
   started = time.perf_counter()
   data = load_waypoints(args.waypoints)
   points = _points_for(data, args.mode)
+  if args.mirror:
+    points = with_mirror_images(points)
   if args.max_iter < 1:
     raise DataError(f"--max-iter must be >= 1, got {args.max_iter}")
   result = fit_kmeans(points, args.num_codes, seed=args.seed, max_iter=args.max_iter, tol=args.tol,
@@ -103,8 +108,9 @@ def _build(args) -> int:
   metadata = {"seed": args.seed, "inertia": result.inertia, "iterations": result.iterations,
               "max_iter": args.max_iter, "tol": args.tol, "num_points": int(points.shape[0]),
               "steps_per_trajectory": int(data.shape[1]) if data.ndim == 3 else None,
-              "source": os.path.basename(str(args.waypoints))}
-  save_codebook(Codebook(result.centroids, args.mode, metadata), args.out)
+              "source": os.path.basename(str(args.waypoints)), **({"mirror": True} if args.mirror else {})}
+  centroids = symmetrize(result.centroids) if args.mirror else result.centroids
+  save_codebook(Codebook(centroids, args.mode, metadata), args.out)
   print(json.dumps({"out": str(args.out), "num_codes": args.num_codes, "inertia": result.inertia,
                     "iterations": result.iterations, "points": int(points.shape[0]),
                     "seconds": round(time.perf_counter() - started, 3)}))

@@ -124,6 +124,34 @@ def trajectory_steps(trajectories: np.ndarray, mode: str) -> np.ndarray:
   raise DataError(f"codebook mode {mode!r} is not one of {', '.join(MODES)}")
 
 
+def with_mirror_images(points: np.ndarray) -> np.ndarray:
+  """Points [M, 2] and their left-right mirror images (y -> -y), [2M, 2]."""
+  return np.concatenate([points, points * np.asarray([1.0, -1.0], points.dtype)])
+
+
+def symmetrize(centroids: np.ndarray) -> np.ndarray:
+  """A codebook fitted on mirrored points, made exactly symmetric about the heading: the closest (code, mirror
+  image of a code) pairs are matched greedily; a code matched with its own image goes onto the axis (y = 0), a
+  matched pair becomes c and its mirror image, c the pair's mean. K-Means on symmetric points is symmetric only up to
+  its local optimum; this moves each code by about that asymmetry (action.codebook_mirror; beyond the paper: a world
+  that turns more one way than the other pulls the straight-ahead codes sideways, and a planner that re-plans from
+  such a code drifts, docs/benchmarks.md "Closed loop")."""
+  c = np.asarray(centroids, np.float64)
+  flip = np.asarray([1.0, -1.0])
+  distance = np.linalg.norm((c * flip)[:, None] - c[None], axis=-1)  # [i, j]: code i's mirror image to code j
+  out, free = c.copy(), np.ones(len(c), bool)
+  for flat in np.argsort(distance, axis=None, kind="stable"):
+    i, j = divmod(int(flat), len(c))
+    if free[i] and free[j]:
+      if i == j:
+        out[i, 1] = 0.0
+      else:
+        out[i] = (c[i] + c[j] * flip) / 2
+        out[j] = out[i] * flip
+      free[i] = free[j] = False
+  return out.astype(np.asarray(centroids).dtype)
+
+
 @jax.jit
 def quantize(centroids: jax.Array, points: jax.Array) -> jax.Array:
   """Nearest centroid index of each point: float [..., 2] -> int32 [...] (ties to the lowest index)."""

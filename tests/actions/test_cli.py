@@ -91,3 +91,32 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys):
     error = capsys.readouterr().err.strip()
     assert len(error.splitlines()) == 1 and message in error, error
   assert not (tmp_path / "out.npz").exists()
+
+
+def test_build_mirror_gives_a_symmetric_codebook(tmp_path):
+  """A world that turns right more often than left: K-Means pulls the codes nearest straight ahead sideways;
+  `--mirror` fits the points and their mirror images and symmetrizes the codes: every code's mirror image is a code,
+  and the codes nearest straight ahead lie on the axis."""
+  rng = np.random.default_rng(3)
+  speed = rng.uniform(2, 10, (600, 1))
+  turn = rng.uniform(size=(600, 1))
+  curvature = np.where(turn < 0.5, 0.0, np.where(turn < 0.85, -1, 1) * np.abs(rng.normal(0, 0.05, (600, 1))))
+  s = speed * np.arange(1, 7) * 0.5
+  heading = curvature * s
+  trajectories = np.stack([s * np.cos(heading / 2), s * np.sin(heading / 2)], -1).astype(np.float32)
+  path = tmp_path / "right_turns.npy"
+  np.save(path, trajectories)
+  straight = trajectories[turn[:, 0] < 0.5].reshape(-1, 2)  # y = 0
+  sideways = {}
+  for mirror in (False, True):
+    out = tmp_path / f"cb-{mirror}.npz"
+    assert cli.main(["codebook", "build", "--waypoints", str(path), "--num-codes", "32", "--max-iter", "100",
+                     "--out", str(out)] + (["--mirror"] if mirror else [])) == 0
+    codebook = load_codebook(out)
+    assert codebook.metadata.get("mirror", False) is mirror
+    mirrored = codebook.centroids * np.array([1, -1], np.float32)
+    asymmetry = np.linalg.norm(mirrored[:, None] - codebook.centroids[None], axis=-1).min(1).max()
+    assert bool(asymmetry < 1e-5) == mirror
+    nearest = np.linalg.norm(straight[:, None] - codebook.centroids[None], axis=-1).argmin(1)
+    sideways[mirror] = np.abs(codebook.centroids[nearest, 1]).mean()  # lateral offset of the straight codes, m
+  assert sideways[True] < 1e-6 < 0.03 < sideways[False]

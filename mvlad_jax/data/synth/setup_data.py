@@ -56,8 +56,9 @@ def _say(message: str, quiet: bool) -> None:
 
 
 def build_codebook(config: Config, prepared_dir: Path, path: Path) -> None:
-  """K-Means codebook (action.num_codes, action.mode) of the train split's fully valid future waypoints."""
-  from mvlad_jax.actions.codebook import Codebook, save_codebook, trajectory_steps
+  """K-Means codebook (action.num_codes, action.mode) of the train split's fully valid future waypoints (and their
+  mirror images with action.codebook_mirror)."""
+  from mvlad_jax.actions.codebook import Codebook, save_codebook, symmetrize, trajectory_steps, with_mirror_images
   from mvlad_jax.actions.kmeans import fit_kmeans
   from mvlad_jax.data.store import Store
 
@@ -65,10 +66,14 @@ def build_codebook(config: Config, prepared_dir: Path, path: Path) -> None:
   future, valid = store.column("future_waypoints"), store.column("future_valid")
   trajectories = np.asarray(future[valid.min(axis=1) > 0], np.float32)  # [M, T, 2]
   points = trajectory_steps(trajectories, config.action.mode).reshape(-1, 2)
+  if config.action.codebook_mirror:
+    points = with_mirror_images(points)
   result = fit_kmeans(points, config.action.num_codes, seed=config.data.synth_seed)
-  save_codebook(Codebook(result.centroids, config.action.mode,
+  centroids = symmetrize(result.centroids) if config.action.codebook_mirror else result.centroids
+  save_codebook(Codebook(centroids, config.action.mode,
                          {"source": str(prepared_dir / "train.store"), "points": int(points.shape[0]),
-                          "inertia": float(result.inertia), "iterations": int(result.iterations)}), path)
+                          "inertia": float(result.inertia), "iterations": int(result.iterations),
+                          **({"mirror": True} if config.action.codebook_mirror else {})}), path)
 
 
 def ensure_data(config: Config, *, quiet: bool = False) -> Config:
@@ -85,8 +90,9 @@ def ensure_data(config: Config, *, quiet: bool = False) -> Config:
   folder = synth_folder(config)
   world, prepared = folder / "world", folder / "prepared"
   digits = data.ego_state == "digits"  # the in-process tokenizer with digit splitting (its own folder)
-  mode = config.action.mode  # each codebook mode its own cached file (the waypoint one keeps its old name)
-  codebook_path = folder / ("CODEBOOK.npz" if mode == "waypoint" else f"CODEBOOK-{mode}.npz")
+  # each codebook mode its own cached file (the plain waypoint one keeps its old name)
+  variant = config.action.mode + ("-mirror" if config.action.codebook_mirror else "")
+  codebook_path = folder / ("CODEBOOK.npz" if variant == "waypoint" else f"CODEBOOK-{variant}.npz")
   tokenizer_dir = folder / ("tokenizer-digits" if digits else "tokenizer")
   version = data.version
   with _locked(folder):
