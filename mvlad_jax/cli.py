@@ -24,13 +24,12 @@ COMMANDS = {
     "codebook": ("mvlad_jax.actions.cli", "action codebook: build, report, embed"),
     "data": ("mvlad_jax.data.cli", "datasets: prepare (nuScenes + Nu-X + QA), synth (synthetic nuScenes world)"),
     "train": ("mvlad_jax.train.cli", "train MVLAD (stage 1 or 2), resuming from the workdir"),
-    "plan-memory": ("mvlad_jax.train.plan_memory_cli",
-                    "compile the train step ahead of time and print per-device memory"),
+    "plan-memory": ("mvlad_jax.train.memory_plan", "compile the train step ahead of time and print per-device memory"),
     "evaluate": ("mvlad_jax.evaluate.cli", "decode a split and compute planning, caption and QA metrics"),
-    "score": ("mvlad_jax.evaluate.score_cli", "score any planner's predictions against ground truth (L2)"),
+    "score": ("mvlad_jax.evaluate.planning", "score any planner's predictions against ground truth (L2)"),
     "plan": ("mvlad_jax.evaluate.plan_cli", "plan one sample: print trajectory + explanation, save pictures"),
     "drive": ("mvlad_jax.drive.cli", "closed-loop driving in the synthetic world: driving score and infractions"),
-    "demo": ("mvlad_jax.demo_cli", "the whole pipeline on a synthetic world, on the CPU"),
+    "demo": ("mvlad_jax.demo", "the whole pipeline on a synthetic world, on the CPU"),
 }
 
 

@@ -1,5 +1,5 @@
-"""`mvlad demo --out DIR` (demo_cli.py): the whole pipeline on a synthetic world, on the CPU, with no downloads
-(what `make demo` runs).
+"""`mvlad demo --out DIR [--quick] [--config FILE[:VARIANT]]`: the whole pipeline on a synthetic world, on the CPU,
+with no downloads (what `make demo` runs).
 
 1. ensure_data: synthesise the world, prepare train/val, train the tokenizer and the action codebook (cached).
 2. Geometry-aware action embeddings (E.npz) from the train split's waypoints; MVLAD's action rows start from them.
@@ -13,7 +13,7 @@
      predictions/        {model,vision_blind,constant_velocity,ground_truth}.json: `mvlad score` inputs
      report.md           the report: table, pictures, sample explanations and answers
      closed_loop/        `mvlad drive` of both models on the val scenes (closed_loop.json, report.md, gifs/);
-                         metrics.json "closed_loop": driving score and infractions per planner
+                         metrics.json "closed_loop": driving score and infractions per planner (demo_closed_loop)
      figures/            camera_*.png, bev_*.png, loss_curves.png; codebook/ (centroids.png, usage.png, report.json)
      runs/<variant>/stage{1,2}/   the training workdirs (config.json, metrics.jsonl, checkpoints/)
      action_embeddings.npz
@@ -22,15 +22,18 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
-from mvlad_jax.config import Config
-from mvlad_jax.fileio import atomic_directory, atomic_write_json, atomic_write_text
+from mvlad_jax.config import Config, apply_overrides, load_config
+from mvlad_jax.errors import ConfigError
+from mvlad_jax.fileio import (add_force_argument, atomic_directory, atomic_write_json, atomic_write_text, check_output,
+                              mark_output)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo.py"
 VARIANTS = ("model", "vision_blind")
@@ -54,6 +57,13 @@ class DemoSettings:
 
 QUICK_SCENES = 5  # --quick: one val scene
 QUICK = DemoSettings(stage1_steps=3, stage2_steps=2, embed_steps=10, pictures=2, questions=2)
+# The closed-loop section: the demo's held-out val scenes (at most DEMO_SCENES, the whole 19.5 s log each; --quick:
+# QUICK_SECONDS), sized for the demo's 15-minute budget: about 1.5 minutes of CPU for 20 scenes x 39 closed-loop
+# steps x 2 models.
+DEMO_SCENES = 20
+QUICK_SECONDS = 2.0
+SUMMARY_KEYS = ("driving_score", "driving_score_std", "route_completion", "infraction_penalty", "infractions",
+                "red_light_and_crosswalk_per_km", "distance_km", "collisions_by_agent_kind")
 
 
 def variant_config(config: Config, variant: str, stage: int, steps: int, init: str = "",
@@ -232,8 +242,7 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
     answers = answer_questions(final["model"][0], final["model"][1], settings.questions)
     tick = lap("questions", tick)
 
-    # Closed loop (mvlad_jax/drive/demo_section.py): the same models drive the val scenes; DIR/closed_loop/.
-    from mvlad_jax.drive.demo_section import demo_closed_loop
+    # Closed loop: the same models drive the val scenes; DIR/closed_loop/.
     closed_loop = demo_closed_loop(final, tmp / "closed_loop", quick=settings == QUICK, progress=say)
     tick = lap("closed_loop", tick)
 
@@ -262,8 +271,66 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
   return metrics
 
 
+def demo_closed_loop(final: dict[str, tuple[Any, Path]], out: Path, *, quick: bool,
+                     progress: Callable[[str], None] = lambda message: None) -> dict[str, Any]:
+  """The closed-loop section: the demo's model and its vision-blind twin, constant velocity and the expert drive the
+  val scenes, and the results go to ``out`` (closed_loop.json, timing.json, report.md, gifs/). ``final`` maps
+  "model" / "vision_blind" to (config, training workdir). Returns metrics.json's "closed_loop" entry: per planner
+  the overall driving score and infractions, plus the settings."""
+  from mvlad_jax.drive.cli import write_outputs
+  from mvlad_jax.drive.run import DriveSettings, drive, world_of
+
+  config, workdir = final["model"]
+  world = world_of(config)
+  scenes = min(DEMO_SCENES, len(world.splits[config.data.eval_split]))
+  settings = DriveSettings(scenes=scenes, seconds=QUICK_SECONDS if quick else 0.0)
+  progress(f"closed loop: {scenes} val scenes, model / vision_blind / constant_velocity / expert")
+  result = drive(config, workdir, final["vision_blind"][1], settings, progress=progress)
+  write_outputs(Path(out), result, gifs=2)
+  record = result["closed_loop"]
+  return {"settings": record["settings"], "penalties": record["penalties"],
+          **{planner: {key: entry["overall"][key] for key in SUMMARY_KEYS}
+             for planner, entry in record["planners"].items()},
+          "step_median_s": {planner: entry["step_median_s"] for planner, entry in result["timing"].items()},
+          "report": f"{Path(out).name}/report.md"}
+
+
 def relocate_run_configs(tmp: Path, out: Path) -> None:
   """The runs' config.json files name the temp folder (embeddings, stage-1 init); point them at ``out``, where the
   folder will be, so `mvlad evaluate` / `mvlad train` can use a run's own config after the demo."""
   for path in sorted((tmp / "runs").glob("*/*/config.json")):
     atomic_write_text(path, path.read_text().replace(str(tmp), str(out.absolute())))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+  from mvlad_jax.cli import add_config_argument, add_progress_argument
+
+  parser.add_argument("--out", required=True, help="output folder (replaced atomically when the demo completes)")
+  add_config_argument(parser, default=str(DEFAULT_CONFIG), missing="default: configs/demo.py")
+  parser.add_argument("--quick", action="store_true", help="a few steps and scenes: checks the plumbing only")
+  parser.add_argument("--stage1-steps", type=int, default=None, help="override the stage-1 step count")
+  parser.add_argument("--stage2-steps", type=int, default=None, help="override the stage-2 step count")
+  add_progress_argument(parser)
+  add_force_argument(parser)
+
+
+def settings_from_args(args: argparse.Namespace) -> DemoSettings:
+  settings = QUICK if args.quick else DemoSettings()
+  for name in ("stage1_steps", "stage2_steps"):
+    value = getattr(args, name)
+    if value is not None:
+      if value < 1:
+        raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+      settings = dataclasses.replace(settings, **{name: value})
+  return settings
+
+
+def main(args: argparse.Namespace) -> int:
+  check_output(args.out, "demo", inputs=(args.config,), force=args.force)
+  config = load_config(args.config)
+  if args.quick:  # before the overrides, which may set it
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, synth_scenes=QUICK_SCENES))
+  config = apply_overrides(config, args.config_overrides)
+  run_demo(args.out, config, settings_from_args(args), progress=not args.no_progress)
+  mark_output(args.out, "demo")
+  return 0

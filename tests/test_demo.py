@@ -104,7 +104,7 @@ def test_quick_demo_writes_metrics_and_report(quick_run):
     assert metrics[name]["num_scored"] == metrics["model"]["num_samples"] > 0
     assert all(np.isfinite(metrics[name][key]) for key in METRIC_KEYS), name
   assert set(metrics["improvement_at_3s"]) == {"vision_blind", "constant_velocity"}
-  closed_loop = metrics["closed_loop"]  # the closed-loop section (mvlad_jax/drive/demo_section.py)
+  closed_loop = metrics["closed_loop"]  # the closed-loop section (mvlad_jax/demo.py demo_closed_loop)
   for name in ("model", "vision_blind", "constant_velocity", "expert"):
     assert 0.0 <= closed_loop[name]["driving_score"] <= 100.0 and set(closed_loop[name]["infractions"]), name
   assert (out / "closed_loop" / "closed_loop.json").is_file() and closed_loop["expert"]["route_completion"] == 100.0

@@ -10,16 +10,24 @@ Failures: a counted sample whose prediction is missing, ``null`` or not finite i
 LightEMMA's unparsable frame). Failures are excluded from the L2 means and reported as ``num_failures`` and
 ``failure_rate`` = failures / counted samples. Predictions for tokens the ground truth does not count are ignored and
 reported as ``num_ignored_predictions``. With no scored sample the L2 values are ``None`` (JSON null).
+
+`mvlad score --predictions P.json --ground-truth G.json --out M.json` (``main``) scores any planner's predictions:
+P.json maps sample_token -> [[x, y] x 6] (null = the planner failed on that sample); G.json maps sample_token ->
+{"waypoints": [[x, y] x 6], "valid": [6 ints]}, in the same frame. M.json holds num_samples, num_scored,
+num_failures, failure_rate, num_ignored_predictions and the l2_at_* / l2_cumulative_* values.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import math
 from typing import Any, Mapping, Optional
 
 import numpy as np
 
 from mvlad_jax.errors import DataError
+from mvlad_jax.fileio import add_force_argument, atomic_write_json, check_output, mark_output, read_json
 
 HORIZONS_S = (1, 2, 3)
 STEPS_PER_SECOND = 2
@@ -97,7 +105,7 @@ def score(predictions: Mapping[str, Optional[np.ndarray]],
 
 
 # ----------------------------------------------------------------------------------------------------------------------
-# The JSON formats of `mvlad score`
+# `mvlad score` and its JSON formats
 
 
 def _waypoints(value: Any, where: str) -> np.ndarray:
@@ -142,3 +150,34 @@ def parse_ground_truth(obj: Any, source: str) -> dict[str, dict[str, np.ndarray]
 def json_safe(metrics: Mapping[str, Any]) -> dict[str, Any]:
   """Replaces NaN/inf floats by None so the metrics file is strict JSON."""
   return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in metrics.items()}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+  parser.add_argument("--predictions", required=True, help="P.json: sample_token -> [[x, y] x 6]")
+  parser.add_argument("--ground-truth", required=True, help='G.json: sample_token -> {"waypoints", "valid"}')
+  parser.add_argument("--out", required=True, help="M.json to write (atomically)")
+  add_force_argument(parser)
+
+
+def main(args: argparse.Namespace) -> int:
+  check_output(args.out, "score", inputs=(args.predictions, args.ground_truth), force=args.force, kind="file")
+  predictions = parse_predictions(read_json(args.predictions, "predictions file", unique_keys=True),
+                                  str(args.predictions))
+  ground_truth = parse_ground_truth(read_json(args.ground_truth, "ground-truth file", unique_keys=True),
+                                    str(args.ground_truth))
+  for token, prediction in predictions.items():
+    if prediction is not None and not np.all(np.isfinite(prediction)):
+      raise DataError(f"{args.predictions}: sample_token {token}: waypoints not all finite (write null for a "
+                      "sample the planner failed on)")
+  counted = {token for token, entry in ground_truth.items() if entry["valid"].all()}
+  if not counted:
+    raise DataError(f"{args.ground_truth}: no sample with all {NUM_FUTURE_STEPS} future steps valid "
+                    f"({len(ground_truth)} samples): nothing to score")
+  if not counted & set(predictions):
+    raise DataError(f"{args.predictions}: none of its {len(predictions)} sample tokens is a scored sample of "
+                    f"{args.ground_truth} (is it the same split?)")
+  metrics = json_safe(score(predictions, ground_truth))
+  atomic_write_json(args.out, metrics)
+  mark_output(args.out, "score")
+  print(json.dumps(metrics, indent=2))
+  return 0

@@ -1,4 +1,4 @@
-"""`mvlad plan-memory --config FILE --devices N [--target cpu|tpu-v5p|tpu-v5e|tpu-v6e] [--json] [--no-cost]` (plan_memory_cli.py).
+"""`mvlad plan-memory --config FILE --devices N [--target cpu|tpu-v5p|tpu-v5e|tpu-v6e] [--json] [--no-cost]`.
 
 Compiles the real train step ahead of time for N devices, with abstract state and batch (ShapeDtypeStructs carrying
 their NamedShardings: no weight is materialised), and prints XLA's per-device memory analysis: arguments (state +
@@ -15,10 +15,12 @@ reports the same figures through ``plan``.
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import time
 
-from mvlad_jax.config import Config
+from mvlad_jax.config import Config, load_config
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.layout import SequenceLayout
 
@@ -171,3 +173,27 @@ def format_plan(result: dict, target: str) -> str:
         f"{result['memory_seconds']:.2f} s",
     ]
   return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+  from mvlad_jax.cli import add_config_argument
+
+  add_config_argument(parser, required=True)
+  parser.add_argument("--devices", type=int, required=True, help="number of devices (chips) to plan for")
+  parser.add_argument("--target", choices=TARGETS, default="cpu", help="what to compile for (default cpu)")
+  parser.add_argument("--json", action="store_true", help="end with one JSON line (per_device_bytes, ...)")
+  parser.add_argument("--no-cost", action="store_true",
+                      help="memory only: skip the FLOPs / step-time estimate (three more compiles of 1-2 layer variants)")
+
+
+def main(args: argparse.Namespace) -> int:
+  request_cpu_devices(args.target, args.devices)
+  config = load_config(args.config, args.config_overrides)
+  result = plan(config, target_devices(args.target, args.devices), args.target, cost=not args.no_cost)
+  result["target"] = args.target
+  if args.target in HBM_BYTES:
+    result["hbm_bytes"] = HBM_BYTES[args.target]
+  print(format_plan(result, args.target))
+  if args.json:
+    print(json.dumps(result))
+  return 0
