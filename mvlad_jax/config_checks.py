@@ -48,7 +48,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "train.warmup_steps": NON_NEGATIVE, "train.end_learning_rate_ratio": (0.0, None),
     "train.weight_decay": (0.0, None), "train.grad_clip_norm": (0.0, None), "train.adam_b1": (0.0, 1.0),
     "train.adam_b2": (0.0, 1.0), "train.mask_eps": (0.0, 1.0), "train.checkpoint_every": POSITIVE,
-    "train.keep_checkpoints": POSITIVE, "train.log_every": POSITIVE,
+    "train.keep_checkpoints": POSITIVE, "train.log_every": POSITIVE, "train.action_soft_tau": (0.0, None),
     "decode.steps": POSITIVE, "decode.action_steps": (-1, None), "decode.block_length": POSITIVE,
     "decode.threshold": (0.0, 1.0), "decode.temperature": (0.0, None), "decode.batch_size": POSITIVE,
 }

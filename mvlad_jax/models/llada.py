@@ -31,7 +31,7 @@ from mvlad_jax.config import LLaDAConfig, LoRAConfig
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.attention import attention
 from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, dtype_of
-from mvlad_jax.models.lora import Projection, check_lora_config
+from mvlad_jax.models.lora import Projection
 from mvlad_jax.sharding import sharding_context
 
 
@@ -131,7 +131,6 @@ class LLaDA(nnx.Module):
   """LLaDA with ``extra_vocab_size`` trainable rows appended to its embedding and output head."""
 
   def __init__(self, config: LLaDAConfig, lora: LoRAConfig, *, rngs: nnx.Rngs):
-    check_lora_config(lora)
     if config.d_model % config.num_heads or config.num_heads % config.num_kv_heads or config.head_dim % 2:
       raise ConfigError(f"model: d_model {config.d_model}, num_heads {config.num_heads}, num_kv_heads "
                         f"{config.num_kv_heads} must divide evenly with an even head_dim")

@@ -16,8 +16,6 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from mvlad_jax.config import LoRAConfig
-from mvlad_jax.errors import ConfigError
 from mvlad_jax.sharding import constrain_batch, sharding_context
 
 # Names a LoRAConfig.targets entry may take (the backbone's projections, LLaDA's own names).
@@ -40,14 +38,6 @@ def rank_axis(other_names: Sequence[str]) -> str:
 
 class LoRAParam(nnx.Param):
   """A LoRA factor (``lora_a`` or ``lora_b``): trainable, stored in LoRAConfig.dtype."""
-
-
-def check_lora_config(lora: LoRAConfig) -> None:
-  unknown = [t for t in lora.targets if t not in LORA_TARGETS]
-  if unknown:
-    raise ConfigError(f"lora.targets: unknown target(s) {unknown} (known: {', '.join(LORA_TARGETS)})")
-  if lora.enabled and lora.rank <= 0:
-    raise ConfigError(f"lora.rank must be positive, got {lora.rank}")
 
 
 @jax.custom_vjp

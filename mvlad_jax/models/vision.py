@@ -79,10 +79,6 @@ def validate_vision_config(config: VisionConfig) -> None:
   if config.feature_layer != -1 and not 1 <= config.feature_layer <= config.num_layers:
     raise ConfigError(
         f"vision.feature_layer {config.feature_layer} must be -1 or in 1..vision.num_layers ({config.num_layers})")
-  if config.pool < 1:
-    raise ConfigError(f"vision.pool must be >= 1, got {config.pool}")
-  dtype_of(config.param_dtype, "vision.param_dtype")
-  dtype_of(config.compute_dtype, "vision.compute_dtype")
 
 
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> jax.Array:

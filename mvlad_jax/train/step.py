@@ -37,8 +37,6 @@ def step_keys(config: Config) -> tuple[str, ...]:
 def action_soft_targets(config: Config):
   """The soft-target matrix of train.action_soft_tau over the codebook (None when 0: one-hot labels)."""
   tau = config.train.action_soft_tau
-  if tau < 0:
-    raise ConfigError(f"train.action_soft_tau must be >= 0, got {tau}")
   if tau == 0:
     return None
   from mvlad_jax.actions.codebook import load_codebook
@@ -91,8 +89,6 @@ def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax
                     mesh: Mesh, state_shardings: TrainState, total_steps: int) -> Callable:
   """The jitted step(state, batch) -> (state, metrics); state is donated. Metrics are float32 scalars."""
   accum = config.train.grad_accum_steps
-  if accum < 1:
-    raise ConfigError(f"train.grad_accum_steps must be >= 1, got {accum}")
   if config.train.global_batch_size % accum:
     raise ConfigError(f"train.global_batch_size {config.train.global_batch_size} is not divisible by "
                       f"train.grad_accum_steps {accum}")
