@@ -24,25 +24,16 @@ def export_workdir(workdir: str | Path, out: str | Path, *, step: int | None = N
   from mvlad_jax.evaluate.model_loading import load_training_step
   from mvlad_jax.models.lora import merge_lora as merge
   from mvlad_jax.sharding import activate, make_mesh
-  from mvlad_jax.train.checkpoint import RunCheckpoints
 
   workdir = Path(workdir)
   if not (workdir / "config.json").is_file() or not (workdir / "checkpoints").is_dir():
     raise CheckpointError(f"{workdir}: not a training workdir (needs config.json and checkpoints/)")
   config = read_config_json(workdir / "config.json")
-  if step is None:
-    checkpoints = RunCheckpoints(workdir, keep=1, async_save=False)
-    try:
-      step = checkpoints.latest_step()
-    finally:
-      checkpoints.close()
-    if step is None:
-      raise CheckpointError(f"{workdir}/checkpoints holds no checkpoint")
-  elif not (workdir / "checkpoints" / str(step)).is_dir():
+  if step is not None and not (workdir / "checkpoints" / str(step)).is_dir():
     raise CheckpointError(f"{workdir}/checkpoints has no step {step}")
   mesh = make_mesh(MeshConfig(shape=(1, 1, 1)), jax.local_devices()[:1])
   with activate(mesh, config.mesh.logical_axis_rules):
-    model = load_training_step(workdir, step, config, mesh)
+    model, step = load_training_step(workdir, step, config, mesh)
     if merge_lora:
       merge(model)
       config = dataclasses.replace(config, lora=dataclasses.replace(config.lora, enabled=False))

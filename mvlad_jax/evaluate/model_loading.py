@@ -53,9 +53,9 @@ def load_model(checkpoint: str | Path, config: Config, mesh: jax.sharding.Mesh) 
     _, model = load_checkpoint(path, mesh=mesh, config=config)
     return model
   if (path / "checkpoints").is_dir():
-    return load_training_step(path, None, config, mesh)
+    return load_training_step(path, None, config, mesh)[0]
   if path.parent.name == "checkpoints" and path.name.isdigit():
-    return load_training_step(path.parent.parent, int(path.name), config, mesh)
+    return load_training_step(path.parent.parent, int(path.name), config, mesh)[0]
   raise CheckpointError(f"{path}: neither a model checkpoint (checkpoint.json) nor a training workdir (checkpoints/)")
 
 
@@ -68,25 +68,22 @@ def load_on_mesh(checkpoint: str | Path, config: Config) -> tuple[jax.sharding.M
     return mesh, load_model(checkpoint, config, mesh)
 
 
-def load_training_step(workdir: Path, step: int | None, config: Config, mesh: jax.sharding.Mesh) -> nnx.Module:
+def load_training_step(workdir: Path, step: int | None, config: Config, mesh: jax.sharding.Mesh
+                       ) -> tuple[nnx.Module, int]:
+  """(model, step) of checkpoint ``step`` (None: the newest) of a training workdir."""
   from mvlad_jax.models.mvlad import MVLAD
-  from mvlad_jax.train.checkpoint import RunCheckpoints
+  from mvlad_jax.train.checkpoint import restore_step
   from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
   from mvlad_jax.train.state import abstract_model, abstract_train_state, pure, to_declared
 
-  checkpoints = RunCheckpoints(workdir, keep=1, async_save=False)
-  try:
-    step = checkpoints.latest_step() if step is None else step
-    if step is None:
-      raise CheckpointError(f"{workdir}/checkpoints holds no checkpoint")
-    # The optimiser only shapes the restore target; its moments are restored and dropped.
-    tx = make_optimizer(config.train, max(config.train.steps, 1))
-    graphdef, abstract, _ = abstract_train_state(lambda rngs: MVLAD(config, rngs=rngs), trainable_filter(config), tx,
-                                                 mesh, config.mesh.logical_axis_rules)
-    state, _, _ = checkpoints.restore(step, abstract)
-  finally:
-    checkpoints.close()
+  # The optimiser only shapes the restore target; its moments are restored and dropped.
+  tx = make_optimizer(config.train, max(config.train.steps, 1))
+  graphdef, abstract, _ = abstract_train_state(lambda rngs: MVLAD(config, rngs=rngs), trainable_filter(config), tx,
+                                               mesh, config.mesh.logical_axis_rules)
+  step, state = restore_step(workdir, step, abstract)
+  if state is None:
+    raise CheckpointError(f"{workdir}/checkpoints holds no checkpoint")
   # The state holds fp32 masters of the trainable parameters: the model gets them in its declared dtypes.
   declared = nnx.split(abstract_model(lambda rngs: MVLAD(config, rngs=rngs), mesh, config.mesh.logical_axis_rules),
                        trainable_filter(config), ...)[1]
-  return nnx.merge(graphdef, to_declared(state.params, pure(declared)), state.frozen)
+  return nnx.merge(graphdef, to_declared(state.params, pure(declared)), state.frozen), step

@@ -179,6 +179,17 @@ class RunCheckpoints:
       self.manager.close()
 
 
+def restore_step(workdir: str | Path, step: int | None, abstract_state: Any) -> tuple[int | None, Any]:
+  """(step, state in the shardings of ``abstract_state``) of checkpoint ``step`` (None: the newest) of a run's
+  WORKDIR/checkpoints, opened for this one read; (None, None) when it holds no checkpoint."""
+  checkpoints = RunCheckpoints(workdir, keep=1, async_save=False)
+  try:
+    step = checkpoints.latest_step() if step is None else step
+    return (None, None) if step is None else (step, checkpoints.restore(step, abstract_state)[0])
+  finally:
+    checkpoints.close()
+
+
 class WorkdirLock:
   """One live `mvlad train` per workdir: an exclusive flock on WORKDIR/.lock, which dies with its process."""
 

@@ -17,7 +17,7 @@ import optax
 from flax import nnx
 
 from mvlad_jax.errors import CheckpointError, ConfigError
-from mvlad_jax.train.checkpoint import RunCheckpoints
+from mvlad_jax.train.checkpoint import restore_step
 from mvlad_jax.train.state import TrainState
 from mvlad_jax.tree_paths import flatten, map_named
 
@@ -41,14 +41,9 @@ def _overlay(tree: Any, source: dict[str, jax.Array], where: str) -> tuple[Any, 
 
 
 def _from_workdir(path: Path, abstract: TrainState) -> dict[str, jax.Array]:
-  checkpoints = RunCheckpoints(path, keep=1, async_save=False)
-  try:
-    step = checkpoints.latest_step()
-    if step is None:
-      raise ConfigError(f"train.init_checkpoint {str(path)!r}: its checkpoints/ folder holds no checkpoint")
-    restored, _, _ = checkpoints.restore(step, abstract)
-  finally:
-    checkpoints.close()
+  _, restored = restore_step(path, None, abstract)
+  if restored is None:
+    raise ConfigError(f"train.init_checkpoint {str(path)!r}: its checkpoints/ folder holds no checkpoint")
   return {**flatten(restored.params), **flatten(restored.frozen)}
 
 
