@@ -38,7 +38,7 @@ LIGHTEMMA = REPO.parent / "shared/data/LightEMMA/results/gpt-4o/output"
 def benchmark_points(count: int, seed: int = 0) -> np.ndarray:
   rng = np.random.default_rng(seed)
   if LIGHTEMMA.is_dir():
-    from mvlad_jax.data.lightemma import load_lightemma
+    from benchmarks.lightemma import load_lightemma
 
     real = load_lightemma(LIGHTEMMA).future_positions.reshape(-1, 2).astype(np.float32)
   else:

@@ -26,7 +26,7 @@ from mvlad_jax.actions.codebook import Codebook  # noqa: E402
 from mvlad_jax.actions.embed_train import train_action_embeddings  # noqa: E402
 from mvlad_jax.config import ActionConfig  # noqa: E402
 from mvlad_jax.actions.kmeans import fit_kmeans  # noqa: E402
-from mvlad_jax.data.lightemma import load_lightemma  # noqa: E402
+from benchmarks.lightemma import load_lightemma  # noqa: E402
 from mvlad_jax.actions.report import quantization_errors  # noqa: E402
 
 LIGHTEMMA = REPO.parent / "shared/data/LightEMMA/results/gpt-4o/output"

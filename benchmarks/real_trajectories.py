@@ -39,8 +39,8 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks import lightemma  # noqa: E402
 from mvlad_jax import config as C  # noqa: E402
-from mvlad_jax.data import lightemma  # noqa: E402
 from mvlad_jax.evaluate import baselines, planning  # noqa: E402
 from mvlad_jax.fileio import atomic_file, atomic_write_json  # noqa: E402
 
@@ -53,6 +53,37 @@ def instruction_text(past_positions: np.ndarray, past_actions: np.ndarray) -> st
 
 
 EGO_SLOTS = 4
+
+
+class RidgeBaseline:
+  """Ridge regression from flattened history features to the 12 future coordinates (closed form, standardised)."""
+
+  def __init__(self, alpha: float = 1.0):
+    self.alpha = alpha
+
+  def fit(self, features: np.ndarray, future: np.ndarray) -> "RidgeBaseline":
+    x = np.asarray(features, np.float64).reshape(len(features), -1)
+    y = np.asarray(future, np.float64).reshape(len(future), -1)
+    self.mean_, self.scale_ = x.mean(0), x.std(0) + 1e-8
+    self.y_mean_ = y.mean(0)
+    xs = (x - self.mean_) / self.scale_
+    gram = xs.T @ xs + self.alpha * np.eye(xs.shape[1])
+    self.coef_ = np.linalg.solve(gram, xs.T @ (y - self.y_mean_))
+    self.future_shape_ = future.shape[1:]
+    return self
+
+  def predict(self, features: np.ndarray) -> np.ndarray:
+    x = np.asarray(features, np.float64).reshape(len(features), -1)
+    y = ((x - self.mean_) / self.scale_) @ self.coef_ + self.y_mean_
+    return y.reshape((len(x),) + tuple(self.future_shape_))
+
+
+def history_features(past_positions: np.ndarray, past_actions: np.ndarray | None, num_positions: int = 5):
+  """The last ``num_positions`` past positions and (if given) the past (speed, curvature) actions, flattened."""
+  parts = [np.asarray(past_positions)[:, -num_positions:].reshape(len(past_positions), -1)]
+  if past_actions is not None:
+    parts.append(np.asarray(past_actions).reshape(len(past_actions), -1))
+  return np.concatenate(parts, axis=1)
 
 
 def experiment_config(args, tokenizer_dir: Path, codebook_path: Path, embedding_path: Path,
@@ -168,9 +199,9 @@ def main() -> int:
   # Tokenizer on the training instructions; the instruction slot sized to the longest one.
   embed = args.ego_state == "embed"
   if embed:  # the ridge's 22 numbers, standardised by the training frames
-    train_x = baselines.history_features(train_part.past_positions, train_part.past_actions)
+    train_x = history_features(train_part.past_positions, train_part.past_actions)
     mean, std = train_x.mean(axis=0), train_x.std(axis=0) + 1e-6
-    ego = {name: ((baselines.history_features(part.past_positions, part.past_actions) - mean) / std
+    ego = {name: ((history_features(part.past_positions, part.past_actions) - mean) / std
                   ).astype(np.float32) for name, part in (("train", train_part), ("test", test_part))}
     train_text, test_text = [""] * len(train_part), [""] * len(test_part)
   else:
@@ -227,14 +258,14 @@ def main() -> int:
   with atomic_file(out / "test_decoded.npz") as f:  # the decoder's outputs on the held-out frames, for readouts
     np.savez(f, codes=codes, probs=probs.astype(np.float32), truth=test_part.future_positions.astype(np.float32))
 
-  ridge = baselines.RidgeBaseline(1.0).fit(baselines.history_features(ridge_part.past_positions,
+  ridge = RidgeBaseline(1.0).fit(history_features(ridge_part.past_positions,
                                                                       ridge_part.past_actions),
                                            ridge_part.future_positions)
   planners = {
       "model": predicted,
       "model_centroid": centroid,
       "constant_velocity": baselines.constant_velocity(test_part.past_positions),
-      "ridge": ridge.predict(baselines.history_features(test_part.past_positions, test_part.past_actions)),
+      "ridge": ridge.predict(history_features(test_part.past_positions, test_part.past_actions)),
   }
   tokens = [f"{s}:{t}" for s, t in zip(test_part.scene_names, test_part.sample_tokens)]
   truth = {k: {"waypoints": w, "valid": np.ones(6, np.int32)} for k, w in zip(tokens, test_part.future_positions)}

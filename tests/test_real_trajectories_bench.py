@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvlad_jax.data.lightemma import RealTrajectories
+from benchmarks.lightemma import RealTrajectories
 
 REPO = Path(__file__).resolve().parents[1]
 

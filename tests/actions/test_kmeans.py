@@ -150,7 +150,7 @@ def test_bad_points_are_data_errors_naming_the_input(bad, message):
 
 
 def test_real_waypoints_against_sklearn(shared_data):
-  from mvlad_jax.data.lightemma import load_lightemma
+  from benchmarks.lightemma import load_lightemma
 
   points = load_lightemma(shared_data / "LightEMMA/results/gpt-4o/output").future_positions.reshape(-1, 2).astype(np.float32)
   assert points.shape == (3908 * 6, 2)

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from mvlad_jax.data import lightemma
+from benchmarks import lightemma
 from mvlad_jax.errors import DataError
 
 

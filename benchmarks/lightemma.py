@@ -1,4 +1,5 @@
-"""Real nuScenes trajectories from LightEMMA result files (scene-*.json), for codebooks, baselines and experiments.
+"""Real nuScenes trajectories from LightEMMA result files (scene-*.json), for the benchmarks' codebooks, baselines and
+experiments (codebook_quality.py, bench_kmeans.py, real_trajectories.py).
 
 Each frame of a LightEMMA output file holds, in the ego frame of the CAM_FRONT sample (x forward, y left, metres,
 0.5 s steps): 8 past positions ``obs_positions`` (the last is the current position, (0, 0)), 6 past actions
