@@ -30,7 +30,7 @@ import numpy as np
 from mvlad_jax.config import LLaDAConfig
 from mvlad_jax.convert import mapping
 from mvlad_jax.convert.hf_config import hf_config_from_llada
-from mvlad_jax.convert.safetensors_io import group_by_size, write_safetensors
+from mvlad_jax.convert.safetensors_io import Writer, group_by_size
 
 D_MODEL, MLP, VOCAB = 2048, 5632, 32000
 BF16 = np.dtype(ml_dtypes.bfloat16)
@@ -64,7 +64,9 @@ def synthetic_folder(out: Path, config: LLaDAConfig, shard_bytes: int = 400 * 10
   weight_map = {}
   for i, group in enumerate(groups):
     name = f"model-{i + 1:05d}-of-{len(groups):05d}.safetensors"
-    write_safetensors(out / name, group, lambda key: pool[:math.prod(shape_of(key))].reshape(shape_of(key)))
+    with Writer([(out / name, group)]) as writer:  # a new safetensors file, fsynced at close
+      for key, shape, _ in group:
+        writer.write(key, pool[:math.prod(shape)].reshape(shape))
     weight_map.update({spec[0]: name for spec in group})
   sizes = [math.prod(s[1]) * 2 for s in specs]
   (out / "model.safetensors.index.json").write_text(

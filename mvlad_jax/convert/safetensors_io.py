@@ -22,7 +22,7 @@ import os
 import struct
 import threading
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -378,21 +378,3 @@ class Writer:
       self.close()
     else:
       self._close_fds()
-
-
-def write_safetensors(path: Path, specs: Sequence[Spec],
-                      produce: Callable[[str], np.ndarray | Iterable[np.ndarray]],
-                      metadata: dict[str, str] | None = None) -> None:
-  """Writes a new safetensors file of tensors ``specs`` (key, shape, dtype), then fsyncs. ``produce(key)`` gives
-  the tensor, or its pieces along axis 0 one after another (each is written before the next is asked for, so a
-  producer may reuse one scratch array)."""
-  with Writer([(Path(path), specs)], metadata) as writer:
-    for key, shape, _ in specs:
-      pieces = produce(key)
-      if isinstance(pieces, np.ndarray):
-        writer.write(key, pieces)
-        continue
-      rows = 0
-      for piece in pieces:
-        writer.write(key, piece, rows)
-        rows += len(piece)
