@@ -128,16 +128,12 @@ def constant_velocity_predictions(config: Config, split: str) -> dict[str, np.nd
 
 def evaluate_variant(config: Config, workdir: Path) -> tuple[dict[str, Any], Any]:
   """evaluate_split of the latest checkpoint in ``workdir`` on data.eval_split (drive samples only)."""
-  from mvlad_jax.evaluate.model_loading import load_model
+  from mvlad_jax.evaluate.model_loading import load_on_mesh
   from mvlad_jax.evaluate.runner import evaluate_split
-  from mvlad_jax.sharding import activate, make_mesh
 
   config = dataclasses.replace(config, data=dataclasses.replace(config.data, use_qa=False))
-  mesh = make_mesh(config.mesh)
-  with activate(mesh, config.mesh.logical_axis_rules):
-    model = load_model(workdir, config, mesh)
-    metrics, outputs = evaluate_split(config, model, mesh, config.data.eval_split)
-  return metrics, outputs
+  mesh, model = load_on_mesh(workdir, config)
+  return evaluate_split(config, model, mesh, config.data.eval_split)
 
 
 def answer_questions(config: Config, workdir: Path, count: int) -> list[dict[str, str]]:
@@ -147,9 +143,8 @@ def answer_questions(config: Config, workdir: Path, count: int) -> list[dict[str
   from mvlad_jax.data.pipeline import PreparedSource, SampleTransform, builder_from_config
   from mvlad_jax.data.sequences import TASK_QA
   from mvlad_jax.evaluate.decoding import BatchDecoder
-  from mvlad_jax.evaluate.model_loading import load_model
+  from mvlad_jax.evaluate.model_loading import load_on_mesh
   from mvlad_jax.evaluate.qa import normalize_answer
-  from mvlad_jax.sharding import activate, make_mesh
 
   data = config.data
   source = PreparedSource(data.prepared_dir, data.eval_split, stage=2, require_full_future=False, use_qa=True,
@@ -166,15 +161,14 @@ def answer_questions(config: Config, workdir: Path, count: int) -> list[dict[str
   samples = [transform.map(raw) for raw in raws]
   batch_size = config.decode.batch_size
   samples += [samples[-1]] * (-len(samples) % batch_size)  # whole batches
-  mesh = make_mesh(config.mesh)
-  with activate(mesh, config.mesh.logical_axis_rules):
-    decoder = BatchDecoder(config, load_model(workdir, config, mesh), mesh)
-    answers = []
-    for start in range(0, len(samples), batch_size):
-      rows = samples[start:start + batch_size]
-      batch = {key: np.stack([row[key] for row in rows]) for key in rows[0]}
-      output = decoder(batch, jax.random.key(config.train.seed), plan_only=False).output
-      answers += [builder.decode_reasoning(ids) for ids in output["token_ids"]]
+  mesh, model = load_on_mesh(workdir, config)
+  decoder = BatchDecoder(config, model, mesh)
+  answers = []
+  for start in range(0, len(samples), batch_size):
+    rows = samples[start:start + batch_size]
+    batch = {key: np.stack([row[key] for row in rows]) for key in rows[0]}
+    output = decoder(batch, jax.random.key(config.train.seed), plan_only=False).output
+    answers += [builder.decode_reasoning(ids) for ids in output["token_ids"]]
   return [{"sample_token": source.store.text("sample_token", int(raw["sample_index"])), "question": raw["question"],
            "answer": answer, "reference": normalize_answer(raw["answer"])}
           for raw, answer in zip(raws, answers)]
