@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mvlad_jax.config import Config
-from mvlad_jax.convert import engine, llada, llada_v, mapping, siglip, siglip_table
+from mvlad_jax.convert import engine, llada, llada_v, mapping, siglip
 from mvlad_jax.errors import CheckpointError
 
 HF_KINDS = {"llada": llada, "siglip": siglip, "llada_v": llada_v}
@@ -22,9 +22,9 @@ CHECKPOINT_KINDS = {llada.KIND: llada, siglip.KIND: siglip, llada_v.KIND: llada_
 def detect(hf_dir: str | Path) -> str | None:
   """"llada_v", "siglip" or "llada" for the weights in ``hf_dir``, or None when no known key is there."""
   keys = set(engine.tensor_table(Path(hf_dir)))
-  prefix = siglip_table.detect_tower_prefix(keys)
+  prefix = siglip.detect_tower_prefix(keys)
   if prefix is not None:
-    return "llada_v" if prefix == siglip_table.LLADA_V_TOWER_PREFIX else "siglip"
+    return "llada_v" if prefix == siglip.LLADA_V_TOWER_PREFIX else "siglip"
   return "llada" if mapping.detect_layout(keys) else None
 
 

@@ -1,8 +1,8 @@
 """LLaDA-V folder <-> one MVLAD checkpoint (kind "mvlad"): llama-style backbone + SigLIP tower + mlp2x_gelu projector.
 
 Import (``plan``): the backbone follows mapping.LLAMA_BACKBONE (under our ``backbone/``), the tower
-``model.vision_tower.vision_tower.vision_model.*`` and projector ``model.mm_projector.{0,2}.*`` follow
-siglip_table (under ``vision/tower`` and ``vision/projector``). The vision config comes from the tensor shapes plus
+``model.vision_tower.vision_tower.vision_model.*`` and projector ``model.mm_projector.{0,2}.*`` follow siglip.py's
+tables (under ``vision/tower`` and ``vision/projector``). The vision config comes from the tensor shapes plus
 config.json's ``vision_config`` when present (our exports write one), else SigLIP-so400m's heads / image size.
 ``vision.feature_layer`` = the number of tower layers stored: LLaDA-V drops SigLIP's last layer and feeds the output
 of the remaining last one, before the post-layernorm, to the projector. The per-camera embedding is ours: read from
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from mvlad_jax.config import ActionConfig, Config, DataConfig, LoRAConfig, VisionConfig
-from mvlad_jax.convert import engine, mapping, siglip_table
+from mvlad_jax.convert import engine, llada, mapping, siglip
 from mvlad_jax.convert.hf_config import EXTRA_VOCAB_KEY, llada_config_from_hf, read_hf_config
 from mvlad_jax.convert.mapping import Entry, Table
 from mvlad_jax.data.sequences import ego_vector_size
@@ -51,14 +51,8 @@ EGO_SETTINGS = {"slots": "ego_slots", "features": "ego_features", "hidden": "ego
                 "instruction_tokens": "max_instruction_tokens", "past_steps": "past_steps"}  # EGO_KEY -> DataConfig
 
 
-def extra_rows(config: Config) -> dict[str, str]:
-  if not config.model.extra_vocab_size:
-    return {}
-  return {f"backbone/{path}": f"backbone/{extra}" for path, extra in mapping.EXTRA_ROWS.items()}
-
-
 def tables(config: Config, cameras: bool = True) -> list[tuple[Table, int]]:
-  tower, projector = siglip_table.llada_v_vision_tables()
+  tower, projector = siglip.llada_v_vision_tables()
   return [(BACKBONE, config.model.num_layers), (tower, config.vision.num_layers), (projector, 0)] + (
       [(CAMERAS, 0)] if cameras else []) + ([(EGO_ENCODER, 0)] if config.data.ego_state == "embed" else [])
 
@@ -86,13 +80,13 @@ def plan(hf_dir: Path) -> engine.ImportPlan:
   hf = read_hf_config(engine.hf_folder(hf_dir))
   where = str(hf_dir / "config.json")
   tensors = engine.tensor_table(hf_dir)
-  prefix = siglip_table.LLADA_V_TOWER_PREFIX
-  if prefix + siglip_table.PATCH_KEY not in tensors:
-    raise CheckpointError(f"{hf_dir}: not a LLaDA-V folder (no {prefix + siglip_table.PATCH_KEY!r})")
+  prefix = siglip.LLADA_V_TOWER_PREFIX
+  if prefix + siglip.PATCH_KEY not in tensors:
+    raise CheckpointError(f"{hf_dir}: not a LLaDA-V folder (no {prefix + siglip.PATCH_KEY!r})")
   model_config, extra = llada_config_from_hf(hf, "llama", where)
   shapes = {k: v.shape for k, v in tensors.items()}
-  vision = siglip_table.vision_config_from_hf(hf.get("vision_config") or {}, shapes, prefix, where=where)
-  projector_key = siglip_table.LLADA_V_PROJECTOR_PREFIX + "0.weight"
+  vision = siglip.vision_config_from_hf(hf.get("vision_config") or {}, shapes, prefix, where=where)
+  projector_key = siglip.LLADA_V_PROJECTOR_PREFIX + "0.weight"
   if projector_key not in shapes:
     raise CheckpointError(f"{hf_dir}: missing tensor {projector_key!r}")
   cameras = tuple(hf.get(CAMERAS_KEY) or VisionConfig().cameras)
@@ -110,13 +104,13 @@ def plan(hf_dir: Path) -> engine.ImportPlan:
   table_list = tables(config, has_cameras)
   expected = {key for table, n in table_list for _, _, key in table.hf_keys(n)}
   passthrough = [k for k in PASSTHROUGH if k in tensors]
-  passthrough += siglip_table.tower_passthrough_keys(tensors, prefix, vision.num_layers)
+  passthrough += siglip.tower_passthrough_keys(tensors, prefix, vision.num_layers)
   engine.check_keys(tensors, expected, str(hf_dir), known=set(passthrough),
                     note=f"; the tower has {vision.num_layers} layers, config.json says {model_config.num_layers} "
                          "backbone layers")
   engine.check_dtypes(tensors, expected, model_config.param_dtype)
   ours = engine.abstract_params(config, KIND)
-  steps = engine.plan(table_list, ours, str(hf_dir), tensors, extra_rows(config))
+  steps = engine.plan(table_list, ours, str(hf_dir), tensors, llada.extra_rows(config.model, "backbone/"))
   return engine.ImportPlan(config, KIND, steps, tensors, ours,
                            generated={} if has_cameras else {"vision/camera_embed": camera_init},
                            passthrough={k: k for k in passthrough})
@@ -135,7 +129,7 @@ def hf_config_llada_v(config: Config) -> dict:
       "mask_token_id": m.mask_token_id, "eos_token_id": m.eos_token_id, "bos_token_id": m.bos_token_id,
       "use_cache": False, "mm_projector_type": "mlp2x_gelu", "mm_hidden_size": v.hidden_size,
       "mm_vision_tower": "google/siglip2-so400m-patch14-384", "mm_vision_select_layer": -1,
-      "vision_config": siglip_table.hf_vision_config(v, m.param_dtype, use_head=False), CAMERAS_KEY: list(v.cameras),
+      "vision_config": siglip.hf_vision_config(v, m.param_dtype, use_head=False), CAMERAS_KEY: list(v.cameras),
       FEATURE_LAYER_KEY: v.feature_layer,
   }
   if m.extra_vocab_size:
@@ -152,5 +146,6 @@ def export_plan(source: engine.Source) -> tuple[list[engine.Step], dict, str]:
   config = source.config
   if not config.vision.enabled:
     raise CheckpointError(f"{source.dir}: not an MVLAD checkpoint with vision (kind {KIND!r})")
-  steps = engine.plan(tables(config), source.params, str(source.dir), extra=extra_rows(config))
+  steps = engine.plan(tables(config), source.params, str(source.dir),
+                      extra=llada.extra_rows(config.model, "backbone/"))
   return steps, hf_config_llada_v(config), config.model.param_dtype

@@ -1,7 +1,7 @@
 """The conversion mapping, as data: our parameter paths <-> Hugging Face keys, read by both directions.
 
 A ``Table`` is one component of a checkpoint layout (the LLaDA backbone here; the SigLIP tower and LLaDA-V projector
-are in siglip_table). Each ``Entry`` says:
+are in siglip.py). Each ``Entry`` says:
 
   ours       our nnx state path, "/"-joined, relative to the table's ``prefix`` (e.g. "layers/q_proj/kernel");
   hf         the HF key; "{layer}" marks a per-layer key whose tensors stack on our leading "layers" axis;

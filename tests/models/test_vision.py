@@ -13,7 +13,7 @@ from flax import nnx
 from transformers import SiglipVisionConfig, SiglipVisionModel
 
 from mvlad_jax.config import MeshConfig, VisionConfig
-from mvlad_jax.convert import siglip, siglip_table
+from mvlad_jax.convert import siglip
 from mvlad_jax.data import images as image_lib
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.models import vision
@@ -159,7 +159,7 @@ def test_full_so400m_tower_shapes_match_transformers(source):
   tower = nnx.eval_shape(lambda: vision.SiglipVisionTower(config, rngs=nnx.Rngs(0)))
   ours = {"/".join(map(str, p)): v for p, v in nnx.to_flat_state(nnx.state(tower, nnx.Param))}
   keys = set()
-  for entry, layer, key in siglip_table.tower_table("").hf_keys(config.num_layers):
+  for entry, layer, key in siglip.tower_table("").hf_keys(config.num_layers):
     shape = tuple(ours[entry.ours].shape)[0 if layer is None else 1:]
     assert tuple(TRANSFORMS[entry.transform].hf_shape(shape)) == hf_shapes[key], key
     keys.add(key)
