@@ -34,10 +34,9 @@ from mvlad_jax.sharding import make_mesh
 from mvlad_jax.train import flops
 from mvlad_jax.train.checkpoint import RunCheckpoints, WorkdirLock
 from mvlad_jax.train.distributed import PreemptionWatch
-from mvlad_jax.train.init_from import init_from
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
-from mvlad_jax.train.state import (abstract_train_state, action_row_arrays, count_parameters, init_train_state,
-                                   overlay_action_embeddings)
+from mvlad_jax.train.state import (abstract_train_state, action_row_arrays, count_parameters, init_from,
+                                   init_train_state, overlay_action_embeddings)
 from mvlad_jax.train.step import global_batch, make_train_step
 
 

@@ -9,7 +9,7 @@ from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.mvlad import MVLAD
 from mvlad_jax.sharding import make_mesh
 from mvlad_jax.train.checkpoint import RunCheckpoints
-from mvlad_jax.train.init_from import init_from
+from mvlad_jax.train.state import init_from
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
 from mvlad_jax.train.state import abstract_train_state, init_train_state
 
