@@ -1,5 +1,5 @@
 """`mvlad convert hf-to-jax --hf-dir DIR --out CKPT`, `mvlad convert jax-to-hf --checkpoint CKPT --out DIR` and
-`mvlad convert export --workdir W --out CKPT` (a training run -> a model checkpoint, mvlad_jax.convert.export).
+`mvlad convert export --workdir W --out CKPT` (a training run -> a model checkpoint).
 
 Both directions go through mvlad_jax.convert.dispatch, which picks the converter (llada, siglip, llada_v) by the
 folder's keys or the checkpoint's kind.
@@ -51,7 +51,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-  from mvlad_jax.convert.export import export_workdir
+  from mvlad_jax.convert.dispatch import export_workdir
 
   step = export_workdir(args.workdir, args.out, step=args.step, merge_lora=args.merge_lora)
   print(f"wrote {args.out}: step {step} of {args.workdir}")

@@ -13,7 +13,7 @@ from flax import nnx
 import mvlad_jax
 import mvlad_jax.models.mvlad
 from mvlad_jax.config import MeshConfig
-from mvlad_jax.convert.export import export_workdir
+from mvlad_jax.convert.dispatch import export_workdir
 from mvlad_jax.errors import CheckpointError
 from mvlad_jax.evaluate.model_loading import load_model
 from mvlad_jax.models.lora import LoRAParam
