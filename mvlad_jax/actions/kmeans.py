@@ -332,15 +332,14 @@ def seeding_sample(points: np.ndarray, weights: np.ndarray, num_codes: int, seed
 
 def fit_kmeans(points, num_codes: int, *, seed: int = 0, max_iter: int = 300, tol: float = 1e-4, weights=None,
                init=None, mesh: Mesh | None = None, axis: str = "data", block: int = DEFAULT_BLOCK,
-               candidates: int = DEFAULT_CANDIDATES, group: int = 64, where: str = "points",
-               seed_points_per_code: int = SEED_POINTS_PER_CODE) -> KMeansResult:
+               candidates: int = DEFAULT_CANDIDATES, group: int = 64, where: str = "points") -> KMeansResult:
   """K-Means of waypoints float [M, 2] into ``num_codes`` centroids.
 
   Args:
     tol: relative tolerance as in sklearn: stop once the summed squared centroid shift of an update is
       <= tol * mean per-axis (weighted) variance of the points. 0 runs ``max_iter`` updates unless nothing moves.
     init: float [num_codes, 2] initial centroids; None = greedy k-means++ with ``seed`` on at most
-      ``seed_points_per_code`` x ``num_codes`` of the points (``seeding_sample``); Lloyd then uses all of them.
+      SEED_POINTS_PER_CODE x ``num_codes`` of the points (``seeding_sample``); Lloyd then uses all of them.
     mesh / axis: points are sharded over this mesh axis (default: all devices).
     block / candidates: points per spatial block and centroids compared per block before the dense fallback.
     group: blocks searched together (one [group, candidates, block] distance tile).
@@ -351,7 +350,7 @@ def fit_kmeans(points, num_codes: int, *, seed: int = 0, max_iter: int = 300, to
   tol_abs = float(tol * np.mean(variance))
   centred = (points - mean).astype(np.float32)  # centring keeps the float32 sums accurate
   if init is None:
-    sample, sample_weights = seeding_sample(centred, weights, num_codes, seed, seed_points_per_code)
+    sample, sample_weights = seeding_sample(centred, weights, num_codes, seed)
     init_centroids = kmeans_plus_plus(jnp.asarray(sample), jnp.asarray(sample_weights), jax.random.key(seed),
                                       num_codes)
   else:

@@ -15,7 +15,6 @@ for prepared keyframes; benchmarks/real_trajectories.py for LightEMMA): the enco
 
 from __future__ import annotations
 
-import contextlib
 from typing import Mapping
 
 import jax
@@ -23,14 +22,14 @@ import jax.numpy as jnp
 from flax import nnx
 
 from mvlad_jax.errors import DataError
+from mvlad_jax.sharding import sharding_context
 
 EGO_KEYS = ("ego_features", "ego_valid")  # batch entries: float32 [b, F] each
 
 
 def _param(rngs: nnx.Rngs, std: float, shape: tuple[int, ...], axes: tuple[str, ...]) -> nnx.Param:
   value = std * jax.random.normal(rngs.params(), shape, jnp.float32) if std else jnp.zeros(shape, jnp.float32)
-  context = nnx.use_eager_sharding(False) if jax.sharding.get_abstract_mesh().empty else contextlib.nullcontext()
-  with context:
+  with sharding_context():
     return nnx.Param(value, out_sharding=axes)
 
 

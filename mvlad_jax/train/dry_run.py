@@ -97,7 +97,7 @@ def dry_run(config: Config, *, target: str = "cpu", devices: int = DEFAULT_DEVIC
   """Everything ``mvlad train --dry-run`` prints, as one dict (see the module docstring)."""
   from flax import nnx
 
-  from mvlad_jax.diffusion.decode import action_step_budget, validate_config
+  from mvlad_jax.diffusion.decode import action_step_budget
   from mvlad_jax.models.mvlad import MVLAD
   from mvlad_jax.train.loop import total_steps
   from mvlad_jax.sharding import make_mesh
@@ -105,7 +105,6 @@ def dry_run(config: Config, *, target: str = "cpu", devices: int = DEFAULT_DEVIC
   from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
   from mvlad_jax.train.state import abstract_model, abstract_train_state, pure
 
-  validate_config(config.decode)
   config, mix, why = data_counts(config, quiet)
   layout = SequenceLayout.from_config(config)
   batch = config.train.global_batch_size
