@@ -275,7 +275,6 @@ class MultiCameraEncoder(nnx.Module):
                       f"{cfg.image_size}, {cfg.image_size}, {cfg.num_channels}], got shape {tuple(images.shape)}")
     b = images.shape[0]
     pixels = images.reshape(b * cams, *images.shape[2:])
-    self.tower.check_pixels(pixels)
     features = self.tower(pixels)  # [b * cams, grid * grid, hidden]
     features = average_pool_grid(features, grid_size(cfg), cfg.pool)  # [b * cams, tokens_per_camera, hidden]
     tokens = self.projector(features)  # [b * cams, tokens_per_camera, d_model]

@@ -193,31 +193,23 @@ def _overlay(tree: Any, source: dict[str, jax.Array], where: str) -> tuple[Any, 
   return map_named(one, tree), count
 
 
-def _from_workdir(path: Path, abstract: TrainState) -> dict[str, jax.Array]:
-  from mvlad_jax.train.checkpoint import restore_step
-
-  _, restored = restore_step(path, None, abstract)
-  if restored is None:
-    raise ConfigError(f"train.init_checkpoint {str(path)!r}: its checkpoints/ folder holds no checkpoint")
-  return {**flatten(restored.params), **flatten(restored.frozen)}
-
-
-def _from_model_checkpoint(path: Path, mesh) -> dict[str, jax.Array]:
-  from mvlad_jax.checkpoint import load_checkpoint, read_meta
-  _, kind = read_meta(path)
-  _, model = load_checkpoint(path, mesh=mesh)
-  prefix = "backbone/" if kind == "llada" else ""
-  return flatten(nnx.to_pure_dict(nnx.state(model, nnx.Param)), prefix)
-
-
 def init_from(source: str, fresh: TrainState, abstract: TrainState, tx: optax.GradientTransformation, mesh
               ) -> TrainState:
   """``fresh`` with the weights of ``source`` (see the module docstring) and a fresh optimiser state."""
   path = Path(source)
-  if (path / "checkpoints").is_dir():
-    weights = _from_workdir(path, abstract)
-  elif (path / "checkpoint.json").is_file():
-    weights = _from_model_checkpoint(path, mesh)
+  if (path / "checkpoints").is_dir():  # every parameter of the workdir's latest step
+    from mvlad_jax.train.checkpoint import restore_step
+
+    _, restored = restore_step(path, None, abstract)
+    if restored is None:
+      raise ConfigError(f"train.init_checkpoint {str(path)!r}: its checkpoints/ folder holds no checkpoint")
+    weights = {**flatten(restored.params), **flatten(restored.frozen)}
+  elif (path / "checkpoint.json").is_file():  # a "llada" backbone lands under backbone/, an "mvlad" model as is
+    from mvlad_jax.checkpoint import load_checkpoint, read_meta
+
+    _, kind = read_meta(path)
+    _, model = load_checkpoint(path, mesh=mesh)
+    weights = flatten(nnx.to_pure_dict(nnx.state(model, nnx.Param)), "backbone/" if kind == "llada" else "")
   else:
     raise ConfigError(f"train.init_checkpoint {source!r}: neither a training workdir (checkpoints/) nor a model "
                       "checkpoint folder (checkpoint.json)")
