@@ -228,11 +228,12 @@ def load_hf_tensors(tower: Any, tensors: dict[str, np.ndarray], hf_prefix: str |
   import jax.numpy as jnp
   from flax import nnx
 
+  from mvlad_jax.tree_paths import nest
+
   prefix = detect_tower_prefix(tensors) if hf_prefix is None else hf_prefix
   if prefix is None:
     raise CheckpointError("no SigLIP vision tower among the tensors (no embeddings.patch_embedding.weight)")
   state = nnx.state(tower, nnx.Param)
-  pure = nnx.to_pure_dict(state)
   flat = {"/".join(map(str, p)): np.array(v[...]) for p, v in nnx.to_flat_state(state)}
   infos = {k: TensorInfo(Path("<memory>"), "", tuple(np.shape(v)), 0, 0) for k, v in tensors.items()}
   table = tower_table(prefix)
@@ -242,11 +243,5 @@ def load_hf_tensors(tower: Any, tensors: dict[str, np.ndarray], hf_prefix: str |
       flat[step.path] = value.astype(flat[step.path].dtype)
     else:
       flat[step.path][step.layer] = value
-  for path, value in flat.items():
-    node = pure
-    *parents, leaf = path.split("/")
-    for part in parents:
-      node = node[part]
-    node[leaf] = jnp.asarray(value)
-  nnx.replace_by_pure_dict(state, pure)
+  nnx.replace_by_pure_dict(state, nest((path, jnp.asarray(value)) for path, value in flat.items()))
   nnx.update(tower, state)
