@@ -32,7 +32,6 @@ import numpy as np
 
 from mvlad_jax.data.nuscenes import command_of, pose_state
 from mvlad_jax.data.synth import KEYFRAME_STEPS, SIM_DT, yaw_quaternion
-from mvlad_jax.drive import infractions
 from mvlad_jax.drive.tracker import PLAN_DT, EgoKinematics, TrackerConfig, track
 from mvlad_jax.planner import EgoState, to_ego_frame
 
@@ -187,8 +186,3 @@ def expert_drive(scene, keyframes: int) -> Drive:
     commands.append(route_command(scene, step, log.xy[step], float(log.yaw[step]), float(log.route_s[step])))
   return Drive(xy=log.xy[:end + 1].copy(), yaw=log.yaw[:end + 1].copy(), speed=log.speed[:end + 1].copy(),
                plans=plans, commands=commands)
-
-
-def score_drive(scene, drive: Drive) -> dict:
-  return infractions.evaluate_drive(scene, drive.xy, drive.yaw, drive.speed, scene.ego.route_s)
-

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from mvlad_jax.data.synth import KEYFRAME_STEPS
-from mvlad_jax.drive import loop, report
+from mvlad_jax.drive import infractions, loop, report
 from mvlad_jax.drive.tracker import TrackerConfig
 from mvlad_jax.drive.world import SceneRenderer, World, held_out_scenes, load_scene, open_world
 from mvlad_jax.errors import CheckpointError, ConfigError
@@ -145,7 +145,8 @@ def drive(config, checkpoint: str | Path, blind_checkpoint: Optional[str | Path]
                                        timings=collections.defaultdict(list))
   drives["expert"] = [loop.expert_drive(scene, keyframes) for scene in scenes]
   progress("scoring")
-  scores = {planner: [loop.score_drive(scene, d) for scene, d in zip(scenes, planner_drives)]
+  scores = {planner: [infractions.evaluate_drive(scene, d.xy, d.yaw, d.speed, scene.ego.route_s)
+                      for scene, d in zip(scenes, planner_drives)]
             for planner, planner_drives in drives.items()}
   skipped = {} if blind_checkpoint else {"vision_blind": "no vision-blind checkpoint given"}
   closed_loop = report.closed_loop_record(
