@@ -105,7 +105,6 @@ def draw_samples(folder: Path, config, outputs: Mapping[str, Any], constant_velo
   """Front-camera and BEV pictures of ``count`` val keyframes; returns what the report says about each."""
   from mvlad_jax.data.store import Store
   from mvlad_jax.evaluate import plots
-  from mvlad_jax.evaluate.plan_cli import front_camera
 
   model = outputs["model"]
   store = Store(Path(config.data.prepared_dir) / f"{config.data.eval_split}.store")
@@ -122,13 +121,9 @@ def draw_samples(folder: Path, config, outputs: Mapping[str, Any], constant_velo
       predictions["vision_blind"] = np.asarray(blind.trajectories[token])
     errors = {name: float(np.linalg.norm(p[-1] - truth[-1])) for name, p in predictions.items()}
     title = "L2@3s " + ", ".join(f"{name} {value:.2f} m" for name, value in errors.items())
-    boxes = np.asarray(raw["boxes"][0], np.float64)[np.asarray(raw["box_valid"][0], bool)][:, [0, 1, 3, 2, 4]]
     bev, camera = f"bev_{index}.png", f"camera_{index}.png"
-    plots.save_bev_plot(folder / bev, predictions["model"], ground_truth=truth,
-                        past=np.asarray(raw["past_waypoints"])[np.asarray(raw["past_valid"], bool)],
-                        agent_boxes=boxes, title=f"{store.text('scene_name', rows[token])}: {title}")
-    image, calibration = front_camera(root, version, token)
-    plots.save_camera_plot(folder / camera, image, calibration, predictions["model"], truth)
+    plots.save_keyframe_plots(folder / bev, folder / camera, raw, predictions["model"], truth, root, version, token,
+                              bev_title=f"{store.text('scene_name', rows[token])}: {title}")
     samples.append({"token": token, "scene": store.text("scene_name", rows[token]), "bev": f"figures/{bev}",
                     "camera": f"figures/{camera}", "l2_at_3s": errors,
                     "explanation": model.explanations.get(token, ""),

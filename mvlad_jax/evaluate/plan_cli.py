@@ -52,32 +52,6 @@ def sample_batch(config, source, transform, row: int, copies: int) -> tuple[dict
   return batch, raw
 
 
-def front_camera(nuscenes_root: Path, version: str, token: str):
-  """(image uint8 [H, W, 3], CameraCalibration) of the keyframe's CAM_FRONT."""
-  from PIL import Image
-  from pyquaternion import Quaternion
-
-  from mvlad_jax.data.nuscenes import open_nuscenes
-  from mvlad_jax.evaluate.plots import CameraCalibration
-
-  nusc = open_nuscenes(nuscenes_root, version)
-  try:
-    sample_data = nusc.get("sample_data", nusc.get("sample", token)["data"]["CAM_FRONT"])
-  except KeyError:
-    raise DataError(f"{nuscenes_root / version}: sample {token} has no CAM_FRONT sample_data") from None
-  sensor = nusc.get("calibrated_sensor", sample_data["calibrated_sensor_token"])
-  path = nuscenes_root / sample_data["filename"]
-  try:
-    with Image.open(path) as picture:
-      image = np.asarray(picture.convert("RGB"))
-  except (FileNotFoundError, OSError) as e:
-    raise DataError(f"{path}: cannot read the CAM_FRONT image ({e})") from None
-  calibration = CameraCalibration(intrinsic=np.asarray(sensor["camera_intrinsic"], np.float64),
-                                  rotation=Quaternion(sensor["rotation"]).rotation_matrix,
-                                  translation=np.asarray(sensor["translation"], np.float64))
-  return image, calibration
-
-
 def main(args: argparse.Namespace) -> int:
   from mvlad_jax.actions.codebook import decode_trajectory, load_codebook
   from mvlad_jax.config import load_config
@@ -120,17 +94,11 @@ def main(args: argparse.Namespace) -> int:
             "total_steps": int(full.output["total_steps"][0]), "time_to_trajectory_s": plan.seconds,
             "time_to_full_output_s": full.seconds}
   atomic_write_json(out / "plan.json", record)
-  # Current agents, (x, y, width, length, yaw) -> the plots' (x, y, length, width, heading).
-  current_boxes = np.asarray(raw["boxes"][0], np.float64)[np.asarray(raw["box_valid"][0], bool)][:, [0, 1, 3, 2, 4]]
   title = f"{args.sample_token}  L2@3s {np.linalg.norm(trajectory[-1] - ground_truth[-1]):.2f} m" if valid.all() \
       else args.sample_token
-  plots.save_bev_plot(out / "bev.png", trajectory, ground_truth=ground_truth[valid],
-                      past=np.asarray(raw["past_waypoints"])[np.asarray(raw["past_valid"], bool)],
-                      agent_boxes=current_boxes, title=title)
-  image, calibration = front_camera(nuscenes_root, source.store.info.get("version", config.data.version),
-                                    args.sample_token)
-  plots.save_camera_plot(out / "front_camera.png", image, calibration, trajectory, ground_truth[valid],
-                         title=args.sample_token)
+  plots.save_keyframe_plots(out / "bev.png", out / "front_camera.png", raw, trajectory, ground_truth[valid],
+                            nuscenes_root, source.store.info.get("version", config.data.version), args.sample_token,
+                            bev_title=title, camera_title=args.sample_token)
   mark_output(out, "plan")
   print("trajectory (x forward, y left; m; 0.5 s apart):")
   for step, (x, y) in enumerate(trajectory, start=1):

@@ -3,7 +3,8 @@ the front camera image with the camera's calibration. Matplotlib with the Agg ba
 
 Frames: waypoints are in the ego frame (x forward, y left, metres, ground at z = 0 as in nuScenes' ego frame), boxes
 are (x, y, length, width, heading) in the same frame (mvlad_jax.evaluate.collision's layout). The camera calibration
-is nuScenes' calibrated_sensor: camera -> ego rotation matrix and translation, and the 3x3 intrinsic matrix.
+is nuScenes' calibrated_sensor: camera -> ego rotation matrix and translation, and the 3x3 intrinsic matrix
+(``front_camera`` reads a keyframe's CAM_FRONT image and calibration through the devkit).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import Optional
 
 import numpy as np
 
+from mvlad_jax.errors import DataError
 from mvlad_jax.evaluate.collision import box_corners
 from mvlad_jax.fileio import atomic_file
 
@@ -122,6 +124,44 @@ def save_bev_plot(path: str | Path, predicted: np.ndarray, ground_truth: Optiona
     axes.set_title(title, fontsize=9)
   figure.tight_layout()
   save_png(figure, path, 100)
+
+
+def front_camera(nuscenes_root: Path, version: str, token: str):
+  """(image uint8 [H, W, 3], CameraCalibration) of the keyframe's CAM_FRONT."""
+  from PIL import Image
+  from pyquaternion import Quaternion
+
+  from mvlad_jax.data.nuscenes import open_nuscenes
+
+  nusc = open_nuscenes(nuscenes_root, version)
+  try:
+    sample_data = nusc.get("sample_data", nusc.get("sample", token)["data"]["CAM_FRONT"])
+  except KeyError:
+    raise DataError(f"{nuscenes_root / version}: sample {token} has no CAM_FRONT sample_data") from None
+  sensor = nusc.get("calibrated_sensor", sample_data["calibrated_sensor_token"])
+  path = nuscenes_root / sample_data["filename"]
+  try:
+    with Image.open(path) as picture:
+      image = np.asarray(picture.convert("RGB"))
+  except (FileNotFoundError, OSError) as e:
+    raise DataError(f"{path}: cannot read the CAM_FRONT image ({e})") from None
+  calibration = CameraCalibration(intrinsic=np.asarray(sensor["camera_intrinsic"], np.float64),
+                                  rotation=Quaternion(sensor["rotation"]).rotation_matrix,
+                                  translation=np.asarray(sensor["translation"], np.float64))
+  return image, calibration
+
+
+def save_keyframe_plots(bev_path: Path, camera_path: Path, raw: dict, predicted: np.ndarray, ground_truth: np.ndarray,
+                        nuscenes_root: Path, version: str, token: str, bev_title: str, camera_title: str = "") -> None:
+  """The bird's-eye view (with the current agents and the past of ``raw``, the prepared keyframe ``token``) and the
+  CAM_FRONT picture of one plan."""
+  # Current agents, (x, y, width, length, yaw) -> the plots' (x, y, length, width, heading).
+  boxes = np.asarray(raw["boxes"][0], np.float64)[np.asarray(raw["box_valid"][0], bool)][:, [0, 1, 3, 2, 4]]
+  save_bev_plot(bev_path, predicted, ground_truth=ground_truth,
+                past=np.asarray(raw["past_waypoints"])[np.asarray(raw["past_valid"], bool)], agent_boxes=boxes,
+                title=bev_title)
+  image, calibration = front_camera(nuscenes_root, version, token)
+  save_camera_plot(camera_path, image, calibration, predicted, ground_truth, title=camera_title)
 
 
 def save_png(figure, path: str | Path, dpi: int) -> None:
