@@ -167,7 +167,7 @@ def main() -> int:
   from mvlad_jax.evaluate.decoding import BatchDecoder
   from mvlad_jax.evaluate.model_loading import load_model
   from mvlad_jax.sharding import activate, make_mesh
-  from mvlad_jax.train.run import PipelineBatches
+  from mvlad_jax.train.loop import PipelineBatches
   from mvlad_jax.train.loop import train
 
   started = time.time()

@@ -81,7 +81,7 @@ def variant_config(config: Config, variant: str, stage: int, steps: int, init: s
 
 def _train_run(config: Config, workdir: Path, progress: bool) -> float:
   """One run through train_from_config, the function `mvlad train` runs (the same config counts the same steps)."""
-  from mvlad_jax.train.run import train_from_config
+  from mvlad_jax.train.loop import train_from_config
 
   start = time.perf_counter()
   train_from_config(config, workdir, progress=progress)

@@ -12,7 +12,6 @@ import argparse
 
 from mvlad_jax.config import load_config
 from mvlad_jax.errors import ConfigError
-from mvlad_jax.train.run import train_from_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,6 +38,7 @@ def main(args: argparse.Namespace) -> int:
   initialize_from_args(args)  # before anything touches a JAX backend
 
   from mvlad_jax.data.synth import ensure_data
+  from mvlad_jax.train.loop import train_from_config
 
   config = load_config(args.config, args.config_overrides)
   if not args.dry_run and not args.workdir:

@@ -1,6 +1,6 @@
 """`mvlad train --config FILE --dry-run [--json] [--target T] [--devices N]`: what a run will do, without training.
 
-Reports the samples by kind and the stage-2 mix (train.run.sample_mix, the same selection the run reads), steps per
+Reports the samples by kind and the stage-2 mix (train.loop.sample_mix, the same selection the run reads), steps per
 epoch and in total (train.loop.total_steps: epochs over drive keyframes), tokens per step by modality, parameters by
 group (trainable or frozen, the dtype the train state holds them in, the dtype of their AdamW moments), the forward
 passes the decoder gives the actions (diffusion.decode.action_step_budget), and, from the AOT compile of the real step
@@ -67,7 +67,7 @@ def parameter_groups(abstract_state, model_state) -> tuple[dict, dict]:
 
 def data_counts(config: Config, quiet: bool) -> tuple[Config, dict | None, str | None]:
   """(config with usable data paths, sample_mix or None, why None)."""
-  from mvlad_jax.train.run import sample_mix, train_source
+  from mvlad_jax.train.loop import sample_mix, train_source
   from mvlad_jax.data.synth import ensure_data
 
   data = config.data

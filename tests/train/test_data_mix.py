@@ -31,7 +31,7 @@ def test_8b_stage2_sets_the_mix_explicitly():
 
 def test_epochs_count_over_drive_keyframes(world):
   from mvlad_jax.data.sequences import TASK_DRIVE, TASK_QA
-  from mvlad_jax.train.run import sample_mix, train_source
+  from mvlad_jax.train.loop import sample_mix, train_source
 
   _, config = world
   source = train_source(config)
@@ -50,7 +50,7 @@ def test_epochs_count_over_drive_keyframes(world):
 
 def test_train_cli_and_demo_count_the_same_run(world, monkeypatch, tmp_path):
   from mvlad_jax import demo
-  from mvlad_jax.train.run import sample_mix, train_source
+  from mvlad_jax.train.loop import sample_mix, train_source
 
   overrides, config = world
   seen = []
@@ -70,7 +70,7 @@ def test_train_cli_and_demo_count_the_same_run(world, monkeypatch, tmp_path):
 def test_dry_run_counts_the_synthetic_world(world, monkeypatch):
   """The dry run on the tiny config with its synthetic world reports the real counts and steps."""
   from mvlad_jax.train import flops
-  from mvlad_jax.train.run import sample_mix, train_source
+  from mvlad_jax.train.loop import sample_mix, train_source
   from mvlad_jax.train.dry_run import dry_run
 
   _, config = world
