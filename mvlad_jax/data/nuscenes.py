@@ -35,6 +35,7 @@ from typing import Optional
 import numpy as np
 
 from mvlad_jax.data.boxes import BoxOptions, boxes_in_ego_frame
+from mvlad_jax.data.images import NUSCENES_CAMERAS
 from mvlad_jax.errors import DataError
 
 OFFICIAL_VERSIONS = ("v1.0-trainval", "v1.0-test", "v1.0-mini")
@@ -48,8 +49,7 @@ COMMAND_THRESHOLD_M = 2.0
 class ExtractOptions:
   past_steps: int = 4
   future_steps: int = 6
-  cameras: tuple[str, ...] = (
-      "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+  cameras: tuple[str, ...] = NUSCENES_CAMERAS
   boxes: BoxOptions = BoxOptions()
   check_images: bool = True
 

@@ -97,8 +97,6 @@ def loss_from_hidden(
   # not a target.
   action_mask = batch["action_mask"] & (token_ids >= text_vocab_size)
   reasoning_mask = batch["reasoning_mask"]
-  if balance not in BALANCES:
-    raise ValueError(f"loss balance must be one of {BALANCES}, got {balance!r}")
 
   def sample_weight(mask):
     """Each sample's weight on one masked token: 1 / (p_mask * n_b), then the batch mean. float32 [b]."""

@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 import mvlad_jax.data.synth.tables as T
+from mvlad_jax.data.nuscenes import TABLES  # the 13 tables the devkit loads
 from mvlad_jax.data.synth.cameras import global_to_ego, rig
 from mvlad_jax.data.synth.drive import KEYFRAME_STEPS
 from mvlad_jax.data.synth.render import ground_quads, prepare_cuboids, render, scene_cuboids, strip_quads
@@ -31,8 +32,6 @@ from mvlad_jax.data.synth.world import Scene, build_scene
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.fileio import atomic_directory
 
-TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene",
-          "sample", "sample_data", "sample_annotation", "map")
 FACTS_FILE = "synth_facts.json"
 # Bumped whenever a change to the generator changes the world a seed produces, so caches keyed on it go stale.
 GENERATOR_VERSION = 1
