@@ -68,15 +68,15 @@ SUMMARY_KEYS = ("driving_score", "driving_score_std", "route_completion", "infra
 
 def variant_config(config: Config, variant: str, stage: int, steps: int, init: str = "",
                    learning_rate: float | None = None) -> Config:
-  """The config of one training run: stage, steps, images on or off (vision_blind), stage-1 init, learning rate."""
+  """The config of one training run: stage, steps, images on or off (vision_blind: drive.run.blind_config, the twin
+  `mvlad drive` loads), stage-1 init, learning rate."""
+  from mvlad_jax.drive.run import blind_config
+
   train = dataclasses.replace(config.train, stage=stage, steps=steps, init_checkpoint=init,
                               warmup_steps=min(config.train.warmup_steps, max(steps // 5, 1)),
                               learning_rate=config.train.learning_rate if learning_rate is None else learning_rate)
   out = dataclasses.replace(config, name=f"{config.name}-{variant}-stage{stage}", train=train)
-  if variant == "vision_blind":
-    out = dataclasses.replace(out, vision=dataclasses.replace(out.vision, enabled=False),
-                              data=dataclasses.replace(out.data, use_images=False))
-  return out
+  return blind_config(out) if variant == "vision_blind" else out
 
 
 def _train_run(config: Config, workdir: Path, progress: bool) -> float:
