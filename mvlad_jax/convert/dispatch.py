@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from mvlad_jax import checkpoint
 from mvlad_jax.config import Config, read_config_json
 from mvlad_jax.convert import engine, llada, llada_v, mapping, siglip
 from mvlad_jax.errors import CheckpointError
@@ -46,10 +47,8 @@ def hf_to_jax(hf_dir: str | Path, out: str | Path, progress: bool = True, kind: 
 def jax_to_hf(checkpoint_dir: str | Path, out: str | Path, max_shard_bytes: int = engine.DEFAULT_SHARD_BYTES,
               progress: bool = True) -> None:
   """Writes our checkpoint as the Hugging Face folder of its kind at ``out``."""
-  kind = engine.checkpoint_kind(checkpoint_dir)
-  if kind not in CHECKPOINT_KINDS:
-    raise CheckpointError(f"{checkpoint_dir}: no Hugging Face export for a {kind!r} checkpoint")
-  source = engine.open_checkpoint(checkpoint_dir, kind)
+  config, kind = checkpoint.read_meta(Path(checkpoint_dir))  # one of checkpoint.KINDS: each has its exporter
+  source = engine.Source(Path(checkpoint_dir), config, kind)
   steps, hf_config, dtype = CHECKPOINT_KINDS[kind].export_plan(source)
   engine.export_checkpoint(source, out, steps, hf_config, dtype, max_shard_bytes, progress)
 

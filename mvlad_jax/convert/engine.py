@@ -289,19 +289,6 @@ class Source:
     return cast(delta.reshape(value.shape), info.dtype)
 
 
-def open_checkpoint(checkpoint_dir: str | Path, kind: str) -> Source:
-  """Our checkpoint at ``checkpoint_dir``, which must hold a ``kind`` model, for reading one array at a time."""
-  checkpoint_dir = Path(checkpoint_dir)
-  config, stored = checkpoint.read_meta(checkpoint_dir)
-  if stored != kind:
-    raise CheckpointError(f"{checkpoint_dir}: holds a {stored!r} model, not {kind!r}")
-  return Source(checkpoint_dir, config, kind)
-
-
-def checkpoint_kind(checkpoint_dir: str | Path) -> str:
-  return checkpoint.read_meta(Path(checkpoint_dir))[1]
-
-
 def export_folder(out: str | Path, specs: list[Spec], fill: Callable[[Writer], None], hf_config: dict,
                   max_shard_bytes: int = DEFAULT_SHARD_BYTES) -> None:
   """Writes ``out`` (atomically): safetensors shards of at most ``max_shard_bytes`` (``model.safetensors`` when one
