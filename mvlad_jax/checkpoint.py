@@ -25,7 +25,7 @@ from mvlad_jax.convert import safetensors_io
 from mvlad_jax.convert.safetensors_io import (NUMPY_NAMES, TensorInfo, Writer, cast, dtype_name, group_by_size,
                                               read_header, read_tensor)
 from mvlad_jax.errors import CheckpointError, ConfigError
-from mvlad_jax.fileio import atomic_directory, atomic_write_json
+from mvlad_jax.fileio import atomic_directory, atomic_write_json, read_json
 
 # jax and flax are imported where they are used: `mvlad convert` reads and writes checkpoints without them.
 
@@ -174,10 +174,7 @@ def read_meta(path: Path) -> tuple[Config, str]:
   for name in (CONFIG_FILE, META_FILE, STATE_DIR):
     if not (path / name).exists():
       raise CheckpointError(f"{path}: not a checkpoint folder (missing {name})")
-  try:
-    meta = json.loads((path / META_FILE).read_text())
-  except json.JSONDecodeError as e:
-    raise CheckpointError(f"{path / META_FILE}: malformed JSON ({e})") from None
+  meta = read_json(path / META_FILE, "checkpoint.json", CheckpointError)
   kind = meta.get("kind") if isinstance(meta, dict) else None
   if kind not in KINDS:
     raise CheckpointError(f"{path / META_FILE}: unknown kind {kind!r} ({', '.join(KINDS)})")

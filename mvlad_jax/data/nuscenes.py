@@ -37,6 +37,7 @@ import numpy as np
 from mvlad_jax.data.boxes import BoxOptions, boxes_in_ego_frame
 from mvlad_jax.data.images import NUSCENES_CAMERAS
 from mvlad_jax.errors import DataError
+from mvlad_jax.fileio import read_json
 
 OFFICIAL_VERSIONS = ("v1.0-trainval", "v1.0-test", "v1.0-mini")
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log", "scene",
@@ -110,10 +111,7 @@ def open_nuscenes(root: str | Path, version: str):
   class CheckedNuScenes(NuScenes):
     def __load_table__(self, table_name):  # the devkit would raise a bare JSONDecodeError without the file name
       path = table_root / f"{table_name}.json"
-      try:
-        table = json.loads(path.read_text())
-      except json.JSONDecodeError as e:
-        raise DataError(f"{path}: malformed JSON ({e})") from None
+      table = read_json(path, "nuScenes table")
       if not isinstance(table, list):
         raise DataError(f"{path}: expected a JSON list of records, got {type(table).__name__}")
       return table
