@@ -79,10 +79,6 @@ def validate_vision_config(config: VisionConfig) -> None:
   if config.feature_layer != -1 and not 1 <= config.feature_layer <= config.num_layers:
     raise ConfigError(
         f"vision.feature_layer {config.feature_layer} must be -1 or in 1..vision.num_layers ({config.num_layers})")
-  if config.pool < 1:
-    raise ConfigError(f"vision.pool must be >= 1, got {config.pool}")
-  dtype_of(config.param_dtype, "vision.param_dtype")
-  dtype_of(config.compute_dtype, "vision.compute_dtype")
 
 
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> jax.Array:
@@ -279,7 +275,6 @@ class MultiCameraEncoder(nnx.Module):
                       f"{cfg.image_size}, {cfg.image_size}, {cfg.num_channels}], got shape {tuple(images.shape)}")
     b = images.shape[0]
     pixels = images.reshape(b * cams, *images.shape[2:])
-    self.tower.check_pixels(pixels)
     features = self.tower(pixels)  # [b * cams, grid * grid, hidden]
     features = average_pool_grid(features, grid_size(cfg), cfg.pool)  # [b * cams, tokens_per_camera, hidden]
     tokens = self.projector(features)  # [b * cams, tokens_per_camera, d_model]
