@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 
 from mvlad_jax.actions.codebook import Codebook, decode_trajectory, encode_trajectory, quantize, trajectory_steps
 from mvlad_jax.errors import DataError
-from mvlad_jax.evaluate.plots import pyplot
+from mvlad_jax.evaluate.plots import pyplot, save_png
 from mvlad_jax.fileio import atomic_directory, atomic_write_json
 
 STEP_SECONDS = 0.5
@@ -59,7 +58,7 @@ def build_report(codebook: Codebook, data: np.ndarray) -> dict:
   }
 
 
-def _centroid_figure(codebook: Codebook, data: np.ndarray) -> bytes:
+def _centroid_figure(path: Path, codebook: Codebook, data: np.ndarray) -> None:
   points = trajectory_steps(data, codebook.mode).reshape(-1, 2) if data.ndim == 3 else data
   if len(points) > 50_000:
     points = points[np.random.default_rng(0).choice(len(points), 50_000, replace=False)]
@@ -72,24 +71,18 @@ def _centroid_figure(codebook: Codebook, data: np.ndarray) -> bytes:
   axis.set_title(f"{codebook.num_codes} {codebook.mode} centroids over {len(points)} points")
   axis.set_aspect("equal", adjustable="datalim")
   axis.legend(loc="lower right")
-  return _png(figure)
+  figure.tight_layout()
+  save_png(figure, path, 110)
 
 
-def _usage_figure(usage: np.ndarray) -> bytes:
+def _usage_figure(path: Path, usage: np.ndarray) -> None:
   figure, axis = pyplot().subplots(figsize=(8, 3))
   axis.bar(np.arange(len(usage)), usage, width=1.0, color="tab:blue")
   axis.set_xlabel("code")
   axis.set_ylabel("steps")
   axis.set_title(f"code usage ({int(np.sum(usage == 0))} unused)")
-  return _png(figure)
-
-
-def _png(figure) -> bytes:
-  buffer = io.BytesIO()
   figure.tight_layout()
-  figure.savefig(buffer, format="png", dpi=110)
-  pyplot().close(figure)
-  return buffer.getvalue()
+  save_png(figure, path, 110)
 
 
 def write_report(codebook: Codebook, data: np.ndarray, out_dir: str | Path) -> dict:
@@ -97,6 +90,6 @@ def write_report(codebook: Codebook, data: np.ndarray, out_dir: str | Path) -> d
   report = build_report(codebook, data)
   with atomic_directory(out_dir) as tmp:
     atomic_write_json(tmp / "report.json", report)
-    (tmp / "centroids.png").write_bytes(_centroid_figure(codebook, data))
-    (tmp / "usage.png").write_bytes(_usage_figure(np.asarray(report["usage"])))
+    _centroid_figure(tmp / "centroids.png", codebook, data)
+    _usage_figure(tmp / "usage.png", np.asarray(report["usage"]))
   return report
