@@ -91,13 +91,12 @@ class Planner:
   """A loaded MVLAD model with its tokenizer, codebook and jitted decoders, planning from raw inputs."""
 
   def __init__(self, config, model, mesh):
-    from mvlad_jax.actions.codebook import load_codebook
     from mvlad_jax.data.pipeline import builder_from_config
     from mvlad_jax.evaluate.decoding import BatchDecoder
 
     self.config, self.mesh = config, mesh
-    self.codebook = load_codebook(config.action.codebook_path)
     self.builder = builder_from_config(config)
+    self.codebook = self.builder.encode_actions.codebook  # the one builder_from_config loaded and checked
     self.decoder = BatchDecoder(config, model, mesh)
     self.uses_images = bool(config.vision.enabled and config.data.use_images)
     self.cameras = tuple(config.vision.cameras)

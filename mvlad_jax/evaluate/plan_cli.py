@@ -53,7 +53,7 @@ def sample_batch(config, source, transform, row: int, copies: int) -> tuple[dict
 
 
 def main(args: argparse.Namespace) -> int:
-  from mvlad_jax.actions.codebook import decode_trajectory, load_codebook
+  from mvlad_jax.actions.codebook import decode_trajectory
   from mvlad_jax.config import load_config
   from mvlad_jax.data.pipeline import PreparedSource, SampleTransform, builder_from_config
   from mvlad_jax.evaluate import plots
@@ -63,7 +63,6 @@ def main(args: argparse.Namespace) -> int:
   check_output(args.out, "plan", inputs=(args.config,), roots=(args.checkpoint,), force=args.force)
   config = load_config(config_path(args.config, args.checkpoint), args.config_overrides)
   split = args.split or config.data.eval_split
-  codebook = load_codebook(config.action.codebook_path)
   builder = builder_from_config(config)
   source = PreparedSource(config.data.prepared_dir, split, stage=config.train.stage, require_full_future=False,
                           use_qa=False)
@@ -82,7 +81,7 @@ def main(args: argparse.Namespace) -> int:
   plan = decoder(batch, key, plan_only=True)
   full = decoder(batch, key, plan_only=False)
   codes = full.output["action_codes"][0]
-  trajectory = np.asarray(decode_trajectory(codebook, codes[None]))[0]  # [6, 2]
+  trajectory = np.asarray(decode_trajectory(builder.encode_actions.codebook, codes[None]))[0]  # [6, 2]
   explanation = builder.decode_reasoning(full.output["token_ids"][0]) if config.train.stage == 2 else ""
   ground_truth, valid = np.asarray(raw["future_waypoints"]), np.asarray(raw["future_valid"], bool)
 

@@ -142,19 +142,18 @@ def compute_metrics(outputs: EvalOutputs, *, qa_questions: Optional[dict[int, di
 def evaluate_split(config: Config, model, mesh, split: str, *, measure_latency: bool = True,
                    score_captions: bool = True, skip_bad_images: bool = False) -> tuple[dict[str, Any], EvalOutputs]:
   """Decodes ``split`` of config.data.prepared_dir with ``model`` and computes every metric."""
-  from mvlad_jax.actions.codebook import load_codebook
   from mvlad_jax.data.pipeline import builder_from_config, make_dataset
   from mvlad_jax.data.store import Store
 
   if not config.action.codebook_path:
     raise ConfigError("action.codebook_path is not set (CODEBOOK.npz the model was trained with)")
-  codebook = load_codebook(config.action.codebook_path)
   builder = builder_from_config(config)
   prepared = Path(config.data.prepared_dir)
   store = Store(prepared / f"{split}.store")
   dataset = make_dataset(config, split, builder, train=False, with_boxes=True, skip_bad_images=skip_bad_images)
   decoder = BatchDecoder(config, model, mesh)
-  outputs = decode_split(config, decoder, dataset, store, builder, codebook, measure_latency=measure_latency)
+  outputs = decode_split(config, decoder, dataset, store, builder, builder.encode_actions.codebook,
+                         measure_latency=measure_latency)
   qa_questions = None
   if outputs.qa_answers:  # the questions the pipeline produced (their keyframe qualified)
     qa_store = Store(prepared / f"{split}.qa.store")
