@@ -79,13 +79,11 @@ def variant_config(config: Config, variant: str, stage: int, steps: int, init: s
   return blind_config(out) if variant == "vision_blind" else out
 
 
-def _train_run(config: Config, workdir: Path, progress: bool) -> float:
+def _train_run(config: Config, workdir: Path, progress: bool) -> None:
   """One run through train_from_config, the function `mvlad train` runs (the same config counts the same steps)."""
   from mvlad_jax.train.loop import train_from_config
 
-  start = time.perf_counter()
   train_from_config(config, workdir, progress=progress)
-  return time.perf_counter() - start
 
 
 def action_embeddings(config: Config, path: Path, steps: int, progress: bool = True) -> dict[str, Any]:
