@@ -38,6 +38,13 @@ class CollisionConfig:
   min_motion: float = 0.05  # metres: shorter steps keep the previous heading
 
 
+def pipeline_boxes(gt_boxes: np.ndarray, gt_box_valid: np.ndarray) -> list[np.ndarray]:
+  """The data pipeline's boxes [T, m, (x, y, width, length, yaw)] + valid [T, m] -> T arrays [k, 5] of the valid ones
+  in this module's layout (x, y, length, width, heading)."""
+  return [np.asarray(boxes, np.float64)[np.asarray(valid, bool)][:, [0, 1, 3, 2, 4]]
+          for boxes, valid in zip(gt_boxes, gt_box_valid)]
+
+
 def box_contains(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
   """Which points lie inside which boxes: points [p, 2], boxes [m, 5] -> bool [p, m] (edges count as inside)."""
   offsets = points[:, None, :] - boxes[None, :, :2]  # [p, m, 2]

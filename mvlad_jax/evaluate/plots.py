@@ -16,7 +16,7 @@ from typing import Optional
 import numpy as np
 
 from mvlad_jax.errors import DataError
-from mvlad_jax.evaluate.collision import box_corners
+from mvlad_jax.evaluate.collision import box_corners, pipeline_boxes
 from mvlad_jax.fileio import atomic_file
 
 PREDICTION_COLOR = "#e6194b"  # red
@@ -155,11 +155,9 @@ def save_keyframe_plots(bev_path: Path, camera_path: Path, raw: dict, predicted:
                         nuscenes_root: Path, version: str, token: str, bev_title: str, camera_title: str = "") -> None:
   """The bird's-eye view (with the current agents and the past of ``raw``, the prepared keyframe ``token``) and the
   CAM_FRONT picture of one plan."""
-  # Current agents, (x, y, width, length, yaw) -> the plots' (x, y, length, width, heading).
-  boxes = np.asarray(raw["boxes"][0], np.float64)[np.asarray(raw["box_valid"][0], bool)][:, [0, 1, 3, 2, 4]]
   save_bev_plot(bev_path, predicted, ground_truth=ground_truth,
-                past=np.asarray(raw["past_waypoints"])[np.asarray(raw["past_valid"], bool)], agent_boxes=boxes,
-                title=bev_title)
+                past=np.asarray(raw["past_waypoints"])[np.asarray(raw["past_valid"], bool)],
+                agent_boxes=pipeline_boxes(raw["boxes"][:1], raw["box_valid"][:1])[0], title=bev_title)
   image, calibration = front_camera(nuscenes_root, version, token)
   save_camera_plot(camera_path, image, calibration, predicted, ground_truth, title=camera_title)
 

@@ -58,12 +58,6 @@ class EvalOutputs:
   samples_timed: int = 0
 
 
-def collision_boxes(gt_boxes: np.ndarray, gt_box_valid: np.ndarray) -> list[np.ndarray]:
-  """Pipeline boxes [1 + F, m, (x, y, width, length, yaw)] + valid -> F arrays [k, (x, y, length, width, yaw)]."""
-  return [np.asarray(boxes, np.float64)[np.asarray(valid, bool)][:, [0, 1, 3, 2, 4]]
-          for boxes, valid in zip(gt_boxes[1:], gt_box_valid[1:])]
-
-
 def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict], store, builder, codebook,
                  *, measure_latency: bool = True) -> EvalOutputs:
   """Runs the decoder over every batch and gathers its outputs (see the module docstring)."""
@@ -100,7 +94,7 @@ def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict],
       outputs.ground_truth[token] = {"waypoints": np.asarray(batch["future_waypoints"][row], np.float64).tolist(),
                                      "valid": np.asarray(batch["future_valid"][row]).astype(int).tolist()}
       if "gt_boxes" in batch:
-        outputs.agent_boxes[token] = collision_boxes(batch["gt_boxes"][row], batch["gt_box_valid"][row])
+        outputs.agent_boxes[token] = collision.pipeline_boxes(batch["gt_boxes"][row], batch["gt_box_valid"][row])[1:]
       outputs.steps_to_trajectory.append(int(decoded["steps_to_trajectory"][row]))
       outputs.total_steps.append(int(decoded["total_steps"][row]))
       if config.train.stage == 2:
