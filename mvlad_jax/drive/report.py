@@ -158,10 +158,9 @@ def bev_gif(path: Path, scene, renderer, drive, log, label: str, events: Sequenc
       w, l, _ = track.size
       box = np.array([*track.xy[step], l, w, track.yaw[step]])
       draw.polygon(pixels(box_corners(box)), fill=tuple(track.colour), outline=(0, 0, 0))
-    ghost = infractions.ego_boxes(log.xy[step][None], np.array([log.yaw[step]]))[0]
-    draw.polygon(pixels(box_corners(ghost)), outline=(255, 255, 255))
-    ego = infractions.ego_boxes(xy[None], np.array([yaw]))[0]
-    draw.polygon(pixels(box_corners(ego)), fill=(0, 120, 255), outline=(255, 255, 255))
+    ghost, ego = box_corners(infractions.ego_boxes(np.stack([log.xy[step], xy]), np.array([log.yaw[step], yaw])))
+    draw.polygon(pixels(ghost), outline=(255, 255, 255))
+    draw.polygon(pixels(ego), fill=(0, 120, 255), outline=(255, 255, 255))
     plan_global = xy + np.stack([c * plan[:, 0] - s * plan[:, 1], s * plan[:, 0] + c * plan[:, 1]], -1)
     points = pixels(np.concatenate([xy[None], plan_global]))
     draw.line(points, fill=(255, 0, 200), width=2)
