@@ -88,19 +88,14 @@ class EgoKinematics:
     return cls(xy=xy.copy(), yaw=np.asarray(yaw, np.float64).reshape(n).copy(),
                speed=np.asarray(speed, np.float64).reshape(n).copy(), steer=np.zeros(n), accel=np.zeros(n))
 
-  def copy(self) -> "EgoKinematics":
-    return EgoKinematics(*(np.array(getattr(self, f.name)) for f in dataclasses.fields(self)))
 
-
-def _reference(plan: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-  """Plan point at time ``t`` and the speed of the segment holding t: plan [b, N, 2] -> ([b, 2], [b]). Beyond the
-  last waypoint the last segment continues at its speed (the horizon ends, the motion does not)."""
+def _reference(plan: np.ndarray, t: float) -> np.ndarray:
+  """Plan point at time ``t``: plan [b, N, 2] -> [b, 2]. Beyond the last waypoint the last segment continues at its
+  speed (the horizon ends, the motion does not)."""
   points = np.concatenate([np.zeros_like(plan[:, :1]), plan], axis=1)  # [b, N + 1, 2]
   u = max(t / PLAN_DT, 0.0)
   k = min(int(np.floor(u)), plan.shape[1] - 1)
-  f = u - k
-  segment = points[:, k + 1] - points[:, k]
-  return points[:, k] + f * segment, np.hypot(segment[:, 0], segment[:, 1]) / PLAN_DT
+  return points[:, k] + (u - k) * (points[:, k + 1] - points[:, k])
 
 
 class _PlanPath:
@@ -153,16 +148,16 @@ def track(state: EgoKinematics, plan: np.ndarray, seconds: float, config: Tracke
   if plan.ndim != 3 or plan.shape[0] != len(state.xy) or plan.shape[2] != 2:
     raise ValueError(f"plan must be [{len(state.xy)}, N, 2], got {plan.shape}")
   steps = int(round(seconds / SIM_DT))
-  origin, origin_yaw = state.xy.copy(), state.yaw.copy()
+  origin, origin_yaw = state.xy, state.yaw  # every step makes a new state: ``state`` stays as it is
   paths = [_PlanPath(row) for row in plan]
-  current = state.copy()
+  current = state
   out = []
   for step in range(steps):
     pos = to_ego_frame(current.xy, origin, origin_yaw)  # the ego in the plan's frame
     heading = current.yaw - origin_yaw
     v = current.speed
     # The constant acceleration that reaches the plan's point ``preview_time`` from now (along the heading).
-    ref_point, _ = _reference(plan, step * SIM_DT + config.preview_time)
+    ref_point = _reference(plan, step * SIM_DT + config.preview_time)
     ahead = (ref_point[:, 0] - pos[:, 0]) * np.cos(heading) + (ref_point[:, 1] - pos[:, 1]) * np.sin(heading)
     accel = 2.0 * (ahead - v * config.preview_time) / config.preview_time ** 2
     accel = np.clip(accel, -config.max_decel, config.max_accel)
