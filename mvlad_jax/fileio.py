@@ -109,10 +109,11 @@ def atomic_write_files(contents: dict[str | Path, bytes]) -> None:
 
 
 def read_json(path: str | Path, what: str = "file", error: type[MvladError] = DataError,
-              unique_keys: bool = False) -> Any:
+              unique_keys: bool = False, missing: str = "") -> Any:
   """Reads a JSON file; a missing or malformed file is a one-line ``error`` naming it (``what`` says what it is).
 
-  ``unique_keys``: an object with the same key twice is an error too (json keeps the last one silently)."""
+  ``unique_keys``: an object with the same key twice is an error too (json keeps the last one silently).
+  ``missing``: the message for a missing file, when it should say more than "WHAT not found: PATH"."""
   path = Path(path)
 
   def pairs(items):
@@ -126,7 +127,7 @@ def read_json(path: str | Path, what: str = "file", error: type[MvladError] = Da
   try:
     return json.loads(path.read_text(), object_pairs_hook=pairs if unique_keys else None)
   except FileNotFoundError:
-    raise error(f"{what} not found: {path}") from None
+    raise error(missing or f"{what} not found: {path}") from None
   except IsADirectoryError:
     raise error(f"{path}: is a folder, expected a {what}") from None
   except (json.JSONDecodeError, UnicodeDecodeError) as e:

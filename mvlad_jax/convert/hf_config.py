@@ -8,12 +8,12 @@ field, rather than converted wrongly.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 from mvlad_jax.config import LLaDAConfig
 from mvlad_jax.errors import CheckpointError
+from mvlad_jax.fileio import read_json
 
 # Our key for extra (action) rows that jax_to_hf appends to wte / ff_out; absent in plain LLaDA files.
 EXTRA_VOCAB_KEY = "mvlad_extra_vocab_size"
@@ -66,12 +66,8 @@ def check_stated(hf: dict[str, Any], layout: str, where: str) -> None:
 
 def read_hf_config(hf_dir: Path) -> dict[str, Any]:
   path = Path(hf_dir) / "config.json"
-  try:
-    return json.loads(path.read_text())
-  except FileNotFoundError:
-    raise CheckpointError(f"{path}: not found (a Hugging Face folder needs config.json)") from None
-  except json.JSONDecodeError as e:
-    raise CheckpointError(f"{path}: malformed JSON ({e})") from None
+  return read_json(path, "Hugging Face config.json", CheckpointError,
+                   missing=f"{path}: not found (a Hugging Face folder needs config.json)")
 
 
 def llada_config_from_hf(hf: dict[str, Any], layout: str, where: str) -> tuple[LLaDAConfig, int]:

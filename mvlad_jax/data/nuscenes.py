@@ -27,7 +27,6 @@ from __future__ import annotations
 import bisect
 import collections
 import dataclasses
-import json
 import math
 from pathlib import Path
 from typing import Optional
@@ -138,12 +137,7 @@ def split_scene_names(nusc, split: str) -> list[str]:
   else:
     path = Path(nusc.dataroot) / nusc.version / "splits.json"
     source = str(path)
-    try:
-      splits = json.loads(path.read_text())
-    except FileNotFoundError:
-      raise DataError(f"version {nusc.version} is not official and declares no splits: {path} missing") from None
-    except json.JSONDecodeError as e:
-      raise DataError(f"{path}: malformed JSON ({e})") from None
+    splits = read_json(path, missing=f"version {nusc.version} is not official and declares no splits: {path} missing")
     if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
       raise DataError(f"{path}: expected {{split name: [scene names]}}")
   if split not in splits:

@@ -19,7 +19,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from mvlad_jax.errors import DataError
-from mvlad_jax.fileio import atomic_directory
+from mvlad_jax.fileio import atomic_directory, read_json
 
 FORMAT = "mvlad-store-1"
 
@@ -54,12 +54,7 @@ class Store:
   def __init__(self, path: str | Path):
     self.path = Path(path)
     meta_path = self.path / "meta.json"
-    try:
-      self.meta = json.loads(meta_path.read_text())
-    except FileNotFoundError:
-      raise DataError(f"prepared store not found: {meta_path} (run `mvlad data prepare`)") from None
-    except json.JSONDecodeError as e:
-      raise DataError(f"{meta_path}: malformed JSON ({e})") from None
+    self.meta = read_json(meta_path, missing=f"prepared store not found: {meta_path} (run `mvlad data prepare`)")
     if self.meta.get("format") != FORMAT:
       raise DataError(f"{meta_path}: format {self.meta.get('format')!r} is not {FORMAT!r}")
     self.num_rows = int(self.meta["num_rows"])
