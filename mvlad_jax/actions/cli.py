@@ -93,24 +93,20 @@ def _points_for(data, mode: str):
 
 
 def _build(args) -> int:
-  from mvlad_jax.actions.codebook import Codebook, load_waypoints, save_codebook, symmetrize, with_mirror_images
-  from mvlad_jax.actions.kmeans import fit_kmeans
+  from mvlad_jax.actions.codebook import Codebook, fit_codebook, load_waypoints, save_codebook
 
   started = time.perf_counter()
   data = load_waypoints(args.waypoints)
   points = _points_for(data, args.mode)
-  if args.mirror:
-    points = with_mirror_images(points)
   if args.max_iter < 1:
     raise DataError(f"--max-iter must be >= 1, got {args.max_iter}")
-  result = fit_kmeans(points, args.num_codes, seed=args.seed, max_iter=args.max_iter, tol=args.tol,
-                      where=str(args.waypoints))
+  result = fit_codebook(points, args.num_codes, mirror=args.mirror, seed=args.seed, max_iter=args.max_iter,
+                        tol=args.tol, where=str(args.waypoints))
   metadata = {"seed": args.seed, "inertia": result.inertia, "iterations": result.iterations,
               "max_iter": args.max_iter, "tol": args.tol, "num_points": int(points.shape[0]),
               "steps_per_trajectory": int(data.shape[1]) if data.ndim == 3 else None,
               "source": os.path.basename(str(args.waypoints)), **({"mirror": True} if args.mirror else {})}
-  centroids = symmetrize(result.centroids) if args.mirror else result.centroids
-  save_codebook(Codebook(centroids, args.mode, metadata), args.out)
+  save_codebook(Codebook(result.centroids, args.mode, metadata), args.out)
   print(json.dumps({"out": str(args.out), "num_codes": args.num_codes, "inertia": result.inertia,
                     "iterations": result.iterations, "points": int(points.shape[0]),
                     "seconds": round(time.perf_counter() - started, 3)}))

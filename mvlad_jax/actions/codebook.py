@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mvlad_jax.actions.kmeans import nearest_centroid
+from mvlad_jax.actions.kmeans import KMeansResult, fit_kmeans, nearest_centroid
 from mvlad_jax.errors import DataError
 from mvlad_jax.fileio import atomic_file
 
@@ -133,9 +133,8 @@ def symmetrize(centroids: np.ndarray) -> np.ndarray:
   """A codebook fitted on mirrored points, made exactly symmetric about the heading: the closest (code, mirror
   image of a code) pairs are matched greedily; a code matched with its own image goes onto the axis (y = 0), a
   matched pair becomes c and its mirror image, c the pair's mean. K-Means on symmetric points is symmetric only up to
-  its local optimum; this moves each code by about that asymmetry (action.codebook_mirror; beyond the paper: a world
-  that turns more one way than the other pulls the straight-ahead codes sideways, and a planner that re-plans from
-  such a code drifts, docs/benchmarks.md "Closed loop")."""
+  its local optimum: most codes move by that small asymmetry, a code left without a close partner moves further
+  (3.8 m at most on the demo's 64 codes)."""
   c = np.asarray(centroids, np.float64)
   flip = np.asarray([1.0, -1.0])
   distance = np.linalg.norm((c * flip)[:, None] - c[None], axis=-1)  # [i, j]: code i's mirror image to code j
@@ -150,6 +149,17 @@ def symmetrize(centroids: np.ndarray) -> np.ndarray:
         out[j] = out[i] * flip
       free[i] = free[j] = False
   return out.astype(np.asarray(centroids).dtype)
+
+
+def fit_codebook(points: np.ndarray, num_codes: int, *, mirror: bool = False, **kmeans_args) -> KMeansResult:
+  """fit_kmeans of the points [M, 2]; with ``mirror`` (action.codebook_mirror, `codebook build --mirror`; beyond the
+  paper) of the points and their mirror images, the centroids then made symmetric (``symmetrize``; inertia, counts
+  and iterations stay the fit's). A world that turns more one way than the other pulls K-Means' straight-ahead codes
+  sideways, and a planner that re-plans from such a code drifts (docs/benchmarks.md "Closed loop")."""
+  if not mirror:
+    return fit_kmeans(points, num_codes, **kmeans_args)
+  result = fit_kmeans(with_mirror_images(np.asarray(points)), num_codes, **kmeans_args)
+  return dataclasses.replace(result, centroids=symmetrize(result.centroids))
 
 
 @jax.jit

@@ -58,19 +58,16 @@ def _say(message: str, quiet: bool) -> None:
 def build_codebook(config: Config, prepared_dir: Path, path: Path) -> None:
   """K-Means codebook (action.num_codes, action.mode) of the train split's fully valid future waypoints (and their
   mirror images with action.codebook_mirror)."""
-  from mvlad_jax.actions.codebook import Codebook, save_codebook, symmetrize, trajectory_steps, with_mirror_images
-  from mvlad_jax.actions.kmeans import fit_kmeans
+  from mvlad_jax.actions.codebook import Codebook, fit_codebook, save_codebook, trajectory_steps
   from mvlad_jax.data.store import Store
 
   store = Store(prepared_dir / "train.store")
   future, valid = store.column("future_waypoints"), store.column("future_valid")
   trajectories = np.asarray(future[valid.min(axis=1) > 0], np.float32)  # [M, T, 2]
   points = trajectory_steps(trajectories, config.action.mode).reshape(-1, 2)
-  if config.action.codebook_mirror:
-    points = with_mirror_images(points)
-  result = fit_kmeans(points, config.action.num_codes, seed=config.data.synth_seed)
-  centroids = symmetrize(result.centroids) if config.action.codebook_mirror else result.centroids
-  save_codebook(Codebook(centroids, config.action.mode,
+  result = fit_codebook(points, config.action.num_codes, mirror=config.action.codebook_mirror,
+                        seed=config.data.synth_seed)
+  save_codebook(Codebook(result.centroids, config.action.mode,
                          {"source": str(prepared_dir / "train.store"), "points": int(points.shape[0]),
                           "inertia": float(result.inertia), "iterations": int(result.iterations),
                           **({"mirror": True} if config.action.codebook_mirror else {})}), path)
