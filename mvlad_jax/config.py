@@ -248,6 +248,9 @@ class TrainConfig:
   # "joint" (LLaDA: one normalisation over all N_a + R targets of a sample) or "per_modality" (the action and the
   # reasoning losses are each normalised over their own targets and summed: the plan keeps its weight in stage 2).
   loss_balance: LossBalance = "joint"
+  # > 0 (beyond the paper; for a random-init tower): a fresh stage-1 run first trains the vision tower this many steps
+  # as a regressor of the future from the cameras and the ego state (mvlad_jax/train/vision_warmup.py).
+  vision_warmup_steps: int = 0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -51,12 +51,13 @@ class DemoSettings:
   # (configs/demo.py) stage 2 at 0.3 keeps stage 1's plan (L2@3s -3.5% / -1.3% for seeds 0 / 1) where 1.0 moved it
   # by +6.5% / -2.2% (docs/benchmarks.md, "Demo", issue 12).
   stage2_lr_scale: float = 0.3
+  vision_warmup_steps: int | None = None  # None: the config's train.vision_warmup_steps
   pictures: int = 4  # val keyframes drawn (camera + BEV)
   questions: int = 8  # val questions answered in the report
 
 
 QUICK_SCENES = 5  # --quick: one val scene
-QUICK = DemoSettings(stage1_steps=3, stage2_steps=2, embed_steps=10, pictures=2, questions=2)
+QUICK = DemoSettings(stage1_steps=3, stage2_steps=2, embed_steps=10, vision_warmup_steps=3, pictures=2, questions=2)
 # The closed-loop section: the demo's held-out val scenes (at most DEMO_SCENES, the whole 19.5 s log each; --quick:
 # QUICK_SECONDS), sized for the demo's 15-minute budget: about 1.5 minutes of CPU for 20 scenes x 39 closed-loop
 # steps x 2 models.
@@ -190,6 +191,9 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
     return now
 
   config = ensure_data(config, quiet=not progress)
+  if settings.vision_warmup_steps is not None:
+    config = dataclasses.replace(config, train=dataclasses.replace(config.train,
+                                                                   vision_warmup_steps=settings.vision_warmup_steps))
   tick = lap("data", started)
   out = Path(out)
   with atomic_directory(out) as tmp:

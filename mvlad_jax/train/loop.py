@@ -167,6 +167,9 @@ def _train(config: Config, workdir: Path, batches: BatchIterator, dataset_size: 
       _, abstract, _ = abstract_train_state(factory, trainable, tx, mesh, rules)
       state = init_from(config.train.init_checkpoint, state, abstract, tx, mesh)
     state = overlay_action_embeddings(config, state, fresh_rows)  # E.npz after the weights it is scaled to
+    if config.train.vision_warmup_steps:  # the tower's warm-up (beyond the paper), before step 1
+      from mvlad_jax.train.vision_warmup import warm_up_vision
+      state = warm_up_vision(config, state, progress=progress and primary)
     start = 0
     if primary:
       atomic_write_text(metrics_path, "")

@@ -175,6 +175,15 @@ def count_parameters(state: TrainState) -> tuple[int, int]:
   return size(state.params), size(state.frozen)
 
 
+def with_weights(state: TrainState, source: dict[str, Any], where: str) -> tuple[TrainState, int]:
+  """``state`` with every parameter (trainable or frozen) whose "/"-path is in ``source`` replaced, cast and placed in
+  its sharding (a shape mismatch is an error naming ``where``); and how many were replaced. The optimiser state is
+  ``state``'s: AdamW's fresh moments do not depend on the weights."""
+  params, n_params = _overlay(state.params, source, where)
+  frozen, n_frozen = _overlay(state.frozen, source, where)
+  return state.replace(params=params, frozen=frozen), n_params + n_frozen
+
+
 def _overlay(tree: Any, source: dict[str, jax.Array], where: str) -> tuple[Any, int]:
   """``tree`` with every leaf whose path is in ``source`` replaced (cast + placed in the leaf's sharding)."""
   count = 0
@@ -213,11 +222,10 @@ def init_from(source: str, fresh: TrainState, abstract: TrainState, tx: optax.Gr
   else:
     raise ConfigError(f"train.init_checkpoint {source!r}: neither a training workdir (checkpoints/) nor a model "
                       "checkpoint folder (checkpoint.json)")
-  params, n_params = _overlay(fresh.params, weights, source)
-  frozen, n_frozen = _overlay(fresh.frozen, weights, source)
-  if n_params + n_frozen == 0:
+  started, count = with_weights(fresh, weights, source)
+  if count == 0:
     raise CheckpointError(f"train.init_checkpoint {source!r}: none of its {len(weights)} parameters is in this model")
   shardings = jax.tree.map(lambda x: x.sharding, fresh.opt_state)
-  opt_state = jax.jit(tx.init, out_shardings=shardings)(params)
-  print(f"mvlad train: initialised {n_params + n_frozen} parameter arrays from {source}")
-  return fresh.replace(params=params, frozen=frozen, opt_state=opt_state)
+  opt_state = jax.jit(tx.init, out_shardings=shardings)(started.params)
+  print(f"mvlad train: initialised {count} parameter arrays from {source}")
+  return started.replace(opt_state=opt_state)
