@@ -41,9 +41,10 @@ VARIANTS = ("model", "vision_blind")
 
 @dataclasses.dataclass(frozen=True)
 class DemoSettings:
-  # Sized for 15 minutes on 2 idle CPU cores (10.5-11.5 min measured with the world cached): ~0.25 s (images) /
-  # ~0.18 s (no images) CPU per stage-1 step of 16, ~1.3x that in stage 2. At 1000 stage-1 steps whether the model
-  # beat constant velocity depended on float rounding; at 2000 it did for both seeds tried (docs/benchmarks.md "Demo").
+  # Sized for 15 minutes on 2 CPU cores (12.0-12.5 min measured with the world cached at load 2-3, the vision warm-up
+  # of configs/demo.py about 3 of them): ~0.25 s (images) / ~0.18 s (no images) CPU per stage-1 step of 16, ~1.3x
+  # that in stage 2. At 1000 stage-1 steps whether the model beat constant velocity depended on float rounding; at
+  # 2000 it did for both seeds tried (docs/benchmarks.md "Demo").
   stage1_steps: int = 2000
   stage2_steps: int = 250
   embed_steps: int = 300
