@@ -4,7 +4,8 @@ Differences from tiny.py: a 100-scene world (tiny.py's 40 scenes are too few to 
 for the budget, only CAM_FRONT feeds the model (16 vision tokens instead of 96; the
 synthetic world's deciding cues, traffic lights, lead vehicles and crossing pedestrians, are ahead of the ego), and
 the step counts of the embedding pre-training and of both stages, and one decoding step per action token. Stage 2 mixes in at most one nuScenes-QA question
-per keyframe so the drive samples keep most of the batch. The demo runs this config as stage 1, then as stage 2
+per keyframe so the drive samples keep most of the batch. Beyond the paper: the ego state through the ego encoder,
+per-modality loss balance, soft action targets, and the vision warm-up with the tower frozen after it. The demo runs this config as stage 1, then as stage 2
 initialised from stage 1, and once more without images (vision.enabled=False) for the vision-blind baseline.
 
 Variants: `configs/demo.py` (the demo) and `configs/demo.py:quick` (the world and step counts of `mvlad demo --quick`:
@@ -40,7 +41,8 @@ def get_config(arg: str = "") -> C.Config:
       # The vision warm-up (beyond the paper, mvlad_jax/train/vision_warmup.py): the random-init tower is first trained
       # 1500 steps as a regressor of the future from CAM_FRONT and the ego state, then kept frozen ("vision" is not
       # trainable; the projector and camera embedding are). Trained end to end from random init the tower's tokens
-      # stayed noise and the model was 3% better than its blind twin; warmed up, 18% (docs/benchmarks.md "Demo").
+      # stayed noise and the model was 3% better than its blind twin; warmed up, 10% (9-13% over seeds 0-2), and
+      # stage 2 keeps stage 1's plan on every seed (docs/benchmarks.md "Demo", seventh round).
       train=dataclasses.replace(base.train, steps=300, warmup_steps=20, learning_rate=3e-3, checkpoint_every=1000,
                                 log_every=5, tensorboard=False, loss_balance="per_modality", action_soft_tau=1.0,
                                 vision_warmup_steps=1500,
