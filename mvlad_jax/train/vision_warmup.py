@@ -66,8 +66,8 @@ def ego_arrays(batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
   return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
 
 
-def train_vision_warmup(config: Config, steps: int, *, seed: int = 0, progress: bool = True
-                        ) -> tuple[dict[str, np.ndarray], list[float]]:
+def train_vision_warmup(config: Config, steps: int, *, seed: int = 0, batch_size: int = BATCH_SIZE,
+                        progress: bool = True) -> tuple[dict[str, np.ndarray], list[float]]:
   """Trains the warm-up model on ``config``'s train split; returns its ``vision/...`` weights (the names of the
   MVLAD's parameters) and the loss (metres) of every step."""
   from mvlad_jax.data.pipeline import builder_from_config, make_dataset
@@ -75,7 +75,7 @@ def train_vision_warmup(config: Config, steps: int, *, seed: int = 0, progress: 
   data_config = dataclasses.replace(config, train=dataclasses.replace(config.train, stage=1),
                                     data=dataclasses.replace(config.data, use_images=True))
   batches = iter(make_dataset(data_config, config.data.train_split, builder_from_config(data_config), train=True,
-                              batch_size=BATCH_SIZE))
+                              batch_size=batch_size))
   model = WarmupModel(config, rngs=nnx.Rngs(seed))
   graphdef, params, rest = nnx.split(model, nnx.Param, ...)
   tx = optax.adamw(optax.warmup_cosine_decay_schedule(0.0, LEARNING_RATE, min(50, steps // 5), steps,

@@ -27,7 +27,7 @@ def world(tmp_path_factory):
 
 def test_the_regressor_learns_and_has_the_models_names(world):
   _, config = world
-  weights, losses = train_vision_warmup(config, 80, progress=False)
+  weights, losses = train_vision_warmup(config, 40, batch_size=8, progress=False)
   assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:5]), (losses[:5], losses[-10:])
   abstract = nnx.eval_shape(lambda: MVLAD(config, rngs=nnx.Rngs(0)))
   names = {k: v.shape for k, v in flatten(nnx.to_pure_dict(nnx.state(abstract, nnx.Param))).items()
