@@ -10,7 +10,8 @@ The preprocessing is training's: images go through data.images.stack_cameras (bi
 load_image after the JPEG decode), and the rest of the sample is SequenceBuilder.build_drive of a keyframe row with
 the fields the prepared split stores (float32, as its columns) and the future unknown (mask tokens). Decoding
 is evaluation's jitted BatchDecoder (plan-only when ``explain`` is False: it stops once the trajectory is complete),
-and waypoints are the codebook's decode_trajectory: no second copy of any of them. Lists of inputs plan a batch
+and waypoints are read as evaluation reads them (actions.codebook.read_trajectory, decode.action_readout): no second
+copy of any of them. Lists of inputs plan a batch
 (padded to the mesh's batch shards with copies of the last row; the padding's outputs are dropped).
 """
 
@@ -146,7 +147,7 @@ class Planner:
     """Plans a batch of prepared-style samples (``sample()`` outputs or pipeline rows)."""
     import jax
 
-    from mvlad_jax.actions.codebook import decode_trajectory
+    from mvlad_jax.actions.codebook import read_trajectory
     from mvlad_jax.evaluate.decoding import DECODE_KEYS
 
     if not samples:
@@ -158,7 +159,9 @@ class Planner:
     timed = self.decoder(batch, key, plan_only=not explain)
     n = len(samples)
     codes = np.asarray(timed.output["action_codes"][:n], np.int32)
-    waypoints = np.asarray(decode_trajectory(self.codebook, codes), np.float32)
+    probs = timed.output.get("action_probs")
+    waypoints = read_trajectory(self.codebook, codes, None if probs is None else np.asarray(probs[:n]),
+                                self.config.decode.action_readout)
     explanations = [self.builder.decode_reasoning(ids) for ids in timed.output["token_ids"][:n]] if explain else None
     return PlanResult(waypoints=waypoints, action_codes=codes, explanations=explanations, seconds=timed.seconds)
 

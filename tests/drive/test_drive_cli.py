@@ -71,14 +71,19 @@ def test_closed_loop_sample_on_the_log_path_is_the_prepared_sample(setup):
           row["command"]
 
 
-def test_planner_api_from_raw_inputs_equals_evaluate(setup):
+@pytest.mark.parametrize("readout", ["code", "centroid"])
+def test_planner_api_from_raw_inputs_equals_evaluate(setup, readout):
+  import dataclasses
+
   import mvlad_jax
 
   tmp, root, config, common = setup
-  out = tmp / "eval" / "metrics.json"
-  assert cli.main(["evaluate", *common, "--split", "val", "--out", str(out), "--no-latency", "--no-captions"]) == 0
+  out = tmp / f"eval_{readout}" / "metrics.json"
+  assert cli.main(["evaluate", *common, "--split", "val", "--out", str(out), "--no-latency", "--no-captions",
+                   f"--config.decode.action_readout={readout}"]) == 0
   predictions = json.loads(out.with_name("metrics.predictions.json").read_text())
   store = Store(tmp / "prepared" / "val.store")
+  config = dataclasses.replace(config, decode=dataclasses.replace(config.decode, action_readout=readout))
   planner = mvlad_jax.Planner.from_checkpoint(tmp / "ckpt", config)
   images, egos, commands, tokens = [], [], [], []
   for i in range(len(store)):
