@@ -3,10 +3,11 @@
 Differences from tiny.py: a 100-scene world (tiny.py's 40 scenes are too few to learn what the images add), and,
 for the budget, only CAM_FRONT feeds the model (16 vision tokens instead of 96; the
 synthetic world's deciding cues, traffic lights, lead vehicles and crossing pedestrians, are ahead of the ego), and
-the step counts of the embedding pre-training and of both stages, and one decoding step per action token. Stage 2 mixes in at most one nuScenes-QA question
-per keyframe so the drive samples keep most of the batch. Beyond the paper: the ego state through the ego encoder,
-per-modality loss balance, soft action targets, and the vision warm-up with the tower frozen after it. The demo runs this config as stage 1, then as stage 2
-initialised from stage 1, and once more without images (vision.enabled=False) for the vision-blind baseline.
+the step counts of the embedding pre-training and of both stages, and one decoding step per action token. Stage 2
+mixes in at most one nuScenes-QA question per keyframe so the drive samples keep most of the batch. Beyond the paper:
+the ego state through the ego encoder, per-modality loss balance, soft action targets, and the vision warm-up with
+the tower frozen after it. The demo runs this config as stage 1, then as stage 2 initialised from stage 1, and once
+more without images (vision.enabled=False) for the vision-blind baseline.
 
 Variants: `configs/demo.py` (the demo) and `configs/demo.py:quick` (the world and step counts of `mvlad demo --quick`:
 a smoke test of the plumbing).
