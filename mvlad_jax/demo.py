@@ -41,9 +41,9 @@ VARIANTS = ("model", "vision_blind")
 
 @dataclasses.dataclass(frozen=True)
 class DemoSettings:
-  # Sized for 15 minutes on 2 CPU cores (12.0-12.5 min measured with the world cached at load 2-3, the vision warm-up
-  # of configs/demo.py about 3 of them): ~0.25 s (images) / ~0.18 s (no images) CPU per stage-1 step of 16, ~1.3x
-  # that in stage 2. At 1000 stage-1 steps whether the model beat constant velocity depended on float rounding; at
+  # Sized for 15 minutes on 2 CPU cores (`make demo` 11 min 9 s in a fresh clone with the world cached, the model's
+  # stage 1 with the vision warm-up of configs/demo.py 413 s of it): ~0.25 s (images) / ~0.18 s (no images) CPU per
+  # stage-1 step of 16, ~1.3x that in stage 2. At 1000 stage-1 steps whether the model beat constant velocity depended on float rounding; at
   # 2000 it did for both seeds tried (docs/benchmarks.md "Demo").
   stage1_steps: int = 2000
   stage2_steps: int = 250
