@@ -49,6 +49,8 @@ def start(workdir: Path, steps: int, env: dict) -> subprocess.Popen:
 
 def losses(workdir: Path) -> dict[int, float]:
   records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+  steps = [r["step"] for r in records]
+  assert steps == sorted(set(steps)), f"a step logged twice after a restart: {steps}"
   return {r["step"]: r["loss"] for r in records}
 
 
@@ -162,7 +164,7 @@ def soak(kills: int, steps: int, seed: int, root: Path, reference: dict[int, flo
   final = start(workdir, steps, env)
   out, _ = final.communicate(timeout=1200)
   restarts += 1
-  assert final.returncode == 0 and f"finished at step {steps}" in out, out[-3000:]
+  assert final.returncode == 0 and "resuming" in out and f"finished at step {steps}" in out, out[-3000:]
   got = losses(workdir)
   assert sorted(got) == list(range(1, steps + 1)), sorted(got)
   mismatched = [s for s in reference if got.get(s) != reference[s]]
