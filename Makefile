@@ -17,13 +17,17 @@ $(STAMP): pyproject.toml Makefile
 
 install: $(STAMP)
 
-# --durations: the slowest tests are printed with every run, so a test that grows is seen.
+# --durations: the slowest tests are printed with every run, so a test that grows is seen. Two pytest-xdist workers,
+# one test file each at a time (a file's module fixtures are built once): on 2 cores one worker compiles or waits on
+# a child process while the other runs. TEST_WORKERS=0 runs in this process, one test at a time.
+TEST_WORKERS ?= 2
+TEST_PARALLEL := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 test: install
-	$(PY) -m pytest -q --durations=15 $(PYTEST_ARGS) tests
+	$(PY) -m pytest -q --durations=15 $(TEST_PARALLEL) $(PYTEST_ARGS) tests
 
 # Everything but the tests marked slow (subprocess, multi-process and end-to-end runs).
 test-fast: install
-	$(PY) -m pytest -q --durations=15 -m "not slow" $(PYTEST_ARGS) tests
+	$(PY) -m pytest -q --durations=15 $(TEST_PARALLEL) -m "not slow" $(PYTEST_ARGS) tests
 
 demo: install
 	$(VENV)/bin/mvlad demo --out $(DEMO_OUT)
