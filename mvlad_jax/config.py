@@ -185,7 +185,6 @@ class DataConfig:
   ego_slots: int = 4  # embed: instruction positions the encoder writes
   ego_features: int = 0  # embed: length of the ego vector; 0 = sequences.ego_vector's (6 + 2 * past_steps)
   ego_hidden: int = 128  # embed: the encoder MLP's width
-  ego_history_dropout: float = 0.0  # embed, training: P(a sample's past is masked unknown); sequences.ego_vector
 
 
 # ----------------------------------------------------------------------------------------------------------------------

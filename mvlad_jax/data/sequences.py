@@ -69,15 +69,6 @@ def ego_vector_size(past_steps: int) -> int:
   return 6 + 2 * past_steps
 
 
-def ego_history_columns(past_steps: int) -> np.ndarray:
-  """bool [6 + 2P]: the entries of ego_vector that come from the past (the acceleration, a difference over past
-  poses, and the past waypoints); data.ego_history_dropout masks them. Speed, yaw rate and command stay."""
-  columns = np.zeros(ego_vector_size(past_steps), bool)
-  columns[1] = True
-  columns[6:] = True
-  return columns
-
-
 def ego_vector(command: int, ego_state: np.ndarray, past_waypoints: np.ndarray, past_valid: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:
   """The ego state as numbers for the ego encoder: (features, valid) float32 [6 + 2P] each, scaled by EGO_SCALES.

@@ -46,24 +46,6 @@ def action_soft_targets(config: Config):
   return soft_target_matrix(codebook.centroids, tau, config.model.extra_vocab_size)
 
 
-def ego_history_dropout(config: Config, rng: jax.Array, batch: Mapping[str, jax.Array]) -> Mapping[str, jax.Array]:
-  """data.ego_history_dropout (beyond the paper; ChauffeurNet's "past motion dropout", Bansal et al. 2018): each
-  sample's past (sequences.ego_history_columns) is marked unknown with that probability, so the plan cannot only
-  continue the logged motion and has to read the scene. The encoder sees valid = 0 there, as for a scene start."""
-  p = config.data.ego_history_dropout
-  if p == 0 or config.data.ego_state != "embed":
-    return batch
-  from mvlad_jax.data.sequences import ego_history_columns, ego_vector_size
-  features, valid = batch["ego_features"], batch["ego_valid"]
-  if features.shape[-1] != ego_vector_size(config.data.past_steps):
-    raise ConfigError(f"data.ego_history_dropout needs sequences.ego_vector's layout "
-                      f"({ego_vector_size(config.data.past_steps)} features); the batch has {features.shape[-1]}")
-  drop = jax.random.bernoulli(rng, p, features.shape[:1])[:, None] & jnp.asarray(
-      ego_history_columns(config.data.past_steps))[None]
-  return dict(batch, ego_features=jnp.where(drop, 0.0, features).astype(features.dtype),
-              ego_valid=jnp.where(drop, 0.0, valid).astype(valid.dtype))
-
-
 def batch_shardings(config: Config, mesh: Mesh) -> dict[str, NamedSharding]:
   """Every batch entry sharded along its leading (logical "batch") axis."""
   spec = logical_to_spec(("batch",), config.mesh.logical_axis_rules)
@@ -118,7 +100,6 @@ def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax
   def step(state: TrainState, batch: Mapping[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
     rng = jax.random.fold_in(base_rng, state.step)
     masked, p_mask = sample_mask(rng, batch["action_mask"] | batch["reasoning_mask"], config.train.mask_eps)
-    batch = ego_history_dropout(config, jax.random.fold_in(rng, 1), batch)
     if accum == 1:
       with activations(mesh, config.mesh.logical_axis_rules):  # batch-sharded activations (sharding.py)
         (_, metrics), grads = grad_fn(state.params, state.frozen, batch, masked, p_mask)
