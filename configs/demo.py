@@ -40,13 +40,13 @@ def get_config(arg: str = "") -> C.Config:
       # per_modality: the action loss keeps its stage-1 weight in stage 2 (with "joint" it gets N_a / (N_a + R)
       # of each sample's weight and stage 2 cost the plan 21-26%; docs/benchmarks.md "Demo").
       # The vision warm-up (beyond the paper, mvlad_jax/train/vision_warmup.py): the random-init tower is first trained
-      # 1500 steps as a regressor of the future from CAM_FRONT and the ego state, then kept frozen ("vision" is not
+      # 3000 steps as a regressor of the future from CAM_FRONT and the ego state, then kept frozen ("vision" is not
       # trainable; the projector and camera embedding are). Trained end to end from random init the tower's tokens
-      # stayed noise and the model was 3% better than its blind twin; warmed up, 10% (9-13% over seeds 0-2), and
-      # stage 2 keeps stage 1's plan on every seed (docs/benchmarks.md "Demo", seventh round).
+      # stayed noise and the model was 3% better than its blind twin; warmed up 1500 steps, 10% (9-13% over seeds
+      # 0-2); 3000 steps, 16% (14-17%), and stage 2 keeps stage 1's plan on every seed (docs/benchmarks.md "Demo").
       train=dataclasses.replace(base.train, steps=300, warmup_steps=20, learning_rate=3e-3, checkpoint_every=1000,
                                 log_every=5, tensorboard=False, loss_balance="per_modality", action_soft_tau=1.0,
-                                vision_warmup_steps=1500,
+                                vision_warmup_steps=3000,
                                 trainable=tuple(g for g in base.train.trainable if g != "vision") + ("ego_encoder",)),
       # One action token per step (action_steps = N_a): each waypoint is decoded seeing the ones already fixed. The
       # proportional share (8 steps x 6 / 46 targets = 1 step) unmasks all six at once, independently, and measured
