@@ -131,11 +131,25 @@ class SampleTransform:
   """Raw store row -> fixed-shape numpy sample (grain map transform; runs in the data workers)."""
 
   def __init__(self, builder: SequenceBuilder, nuscenes_root: str | Path, cameras: tuple[str, ...],
-               image_size: int, use_images: bool, with_boxes: bool = False, skip_bad_images: bool = False):
+               image_size: int, use_images: bool, with_boxes: bool = False, skip_bad_images: bool = False,
+               image_cache_bytes: int = 0):
     self.builder, self.nuscenes_root = builder, Path(nuscenes_root)
     self.cameras, self.image_size, self.use_images, self.with_boxes = tuple(cameras), image_size, use_images, with_boxes
     # Evaluation only: a sample with an unreadable image becomes a padding row flagged skipped_bad_image (counted).
     self.skip_bad_images = skip_bad_images
+    # Decoded images kept for the next epoch, up to this many bytes (the vision warm-up's many epochs of a small
+    # world); the same arrays as decoding again. 0 = none.
+    self.image_cache_bytes, self._images, self._cached_bytes = image_cache_bytes, {}, 0
+
+  def _image(self, relative: str) -> np.ndarray:
+    image = self._images.get(relative)
+    if image is None:
+      image = load_image(self._inside_root(relative), self.image_size)
+      if self._cached_bytes + image.nbytes <= self.image_cache_bytes:
+        image.setflags(write=False)
+        self._images[relative] = image
+        self._cached_bytes += image.nbytes
+    return image
 
   def _inside_root(self, relative: str) -> Path:
     """A camera path from the store, refused (DataError) when it would leave the nuScenes root."""
@@ -151,8 +165,7 @@ class SampleTransform:
     skipped = False
     if self.use_images:
       try:
-        sample["images"] = np.stack([load_image(self._inside_root(raw[f"camera_{c}"]), self.image_size)
-                                     for c in self.cameras])  # uint8 [cameras, S, S, 3]
+        sample["images"] = np.stack([self._image(raw[f"camera_{c}"]) for c in self.cameras])  # uint8 [cams, S, S, 3]
       except DataError:
         if not self.skip_bad_images:
           raise
@@ -191,7 +204,7 @@ def builder_from_config(config) -> SequenceBuilder:
 
 def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, process_index: Optional[int] = None,
                  process_count: Optional[int] = None, with_boxes: bool = False, batch_size: Optional[int] = None,
-                 skip_bad_images: bool = False):
+                 skip_bad_images: bool = False, image_cache_bytes: int = 0):
   """The grain IterDataset of per-process batches (see the module docstring)."""
   import grain
   import jax
@@ -209,7 +222,7 @@ def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, p
   source.encode_actions(builder.encode_actions)
   transform = SampleTransform(builder, source.store.info["nuscenes_root"], tuple(config.vision.cameras),
                               data.image_size, data.use_images and config.vision.enabled, with_boxes,
-                              skip_bad_images=skip_bad_images and not train)
+                              skip_bad_images=skip_bad_images and not train, image_cache_bytes=image_cache_bytes)
   info = source.store.info
   for key, want in (("past_steps", data.past_steps), ("future_steps", config.action.num_waypoints)):
     if info.get(key) != want:

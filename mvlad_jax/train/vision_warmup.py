@@ -39,6 +39,7 @@ from mvlad_jax.tree_paths import flatten
 BATCH_SIZE = 64
 LEARNING_RATE = 1e-3  # peak; 50 warmup steps, cosine to 5% of it; AdamW, weight decay 1e-4
 HIDDEN = 256
+IMAGE_CACHE_BYTES = 2 << 30  # decoded images kept across its epochs (the demo's 3,769 train frames: 46 MB)
 
 
 class WarmupModel(nnx.Module):
@@ -75,7 +76,7 @@ def train_vision_warmup(config: Config, steps: int, *, seed: int = 0, batch_size
   data_config = dataclasses.replace(config, train=dataclasses.replace(config.train, stage=1),
                                     data=dataclasses.replace(config.data, use_images=True))
   batches = iter(make_dataset(data_config, config.data.train_split, builder_from_config(data_config), train=True,
-                              batch_size=batch_size))
+                              batch_size=batch_size, image_cache_bytes=IMAGE_CACHE_BYTES))
   model = WarmupModel(config, rngs=nnx.Rngs(seed))
   graphdef, params, rest = nnx.split(model, nnx.Param, ...)
   tx = optax.adamw(optax.warmup_cosine_decay_schedule(0.0, LEARNING_RATE, min(50, steps // 5), steps,
@@ -93,17 +94,20 @@ def train_vision_warmup(config: Config, steps: int, *, seed: int = 0, batch_size
     updates, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, loss
 
-  losses = []
+  losses = []  # device scalars: no step waits for its own loss, so the next batch loads while the step computes
   with tqdm(total=steps, desc="vision warm-up", disable=not progress, mininterval=1.0) as bar:
     for _ in range(steps):
       batch = next(batches)
       features, valid = ego_arrays(batch)
+      if losses:  # the step before this batch's: finished or nearly by now
+        bar.set_postfix(loss=f"{float(losses[-1]):.3f} m", refresh=False)
+        bar.update()
       params, opt_state, loss = step(params, opt_state, batch["images"], features, valid,
                                      batch["future_waypoints"].astype(np.float32),
                                      batch["future_valid"].astype(np.float32))
-      losses.append(float(loss))
-      bar.set_postfix(loss=f"{losses[-1]:.3f} m", refresh=False)
-      bar.update()
+      losses.append(loss)
+    losses = [float(x) for x in jax.device_get(losses)]
+    bar.update(min(1, steps))
   weights = flatten(nnx.to_pure_dict(params)["vision"], "vision/")
   return {name: np.asarray(value) for name, value in weights.items()}, losses
 

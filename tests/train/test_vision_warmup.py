@@ -79,3 +79,26 @@ def test_a_negative_step_count_is_a_config_error():
 def test_the_demo_freezes_the_warmed_up_tower():
   config = load_config("configs/demo.py")
   assert config.train.vision_warmup_steps > 0 and "vision" not in config.train.trainable
+
+
+def test_the_image_cache_gives_the_same_batches_within_its_budget(world):
+  """The warm-up keeps decoded images across epochs (pipeline.SampleTransform image_cache_bytes): the batches equal
+  those of a pipeline that decodes every time, and the cache holds no more than its budget."""
+  from mvlad_jax.data.pipeline import PreparedSource, SampleTransform, builder_from_config, make_dataset
+  _, config = world
+  builder = builder_from_config(config)
+  plain = iter(make_dataset(config, "train", builder, train=True, batch_size=8))
+  cached = iter(make_dataset(config, "train", builder, train=True, batch_size=8, image_cache_bytes=1 << 30))
+  source = PreparedSource(config.data.prepared_dir, "train", stage=1)
+  for _ in range(3 * len(source) // 8 + 1):  # three epochs: the later ones read the cache
+    a, b = next(plain), next(cached)
+    assert a.keys() == b.keys()
+    for key in a:
+      np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+  source.encode_actions(builder.encode_actions)
+  image_bytes = config.data.image_size ** 2 * 3
+  transform = SampleTransform(builder, source.store.info["nuscenes_root"], tuple(config.vision.cameras),
+                              config.data.image_size, True, image_cache_bytes=image_bytes)
+  for row in range(3):
+    transform.map(source[row])
+  assert len(transform._images) == 1 and transform._cached_bytes == image_bytes
