@@ -94,20 +94,17 @@ def train_vision_warmup(config: Config, steps: int, *, seed: int = 0, batch_size
     updates, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, loss
 
-  losses = []  # device scalars: no step waits for its own loss, so the next batch loads while the step computes
+  losses = []
   with tqdm(total=steps, desc="vision warm-up", disable=not progress, mininterval=1.0) as bar:
     for _ in range(steps):
       batch = next(batches)
       features, valid = ego_arrays(batch)
-      if losses:  # the step before this batch's: finished or nearly by now
-        bar.set_postfix(loss=f"{float(losses[-1]):.3f} m", refresh=False)
-        bar.update()
       params, opt_state, loss = step(params, opt_state, batch["images"], features, valid,
                                      batch["future_waypoints"].astype(np.float32),
                                      batch["future_valid"].astype(np.float32))
-      losses.append(loss)
-    losses = [float(x) for x in jax.device_get(losses)]
-    bar.update(min(1, steps))
+      losses.append(float(loss))
+      bar.set_postfix(loss=f"{losses[-1]:.3f} m", refresh=False)
+      bar.update()
   weights = flatten(nnx.to_pure_dict(params)["vision"], "vision/")
   return {name: np.asarray(value) for name, value in weights.items()}, losses
 
