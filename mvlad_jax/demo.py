@@ -42,9 +42,9 @@ VARIANTS = ("model", "vision_blind")
 @dataclasses.dataclass(frozen=True)
 class DemoSettings:
   # Sized for 15 minutes on 2 CPU cores (`make demo` 13 min 46 s in a fresh clone with the world cached, 822 s inside
-  # the demo, most of it the model's stage 1 with the 3000-step vision warm-up): ~0.25 s (images) / ~0.18 s CPU per
-  # stage-1 step of 16, ~1.3x that in stage 2. At 1000 stage-1 steps whether the model beat constant velocity depended on float rounding; at
-  # 2000 it did for both seeds tried (docs/benchmarks.md "Demo").
+  # the demo, most of it the model's stage 1 with the 3000-step vision warm-up): ~0.25 s (images) / ~0.18 s (no
+  # images) CPU per stage-1 step of 16, ~1.3x that in stage 2. At 1000 stage-1 steps whether the model beat constant
+  # velocity depended on float rounding; at 2000 it did for both seeds tried (docs/benchmarks.md "Demo").
   stage1_steps: int = 2000
   stage2_steps: int = 250
   embed_steps: int = 300

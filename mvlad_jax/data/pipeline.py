@@ -138,7 +138,8 @@ class SampleTransform:
     # Evaluation only: a sample with an unreadable image becomes a padding row flagged skipped_bad_image (counted).
     self.skip_bad_images = skip_bad_images
     # Decoded images kept for the next epoch, up to this many bytes (the vision warm-up's many epochs of a small
-    # world); the same arrays as decoding again. 0 = none.
+    # world); the same arrays as decoding again. 0 = none. grain's read threads may decode one image twice before
+    # either caches it (harmless; the byte count then errs high).
     self.image_cache_bytes, self._images, self._cached_bytes = image_cache_bytes, {}, 0
 
   def _image(self, relative: str) -> np.ndarray:

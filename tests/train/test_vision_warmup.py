@@ -9,6 +9,7 @@ from flax import nnx
 
 from mvlad_jax.cli import main as mvlad
 from mvlad_jax.config import load_config
+from mvlad_jax.data.images import load_image
 from mvlad_jax.data.synth import ensure_data
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.mvlad import MVLAD
@@ -81,20 +82,31 @@ def test_the_demo_freezes_the_warmed_up_tower():
   assert config.train.vision_warmup_steps > 0 and "vision" not in config.train.trainable
 
 
-def test_the_image_cache_gives_the_same_batches_within_its_budget(world):
+def test_the_image_cache_gives_the_same_batches_within_its_budget(world, monkeypatch):
   """The warm-up keeps decoded images across epochs (pipeline.SampleTransform image_cache_bytes): the batches equal
-  those of a pipeline that decodes every time, and the cache holds no more than its budget."""
+  those of a pipeline that decodes every time, later epochs do not decode again, and the cache holds no more than
+  its budget."""
+  from mvlad_jax.data import pipeline
   from mvlad_jax.data.pipeline import PreparedSource, SampleTransform, builder_from_config, make_dataset
   _, config = world
   builder = builder_from_config(config)
-  plain = iter(make_dataset(config, "train", builder, train=True, batch_size=8))
-  cached = iter(make_dataset(config, "train", builder, train=True, batch_size=8, image_cache_bytes=1 << 30))
   source = PreparedSource(config.data.prepared_dir, "train", stage=1)
-  for _ in range(3 * len(source) // 8 + 1):  # three epochs: the later ones read the cache
-    a, b = next(plain), next(cached)
+  batches = 3 * len(source) // 8 + 1  # three epochs: the later ones read the cache
+  plain = iter(make_dataset(config, "train", builder, train=True, batch_size=8))
+  expected = [next(plain) for _ in range(batches)]
+  decoded = []
+  monkeypatch.setattr(pipeline, "load_image", lambda path, size: decoded.append(path) or load_image(path, size))
+  cached = iter(make_dataset(config, "train", builder, train=True, batch_size=8, image_cache_bytes=1 << 30))
+  for a in expected:
+    b = next(cached)
     assert a.keys() == b.keys()
     for key in a:
       np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+  # Three epochs decode each image about once (without the cache: three times); grain's two read threads may both
+  # decode an image that neither has cached yet.
+  assert decoded and len(set(decoded)) <= len(source) * len(config.vision.cameras)
+  assert len(decoded) < 1.5 * len(set(decoded)), (len(decoded), len(set(decoded)))
+  monkeypatch.undo()
   source.encode_actions(builder.encode_actions)
   image_bytes = config.data.image_size ** 2 * 3
   transform = SampleTransform(builder, source.store.info["nuscenes_root"], tuple(config.vision.cameras),
