@@ -31,6 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mvlad_jax.config import Config, save_config
+from mvlad_jax.data.pipeline import PreparedSource, builder_from_config, iterator_state, make_dataset, restore_iterator
 from mvlad_jax.errors import ConfigError, MvladError
 from mvlad_jax.fileio import atomic_write_text, remove_stray_temporaries
 from mvlad_jax.models.mvlad import MVLAD, num_vision_tokens
@@ -241,25 +242,21 @@ class PipelineBatches:
   """The grain iterator of mvlad_jax.data.pipeline behind the loop's get_state/set_state protocol."""
 
   def __init__(self, dataset):
-    from mvlad_jax.data import pipeline
-    self._pipeline = pipeline
     self.iterator = iter(dataset)
 
   def __next__(self) -> dict[str, Any]:
     return next(self.iterator)
 
   def get_state(self) -> bytes:
-    return self._pipeline.iterator_state(self.iterator)
+    return iterator_state(self.iterator)
 
   def set_state(self, state: bytes) -> None:
-    self._pipeline.restore_iterator(self.iterator, state)
+    restore_iterator(self.iterator, state)
 
 
 def train_source(config: Config):
   """The PreparedSource a training run of ``config`` reads: the same selection as make_dataset(train=True), so the
   counts here are the run's (stage, full futures, the stage-2 QA mix of data.max_qa_per_keyframe)."""
-  from mvlad_jax.data.pipeline import PreparedSource
-
   data = config.data
   return PreparedSource(data.prepared_dir, data.train_split, stage=config.train.stage,
                         require_full_future=data.require_full_future, use_qa=data.use_qa,
@@ -282,8 +279,6 @@ def train_from_config(config: Config, workdir: str | Path, *, progress: bool = T
   """One training run of ``config`` in ``workdir`` (resuming when it has checkpoints): `mvlad train` and the demo
   both run this, so a config means one run. Epochs count over the drive keyframes (mvlad_jax.train.loop.total_steps).
   ``config`` must point at usable data (setup_data.ensure_data). Returns the loop's RunResult."""
-  from mvlad_jax.data.pipeline import builder_from_config, make_dataset
-
   source = train_source(config)
   dataset = make_dataset(config, config.data.train_split, builder_from_config(config), train=True)
   return train(config, workdir, PipelineBatches(dataset), dataset_size=sample_mix(source)["drive"],
