@@ -80,6 +80,8 @@ def stored_config(path: Path):
   from mvlad_jax.checkpoint import read_meta
   from mvlad_jax.config import read_config_json
 
+  if not path.exists():
+    raise CheckpointError(f"checkpoint not found: {path}")
   if (path / "checkpoint.json").is_file():
     return read_meta(path)[0]
   for candidate in (path / "config.json", path.parent.parent / "config.json"):
@@ -108,9 +110,7 @@ class Planner:
     from mvlad_jax.evaluate.model_loading import load_on_mesh
 
     path = Path(path)
-    if not path.exists():
-      raise CheckpointError(f"checkpoint not found: {path}")
-    config = stored_config(path) if config is None else config
+    config = stored_config(path) if config is None else config  # a missing path: load_model's error
     mesh, model = load_on_mesh(path, config)
     return cls(config, model, mesh)
 

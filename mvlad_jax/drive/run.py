@@ -18,7 +18,7 @@ from mvlad_jax.data.synth import KEYFRAME_STEPS
 from mvlad_jax.drive import infractions, loop, report
 from mvlad_jax.drive.tracker import TrackerConfig
 from mvlad_jax.drive.world import SceneRenderer, World, held_out_scenes, load_scene, open_world
-from mvlad_jax.errors import CheckpointError, ConfigError
+from mvlad_jax.errors import ConfigError
 
 @dataclasses.dataclass(frozen=True)
 class DriveSettings:
@@ -42,8 +42,6 @@ def check_checkpoint(path: str | Path, config, world: World, *, vision: bool) ->
   from mvlad_jax.planner import stored_config
 
   path = Path(path)
-  if not path.exists():
-    raise CheckpointError(f"checkpoint not found: {path}")
   stored = stored_config(path)
 
   def check(keys, same=operator.eq, differs="the config has"):
