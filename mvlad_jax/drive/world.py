@@ -121,12 +121,10 @@ def load_scene(world: World, name: str) -> Scene:
 
 
 class SceneRenderer:
-  """The cameras of one scene from any ego pose (local frame), through the world's JPEG encoding."""
+  """The cameras of one scene from any ego pose (local frame), through the world's JPEG encoding; ``channels`` are
+  cameras of the world's rig (drive.run.check_checkpoint refuses others before any scene is rebuilt)."""
 
   def __init__(self, world: World, scene: Scene, channels: tuple[str, ...]):
-    missing = [c for c in channels if c not in world.cameras]
-    if missing:
-      raise ConfigError(f"camera {missing[0]} is not in the world's rig ({', '.join(world.cameras)})")
     self.scene, self.cameras = scene, [world.cameras[c] for c in channels]
     self.ground = ground_quads(scene)
     self._cuboids: dict[int, object] = {}

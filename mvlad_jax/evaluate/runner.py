@@ -29,7 +29,6 @@ from tqdm import tqdm
 
 from mvlad_jax.config import Config, to_dict
 from mvlad_jax.data.sequences import TASK_DRIVE, TASK_QA
-from mvlad_jax.errors import ConfigError
 from mvlad_jax.evaluate import collision, planning
 from mvlad_jax.evaluate.decoding import BatchDecoder, gather_rows, latency_summary
 
@@ -139,9 +138,7 @@ def evaluate_split(config: Config, model, mesh, split: str, *, measure_latency: 
   from mvlad_jax.data.pipeline import builder_from_config, make_dataset
   from mvlad_jax.data.store import Store
 
-  if not config.action.codebook_path:
-    raise ConfigError("action.codebook_path is not set (CODEBOOK.npz the model was trained with)")
-  builder = builder_from_config(config)
+  builder = builder_from_config(config)  # refuses an empty data.tokenizer_dir or action.codebook_path
   prepared = Path(config.data.prepared_dir)
   store = Store(prepared / f"{split}.store")
   dataset = make_dataset(config, split, builder, train=False, with_boxes=True, skip_bad_images=skip_bad_images)
