@@ -228,14 +228,11 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
       tick = lap(f"{variant}_evaluate", tick)
     ground_truth = outputs["model"].ground_truth
     cv = constant_velocity_predictions(config, config.data.eval_split)
-    entries = {variant: score({t: np.asarray(w) for t, w in outputs[variant].trajectories.items()}, ground_truth)
-               for variant in VARIANTS}
-    entries["constant_velocity"] = score({t: cv[t] for t in ground_truth}, ground_truth)
-    atomic_write_json(tmp / "predictions" / "ground_truth.json", ground_truth)
-    for name, predictions in (("model", outputs["model"].trajectories),
-                              ("vision_blind", outputs["vision_blind"].trajectories),
-                              ("constant_velocity", {t: cv[t].tolist() for t in ground_truth})):
-      atomic_write_json(tmp / "predictions" / f"{name}.json", predictions)
+    predictions = {**{variant: outputs[variant].trajectories for variant in VARIANTS},
+                   "constant_velocity": {t: cv[t].tolist() for t in ground_truth}}
+    entries = {name: score({t: np.asarray(w) for t, w in p.items()}, ground_truth) for name, p in predictions.items()}
+    for name, p in {**predictions, "ground_truth": ground_truth}.items():
+      atomic_write_json(tmp / "predictions" / f"{name}.json", p)
     answers = answer_questions(final["model"][0], final["model"][1], settings.questions)
     tick = lap("questions", tick)
 
