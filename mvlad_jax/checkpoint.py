@@ -111,14 +111,6 @@ def open_state(directory: Path) -> dict[str, TensorInfo]:
   return stored
 
 
-def stored_shapes(stored: dict[str, TensorInfo]) -> dict[str, TensorInfo]:
-  """``stored`` (shape and dtype of every array, for ``check_tree_matches``) once no dtype is unknown."""
-  for path, info in stored.items():
-    if info.dtype not in NUMPY_NAMES:
-      raise CheckpointError(f"{info.file}: parameter {path!r} has unsupported dtype {info.dtype}")
-  return stored
-
-
 def _read_into_sharding(info: TensorInfo, target: jax.ShapeDtypeStruct) -> jax.Array:
   """One stored array as a jax.Array in ``target.sharding``; each device reads only its slice when sharded."""
   import jax
@@ -140,7 +132,7 @@ def restore_state(directory: Path, target: dict[str, Any]) -> dict[str, Any]:
   directory = Path(directory).absolute()
   wanted = {"/".join(map(str, keys)): (keys, leaf) for keys, leaf in _leaves(target)}
   stored = open_state(directory)
-  check_tree_matches(stored_shapes(stored), {path: leaf for path, (_, leaf) in wanted.items()}, str(directory))
+  check_tree_matches(stored, {path: leaf for path, (_, leaf) in wanted.items()}, str(directory))
   return nest([(keys, _read_into_sharding(stored[path], leaf)) for path, (keys, leaf) in wanted.items()])
 
 
@@ -237,8 +229,12 @@ def _leaves(tree: Any, keys: tuple = ()) -> list[tuple[tuple, Any]]:
   return [(keys, tree)]
 
 
-def check_tree_matches(stored: dict[str, Any], wanted: dict[str, Any], where: str) -> None:
-  """Same keys, shapes and dtypes, or a CheckpointError naming the first difference."""
+def check_tree_matches(stored: dict[str, TensorInfo], wanted: dict[str, Any], where: str) -> None:
+  """Stored arrays of known dtypes with the same keys, shapes and dtypes, or a CheckpointError naming the first
+  difference."""
+  for path, info in stored.items():
+    if info.dtype not in NUMPY_NAMES:
+      raise CheckpointError(f"{info.file}: parameter {path!r} has unsupported dtype {info.dtype}")
   missing = sorted(set(wanted) - set(stored))
   if missing:
     raise CheckpointError(f"{where}: missing parameter {missing[0]!r} ({len(missing)} missing)")
@@ -247,10 +243,7 @@ def check_tree_matches(stored: dict[str, Any], wanted: dict[str, Any], where: st
     raise CheckpointError(f"{where}: unexpected parameter {unexpected[0]!r} ({len(unexpected)} unexpected)")
   for key in sorted(wanted):
     have, want = stored[key], wanted[key]
-    have_shape = tuple(getattr(have, "shape", ()))
-    if have_shape != tuple(want.shape):
-      raise CheckpointError(f"{where}: parameter {key!r} has shape {have_shape}, expected {tuple(want.shape)}")
-    have_dtype = getattr(have, "dtype", None)
-    if have_dtype is not None and dtype_name(have_dtype) != dtype_name(want.dtype):
-      raise CheckpointError(f"{where}: parameter {key!r} has dtype {NUMPY_NAMES[dtype_name(have_dtype)]}, "
-                            f"expected {want.dtype}")
+    if tuple(have.shape) != tuple(want.shape):
+      raise CheckpointError(f"{where}: parameter {key!r} has shape {tuple(have.shape)}, expected {tuple(want.shape)}")
+    if have.dtype != dtype_name(want.dtype):
+      raise CheckpointError(f"{where}: parameter {key!r} has dtype {NUMPY_NAMES[have.dtype]}, expected {want.dtype}")

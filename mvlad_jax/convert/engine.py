@@ -260,7 +260,7 @@ class Source:
     self.config = config
     self.stored = checkpoint.open_state(self.dir / checkpoint.STATE_DIR)
     self.params = abstract_params(config, kind)
-    checkpoint.check_tree_matches(checkpoint.stored_shapes(self.stored), self.params, str(self.dir))
+    checkpoint.check_tree_matches(self.stored, self.params, str(self.dir))
     carried = self.dir / PASSTHROUGH_FILE
     self.kept = read_header(carried) if carried.is_file() else {}  # HF tensors carried through, by HF key
 
