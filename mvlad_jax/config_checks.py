@@ -66,11 +66,12 @@ def leaf_fields(obj: Any, prefix: str = ""):
       yield prefix + field.name, value, hints[field.name]
 
 
-def check_config(config: Any, where: str = "config") -> None:
+def check_config(config: Any, where: str = "config", section: str = "") -> None:
   """Raises ConfigError for the first value out of its range, then for the first outside its choices (every
-  ``Literal`` field: ``decode.policy``, ``train.trainable``, ...); ``where`` names the config file."""
-  fields = {key: (value, hint) for key, value, hint in leaf_fields(config)}
-  for key, (low, high) in RANGES.items():
+  ``Literal`` field: ``decode.policy``, ``train.trainable``, ...); ``where`` names the config file. ``section``: the
+  dotted prefix ("decode.") when ``config`` is one section of a Config, not the whole."""
+  fields = {key: (value, hint) for key, value, hint in leaf_fields(config, section)}
+  for key, (low, high) in ((key, bounds) for key, bounds in RANGES.items() if key.startswith(section)):
     value = fields[key][0]
     if isinstance(value, float) and not math.isfinite(value):
       raise ConfigError(f"{where}: config key {key!r} must be finite, got {value}")

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mvlad_jax.config import DecodeConfig
+from mvlad_jax.config_checks import check_config
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.layout import SequenceLayout
 
@@ -122,18 +123,9 @@ class DecodeOutput:
 
 
 def validate_config(config: DecodeConfig) -> None:
-  """Raises ConfigError naming the first bad decode.* field."""
-  rules = (("policy", config.policy in POLICIES, f"one of {', '.join(POLICIES)}"),
-           ("schedule", config.schedule in SCHEDULES, f"one of {', '.join(SCHEDULES)}"),
-           ("steps", config.steps >= 1, ">= 1"),
-           ("action_steps", config.action_steps >= -1, ">= -1 (-1 proportional share, 0 one step per action token)"),
-           ("block_length", config.block_length >= 1, ">= 1"),
-           ("threshold", 0.0 <= config.threshold <= 1.0, "in [0, 1]"),
-           ("temperature", config.temperature >= 0.0, ">= 0"),
-           ("action_readout", config.action_readout in READOUTS, f"one of {', '.join(READOUTS)}"))
-  for field, ok, rule in rules:
-    if not ok:
-      raise ConfigError(f"decode.{field} must be {rule}, got {getattr(config, field)!r}")
+  """Raises ConfigError naming the first bad decode.* field: load_config's ranges and choices (config_checks), for a
+  DecodeConfig built in code."""
+  check_config(config, "DecodeConfig", "decode.")
 
 
 def make_schedule(action_mask: jax.Array, reasoning_mask: jax.Array, config: DecodeConfig) -> StageSchedule:
