@@ -49,16 +49,6 @@ def _normal(std: float):
   return lambda key, shape, dtype: (std * jax.random.normal(key, shape, jnp.float32)).astype(dtype)
 
 
-def _zeros(key, shape, dtype):
-  del key
-  return jnp.zeros(shape, dtype)
-
-
-def _ones(key, shape, dtype):
-  del key
-  return jnp.ones(shape, dtype)
-
-
 def grid_size(config: VisionConfig) -> int:
   """Patches per side: floor(image_size / patch_size), as HF's VALID convolution gives."""
   return config.image_size // config.patch_size
@@ -95,8 +85,8 @@ class LayerNorm(nnx.Module):
 
   def __init__(self, dim: int, *, stack: tuple[int, ...] = (), dtype=jnp.float32, rngs: nnx.Rngs | None = None):
     axes = ("layers",) * len(stack) + (None,)
-    self.scale = _param(rngs, _ones, (*stack, dim), axes, dtype)
-    self.bias = _param(rngs, _zeros, (*stack, dim), axes, dtype)
+    self.scale = _param(rngs, nnx.initializers.ones, (*stack, dim), axes, dtype)
+    self.bias = _param(rngs, nnx.initializers.zeros, (*stack, dim), axes, dtype)
 
   def __call__(self, x: jax.Array, eps: float) -> jax.Array:
     return layer_norm(x, self.scale[...], self.bias[...], eps)
@@ -109,7 +99,7 @@ class Dense(nnx.Module):
                stack: tuple[int, ...] = (), dtype=jnp.float32, std: float = 0.02, rngs: nnx.Rngs):
     lead = ("layers",) * len(stack)
     self.kernel = _param(rngs, _normal(std), (*stack, in_features, out_features), lead + axes, dtype)
-    self.bias = _param(rngs, _zeros, (*stack, out_features), lead + axes[1:], dtype)
+    self.bias = _param(rngs, nnx.initializers.zeros, (*stack, out_features), lead + axes[1:], dtype)
 
   def __call__(self, x: jax.Array, compute_dtype=jnp.float32) -> jax.Array:
     """x @ kernel + bias with the matmul in ``compute_dtype`` and float32 accumulation; returns compute_dtype."""
@@ -182,7 +172,7 @@ class SiglipVisionTower(nnx.Module):
     # kernel [patch, patch, channels, hidden] = torch conv weight [hidden, channels, patch, patch] transposed.
     self.patch_kernel = _param(rngs, _normal(1.0 / math.sqrt(p * p * c)), (p, p, c, d),
                                (None, None, None, "vision_embed"), dtype)
-    self.patch_bias = _param(rngs, _zeros, (d,), ("vision_embed",), dtype)
+    self.patch_bias = _param(rngs, nnx.initializers.zeros, (d,), ("vision_embed",), dtype)
     self.position_embed = _param(rngs, _normal(0.02), (grid_size(config) ** 2, d), (None, "vision_embed"), dtype)
     self.encoder = EncoderLayers(config, rngs=rngs)
     self.post_norm = LayerNorm(d, dtype=dtype)
