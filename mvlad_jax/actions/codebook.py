@@ -124,11 +124,6 @@ def trajectory_steps(trajectories: np.ndarray, mode: str) -> np.ndarray:
   raise DataError(f"codebook mode {mode!r} is not one of {', '.join(MODES)}")
 
 
-def with_mirror_images(points: np.ndarray) -> np.ndarray:
-  """Points [M, 2] and their left-right mirror images (y -> -y), [2M, 2]."""
-  return np.concatenate([points, points * np.asarray([1.0, -1.0], points.dtype)])
-
-
 def symmetrize(centroids: np.ndarray) -> np.ndarray:
   """A codebook fitted on mirrored points, made exactly symmetric about the heading: the closest (code, mirror
   image of a code) pairs are matched greedily; a code matched with its own image goes onto the axis (y = 0), a
@@ -158,7 +153,9 @@ def fit_codebook(points: np.ndarray, num_codes: int, *, mirror: bool = False, **
   sideways, and a planner that re-plans from such a code drifts (docs/benchmarks.md "Closed loop")."""
   if not mirror:
     return fit_kmeans(points, num_codes, **kmeans_args)
-  result = fit_kmeans(with_mirror_images(np.asarray(points)), num_codes, **kmeans_args)
+  points = np.asarray(points)
+  mirrored = np.concatenate([points, points * np.asarray([1.0, -1.0], points.dtype)])  # y -> -y appended
+  result = fit_kmeans(mirrored, num_codes, **kmeans_args)
   return dataclasses.replace(result, centroids=symmetrize(result.centroids))
 
 

@@ -61,17 +61,14 @@ class Observation:
   yaw: np.ndarray  # [b]
 
 
-def _quaternion(yaw: float):
-  from pyquaternion import Quaternion
-  return Quaternion(yaw_quaternion(yaw))
-
-
 def ego_state(poses_xy: np.ndarray, poses_yaw: np.ndarray, past_steps: int, log_xy=None, log_yaw=None) -> EgoState:
   """The EgoState at the last of the driven keyframe poses [k + 1, 2] / [k + 1] (see the module docstring)."""
+  from pyquaternion import Quaternion
+
   k = len(poses_xy) - 1
   # At the log's first pose (k = 0) the state is the log's own (forward differences over its poses).
   source = zip(log_xy, log_yaw) if k == 0 else zip(poses_xy, poses_yaw)
-  poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in source]
+  poses = [(np.array([*xy, 0.0]), Quaternion(yaw_quaternion(float(y)))) for xy, y in source]
   state, _ = pose_state(poses, np.arange(len(poses)) * PLAN_DT, k)
   past_idx = np.arange(k - past_steps, k)
   valid = (past_idx >= 0).astype(np.int32)

@@ -51,11 +51,6 @@ def project_to_image(points: np.ndarray, camera: CameraCalibration, min_depth: f
   return pixels, in_front
 
 
-def _ground_points(waypoints: np.ndarray) -> np.ndarray:
-  """Waypoints [T, 2] on the ground, starting at the ego origin: [T + 1, 3]."""
-  return np.pad(np.asarray(waypoints, np.float64).reshape(-1, 2), ((1, 0), (0, 1)))
-
-
 def save_camera_plot(path: str | Path, image: np.ndarray, camera: CameraCalibration, predicted: np.ndarray,
                      ground_truth: Optional[np.ndarray] = None, title: str = "") -> dict[str, np.ndarray]:
   """Draws the trajectories onto ``image`` (uint8 [H, W, 3]) at its own resolution and saves a PNG.
@@ -74,7 +69,8 @@ def save_camera_plot(path: str | Path, image: np.ndarray, camera: CameraCalibrat
                                  ("predicted", predicted, PREDICTION_COLOR)):
     if waypoints is None:
       continue
-    pixels, in_front = project_to_image(_ground_points(waypoints), camera)
+    ground = np.pad(np.asarray(waypoints, np.float64).reshape(-1, 2), ((1, 0), (0, 1)))  # [T + 1, 3] from the origin
+    pixels, in_front = project_to_image(ground, camera)
     pixels = pixels[in_front]
     axes.plot(pixels[:, 0], pixels[:, 1], "-", color=color, linewidth=max(2.0, width / 400), label=name)
     axes.plot(pixels[1:, 0], pixels[1:, 1], "o", color=color, markersize=max(4.0, width / 200))

@@ -73,11 +73,6 @@ def to_declared(params: Any, declared: Any) -> Any:
   return jax.tree.map(lambda x, d: x.astype(d.dtype) if x.dtype != d.dtype else x, params, declared)
 
 
-def with_shardings(abstract: Any, shardings: Any) -> Any:
-  """``abstract`` with each ShapeDtypeStruct carrying its NamedSharding (a restore target for orbax)."""
-  return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shardings)
-
-
 def abstract_model(model_factory: Callable[[nnx.Rngs], nnx.Module], mesh: Mesh, rules) -> nnx.Module:
   """The model with ShapeDtypeStruct leaves: nothing is allocated."""
   with activate(mesh, rules):
@@ -104,7 +99,8 @@ def abstract_train_state(model_factory, trainable, tx: optax.GradientTransformat
                         opt_state=opt_state)
   shardings = TrainState(step=replicated, params=param_shardings, frozen=tree_shardings(frozen, mesh, rules),
                          opt_state=opt_shardings)
-  abstract = with_shardings(abstract, shardings)
+  # Each ShapeDtypeStruct carries its NamedSharding: a restore target for orbax.
+  abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shardings)
   return graphdef, abstract, shardings
 
 
