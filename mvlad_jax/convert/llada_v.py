@@ -71,10 +71,6 @@ def ego_data_config(hf: dict, where: str):
     raise CheckpointError(f"{where}: {EGO_KEY}: {e}") from None
 
 
-def camera_init(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
-  return np.random.default_rng(0).normal(0.0, 0.02, shape).astype(dtype)
-
-
 def plan(hf_dir: Path) -> engine.ImportPlan:
   """Checks a LLaDA-V folder; returns what to write."""
   hf = read_hf_config(engine.hf_folder(hf_dir))
@@ -111,6 +107,7 @@ def plan(hf_dir: Path) -> engine.ImportPlan:
   engine.check_dtypes(tensors, expected, model_config.param_dtype)
   ours = engine.abstract_params(config, KIND)
   steps = engine.plan(table_list, ours, str(hf_dir), tensors, llada.extra_rows(config.model, "backbone/"))
+  camera_init = lambda shape, dtype: np.random.default_rng(0).normal(0.0, 0.02, shape).astype(dtype)  # noqa: E731
   return engine.ImportPlan(config, KIND, steps, tensors, ours,
                            generated={} if has_cameras else {"vision/camera_embed": camera_init},
                            passthrough={k: k for k in passthrough})

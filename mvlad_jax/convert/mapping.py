@@ -91,12 +91,8 @@ def linear(num_in_dims: int) -> Transform:
   return Transform(hf_shape=hf_shape, to_ours=to_ours, to_hf=to_hf)
 
 
-def _reshaped(w, shape, out=None):
-  return np.ascontiguousarray(w).reshape(shape)
-
-
-SAME = Transform(hf_shape=tuple, to_ours=_reshaped, to_hf=lambda w, shape, out=None: np.ascontiguousarray(w),
-                 same_bytes=True)
+SAME = Transform(hf_shape=tuple, to_ours=lambda w, shape, out=None: np.ascontiguousarray(w).reshape(shape),
+                 to_hf=lambda w, shape, out=None: np.ascontiguousarray(w), same_bytes=True)
 
 # torch Conv2d weight [out, channels, patch, patch] <-> our patch kernel [patch, patch, channels, out].
 CONV_HWIO = Transform(

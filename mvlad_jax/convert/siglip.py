@@ -88,14 +88,13 @@ def tower_table(hf_prefix: str, our_prefix: str = "", name: str = "siglip_tower"
                entries=tuple(Entry(ours, hf_prefix + hf, t) for ours, hf, t in TOWER_ROWS))
 
 
-def projector_table(hf_prefix: str = LLADA_V_PROJECTOR_PREFIX, our_prefix: str = "vision/projector") -> Table:
-  return Table(name="mlp2x_gelu_projector", detect=hf_prefix + "0.weight", prefix=our_prefix,
-               entries=tuple(Entry(ours, hf_prefix + hf, t) for ours, hf, t in PROJECTOR_ROWS))
-
-
 def llada_v_vision_tables() -> list[Table]:
-  """The vision part of a LLaDA-V folder, for an MVLAD model (its backbone is mapping.LLAMA_BACKBONE)."""
-  return [tower_table(LLADA_V_TOWER_PREFIX, "vision/tower", "llada_v_tower"), projector_table()]
+  """The vision part of a LLaDA-V folder, for an MVLAD model (its backbone is mapping.LLAMA_BACKBONE): the tower and
+  the mlp2x_gelu projector."""
+  hf = LLADA_V_PROJECTOR_PREFIX
+  projector = Table(name="mlp2x_gelu_projector", detect=hf + "0.weight", prefix="vision/projector",
+                    entries=tuple(Entry(ours, hf + key, t) for ours, key, t in PROJECTOR_ROWS))
+  return [tower_table(LLADA_V_TOWER_PREFIX, "vision/tower", "llada_v_tower"), projector]
 
 
 def detect_tower_prefix(keys: Iterable[str]) -> str | None:
