@@ -39,11 +39,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--out", required=True, help="output folder")
 
 
-def check_replaceable(out: Path) -> None:
-  if out.exists() and (not out.is_dir() or any(out.iterdir())) and not (out / "closed_loop.json").is_file():
-    raise ConfigError(f"refusing to replace {out}: it exists and is not an `mvlad drive` output (no closed_loop.json)")
-
-
 def write_outputs(out: Path, result: dict, gifs: int) -> list[str]:
   """Writes DIR (see the module docstring) atomically; returns the GIF paths relative to DIR."""
   from mvlad_jax.drive import report
@@ -76,7 +71,8 @@ def main(args: argparse.Namespace) -> int:
   if args.gifs < 0:
     raise ConfigError(f"--gifs must be >= 0, got {args.gifs}")
   out = Path(args.out)
-  check_replaceable(out)
+  if out.exists() and (not out.is_dir() or any(out.iterdir())) and not (out / "closed_loop.json").is_file():
+    raise ConfigError(f"refusing to replace {out}: it exists and is not an `mvlad drive` output (no closed_loop.json)")
   say = (lambda message: None) if args.no_progress else (lambda message: print(f"mvlad drive: {message}", flush=True))
   result = drive(config, args.checkpoint, args.vision_blind_checkpoint or None, settings, progress=say)
   write_outputs(out, result, args.gifs)

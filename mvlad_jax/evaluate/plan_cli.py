@@ -32,13 +32,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--out", required=True, help="folder for plan.json and the pictures")
 
 
-def find_row(store, token: str) -> int:
-  tokens = [store.text("sample_token", i) for i in range(len(store))]
-  if token not in tokens:
-    raise DataError(f"{store.path}: no keyframe with sample_token {token}")
-  return tokens.index(token)
-
-
 def sample_batch(config, source, transform, row: int, copies: int) -> tuple[dict, dict]:
   """The keyframe's drive sample as a batch of ``copies`` identical rows (to fill the mesh's data axis)."""
   from mvlad_jax.data.sequences import TASK_DRIVE
@@ -69,7 +62,10 @@ def main(args: argparse.Namespace) -> int:
   nuscenes_root = Path(source.store.info["nuscenes_root"])
   transform = SampleTransform(builder, nuscenes_root, tuple(config.vision.cameras), config.data.image_size,
                               config.data.use_images and config.vision.enabled, with_boxes=True)
-  row = find_row(source.store, args.sample_token)
+  tokens = [source.store.text("sample_token", i) for i in range(len(source.store))]
+  if args.sample_token not in tokens:
+    raise DataError(f"{source.store.path}: no keyframe with sample_token {args.sample_token}")
+  row = tokens.index(args.sample_token)
   mesh, model = load_on_mesh(args.checkpoint, config)
   copies = int(mesh.shape.get("data", 1))  # one sample, repeated over the data axis
   decoder = BatchDecoder(dataclasses.replace(config, decode=dataclasses.replace(config.decode, batch_size=copies)),
