@@ -259,7 +259,10 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
                   "prepared_dir": config.data.prepared_dir},
     }
     atomic_write_text(tmp / "report.md", report.markdown(metrics, figures, outputs["model"], answers))
-    relocate_run_configs(tmp, out)
+    # The runs' config.json files name the temp folder (embeddings, stage-1 init): point them at ``out``, where the
+    # folder will be, so `mvlad evaluate` / `mvlad train` can use a run's own config after the demo.
+    for path in sorted((tmp / "runs").glob("*/*/config.json")):
+      atomic_write_text(path, path.read_text().replace(str(tmp), str(out.absolute())))
     atomic_write_json(tmp / "metrics.json", metrics)  # last: its presence says the folder is complete
   say(f"wrote {out}/ in {timings['total']:.0f} s: " + report.summary_line(metrics))
   return metrics
@@ -287,13 +290,6 @@ def demo_closed_loop(final: dict[str, tuple[Any, Path]], out: Path, *, quick: bo
              for planner, entry in record["planners"].items()},
           "step_median_s": {planner: entry["step_median_s"] for planner, entry in result["timing"].items()},
           "report": f"{Path(out).name}/report.md"}
-
-
-def relocate_run_configs(tmp: Path, out: Path) -> None:
-  """The runs' config.json files name the temp folder (embeddings, stage-1 init); point them at ``out``, where the
-  folder will be, so `mvlad evaluate` / `mvlad train` can use a run's own config after the demo."""
-  for path in sorted((tmp / "runs").glob("*/*/config.json")):
-    atomic_write_text(path, path.read_text().replace(str(tmp), str(out.absolute())))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

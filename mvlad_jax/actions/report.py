@@ -35,14 +35,10 @@ def _summary(errors: np.ndarray) -> dict:
           "p95_m": float(np.percentile(errors, 95)), "max_m": float(errors.max())}
 
 
-def code_usage(codebook: Codebook, data: np.ndarray) -> np.ndarray:
-  """How many of the data's steps each code takes: int64 [N] (codes as encode_trajectory assigns them)."""
-  codes = encode_trajectory(codebook, data) if data.ndim == 3 else np.asarray(quantize(codebook.centroids, data))
-  return np.bincount(np.asarray(codes).reshape(-1), minlength=codebook.num_codes)
-
-
 def build_report(codebook: Codebook, data: np.ndarray) -> dict:
-  usage = code_usage(codebook, data)
+  # How many of the data's steps each code takes, int64 [N] (codes as encode_trajectory assigns them).
+  codes = encode_trajectory(codebook, data) if data.ndim == 3 else np.asarray(quantize(codebook.centroids, data))
+  usage = np.bincount(np.asarray(codes).reshape(-1), minlength=codebook.num_codes)
   share = usage / max(usage.sum(), 1)
   entropy = -float(np.sum(share[share > 0] * np.log(share[share > 0])))
   return {

@@ -32,23 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--out", required=True, help="folder for plan.json and the pictures")
 
 
-def sample_batch(config, source, transform, row: int, copies: int) -> tuple[dict, dict]:
-  """The keyframe's drive sample as a batch of ``copies`` identical rows (to fill the mesh's data axis)."""
-  from mvlad_jax.data.sequences import TASK_DRIVE
-
-  raw = source.store[row]
-  raw.update(task=TASK_DRIVE, qa_index=-1, sample_index=row)
-  if config.train.stage == 2 and not raw.get("has_nux"):  # the reasoning slot is decoded, its reference unknown
-    raw.update(has_nux=True, narration="", reasoning="")
-  sample = transform.map(raw)
-  batch = {key: np.stack([np.asarray(value)] * copies) for key, value in sample.items()}
-  return batch, raw
-
-
 def main(args: argparse.Namespace) -> int:
   from mvlad_jax.actions.codebook import decode_trajectory
   from mvlad_jax.config import load_config
   from mvlad_jax.data.pipeline import PreparedSource, SampleTransform, builder_from_config
+  from mvlad_jax.data.sequences import TASK_DRIVE
   from mvlad_jax.evaluate import plots
   from mvlad_jax.evaluate.decoding import BatchDecoder
   from mvlad_jax.evaluate.model_loading import config_path, load_on_mesh
@@ -70,7 +58,12 @@ def main(args: argparse.Namespace) -> int:
   copies = int(mesh.shape.get("data", 1))  # one sample, repeated over the data axis
   decoder = BatchDecoder(dataclasses.replace(config, decode=dataclasses.replace(config.decode, batch_size=copies)),
                          model, mesh)
-  batch, raw = sample_batch(config, source, transform, row, copies)
+  # The keyframe's drive sample as a batch of ``copies`` identical rows (to fill the mesh's data axis).
+  raw = source.store[row]
+  raw.update(task=TASK_DRIVE, qa_index=-1, sample_index=row)
+  if config.train.stage == 2 and not raw.get("has_nux"):  # the reasoning slot is decoded, its reference unknown
+    raw.update(has_nux=True, narration="", reasoning="")
+  batch = {key: np.stack([np.asarray(value)] * copies) for key, value in transform.map(raw).items()}
   key = jax.random.key(config.train.seed)
   decoder(batch, key, plan_only=True)  # compile both, then time
   decoder(batch, key, plan_only=False)

@@ -28,12 +28,6 @@ from mvlad_jax.train.state import TrainState, pure
 STEP_KEYS = ("token_ids", "attention_mask", "action_mask", "reasoning_mask")
 
 
-def step_keys(config: Config) -> tuple[str, ...]:
-  from mvlad_jax.models.ego_encoder import EGO_KEYS
-  return (STEP_KEYS + (("images",) if config.vision.enabled and config.data.use_images else ())
-          + (EGO_KEYS if config.data.ego_state == "embed" else ()))
-
-
 def action_soft_targets(config: Config):
   """The soft-target matrix of train.action_soft_tau over the codebook (None when 0: one-hot labels)."""
   tau = config.train.action_soft_tau
@@ -47,9 +41,13 @@ def action_soft_targets(config: Config):
 
 
 def batch_shardings(config: Config, mesh: Mesh) -> dict[str, NamedSharding]:
-  """Every batch entry sharded along its leading (logical "batch") axis."""
+  """Every batch entry the step reads sharded along its leading (logical "batch") axis."""
+  from mvlad_jax.models.ego_encoder import EGO_KEYS
+
+  keys = (STEP_KEYS + (("images",) if config.vision.enabled and config.data.use_images else ())
+          + (EGO_KEYS if config.data.ego_state == "embed" else ()))
   spec = logical_to_spec(("batch",), config.mesh.logical_axis_rules)
-  return {key: NamedSharding(mesh, spec) for key in step_keys(config)}
+  return {key: NamedSharding(mesh, spec) for key in keys}
 
 
 def make_grad_fn(config: Config, graphdef: nnx.GraphDef, trainable) -> Callable:

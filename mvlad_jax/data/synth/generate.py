@@ -82,12 +82,6 @@ def scene_events(scene: Scene) -> list[dict]:
   return events
 
 
-def _check_replaceable(root: Path, name: str) -> None:
-  is_world = (root / f"v1.0-{name}" / FACTS_FILE).is_file()
-  if root.exists() and (not root.is_dir() or any(root.iterdir())) and not is_world:
-    raise DataError(f"refusing to replace {root}: it exists and is not a synthetic world (no v1.0-{name}/{FACTS_FILE})")
-
-
 def synthesize(out_root: str | Path, num_scenes: int, seed: int, *, name: str = "synth", num_keyframes: int = 40,
                image_scale: float = 0.125, val_fraction: float = 0.2, jpeg_quality: int = 90,
                themes: tuple[str, ...] = (), progress: bool = False) -> Path:
@@ -102,8 +96,9 @@ def synthesize(out_root: str | Path, num_scenes: int, seed: int, *, name: str = 
     raise ConfigError(f"synth: image_scale must be in (0, 1] and val_fraction in [0, 1) "
                       f"(got {image_scale}, {val_fraction})")
   root = Path(out_root)
-  _check_replaceable(root, name)
   version = f"v1.0-{name}"
+  if root.exists() and (not root.is_dir() or any(root.iterdir())) and not (root / version / FACTS_FILE).is_file():
+    raise DataError(f"refusing to replace {root}: it exists and is not a synthetic world (no {version}/{FACTS_FILE})")
   cameras = rig(image_scale)
   scenes = [build_scene(np.random.default_rng([seed, i]), num_keyframes, themes[i % len(themes)] if themes else None)
             for i in tqdm(range(num_scenes), desc="synth: simulating", disable=not progress)]
