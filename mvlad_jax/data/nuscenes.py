@@ -238,21 +238,18 @@ def pose_state(poses: list, times: np.ndarray, i: int) -> tuple[tuple[float, flo
   def usable(j: int) -> bool:
     return 0 <= j < len(poses) and poses[j] is not None
 
-  if usable(i - 1):
-    speed = speed_between(i - 1, i)
-    dt = times[i] - times[i - 1]
-    yaw_rate = math.remainder(_yaw(poses[i][1]) - _yaw(poses[i - 1][1]), 2 * math.pi) / dt
-    # Each difference speed sits mid-interval, so two of them are (t[b] - t[a]) / 2 apart.
-    accel = (speed - speed_between(i - 2, i - 1)) / ((times[i] - times[i - 2]) / 2) if usable(i - 2) else (
-        (speed_between(i, i + 1) - speed) / ((times[i + 1] - times[i - 1]) / 2) if usable(i + 1) else math.nan)
-    return (speed, accel, yaw_rate), "ego_pose" if usable(i - 2) else "ego_pose_forward"
-  if usable(i + 1):
-    speed = speed_between(i, i + 1)
-    dt = times[i + 1] - times[i]
-    yaw_rate = math.remainder(_yaw(poses[i + 1][1]) - _yaw(poses[i][1]), 2 * math.pi) / dt
-    accel = (speed_between(i + 1, i + 2) - speed) / ((times[i + 2] - times[i]) / 2) if usable(i + 2) else math.nan
-    return (speed, accel, yaw_rate), "ego_pose_forward"
-  return (math.nan, math.nan, math.nan), "unavailable"
+  if not (usable(i - 1) or usable(i + 1)):
+    return (math.nan, math.nan, math.nan), "unavailable"
+  a, b = (i - 1, i) if usable(i - 1) else (i, i + 1)  # the interval the speed and yaw rate are taken over
+  speed = speed_between(a, b)
+  yaw_rate = math.remainder(_yaw(poses[b][1]) - _yaw(poses[a][1]), 2 * math.pi) / (times[b] - times[a])
+  # The acceleration from the interval before [a, b], else the one after. Each difference speed sits mid-interval,
+  # so two of them are (t[b] - t[a]) / 2 apart.
+  if usable(a - 1):
+    accel = (speed - speed_between(a - 1, a)) / ((times[b] - times[a - 1]) / 2)
+  else:
+    accel = (speed_between(b, b + 1) - speed) / ((times[b + 1] - times[a]) / 2) if usable(b + 1) else math.nan
+  return (speed, accel, yaw_rate), "ego_pose" if usable(a - 1) else "ego_pose_forward"
 
 
 def _known(value: float, digits: int) -> Optional[float]:
