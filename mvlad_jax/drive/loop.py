@@ -46,7 +46,6 @@ class Drive:
   yaw: np.ndarray  # [S + 1]
   speed: np.ndarray  # [S + 1]
   plans: list[np.ndarray]  # per keyframe, ego-frame waypoints [N, 2]
-  commands: list[int]
 
 
 @dataclasses.dataclass
@@ -139,7 +138,6 @@ def run_closed_loop(scenes: list, renderers: list, plan_fn: Callable[[Observatio
   state = EgoKinematics.make(start_xy, [s.ego.yaw[0] for s in scenes], [s.ego.speed[0] for s in scenes])
   path = [state]
   plans: list[list[np.ndarray]] = [[] for _ in range(b)]
-  commands: list[list[int]] = [[] for _ in range(b)]
   arcs = np.array([s.ego.route_s[0] for s in scenes])
   for k in range(keyframes):
     step = k * KEYFRAME_STEPS
@@ -162,24 +160,22 @@ def run_closed_loop(scenes: list, renderers: list, plan_fn: Callable[[Observatio
     tick = time.perf_counter()
     for i in range(b):
       plans[i].append(np.asarray(plan[i], np.float64))
-      commands[i].append(int(cmds[i]))
     moved = track(state, plan, KEYFRAME_STEPS * SIM_DT, tracker)
     timings["track"].append(time.perf_counter() - tick)
     path += moved
     state = moved[-1]
   return [Drive(xy=np.stack([s.xy[i] for s in path]), yaw=np.array([s.yaw[i] for s in path]),
-                speed=np.array([s.speed[i] for s in path]), plans=plans[i], commands=commands[i]) for i in range(b)]
+                speed=np.array([s.speed[i] for s in path]), plans=plans[i]) for i in range(b)]
 
 
 def expert_drive(scene, keyframes: int) -> Drive:
   """The log replayed for ``keyframes`` planning steps; its "plans" are the log's next 6 keyframes."""
   log = scene.ego
   end = keyframes * KEYFRAME_STEPS
-  plans, commands = [], []
+  plans = []
   for k in range(keyframes):
     step = k * KEYFRAME_STEPS
     future = log.xy[np.minimum(step + KEYFRAME_STEPS * np.arange(1, 7), len(log.xy) - 1)]
     plans.append(to_ego_frame(future, log.xy[step], log.yaw[step]))
-    commands.append(route_command(scene, step, log.xy[step], float(log.yaw[step]), float(log.route_s[step])))
   return Drive(xy=log.xy[:end + 1].copy(), yaw=log.yaw[:end + 1].copy(), speed=log.speed[:end + 1].copy(),
-               plans=plans, commands=commands)
+               plans=plans)
