@@ -54,16 +54,6 @@ _MUST_STATE_LLADA = {
 _MUST_STATE_LLAMA = {"rope_theta": (500000.0, 10000.0), "rms_norm_eps": (1e-5, 1e-6)}
 
 
-def check_stated(hf: dict[str, Any], layout: str, where: str) -> None:
-  """A config.json that leaves out a field whose default differs between LLaDA-8B and the official code is refused:
-  filling in LLaDA-8B's value would silently build another model than the official code builds from the same file."""
-  rope = hf.get("rope_parameters") or {}
-  for key, (ours, official) in (_MUST_STATE_LLADA if layout == "llada" else _MUST_STATE_LLAMA).items():
-    if hf.get(key) is None and not (key == "rope_theta" and rope.get("rope_theta") is not None):
-      raise CheckpointError(f"{where}: config.json has no {key!r}, whose default differs between LLaDA-8B ({ours!r}) "
-                            f"and the official modeling code ({official!r}); add it to config.json")
-
-
 def read_hf_config(hf_dir: Path) -> dict[str, Any]:
   path = Path(hf_dir) / "config.json"
   return read_json(path, "Hugging Face config.json", CheckpointError,
@@ -72,7 +62,13 @@ def read_hf_config(hf_dir: Path) -> dict[str, Any]:
 
 def llada_config_from_hf(hf: dict[str, Any], layout: str, where: str) -> tuple[LLaDAConfig, int]:
   """Returns (LLaDAConfig, extra_vocab_size); ``vocab_size`` is the text rows (embedding rows minus extra rows)."""
-  check_stated(hf, layout, where)
+  # A config.json that leaves out a field whose default differs between LLaDA-8B and the official code is refused:
+  # filling in LLaDA-8B's value would silently build another model than the official code builds from the same file.
+  rope = hf.get("rope_parameters") or {}  # transformers 5 moved rope_theta here
+  for key, (ours, official) in (_MUST_STATE_LLADA if layout == "llada" else _MUST_STATE_LLAMA).items():
+    if hf.get(key) is None and not (key == "rope_theta" and rope.get("rope_theta") is not None):
+      raise CheckpointError(f"{where}: config.json has no {key!r}, whose default differs between LLaDA-8B ({ours!r}) "
+                            f"and the official modeling code ({official!r}); add it to config.json")
   required = _REQUIRED_LLADA if layout == "llada" else _REQUIRED_LLAMA
   for key, want in required.items():
     if key in hf and hf[key] != want and not (want in (False, None) and not hf[key]):
@@ -86,7 +82,6 @@ def llada_config_from_hf(hf: dict[str, Any], layout: str, where: str) -> tuple[L
     if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
       raise CheckpointError(f"{where}: {key} must be a positive integer, got {value!r}")
     values[field] = value
-  rope = hf.get("rope_parameters") or {}  # transformers 5 moved rope_theta here
   if rope.get("rope_type", "default") != "default":
     raise CheckpointError(f"{where}: rope_parameters.rope_type={rope['rope_type']!r} is not supported (default)")
   for field, key, source in (("rope_theta", "rope_theta", {**rope, **hf}), ("rms_norm_eps", "rms_norm_eps", hf)):
