@@ -22,15 +22,6 @@ class BoxOptions:
   bev_range: float = 50.0  # metres, |x| and |y|
 
 
-def box_class_of(category_name: str) -> int:
-  """0 vehicle, 1 pedestrian, -1 for everything the collision metric ignores (cones, barriers, animals...)."""
-  if category_name.startswith("vehicle."):
-    return 0
-  if category_name.startswith("human.pedestrian."):
-    return 1
-  return -1
-
-
 def boxes_in_ego_frame(nusc, samples: list, translation: np.ndarray, rotation, options: BoxOptions
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
   """Boxes of each sample (None = beyond the scene) in the ego frame of (translation, rotation).
@@ -52,7 +43,8 @@ def boxes_in_ego_frame(nusc, samples: list, translation: np.ndarray, rotation, o
     rows = []
     for token in sample["anns"]:
       annotation = nusc.get("sample_annotation", token)
-      box_class = box_class_of(annotation["category_name"])
+      name = annotation["category_name"]  # 0 vehicle, 1 pedestrian, -1 ignored (cones, barriers, animals...)
+      box_class = 0 if name.startswith("vehicle.") else 1 if name.startswith("human.pedestrian.") else -1
       if box_class < 0:
         continue
       center = np.asarray(annotation["translation"], np.float64)

@@ -60,11 +60,6 @@ class EgoPath:
   lane_change_side: str | None = None  # left | right
 
 
-def smoothstep(u):
-  u = np.clip(u, 0.0, 1.0)
-  return u * u * (3.0 - 2.0 * u)
-
-
 def _idm_interaction(v: float, gap: float, v_obstacle: float, s0: float, p: DriverParams) -> float:
   """The IDM braking term -a (s*/s)^2 for an obstacle ``gap`` metres ahead moving at ``v_obstacle``."""
   s_star = s0 + max(0.0, v * p.headway + v * (v - v_obstacle) / (2.0 * np.sqrt(p.max_accel * p.comfort_decel)))
@@ -114,7 +109,8 @@ def drive(scene, p: DriverParams, steps: int, start_s: float, start_offset: floa
   def offset_at(s):
     if lane_change_s is None:
       return lane_from
-    return lane_from + (lane_to - lane_from) * smoothstep((s - lane_change_s) / lane_change_length)
+    u = np.clip((s - lane_change_s) / lane_change_length, 0.0, 1.0)
+    return lane_from + (lane_to - lane_from) * (u * u * (3.0 - 2.0 * u))  # smoothstep
 
   for i in range(steps + 1):
     s, v = route_s[i], speed[i]
