@@ -53,23 +53,6 @@ def horizon_means(per_step: np.ndarray, prefix: str) -> dict[str, Optional[float
   return dict(zip(horizon_keys(prefix), at + [float(np.mean(at))] + cumulative + [float(np.mean(cumulative))]))
 
 
-def l2_errors(predicted: np.ndarray, target: np.ndarray) -> np.ndarray:
-  """Per-step Euclidean distances: float [n, T, 2] x2 -> float64 [n, T]."""
-  predicted = np.asarray(predicted, np.float64)
-  target = np.asarray(target, np.float64)
-  if predicted.shape != target.shape or predicted.ndim != 3 or predicted.shape[-1] != 2:
-    raise ValueError(f"l2_errors wants two [n, T, 2] arrays of one shape, got {predicted.shape} and {target.shape}")
-  return np.sqrt(np.sum((predicted - target) ** 2, axis=-1))
-
-
-def l2_metrics(errors: np.ndarray) -> dict[str, Optional[float]]:
-  """The eight L2 figures from per-sample, per-step errors float [n, T] (T >= 6, 0.5 s steps)."""
-  errors = np.asarray(errors, np.float64)
-  if errors.ndim != 2 or errors.shape[1] < STEPS_PER_SECOND * max(HORIZONS_S):
-    raise ValueError(f"l2_metrics wants errors [n, >=6], got {errors.shape}")
-  return horizon_means(errors, "l2")
-
-
 def score(predictions: Mapping[str, Optional[np.ndarray]],
           ground_truth: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
   """Scores predicted trajectories against the ground truth.
@@ -100,7 +83,10 @@ def score(predictions: Mapping[str, Optional[np.ndarray]],
       "failure_rate": failures / len(counted) if counted else None,
       "num_ignored_predictions": sum(1 for token in predictions if token not in counted_set),
   }
-  result.update(l2_metrics(l2_errors(predicted, target)))
+  shape = predicted.shape
+  if shape != target.shape or len(shape) != 3 or shape[1] < STEPS_PER_SECOND * max(HORIZONS_S) or shape[2] != 2:
+    raise ValueError(f"score wants waypoints [T >= 6, 2] of one shape, got {shape} and {target.shape}")
+  result.update(horizon_means(np.sqrt(np.sum((predicted - target) ** 2, axis=-1)), "l2"))  # per-step L2 [n, T]
   return result
 
 
