@@ -20,13 +20,6 @@ import time
 from mvlad_jax.errors import DataError
 
 
-def _use_all_cpu_cores() -> None:
-  """One virtual CPU device per core for the data-parallel K-Means (no effect on accelerators; only before jax)."""
-  flags = os.environ.get("XLA_FLAGS", "")
-  if "jax" not in sys.modules and "xla_force_host_platform_device_count" not in flags:
-    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   from mvlad_jax.cli import add_config_argument, add_progress_argument
   from mvlad_jax.fileio import add_force_argument
@@ -67,7 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   embed.set_defaults(_run=_embed)
   for sub in (build, report, embed):
     add_force_argument(sub)
-  _use_all_cpu_cores()
+  # One virtual CPU device per core for the data-parallel K-Means (no effect on accelerators; only before jax).
+  flags = os.environ.get("XLA_FLAGS", "")
+  if "jax" not in sys.modules and "xla_force_host_platform_device_count" not in flags:
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
 
 
 def main(args: argparse.Namespace) -> int:
