@@ -133,8 +133,6 @@ def vision_config_from_hf(hf_config: dict, shapes: dict[str, tuple[int, ...]], h
   Shapes decide the sizes (they are what the weights are); HF's config gives heads, eps and image size; fields HF
   does not describe keep ``base``'s values. feature_layer is -1 (HF last_hidden_state); LLaDA-V callers set theirs.
   """
-  import dataclasses
-
   hf = dict(hf_config.get("vision_config") or hf_config)
   act = hf.get("hidden_act", "gelu_pytorch_tanh")
   if act not in ("gelu_pytorch_tanh", "gelu_new", "gelu_fast"):

@@ -128,8 +128,6 @@ def step_cost(config: Config, compile_step) -> dict[str, float]:
   include what the compiled program really does (remat recomputation, the optimiser update); ``compile_step(config)``
   returns the compiled step for the plan's devices.
   """
-  import jax
-
   backbone = config.model.num_layers
   vision = (config.vision.num_layers if config.vision.feature_layer == -1 else config.vision.feature_layer) \
       if config.vision.enabled else 1
