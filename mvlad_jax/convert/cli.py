@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 
+from mvlad_jax.convert import dispatch  # imports no jax: a "llada" conversion runs without it
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   from mvlad_jax.cli import add_progress_argument
@@ -51,16 +53,12 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-  from mvlad_jax.convert.dispatch import export_workdir
-
-  step = export_workdir(args.workdir, args.out, step=args.step, merge_lora=args.merge_lora)
+  step = dispatch.export_workdir(args.workdir, args.out, step=args.step, merge_lora=args.merge_lora)
   print(f"wrote {args.out}: step {step} of {args.workdir}")
   return 0
 
 
 def _hf_to_jax(args: argparse.Namespace) -> int:
-  from mvlad_jax.convert import dispatch
-
   kind = dispatch.detect(args.hf_dir) or "llada"
   config = dispatch.hf_to_jax(args.hf_dir, args.out, progress=not args.no_progress, kind=kind)
   print(f"wrote {args.out}: {dispatch.summary(kind, config)}")
@@ -68,8 +66,6 @@ def _hf_to_jax(args: argparse.Namespace) -> int:
 
 
 def _jax_to_hf(args: argparse.Namespace) -> int:
-  from mvlad_jax.convert import dispatch
-
   dispatch.jax_to_hf(args.checkpoint, args.out, max_shard_bytes=args.max_shard_mb * 1024 * 1024,
                      progress=not args.no_progress)
   print(f"wrote {args.out}")
