@@ -31,6 +31,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mvlad_jax.config import Config, apply_overrides, load_config
+from mvlad_jax.data.prepare import full_futures
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.fileio import (add_force_argument, atomic_directory, atomic_write_json, atomic_write_text, check_output,
                               mark_output)
@@ -96,21 +97,13 @@ def action_embeddings(config: Config, path: Path, steps: int, progress: bool = T
 
   action = dataclasses.replace(config.action, embed_steps=steps)
   codebook = load_codebook(action.codebook_path)
-  points = trajectory_steps(train_trajectories(config), codebook.mode).reshape(-1, 2)
+  points = trajectory_steps(full_futures(config.data.prepared_dir, config.data.train_split), codebook.mode)
+  points = points.reshape(-1, 2)
   result = train_action_embeddings(codebook, points, action, action.embed_dim or config.model.d_model,
                                    seed=config.train.seed, progress=progress)
   report = {k: v for k, v in result.report.items() if k != "history"}
   save_action_embeddings(path, result.embeddings, result.projection, {"steps": steps, "report": report})
   return report
-
-
-def train_trajectories(config: Config) -> np.ndarray:
-  """The train split's fully valid future trajectories, float32 [M, 6, 2]."""
-  from mvlad_jax.data.store import Store
-
-  store = Store(Path(config.data.prepared_dir) / f"{config.data.train_split}.store")
-  future, valid = store.column("future_waypoints"), store.column("future_valid")
-  return np.asarray(future[valid.min(axis=1) > 0], np.float32)
 
 
 def constant_velocity_predictions(config: Config, split: str) -> dict[str, np.ndarray]:
@@ -200,7 +193,8 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
   with atomic_directory(out) as tmp:
     say("codebook report and geometry-aware action embeddings")
     codebook = load_codebook(config.action.codebook_path)
-    codebook_report = write_report(codebook, train_trajectories(config), tmp / "figures" / "codebook")
+    trajectories = full_futures(config.data.prepared_dir, config.data.train_split)
+    codebook_report = write_report(codebook, trajectories, tmp / "figures" / "codebook")
     embedding_report = action_embeddings(config, tmp / "action_embeddings.npz", settings.embed_steps, progress)
     config = dataclasses.replace(config, action=dataclasses.replace(config.action,
                                                                     embedding_path=str(tmp / "action_embeddings.npz")))

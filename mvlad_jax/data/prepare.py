@@ -22,7 +22,7 @@ import numpy as np
 from mvlad_jax.data import nuscenes as nus
 from mvlad_jax.data import nux, qa
 from mvlad_jax.data.boxes import BoxOptions
-from mvlad_jax.data.store import write_store
+from mvlad_jax.data.store import Store, write_store
 from mvlad_jax.errors import DataError
 from mvlad_jax.fileio import atomic_write_json, atomic_write_text
 
@@ -114,6 +114,13 @@ def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | 
     atomic_write_text(out_dir / f"{split}.qa.jsonl", _jsonl(rows))
   atomic_write_json(out_dir / f"{split}.summary.json", summary)
   return summary
+
+
+def full_futures(prepared_dir: str | Path, split: str) -> np.ndarray:
+  """The split's future trajectories with every step valid, float32 [M, T, 2] (what codebooks are fitted on)."""
+  store = Store(Path(prepared_dir) / f"{split}.store")
+  future, valid = store.column("future_waypoints"), store.column("future_valid")
+  return np.asarray(future[valid.min(axis=1) > 0], np.float32)
 
 
 def format_summary(summary: dict) -> str:

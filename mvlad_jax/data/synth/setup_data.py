@@ -15,8 +15,6 @@ import fcntl
 from pathlib import Path
 from typing import Iterator
 
-import numpy as np
-
 from mvlad_jax.compile_cache import default_cache_root
 from mvlad_jax.config import Config
 from mvlad_jax.data.synth.generate import GENERATOR_VERSION, synthesize
@@ -59,12 +57,9 @@ def build_codebook(config: Config, prepared_dir: Path, path: Path) -> None:
   """K-Means codebook (action.num_codes, action.mode) of the train split's fully valid future waypoints (and their
   mirror images with action.codebook_mirror)."""
   from mvlad_jax.actions.codebook import Codebook, fit_codebook, save_codebook, trajectory_steps
-  from mvlad_jax.data.store import Store
+  from mvlad_jax.data.prepare import full_futures
 
-  store = Store(prepared_dir / "train.store")
-  future, valid = store.column("future_waypoints"), store.column("future_valid")
-  trajectories = np.asarray(future[valid.min(axis=1) > 0], np.float32)  # [M, T, 2]
-  points = trajectory_steps(trajectories, config.action.mode).reshape(-1, 2)
+  points = trajectory_steps(full_futures(prepared_dir, "train"), config.action.mode).reshape(-1, 2)
   result = fit_codebook(points, config.action.num_codes, mirror=config.action.codebook_mirror,
                         seed=config.data.synth_seed)
   save_codebook(Codebook(result.centroids, config.action.mode,
