@@ -48,18 +48,6 @@ def _cell(value: Any) -> str:
   return "n/a" if value is None else f"{value:.3f}"
 
 
-def metrics_table(metrics: Mapping[str, Any]) -> str:
-  """A Markdown table of the L2 figures (metres) of the model and both baselines."""
-  head = "| planner | " + " | ".join(TABLE_KEYS) + " | samples |"
-  rule = "|" + "---|" * (len(TABLE_KEYS) + 2)
-  rows = [head, rule]
-  for name, label in TABLE_ROWS:
-    entry = metrics.get(name, {})
-    rows.append(f"| {label} | " + " | ".join(_cell(entry.get(k)) for k in TABLE_KEYS)
-                + f" | {entry.get('num_scored', 'n/a')} |")
-  return "\n".join(rows)
-
-
 def summary_line(metrics: Mapping[str, Any]) -> str:
   gains = metrics.get("improvement_at_3s", {})
   parts = [f"L2@3s model {_cell(metrics['model'].get('l2_at_3s'))} m"]
@@ -141,11 +129,16 @@ def markdown(metrics: Mapping[str, Any], samples: Sequence[Mapping[str, Any]], m
   gains = metrics.get("improvement_at_3s", {})
   seconds = metrics.get("seconds", {})
   world = metrics.get("world", {})
+  table = ["| planner | " + " | ".join(TABLE_KEYS) + " | samples |", "|" + "---|" * (len(TABLE_KEYS) + 2)]
+  for name, label in TABLE_ROWS:  # the L2 figures (metres) of the model and both baselines
+    entry = metrics.get(name, {})
+    table.append(f"| {label} | " + " | ".join(_cell(entry.get(k)) for k in TABLE_KEYS)
+                 + f" | {entry.get('num_scored', 'n/a')} |")
   lines = ["# MVLAD-AD demo", "",
            f"A tiny MVLAD (random-init backbone and vision tower) trained on the CPU through stage 1 and stage 2 on a "
            f"synthetic {world.get('scenes', '?')}-scene nuScenes-format world (seed {world.get('seed', '?')}), "
            f"evaluated on its held-out val scenes. Everything took {seconds.get('total', 0):.0f} s.", "",
-           "## Planning (L2, metres, val keyframes with a full 3 s future)", "", metrics_table(metrics), ""]
+           "## Planning (L2, metres, val keyframes with a full 3 s future)", "", "\n".join(table), ""]
   for baseline in BASELINES:
     gain = gains.get(baseline)
     lines.append(f"- L2 at 3 s vs {baseline}: " + ("n/a" if gain is None else f"{100 * gain:+.1f}% "
