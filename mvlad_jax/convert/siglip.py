@@ -103,15 +103,6 @@ def detect_tower_prefix(keys: Iterable[str]) -> str | None:
   return next((p for p in TOWER_PREFIXES if p + PATCH_KEY in keys), None)
 
 
-def count_layers(keys: Iterable[str], hf_prefix: str) -> int:
-  """Encoder layers present: consecutive ``encoder.layers.N`` from 0 (LLaDA-V keeps 26 of SigLIP's 27)."""
-  keys = set(keys)
-  n = 0
-  while f"{hf_prefix}encoder.layers.{n}.layer_norm1.weight" in keys:
-    n += 1
-  return n
-
-
 def tower_keys(hf_prefix: str, num_layers: int) -> set[str]:
   table = tower_table(hf_prefix)
   return {key for _, _, key in table.hf_keys(num_layers)}
@@ -152,10 +143,13 @@ def vision_config_from_hf(hf_config: dict, shapes: dict[str, tuple[int, ...]], h
   heads = int(hf.get("num_attention_heads") or base.num_heads)
   if hidden % heads:
     raise CheckpointError(f"{where}: hidden size {hidden} is not divisible by num_attention_heads {heads}")
+  layers = 0  # consecutive encoder.layers.N from 0 (LLaDA-V keeps 26 of SigLIP's 27)
+  while f"{hf_prefix}encoder.layers.{layers}.layer_norm1.weight" in shapes:
+    layers += 1
   return dataclasses.replace(
       base, image_size=image_size, patch_size=int(patch), num_channels=int(channels), hidden_size=int(hidden),
       intermediate_size=int(shapes[hf_prefix + "encoder.layers.0.mlp.fc1.weight"][0]),
-      num_layers=count_layers(shapes, hf_prefix), num_heads=heads,
+      num_layers=layers, num_heads=heads,
       layer_norm_eps=float(hf.get("layer_norm_eps", base.layer_norm_eps)), feature_layer=-1)
 
 
@@ -169,17 +163,6 @@ def hf_vision_config(config: VisionConfig, dtype: str, use_head: bool) -> dict:
       "hidden_act": "gelu_pytorch_tanh", "layer_norm_eps": config.layer_norm_eps, "attention_dropout": 0.0,
       "vision_use_head": use_head,
   }
-
-
-def _uniform_dtype(tensors: dict[str, TensorInfo], keys, where: str) -> str:
-  dtypes = {tensors[k].dtype for k in keys}
-  unknown = sorted(d for d in dtypes if d not in engine.SAFETENSORS_DTYPES)
-  if unknown:
-    raise CheckpointError(f"{where}: tensor dtype {unknown[0]} is not supported "
-                          f"({', '.join(engine.SAFETENSORS_DTYPES)})")
-  if len(dtypes) != 1:
-    raise CheckpointError(f"{where}: vision tensors mix dtypes {sorted(dtypes)}")
-  return engine.SAFETENSORS_DTYPES[dtypes.pop()]
 
 
 def plan(hf_dir: Path) -> engine.ImportPlan:
@@ -200,7 +183,14 @@ def plan(hf_dir: Path) -> engine.ImportPlan:
   passthrough = tower_passthrough_keys(tensors, prefix, vision.num_layers)
   outside = {k for k in tensors if prefix and not k.startswith(prefix)}  # a SiglipModel's text tower: left out
   engine.check_keys(tensors, used, str(hf_dir), known=set(passthrough) | outside)
-  dtype = _uniform_dtype(tensors, used, str(hf_dir))
+  dtypes = {tensors[k].dtype for k in used}
+  unknown = sorted(d for d in dtypes if d not in engine.SAFETENSORS_DTYPES)
+  if unknown:
+    raise CheckpointError(f"{hf_dir}: tensor dtype {unknown[0]} is not supported "
+                          f"({', '.join(engine.SAFETENSORS_DTYPES)})")
+  if len(dtypes) != 1:
+    raise CheckpointError(f"{hf_dir}: vision tensors mix dtypes {sorted(dtypes)}")
+  dtype = engine.SAFETENSORS_DTYPES[dtypes.pop()]
   vision = dataclasses.replace(vision, param_dtype=dtype, compute_dtype="float32" if dtype == "float32" else "bfloat16",
                                remat="none")
   config = Config(name=f"siglip-{hf_dir.name}", vision=vision, lora=LoRAConfig(enabled=False))
