@@ -158,15 +158,6 @@ def _yaw(quaternion) -> float:
   return float(quaternion.yaw_pitch_roll[0])
 
 
-def _scene_keyframes(nusc, scene: dict) -> list[dict]:
-  samples, token = [], scene["first_sample_token"]
-  while token:
-    sample = nusc.get("sample", token)
-    samples.append(sample)
-    token = sample["next"]
-  return samples
-
-
 def _keyframe_pose(nusc, sample: dict):
   """(translation float64 [3], pyquaternion.Quaternion) of the LIDAR_TOP ego pose, or None if missing / not finite."""
   from pyquaternion import Quaternion
@@ -201,13 +192,6 @@ def command_of(future: np.ndarray, valid: np.ndarray) -> int:
   if lateral >= COMMAND_THRESHOLD_M:
     return 0
   return 2
-
-
-def _can_bus_poses(root: Path) -> Optional[object]:
-  if not (root / "can_bus").is_dir():
-    return None
-  from nuscenes.can_bus.can_bus_api import NuScenesCanBus
-  return NuScenesCanBus(dataroot=str(root))
 
 
 def _can_state(can_bus, scene_name: str, timestamp: int, cache: dict) -> Optional[tuple[float, float, float]]:
@@ -264,13 +248,19 @@ def extract(nusc, scene_names: list[str], options: ExtractOptions = ExtractOptio
 
   root = Path(nusc.dataroot)
   scenes_by_name = {scene["name"]: scene for scene in nusc.scene}
-  can_bus, can_cache = _can_bus_poses(root), {}
+  can_bus, can_cache = None, {}
+  if (root / "can_bus").is_dir():
+    from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+    can_bus = NuScenesCanBus(dataroot=str(root))
   records, skips, notes = [], collections.Counter(), collections.Counter()
   columns = collections.defaultdict(list)
   horizon_p, horizon_f = options.past_steps, options.future_steps
   for scene_name in tqdm(scene_names, desc="scenes", disable=not progress):
     scene = scenes_by_name[scene_name]
-    keyframes = _scene_keyframes(nusc, scene)
+    keyframes, token = [], scene["first_sample_token"]
+    while token:  # the scene's chain of keyframe samples
+      keyframes.append(nusc.get("sample", token))
+      token = keyframes[-1]["next"]
     poses = [_keyframe_pose(nusc, s) for s in keyframes]
     times = np.asarray([s["timestamp"] for s in keyframes], np.float64) * 1e-6
     if len(keyframes) < horizon_f + 1:
