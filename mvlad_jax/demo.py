@@ -298,7 +298,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   add_force_argument(parser)
 
 
-def settings_from_args(args: argparse.Namespace) -> DemoSettings:
+def main(args: argparse.Namespace) -> int:
+  check_output(args.out, "demo", inputs=(args.config,), force=args.force)
+  config = load_config(args.config)
+  if args.quick:  # before the overrides, which may set it
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, synth_scenes=QUICK_SCENES))
+  config = apply_overrides(config, args.config_overrides)
   settings = QUICK if args.quick else DemoSettings()
   for name in ("stage1_steps", "stage2_steps"):
     value = getattr(args, name)
@@ -306,15 +311,6 @@ def settings_from_args(args: argparse.Namespace) -> DemoSettings:
       if value < 1:
         raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
       settings = dataclasses.replace(settings, **{name: value})
-  return settings
-
-
-def main(args: argparse.Namespace) -> int:
-  check_output(args.out, "demo", inputs=(args.config,), force=args.force)
-  config = load_config(args.config)
-  if args.quick:  # before the overrides, which may set it
-    config = dataclasses.replace(config, data=dataclasses.replace(config.data, synth_scenes=QUICK_SCENES))
-  config = apply_overrides(config, args.config_overrides)
-  run_demo(args.out, config, settings_from_args(args), progress=not args.no_progress)
+  run_demo(args.out, config, settings, progress=not args.no_progress)
   mark_output(args.out, "demo")
   return 0

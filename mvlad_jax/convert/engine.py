@@ -214,8 +214,11 @@ def import_folder(job: ImportPlan, out: str | Path, where: str, progress: bool =
       for path, make in job.generated.items():
         writer.write(path, make(tuple(job.ours[path].shape),
                                 safetensors_io.numpy_dtype(dtype_name(job.ours[path].dtype))))
-    if job.passthrough:
-      copy_tensors(tmp / PASSTHROUGH_FILE, job.tensors, job.passthrough)
+    if job.passthrough:  # byte for byte, renamed, file to file, into one safetensors file
+      specs = [(new, job.tensors[key].shape, job.tensors[key].dtype) for key, new in job.passthrough.items()]
+      with Writer([(tmp / PASSTHROUGH_FILE, specs)]) as writer:
+        for key, new in job.passthrough.items():
+          writer.copy(new, job.tensors[key])
   return job.config
 
 
@@ -240,14 +243,6 @@ def import_job(step: Step, info: TensorInfo, ours: dict[str, Any], writer: check
     outputs.append(output(step.extra, step.extra_shape, slice(rows, None)))
   return Job(read=lambda buffer: read_tensor(info, buffer(info.shape, bits(info.dtype), phase(info.begin))),
              outputs=outputs)
-
-
-def copy_tensors(path: Path, tensors: dict[str, TensorInfo], renames: dict[str, str]) -> None:
-  """Copies tensors byte for byte (renamed ``renames[key]``), file to file, into one safetensors file at ``path``."""
-  specs = [(renames[k], tensors[k].shape, tensors[k].dtype) for k in renames]
-  with Writer([(path, specs)]) as writer:
-    for key, new in renames.items():
-      writer.copy(new, tensors[key])
 
 
 # ---------------------------------------------------------------------------------------------------- ours -> HF
