@@ -33,20 +33,6 @@ FILES_RECORD = "mvlad_files.json"
 DAMAGED_DIR = "damaged_checkpoints"
 
 
-def encode_iterator_state(state: Any) -> dict:
-  """A grain iterator's get_state() (a dict, or JSON bytes for DataLoader iterators) as a JSON object."""
-  if isinstance(state, (bytes, bytearray)):
-    return {"kind": "bytes", "value": base64.b64encode(bytes(state)).decode("ascii")}
-  json.dumps(state)  # fails loudly on a state that is not JSON-serialisable
-  return {"kind": "json", "value": state}
-
-
-def decode_iterator_state(record: dict) -> Any:
-  if record.get("kind") == "bytes":
-    return base64.b64decode(record["value"])
-  return record.get("value")
-
-
 class RunCheckpoints:
   """The checkpoints of one workdir."""
 
@@ -140,9 +126,15 @@ class RunCheckpoints:
     self.wait()  # orbax would wait for the previous save here anyway
     self._unsealed = step
     try:
+      # The data iterator's get_state() (a dict, or JSON bytes for DataLoader iterators) as a JSON object.
+      if isinstance(iterator_state, (bytes, bytearray)):
+        data = {"kind": "bytes", "value": base64.b64encode(bytes(iterator_state)).decode("ascii")}
+      else:
+        json.dumps(iterator_state)  # fails loudly on a state that is not JSON-serialisable
+        data = {"kind": "json", "value": iterator_state}
       self.manager.save(step, args=ocp.args.Composite(
           state=ocp.args.StandardSave(state),
-          data=ocp.args.JsonSave(encode_iterator_state(iterator_state)),
+          data=ocp.args.JsonSave(data),
           config=ocp.args.JsonSave(to_dict(config))))
     except Exception as e:
       self._unsealed = None
@@ -170,7 +162,9 @@ class RunCheckpoints:
       raise CheckpointError(f"{self.directory / str(step)}: cannot restore ({type(e).__name__}: "
                             f"{str(e).splitlines()[0] if str(e) else ''})") from e
     config = from_dict(Config, restored["config"], str(self.directory / str(step) / "config"))
-    return restored["state"], decode_iterator_state(restored["data"]), config
+    data = restored["data"]
+    iterator_state = base64.b64decode(data["value"]) if data.get("kind") == "bytes" else data.get("value")
+    return restored["state"], iterator_state, config
 
   def close(self) -> None:
     try:
