@@ -57,8 +57,8 @@ class EvalOutputs:
   samples_timed: int = 0
 
 
-def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict], store, builder, codebook,
-                 *, measure_latency: bool = True) -> EvalOutputs:
+def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict], store, builder, *,
+                 measure_latency: bool = True) -> EvalOutputs:
   """Runs the decoder over every batch and gathers its outputs (see the module docstring)."""
   from mvlad_jax.actions.codebook import read_trajectory
 
@@ -78,7 +78,7 @@ def decode_split(config: Config, decoder: BatchDecoder, batches: Iterable[dict],
     real = ~np.asarray(batch["is_padding"], bool)
     outputs.skipped_bad_images += int(np.asarray(batch.get("skipped_bad_image", False), bool).sum())
     outputs.samples_timed += int(real.sum())
-    waypoints = read_trajectory(codebook, decoded["action_codes"], decoded.get("action_probs"),
+    waypoints = read_trajectory(builder.encode_actions.codebook, decoded["action_codes"], decoded.get("action_probs"),
                                 config.decode.action_readout)  # float32 [b, 6, 2]
     for row in np.flatnonzero(real):
       task, keyframe = int(batch["task"][row]), int(batch["sample_index"][row])
@@ -143,8 +143,7 @@ def evaluate_split(config: Config, model, mesh, split: str, *, measure_latency: 
   store = Store(prepared / f"{split}.store")
   dataset = make_dataset(config, split, builder, train=False, with_boxes=True, skip_bad_images=skip_bad_images)
   decoder = BatchDecoder(config, model, mesh)
-  outputs = decode_split(config, decoder, dataset, store, builder, builder.encode_actions.codebook,
-                         measure_latency=measure_latency)
+  outputs = decode_split(config, decoder, dataset, store, builder, measure_latency=measure_latency)
   qa_questions = None
   if outputs.qa_answers:  # the questions the pipeline produced (their keyframe qualified)
     qa_store = Store(prepared / f"{split}.qa.store")
