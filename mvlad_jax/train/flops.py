@@ -24,18 +24,9 @@ PEAK_FLOPS = {
 }
 
 
-def backbone_weights(config: Config) -> int:
-  """Matmul weights of the backbone's blocks (embedding lookups excluded, the head counted separately)."""
-  m = config.model
-  kv = m.num_kv_heads * m.head_dim
-  per_layer = m.d_model * m.d_model * 2 + m.d_model * kv * 2 + 3 * m.d_model * m.mlp_hidden_size
-  return m.num_layers * per_layer
-
-
-def vision_weights(config: Config) -> int:
-  v = config.vision
-  layers = v.num_layers if v.feature_layer == -1 else v.feature_layer
-  return layers * (4 * v.hidden_size ** 2 + 2 * v.hidden_size * v.intermediate_size)
+def vision_layers(vision) -> int:
+  """The vision tower layers that run: all of them (feature_layer -1), else the first feature_layer."""
+  return vision.num_layers if vision.feature_layer == -1 else vision.feature_layer
 
 
 def step_flops(config: Config, token_region_length: int) -> float:
@@ -43,17 +34,19 @@ def step_flops(config: Config, token_region_length: int) -> float:
   from mvlad_jax.models.mvlad import num_vision_tokens
   m, batch = config.model, config.train.global_batch_size
   sequence = num_vision_tokens(config) + token_region_length
-  backbone_trains = "backbone" in config.train.trainable
-  per_weight = 6.0 if backbone_trains else 4.0
-  flops = batch * sequence * per_weight * backbone_weights(config)
+  # The matmul weights of the backbone's blocks (embedding lookups excluded, the head counted below).
+  kv = m.num_kv_heads * m.head_dim
+  weights = m.num_layers * (m.d_model * m.d_model * 2 + m.d_model * kv * 2 + 3 * m.d_model * m.mlp_hidden_size)
+  per_weight = 6.0 if "backbone" in config.train.trainable else 4.0
+  flops = batch * sequence * per_weight * weights
   flops += batch * sequence * 3 * 4.0 * m.num_layers * sequence * m.d_model  # attention fwd + bwd
   targets = SequenceLayout.from_config(config).num_targets  # actions + the reasoning slot (stage 2 only)
   flops += batch * targets * 6.0 * m.d_model * (m.vocab_size + m.extra_vocab_size)  # heads at targets only
   if config.vision.enabled:
     v = config.vision
     images = batch * len(v.cameras)
-    vision_trains = "vision" in config.train.trainable
-    flops += images * grid_size(v) ** 2 * (6.0 if vision_trains else 2.0) * vision_weights(config)
+    weights = vision_layers(v) * (4 * v.hidden_size ** 2 + 2 * v.hidden_size * v.intermediate_size)
+    flops += images * grid_size(v) ** 2 * (6.0 if "vision" in config.train.trainable else 2.0) * weights
     flops += images * (sequence - token_region_length) // len(v.cameras) * 6.0 * (
         v.hidden_size * v.projector_hidden_size + v.projector_hidden_size * m.d_model)
   return float(flops)
@@ -129,8 +122,7 @@ def step_cost(config: Config, compile_step) -> dict[str, float]:
   returns the compiled step for the plan's devices.
   """
   backbone = config.model.num_layers
-  vision = (config.vision.num_layers if config.vision.feature_layer == -1 else config.vision.feature_layer) \
-      if config.vision.enabled else 1
+  vision = vision_layers(config.vision) if config.vision.enabled else 1
   scan = jax.lax.scan
 
   def unrolled_scan(*args, **kwargs):
