@@ -41,18 +41,6 @@ FORMAT_VERSION = 2  # 1: orbax parts (before the streaming converter); not read 
 KINDS = ("llada", "mvlad", "siglip")
 
 
-def build_model(config: Config, kind: str, rngs: nnx.Rngs) -> nnx.Module:
-  """A fresh model of checkpoint ``kind`` (one of KINDS, see the module docstring)."""
-  if kind == "llada":
-    from mvlad_jax.models.llada import LLaDA
-    return LLaDA(config.model, config.lora, rngs=rngs)
-  if kind == "siglip":
-    from mvlad_jax.models.vision import SiglipVisionTower
-    return SiglipVisionTower(config.vision, rngs=rngs)
-  from mvlad_jax.models.mvlad import MVLAD
-  return MVLAD(config, rngs=rngs)
-
-
 class StateWriter(Writer):
   """Writes ``state/`` at ``directory`` (must not exist) for arrays ``specs`` [(path, shape, dtype)], in any order.
 
@@ -181,10 +169,18 @@ def read_meta(path: Path) -> tuple[Config, str]:
 
 
 def abstract_model(config: Config, kind: str = "llada") -> nnx.Module:
-  """The model for ``config`` with ShapeDtypeStruct leaves (no memory allocated)."""
+  """The model of checkpoint ``kind`` (one of KINDS, see the module docstring) for ``config``, with ShapeDtypeStruct
+  leaves (no memory allocated)."""
   from flax import nnx
 
-  return nnx.eval_shape(lambda: build_model(config, kind, nnx.Rngs(0)))
+  from mvlad_jax.models.llada import LLaDA
+  from mvlad_jax.models.mvlad import MVLAD
+  from mvlad_jax.models.vision import SiglipVisionTower
+
+  build = {"llada": lambda: LLaDA(config.model, config.lora, rngs=nnx.Rngs(0)),
+           "siglip": lambda: SiglipVisionTower(config.vision, rngs=nnx.Rngs(0))}.get(
+               kind, lambda: MVLAD(config, rngs=nnx.Rngs(0)))  # "mvlad"
+  return nnx.eval_shape(build)
 
 
 def load_checkpoint(path: str | Path, *, mesh: jax.sharding.Mesh | None = None,
