@@ -30,7 +30,7 @@ from flax import nnx
 from mvlad_jax.config import LLaDAConfig, LoRAConfig
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.attention import attention
-from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, dtype_of
+from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES
 from mvlad_jax.models.lora import Projection
 from mvlad_jax.sharding import sharding_context
 
@@ -85,8 +85,8 @@ class Block(nnx.Module):
   """One pre-norm LLaDA block (attention + SwiGLU MLP)."""
 
   def __init__(self, config: LLaDAConfig, lora: LoRAConfig, *, rngs: nnx.Rngs):
-    param_dtype = dtype_of(config.param_dtype, "model.param_dtype")
-    compute_dtype = dtype_of(config.compute_dtype, "model.compute_dtype")
+    param_dtype = jnp.dtype(config.param_dtype)
+    compute_dtype = jnp.dtype(config.compute_dtype)
     self.config = config
     d, h, kv, hd, m = (config.d_model, config.num_heads, config.num_kv_heads, config.head_dim,
                        config.mlp_hidden_size)
@@ -95,7 +95,7 @@ class Block(nnx.Module):
       rank = lora.rank if lora.enabled and name in lora.targets else 0
       return Projection(in_shape, out_shape, in_names, out_names, param_dtype=param_dtype,
                         compute_dtype=compute_dtype, lora_rank=rank, lora_alpha=lora.alpha,
-                        lora_dtype=dtype_of(lora.dtype, "lora.dtype"), rngs=rngs)
+                        lora_dtype=jnp.dtype(lora.dtype), rngs=rngs)
 
     self.attn_norm = RMSNorm(d, config.rms_norm_eps, param_dtype=param_dtype, out_dtype=compute_dtype)
     self.q_proj = proj("q_proj", (d,), (h, hd), ("embed",), ("heads", "kv"))
@@ -135,8 +135,8 @@ class LLaDA(nnx.Module):
       raise ConfigError(f"model: d_model {config.d_model}, num_heads {config.num_heads}, num_kv_heads "
                         f"{config.num_kv_heads} must divide evenly with an even head_dim")
     self.config = config
-    param_dtype = dtype_of(config.param_dtype, "model.param_dtype")
-    self.compute_dtype = dtype_of(config.compute_dtype, "model.compute_dtype")
+    param_dtype = jnp.dtype(config.param_dtype)
+    self.compute_dtype = jnp.dtype(config.compute_dtype)
     with sharding_context():
       embed_init = nnx.with_partitioning(nnx.initializers.normal(0.02), ("vocab", "embed"))
       head_init = nnx.with_partitioning(nnx.initializers.normal(0.02), ("embed", "vocab"))

@@ -34,7 +34,7 @@ from flax import nnx
 from mvlad_jax.config import VisionConfig
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.models.attention import attention
-from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, dtype_of
+from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES
 from mvlad_jax.sharding import constrain_batch, sharding_context
 
 
@@ -117,7 +117,7 @@ class EncoderLayers(nnx.Module):
 
   def __init__(self, config: VisionConfig, *, rngs: nnx.Rngs):
     d, f, stack = config.hidden_size, config.intermediate_size, (config.num_layers,)
-    dtype = dtype_of(config.param_dtype, "vision.param_dtype")
+    dtype = jnp.dtype(config.param_dtype)
     self.norm1 = LayerNorm(d, stack=stack, dtype=dtype)
     self.query = Dense(d, d, ("vision_embed", "vision_heads"), stack=stack, dtype=dtype, rngs=rngs)
     self.key = Dense(d, d, ("vision_embed", "vision_heads"), stack=stack, dtype=dtype, rngs=rngs)
@@ -129,7 +129,7 @@ class EncoderLayers(nnx.Module):
     self.num_layers = config.num_layers
     self.num_heads = config.num_heads
     self.eps = config.layer_norm_eps
-    self.compute_dtype = dtype_of(config.compute_dtype, "vision.compute_dtype")
+    self.compute_dtype = jnp.dtype(config.compute_dtype)
     self.remat = config.remat
 
   def block(self, x: jax.Array) -> jax.Array:
@@ -168,7 +168,7 @@ class SiglipVisionTower(nnx.Module):
     validate_vision_config(config)
     self.config = config
     p, c, d = config.patch_size, config.num_channels, config.hidden_size
-    dtype = dtype_of(config.param_dtype, "vision.param_dtype")
+    dtype = jnp.dtype(config.param_dtype)
     # kernel [patch, patch, channels, hidden] = torch conv weight [hidden, channels, patch, patch] transposed.
     self.patch_kernel = _param(rngs, _normal(1.0 / math.sqrt(p * p * c)), (p, p, c, d),
                                (None, None, None, "vision_embed"), dtype)
@@ -188,7 +188,7 @@ class SiglipVisionTower(nnx.Module):
   def __call__(self, pixels: jax.Array) -> jax.Array:
     self.check_pixels(pixels)
     cfg = self.config
-    compute_dtype = dtype_of(cfg.compute_dtype, "vision.compute_dtype")
+    compute_dtype = jnp.dtype(cfg.compute_dtype)
     b, p, g = pixels.shape[0], cfg.patch_size, grid_size(cfg)
     patches = pixels[:, :g * p, :g * p, :].reshape(b, g, p, g, p, cfg.num_channels)  # [b, gy, py, gx, px, c]
     x = jnp.einsum("bypxqc,pqcd->byxd", patches.astype(compute_dtype), self.patch_kernel[...].astype(compute_dtype),
@@ -225,11 +225,11 @@ class Projector(nnx.Module):
   """mlp2x_gelu: Linear(hidden -> projector_hidden), exact GELU, Linear(-> d_model); LLaDA-V's mm_projector.{0,2}."""
 
   def __init__(self, config: VisionConfig, d_model: int, *, rngs: nnx.Rngs):
-    dtype = dtype_of(config.param_dtype, "vision.param_dtype")
+    dtype = jnp.dtype(config.param_dtype)
     h = config.projector_hidden_size
     self.fc1 = Dense(config.hidden_size, h, ("vision_embed", "vision_mlp"), dtype=dtype, rngs=rngs)
     self.fc2 = Dense(h, d_model, ("vision_mlp", "embed"), dtype=dtype, rngs=rngs)
-    self.compute_dtype = dtype_of(config.compute_dtype, "vision.compute_dtype")
+    self.compute_dtype = jnp.dtype(config.compute_dtype)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     """x [..., hidden] -> float32 [..., d_model]."""
@@ -251,7 +251,7 @@ class MultiCameraEncoder(nnx.Module):
     self.tower = SiglipVisionTower(config, rngs=rngs)
     self.projector = Projector(config, d_model, rngs=rngs)
     self.camera_embed = _param(rngs, _normal(0.02), (len(config.cameras), d_model), ("cameras", "embed"),
-                               dtype_of(config.param_dtype, "vision.param_dtype"))
+                               jnp.dtype(config.param_dtype))
 
   @property
   def num_tokens(self) -> int:
