@@ -169,13 +169,6 @@ def run_closed_loop(scenes: list, renderers: list, plan_fn: Callable[[Observatio
 
 
 def expert_drive(scene, keyframes: int) -> Drive:
-  """The log replayed for ``keyframes`` planning steps; its "plans" are the log's next 6 keyframes."""
-  log = scene.ego
-  end = keyframes * KEYFRAME_STEPS
-  plans = []
-  for k in range(keyframes):
-    step = k * KEYFRAME_STEPS
-    future = log.xy[np.minimum(step + KEYFRAME_STEPS * np.arange(1, 7), len(log.xy) - 1)]
-    plans.append(to_ego_frame(future, log.xy[step], log.yaw[step]))
-  return Drive(xy=log.xy[:end + 1].copy(), yaw=log.yaw[:end + 1].copy(), speed=log.speed[:end + 1].copy(),
-               plans=plans)
+  """The log replayed for ``keyframes`` planning steps, to be scored; it plans nothing (``plans`` is empty)."""
+  log, end = scene.ego, keyframes * KEYFRAME_STEPS
+  return Drive(xy=log.xy[:end + 1].copy(), yaw=log.yaw[:end + 1].copy(), speed=log.speed[:end + 1].copy(), plans=[])
