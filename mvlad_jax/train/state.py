@@ -175,13 +175,6 @@ def with_weights(state: TrainState, source: dict[str, Any], where: str) -> tuple
   """``state`` with every parameter (trainable or frozen) whose "/"-path is in ``source`` replaced, cast and placed in
   its sharding (a shape mismatch is an error naming ``where``); and how many were replaced. The optimiser state is
   ``state``'s: AdamW's fresh moments do not depend on the weights."""
-  params, n_params = _overlay(state.params, source, where)
-  frozen, n_frozen = _overlay(state.frozen, source, where)
-  return state.replace(params=params, frozen=frozen), n_params + n_frozen
-
-
-def _overlay(tree: Any, source: dict[str, jax.Array], where: str) -> tuple[Any, int]:
-  """``tree`` with every leaf whose path is in ``source`` replaced (cast + placed in the leaf's sharding)."""
   count = 0
 
   def one(name, leaf):
@@ -195,7 +188,8 @@ def _overlay(tree: Any, source: dict[str, jax.Array], where: str) -> tuple[Any, 
     count += 1
     return jax.device_put(value.astype(leaf.dtype), leaf.sharding)
 
-  return map_named(one, tree), count
+  params, frozen = map_named(one, state.params), map_named(one, state.frozen)
+  return state.replace(params=params, frozen=frozen), count
 
 
 def init_from(source: str, fresh: TrainState, abstract: TrainState, tx: optax.GradientTransformation, mesh
