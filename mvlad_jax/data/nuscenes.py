@@ -168,10 +168,8 @@ def _keyframe_pose(nusc, sample: dict):
   pose = nusc.get("ego_pose", nusc.get("sample_data", lidar_token)["ego_pose_token"])
   translation = np.asarray(pose["translation"], np.float64)
   rotation = np.asarray(pose["rotation"], np.float64)
-  if translation.shape != (3,) or rotation.shape != (4,) or not (np.all(np.isfinite(translation))
-                                                                 and np.all(np.isfinite(rotation))):
-    return None
-  if np.linalg.norm(rotation) < 1e-6:
+  # A rotation of another shape or off the unit norm never gets here: open_nuscenes' check_tables refuses it.
+  if translation.shape != (3,) or not (np.all(np.isfinite(translation)) and np.all(np.isfinite(rotation))):
     return None
   return translation, Quaternion(rotation).normalised
 
