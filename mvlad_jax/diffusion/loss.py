@@ -105,7 +105,7 @@ def loss_from_hidden(
 
   joint = sample_weight(action_mask | reasoning_mask)
 
-  def modality(mask, count, logits_fn, label_offset, soft=None):
+  def modality(mask, count, logits_fn, label_offset, soft):
     indices, valid = target_indices(mask, count)  # int32 / bool [b, n]
     logits = logits_fn(_gather(hidden, indices)).astype(jnp.float32)  # float32 [b, n, V]
     labels = _gather(token_ids, indices) - label_offset  # int32 [b, n]
@@ -120,20 +120,15 @@ def loss_from_hidden(
     correct = jnp.sum(counted & (jnp.argmax(logits, axis=-1) == labels))
     return loss, correct, jnp.sum(counted)
 
-  action_loss, action_correct, action_masked = modality(
-      action_mask, layout.num_actions, action_logits_fn, text_vocab_size, action_soft_targets)
-  metrics = {
-      "action_loss": action_loss,
-      "action_correct": action_correct.astype(jnp.float32),
-      "action_masked": action_masked.astype(jnp.float32),
-  }
-  loss = action_loss
+  modalities = [("action", action_mask, layout.num_actions, action_logits_fn, text_vocab_size, action_soft_targets)]
   if layout.reasoning_tokens > 0:
-    reasoning_loss, reasoning_correct, reasoning_masked = modality(
-        reasoning_mask, layout.reasoning_tokens, text_logits_fn, 0)
-    loss = loss + reasoning_loss
-    metrics.update(reasoning_loss=reasoning_loss, reasoning_correct=reasoning_correct.astype(jnp.float32),
-                   reasoning_masked=reasoning_masked.astype(jnp.float32))
+    modalities.append(("reasoning", reasoning_mask, layout.reasoning_tokens, text_logits_fn, 0, None))
+  metrics, loss = {}, None
+  for name, *args in modalities:
+    part, correct, count = modality(*args)
+    metrics.update({f"{name}_loss": part, f"{name}_correct": correct.astype(jnp.float32),
+                    f"{name}_masked": count.astype(jnp.float32)})
+    loss = part if loss is None else loss + part
   metrics["loss"] = loss
   return loss, metrics
 
