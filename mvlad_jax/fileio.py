@@ -179,16 +179,13 @@ def add_force_argument(parser) -> None:
                       help="replace an earlier output of this same command at --out (never anything else)")
 
 
-def _written_by(out: Path) -> str | None:
-  """The command that wrote ``out`` (a folder or file), or None when no command of ours marked it."""
+def _marks(path: Path) -> dict:
+  """The output record at ``path`` (a marker or a registry): {} when it is missing, unreadable or not an object."""
   try:
-    if out.is_dir():
-      record = json.loads((out / OUTPUT_MARKER).read_text())
-      return record.get("command") if isinstance(record, dict) else None
-    record = json.loads((out.parent / FILE_MARKERS).read_text())
-    return record.get(out.name) if isinstance(record, dict) else None
+    record = json.loads(path.read_text())
   except (OSError, json.JSONDecodeError, UnicodeDecodeError):
-    return None
+    return {}
+  return record if isinstance(record, dict) else {}
 
 
 def check_output(out: str | Path, command: str, *, inputs: tuple = (), force: bool = False, kind: str = "dir",
@@ -222,7 +219,9 @@ def check_output(out: str | Path, command: str, *, inputs: tuple = (), force: bo
       return out
   elif out.is_dir():
     raise ConfigError(f"refusing to replace {out}: it is a folder, and `mvlad {command}` writes a file there")
-  previous = _written_by(out)
+  # The command that wrote ``out`` (None: no command of ours marked it).
+  marker, key = (out / OUTPUT_MARKER, "command") if out.is_dir() else (out.parent / FILE_MARKERS, out.name)
+  previous = _marks(marker).get(key)
   if previous != command:
     was = f" (it was written by `mvlad {previous}`)" if previous else ""
     raise ConfigError(f"refusing to replace {out}: it is not an earlier output of `mvlad {command}`{was}; "
@@ -241,10 +240,6 @@ def mark_output(out: str | Path, command: str) -> None:
     atomic_write_json(out / OUTPUT_MARKER, {"command": command})
     return
   registry = out.parent / FILE_MARKERS
-  try:
-    record = json.loads(registry.read_text())
-  except (OSError, json.JSONDecodeError, UnicodeDecodeError):
-    record = {}
-  record = record if isinstance(record, dict) else {}
+  record = _marks(registry)
   record[out.name] = command
   atomic_write_json(registry, record)
