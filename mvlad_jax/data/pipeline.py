@@ -143,20 +143,17 @@ class SampleTransform:
     self.image_cache_bytes, self._images, self._cached_bytes = image_cache_bytes, {}, 0
 
   def _image(self, relative: str) -> np.ndarray:
+    """The image at a camera path from the store, refused (DataError) when the path would leave the nuScenes root."""
     image = self._images.get(relative)
     if image is None:
-      image = load_image(self._inside_root(relative), self.image_size)
+      if Path(relative).is_absolute() or ".." in Path(relative).parts:
+        raise DataError(f"image path {relative!r} in the prepared store leaves the nuScenes root {self.nuscenes_root}")
+      image = load_image(self.nuscenes_root / relative, self.image_size)
       if self._cached_bytes + image.nbytes <= self.image_cache_bytes:
         image.setflags(write=False)
         self._images[relative] = image
         self._cached_bytes += image.nbytes
     return image
-
-  def _inside_root(self, relative: str) -> Path:
-    """A camera path from the store, refused (DataError) when it would leave the nuScenes root."""
-    if Path(relative).is_absolute() or ".." in Path(relative).parts:
-      raise DataError(f"image path {relative!r} in the prepared store leaves the nuScenes root {self.nuscenes_root}")
-    return self.nuscenes_root / relative
 
   def map(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
     if raw["task"] == TASK_QA:
