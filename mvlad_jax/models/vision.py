@@ -25,7 +25,7 @@ float32; both modules return float32. Every parameter carries logical axis names
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -177,17 +177,12 @@ class SiglipVisionTower(nnx.Module):
     self.encoder = EncoderLayers(config, rngs=rngs)
     self.post_norm = LayerNorm(d, dtype=dtype)
 
-  def check_pixels(self, pixels: Any) -> None:
-    """Raises DataError unless pixels are [b, image_size, image_size, num_channels]."""
+  def __call__(self, pixels: jax.Array) -> jax.Array:
     cfg = self.config
     want = (cfg.image_size, cfg.image_size, cfg.num_channels)
-    if len(pixels.shape) != 4 or tuple(pixels.shape[1:]) != want:
+    if len(pixels.shape) != 4 or tuple(pixels.shape[1:]) != want:  # a DataError, not a shape error deep inside
       raise DataError(f"vision tower expects pixels [batch, {want[0]}, {want[1]}, {want[2]}] (NHWC), "
                       f"got shape {tuple(pixels.shape)}")
-
-  def __call__(self, pixels: jax.Array) -> jax.Array:
-    self.check_pixels(pixels)
-    cfg = self.config
     compute_dtype = jnp.dtype(cfg.compute_dtype)
     b, p, g = pixels.shape[0], cfg.patch_size, grid_size(cfg)
     patches = pixels[:, :g * p, :g * p, :].reshape(b, g, p, g, p, cfg.num_channels)  # [b, gy, py, gx, px, c]
