@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import errno
 import fcntl
 import json
 import os
+import re
 import socket
 import time
 from pathlib import Path
@@ -144,9 +146,13 @@ class RunCheckpoints:
     cause = error
     while cause.__cause__ is not None or cause.__context__ is not None:  # the OSError under orbax's wrappers
       cause = cause.__cause__ or cause.__context__
-    full = disk_full_error(cause, self.directory / str(step))
-    if full is not None:
-      return full
+    # Orbax/tensorstore report a full disk (or RLIMIT_FSIZE) as ValueError text: the OSError it is.
+    text = str(cause)
+    code = re.search(r"os_error_code='?(\d+)", text)
+    number = int(code.group(1)) if code else (errno.ENOSPC if "No space left" in text else
+                                              errno.EFBIG if "File too large" in text else None)
+    if number in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+      return OSError(number, os.strerror(number), str(self.directory / str(step)))
     first = (str(cause).splitlines() or [""])[0][:200]
     return CheckpointError(f"{self.directory}: saving checkpoint {step} failed ({type(cause).__name__}: {first}); "
                            "the earlier checkpoints are intact")
@@ -222,16 +228,3 @@ class WorkdirLock:
 
   def __exit__(self, *exc) -> None:
     self.release()
-
-
-def disk_full_error(error: BaseException, where: Path) -> OSError | None:
-  """Orbax/tensorstore report a full disk (or RLIMIT_FSIZE) as ValueError text: the OSError it is (None if not)."""
-  import errno
-  import re
-
-  text = str(error)
-  code = re.search(r"os_error_code='?(\d+)", text)
-  number = int(code.group(1)) if code else (errno.ENOSPC if "No space left" in text else
-                                            errno.EFBIG if "File too large" in text else None)
-  full = number in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
-  return OSError(number, os.strerror(number), str(where)) if full else None
