@@ -7,6 +7,7 @@ of accumulation steps), so every device keeps its own rows and the accumulated g
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, Mapping
 
 import jax
@@ -57,13 +58,8 @@ def make_grad_fn(config: Config, graphdef: nnx.GraphDef, trainable) -> Callable:
   the params: nnx's scanned layers require all of a module's variables to live at one trace level.
   """
 
-  soft = action_soft_targets(config)
-  layout = SequenceLayout.from_config(config)
-
-  def model_loss(model, batch, masked, p_mask):
-    return diffusion_loss(model, batch, masked, p_mask, layout, balance=config.train.loss_balance,
-                          action_soft_targets=soft)
-
+  model_loss = functools.partial(diffusion_loss, layout=SequenceLayout.from_config(config),
+                                 balance=config.train.loss_balance, action_soft_targets=action_soft_targets(config))
   model_grad = nnx.value_and_grad(model_loss, argnums=nnx.DiffState(0, trainable), has_aux=True)
 
   def grad_fn(params, frozen, batch, masked, p_mask):
