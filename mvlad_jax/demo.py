@@ -202,18 +202,16 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
 
     final: dict[str, tuple[Config, Path]] = {}
     for variant in VARIANTS:
-      stage1 = variant_config(config, variant, 1, settings.stage1_steps)
-      workdir1 = tmp / "runs" / variant / "stage1"
-      say(f"{variant}: stage 1, {settings.stage1_steps} steps")
-      _train_run(stage1, workdir1, progress)
-      tick = lap(f"{variant}_stage1", tick)
-      stage2 = variant_config(config, variant, 2, settings.stage2_steps, init=str(workdir1),
-                              learning_rate=config.train.learning_rate * settings.stage2_lr_scale)
-      workdir2 = tmp / "runs" / variant / "stage2"
-      say(f"{variant}: stage 2, {settings.stage2_steps} steps, initialised from stage 1")
-      _train_run(stage2, workdir2, progress)
-      tick = lap(f"{variant}_stage2", tick)
-      final[variant] = (stage2, workdir2)
+      init = ""  # stage 2 starts from stage 1's run, at stage2_lr_scale of the learning rate
+      for stage, steps in ((1, settings.stage1_steps), (2, settings.stage2_steps)):
+        run_config = variant_config(config, variant, stage, steps, init=init, learning_rate=None if stage == 1
+                                    else config.train.learning_rate * settings.stage2_lr_scale)
+        workdir = tmp / "runs" / variant / f"stage{stage}"
+        say(f"{variant}: stage {stage}, {steps} steps" + (", initialised from stage 1" if init else ""))
+        _train_run(run_config, workdir, progress)
+        tick = lap(f"{variant}_stage{stage}", tick)
+        init = str(workdir)
+      final[variant] = (run_config, workdir)
 
     evaluations, outputs = {}, {}
     for variant, (variant_cfg, workdir) in final.items():
