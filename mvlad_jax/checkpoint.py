@@ -41,18 +41,6 @@ FORMAT_VERSION = 2  # 1: orbax parts (before the streaming converter); not read 
 KINDS = ("llada", "mvlad", "siglip")
 
 
-def build_model(config: Config, kind: str, rngs: nnx.Rngs) -> nnx.Module:
-  """A fresh model of checkpoint ``kind`` (one of KINDS, see the module docstring)."""
-  if kind == "llada":
-    from mvlad_jax.models.llada import LLaDA
-    return LLaDA(config.model, config.lora, rngs=rngs)
-  if kind == "siglip":
-    from mvlad_jax.models.vision import SiglipVisionTower
-    return SiglipVisionTower(config.vision, rngs=rngs)
-  from mvlad_jax.models.mvlad import MVLAD
-  return MVLAD(config, rngs=rngs)
-
-
 class StateWriter(Writer):
   """Writes ``state/`` at ``directory`` (must not exist) for arrays ``specs`` [(path, shape, dtype)], in any order.
 
@@ -111,14 +99,6 @@ def open_state(directory: Path) -> dict[str, TensorInfo]:
   return stored
 
 
-def stored_shapes(stored: dict[str, TensorInfo]) -> dict[str, TensorInfo]:
-  """``stored`` (shape and dtype of every array, for ``check_tree_matches``) once no dtype is unknown."""
-  for path, info in stored.items():
-    if info.dtype not in NUMPY_NAMES:
-      raise CheckpointError(f"{info.file}: parameter {path!r} has unsupported dtype {info.dtype}")
-  return stored
-
-
 def _read_into_sharding(info: TensorInfo, target: jax.ShapeDtypeStruct) -> jax.Array:
   """One stored array as a jax.Array in ``target.sharding``; each device reads only its slice when sharded."""
   import jax
@@ -140,7 +120,7 @@ def restore_state(directory: Path, target: dict[str, Any]) -> dict[str, Any]:
   directory = Path(directory).absolute()
   wanted = {"/".join(map(str, keys)): (keys, leaf) for keys, leaf in _leaves(target)}
   stored = open_state(directory)
-  check_tree_matches(stored_shapes(stored), {path: leaf for path, (_, leaf) in wanted.items()}, str(directory))
+  check_tree_matches(stored, {path: leaf for path, (_, leaf) in wanted.items()}, str(directory))
   return nest([(keys, _read_into_sharding(stored[path], leaf)) for path, (keys, leaf) in wanted.items()])
 
 
@@ -189,10 +169,18 @@ def read_meta(path: Path) -> tuple[Config, str]:
 
 
 def abstract_model(config: Config, kind: str = "llada") -> nnx.Module:
-  """The model for ``config`` with ShapeDtypeStruct leaves (no memory allocated)."""
+  """The model of checkpoint ``kind`` (one of KINDS, see the module docstring) for ``config``, with ShapeDtypeStruct
+  leaves (no memory allocated)."""
   from flax import nnx
 
-  return nnx.eval_shape(lambda: build_model(config, kind, nnx.Rngs(0)))
+  from mvlad_jax.models.llada import LLaDA
+  from mvlad_jax.models.mvlad import MVLAD
+  from mvlad_jax.models.vision import SiglipVisionTower
+
+  build = {"llada": lambda: LLaDA(config.model, config.lora, rngs=nnx.Rngs(0)),
+           "siglip": lambda: SiglipVisionTower(config.vision, rngs=nnx.Rngs(0))}.get(
+               kind, lambda: MVLAD(config, rngs=nnx.Rngs(0)))  # "mvlad"
+  return nnx.eval_shape(build)
 
 
 def load_checkpoint(path: str | Path, *, mesh: jax.sharding.Mesh | None = None,
@@ -237,8 +225,12 @@ def _leaves(tree: Any, keys: tuple = ()) -> list[tuple[tuple, Any]]:
   return [(keys, tree)]
 
 
-def check_tree_matches(stored: dict[str, Any], wanted: dict[str, Any], where: str) -> None:
-  """Same keys, shapes and dtypes, or a CheckpointError naming the first difference."""
+def check_tree_matches(stored: dict[str, TensorInfo], wanted: dict[str, Any], where: str) -> None:
+  """Stored arrays of known dtypes with the same keys, shapes and dtypes, or a CheckpointError naming the first
+  difference."""
+  for path, info in stored.items():
+    if info.dtype not in NUMPY_NAMES:
+      raise CheckpointError(f"{info.file}: parameter {path!r} has unsupported dtype {info.dtype}")
   missing = sorted(set(wanted) - set(stored))
   if missing:
     raise CheckpointError(f"{where}: missing parameter {missing[0]!r} ({len(missing)} missing)")
@@ -247,10 +239,7 @@ def check_tree_matches(stored: dict[str, Any], wanted: dict[str, Any], where: st
     raise CheckpointError(f"{where}: unexpected parameter {unexpected[0]!r} ({len(unexpected)} unexpected)")
   for key in sorted(wanted):
     have, want = stored[key], wanted[key]
-    have_shape = tuple(getattr(have, "shape", ()))
-    if have_shape != tuple(want.shape):
-      raise CheckpointError(f"{where}: parameter {key!r} has shape {have_shape}, expected {tuple(want.shape)}")
-    have_dtype = getattr(have, "dtype", None)
-    if have_dtype is not None and dtype_name(have_dtype) != dtype_name(want.dtype):
-      raise CheckpointError(f"{where}: parameter {key!r} has dtype {NUMPY_NAMES[dtype_name(have_dtype)]}, "
-                            f"expected {want.dtype}")
+    if tuple(have.shape) != tuple(want.shape):
+      raise CheckpointError(f"{where}: parameter {key!r} has shape {tuple(have.shape)}, expected {tuple(want.shape)}")
+    if have.dtype != dtype_name(want.dtype):
+      raise CheckpointError(f"{where}: parameter {key!r} has dtype {NUMPY_NAMES[have.dtype]}, expected {want.dtype}")

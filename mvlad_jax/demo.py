@@ -31,6 +31,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mvlad_jax.config import Config, apply_overrides, load_config
+from mvlad_jax.data.prepare import full_futures
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.fileio import (add_force_argument, atomic_directory, atomic_write_json, atomic_write_text, check_output,
                               mark_output)
@@ -96,21 +97,13 @@ def action_embeddings(config: Config, path: Path, steps: int, progress: bool = T
 
   action = dataclasses.replace(config.action, embed_steps=steps)
   codebook = load_codebook(action.codebook_path)
-  points = trajectory_steps(train_trajectories(config), codebook.mode).reshape(-1, 2)
+  points = trajectory_steps(full_futures(config.data.prepared_dir, config.data.train_split), codebook.mode)
+  points = points.reshape(-1, 2)
   result = train_action_embeddings(codebook, points, action, action.embed_dim or config.model.d_model,
                                    seed=config.train.seed, progress=progress)
   report = {k: v for k, v in result.report.items() if k != "history"}
   save_action_embeddings(path, result.embeddings, result.projection, {"steps": steps, "report": report})
   return report
-
-
-def train_trajectories(config: Config) -> np.ndarray:
-  """The train split's fully valid future trajectories, float32 [M, 6, 2]."""
-  from mvlad_jax.data.store import Store
-
-  store = Store(Path(config.data.prepared_dir) / f"{config.data.train_split}.store")
-  future, valid = store.column("future_waypoints"), store.column("future_valid")
-  return np.asarray(future[valid.min(axis=1) > 0], np.float32)
 
 
 def constant_velocity_predictions(config: Config, split: str) -> dict[str, np.ndarray]:
@@ -200,7 +193,8 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
   with atomic_directory(out) as tmp:
     say("codebook report and geometry-aware action embeddings")
     codebook = load_codebook(config.action.codebook_path)
-    codebook_report = write_report(codebook, train_trajectories(config), tmp / "figures" / "codebook")
+    trajectories = full_futures(config.data.prepared_dir, config.data.train_split)
+    codebook_report = write_report(codebook, trajectories, tmp / "figures" / "codebook")
     embedding_report = action_embeddings(config, tmp / "action_embeddings.npz", settings.embed_steps, progress)
     config = dataclasses.replace(config, action=dataclasses.replace(config.action,
                                                                     embedding_path=str(tmp / "action_embeddings.npz")))
@@ -208,18 +202,16 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
 
     final: dict[str, tuple[Config, Path]] = {}
     for variant in VARIANTS:
-      stage1 = variant_config(config, variant, 1, settings.stage1_steps)
-      workdir1 = tmp / "runs" / variant / "stage1"
-      say(f"{variant}: stage 1, {settings.stage1_steps} steps")
-      _train_run(stage1, workdir1, progress)
-      tick = lap(f"{variant}_stage1", tick)
-      stage2 = variant_config(config, variant, 2, settings.stage2_steps, init=str(workdir1),
-                              learning_rate=config.train.learning_rate * settings.stage2_lr_scale)
-      workdir2 = tmp / "runs" / variant / "stage2"
-      say(f"{variant}: stage 2, {settings.stage2_steps} steps, initialised from stage 1")
-      _train_run(stage2, workdir2, progress)
-      tick = lap(f"{variant}_stage2", tick)
-      final[variant] = (stage2, workdir2)
+      init = ""  # stage 2 starts from stage 1's run, at stage2_lr_scale of the learning rate
+      for stage, steps in ((1, settings.stage1_steps), (2, settings.stage2_steps)):
+        run_config = variant_config(config, variant, stage, steps, init=init, learning_rate=None if stage == 1
+                                    else config.train.learning_rate * settings.stage2_lr_scale)
+        workdir = tmp / "runs" / variant / f"stage{stage}"
+        say(f"{variant}: stage {stage}, {steps} steps" + (", initialised from stage 1" if init else ""))
+        _train_run(run_config, workdir, progress)
+        tick = lap(f"{variant}_stage{stage}", tick)
+        init = str(workdir)
+      final[variant] = (run_config, workdir)
 
     evaluations, outputs = {}, {}
     for variant, (variant_cfg, workdir) in final.items():
@@ -228,14 +220,11 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
       tick = lap(f"{variant}_evaluate", tick)
     ground_truth = outputs["model"].ground_truth
     cv = constant_velocity_predictions(config, config.data.eval_split)
-    entries = {variant: score({t: np.asarray(w) for t, w in outputs[variant].trajectories.items()}, ground_truth)
-               for variant in VARIANTS}
-    entries["constant_velocity"] = score({t: cv[t] for t in ground_truth}, ground_truth)
-    atomic_write_json(tmp / "predictions" / "ground_truth.json", ground_truth)
-    for name, predictions in (("model", outputs["model"].trajectories),
-                              ("vision_blind", outputs["vision_blind"].trajectories),
-                              ("constant_velocity", {t: cv[t].tolist() for t in ground_truth})):
-      atomic_write_json(tmp / "predictions" / f"{name}.json", predictions)
+    predictions = {**{variant: outputs[variant].trajectories for variant in VARIANTS},
+                   "constant_velocity": {t: cv[t].tolist() for t in ground_truth}}
+    entries = {name: score({t: np.asarray(w) for t, w in p.items()}, ground_truth) for name, p in predictions.items()}
+    for name, p in {**predictions, "ground_truth": ground_truth}.items():
+      atomic_write_json(tmp / "predictions" / f"{name}.json", p)
     answers = answer_questions(final["model"][0], final["model"][1], settings.questions)
     tick = lap("questions", tick)
 
@@ -262,7 +251,10 @@ def run_demo(out: str | Path, config: Config, settings: DemoSettings, *, progres
                   "prepared_dir": config.data.prepared_dir},
     }
     atomic_write_text(tmp / "report.md", report.markdown(metrics, figures, outputs["model"], answers))
-    relocate_run_configs(tmp, out)
+    # The runs' config.json files name the temp folder (embeddings, stage-1 init): point them at ``out``, where the
+    # folder will be, so `mvlad evaluate` / `mvlad train` can use a run's own config after the demo.
+    for path in sorted((tmp / "runs").glob("*/*/config.json")):
+      atomic_write_text(path, path.read_text().replace(str(tmp), str(out.absolute())))
     atomic_write_json(tmp / "metrics.json", metrics)  # last: its presence says the folder is complete
   say(f"wrote {out}/ in {timings['total']:.0f} s: " + report.summary_line(metrics))
   return metrics
@@ -292,13 +284,6 @@ def demo_closed_loop(final: dict[str, tuple[Any, Path]], out: Path, *, quick: bo
           "report": f"{Path(out).name}/report.md"}
 
 
-def relocate_run_configs(tmp: Path, out: Path) -> None:
-  """The runs' config.json files name the temp folder (embeddings, stage-1 init); point them at ``out``, where the
-  folder will be, so `mvlad evaluate` / `mvlad train` can use a run's own config after the demo."""
-  for path in sorted((tmp / "runs").glob("*/*/config.json")):
-    atomic_write_text(path, path.read_text().replace(str(tmp), str(out.absolute())))
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   from mvlad_jax.cli import add_config_argument, add_progress_argument
 
@@ -311,7 +296,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   add_force_argument(parser)
 
 
-def settings_from_args(args: argparse.Namespace) -> DemoSettings:
+def main(args: argparse.Namespace) -> int:
+  check_output(args.out, "demo", inputs=(args.config,), force=args.force)
+  config = load_config(args.config)
+  if args.quick:  # before the overrides, which may set it
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, synth_scenes=QUICK_SCENES))
+  config = apply_overrides(config, args.config_overrides)
   settings = QUICK if args.quick else DemoSettings()
   for name in ("stage1_steps", "stage2_steps"):
     value = getattr(args, name)
@@ -319,15 +309,6 @@ def settings_from_args(args: argparse.Namespace) -> DemoSettings:
       if value < 1:
         raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
       settings = dataclasses.replace(settings, **{name: value})
-  return settings
-
-
-def main(args: argparse.Namespace) -> int:
-  check_output(args.out, "demo", inputs=(args.config,), force=args.force)
-  config = load_config(args.config)
-  if args.quick:  # before the overrides, which may set it
-    config = dataclasses.replace(config, data=dataclasses.replace(config.data, synth_scenes=QUICK_SCENES))
-  config = apply_overrides(config, args.config_overrides)
-  run_demo(args.out, config, settings_from_args(args), progress=not args.no_progress)
+  run_demo(args.out, config, settings, progress=not args.no_progress)
   mark_output(args.out, "demo")
   return 0

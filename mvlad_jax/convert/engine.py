@@ -214,8 +214,11 @@ def import_folder(job: ImportPlan, out: str | Path, where: str, progress: bool =
       for path, make in job.generated.items():
         writer.write(path, make(tuple(job.ours[path].shape),
                                 safetensors_io.numpy_dtype(dtype_name(job.ours[path].dtype))))
-    if job.passthrough:
-      copy_tensors(tmp / PASSTHROUGH_FILE, job.tensors, job.passthrough)
+    if job.passthrough:  # byte for byte, renamed, file to file, into one safetensors file
+      specs = [(new, job.tensors[key].shape, job.tensors[key].dtype) for key, new in job.passthrough.items()]
+      with Writer([(tmp / PASSTHROUGH_FILE, specs)]) as writer:
+        for key, new in job.passthrough.items():
+          writer.copy(new, job.tensors[key])
   return job.config
 
 
@@ -242,14 +245,6 @@ def import_job(step: Step, info: TensorInfo, ours: dict[str, Any], writer: check
              outputs=outputs)
 
 
-def copy_tensors(path: Path, tensors: dict[str, TensorInfo], renames: dict[str, str]) -> None:
-  """Copies tensors byte for byte (renamed ``renames[key]``), file to file, into one safetensors file at ``path``."""
-  specs = [(renames[k], tensors[k].shape, tensors[k].dtype) for k in renames]
-  with Writer([(path, specs)]) as writer:
-    for key, new in renames.items():
-      writer.copy(new, tensors[key])
-
-
 # ---------------------------------------------------------------------------------------------------- ours -> HF
 class Source:
   """Our checkpoint's arrays, read one (layer) at a time without loading the model; LoRA factors stored beside a
@@ -260,7 +255,7 @@ class Source:
     self.config = config
     self.stored = checkpoint.open_state(self.dir / checkpoint.STATE_DIR)
     self.params = abstract_params(config, kind)
-    checkpoint.check_tree_matches(checkpoint.stored_shapes(self.stored), self.params, str(self.dir))
+    checkpoint.check_tree_matches(self.stored, self.params, str(self.dir))
     carried = self.dir / PASSTHROUGH_FILE
     self.kept = read_header(carried) if carried.is_file() else {}  # HF tensors carried through, by HF key
 

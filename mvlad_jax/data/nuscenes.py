@@ -158,15 +158,6 @@ def _yaw(quaternion) -> float:
   return float(quaternion.yaw_pitch_roll[0])
 
 
-def _scene_keyframes(nusc, scene: dict) -> list[dict]:
-  samples, token = [], scene["first_sample_token"]
-  while token:
-    sample = nusc.get("sample", token)
-    samples.append(sample)
-    token = sample["next"]
-  return samples
-
-
 def _keyframe_pose(nusc, sample: dict):
   """(translation float64 [3], pyquaternion.Quaternion) of the LIDAR_TOP ego pose, or None if missing / not finite."""
   from pyquaternion import Quaternion
@@ -177,10 +168,8 @@ def _keyframe_pose(nusc, sample: dict):
   pose = nusc.get("ego_pose", nusc.get("sample_data", lidar_token)["ego_pose_token"])
   translation = np.asarray(pose["translation"], np.float64)
   rotation = np.asarray(pose["rotation"], np.float64)
-  if translation.shape != (3,) or rotation.shape != (4,) or not (np.all(np.isfinite(translation))
-                                                                 and np.all(np.isfinite(rotation))):
-    return None
-  if np.linalg.norm(rotation) < 1e-6:
+  # A rotation of another shape or off the unit norm never gets here: open_nuscenes' check_tables refuses it.
+  if translation.shape != (3,) or not (np.all(np.isfinite(translation)) and np.all(np.isfinite(rotation))):
     return None
   return translation, Quaternion(rotation).normalised
 
@@ -201,13 +190,6 @@ def command_of(future: np.ndarray, valid: np.ndarray) -> int:
   if lateral >= COMMAND_THRESHOLD_M:
     return 0
   return 2
-
-
-def _can_bus_poses(root: Path) -> Optional[object]:
-  if not (root / "can_bus").is_dir():
-    return None
-  from nuscenes.can_bus.can_bus_api import NuScenesCanBus
-  return NuScenesCanBus(dataroot=str(root))
 
 
 def _can_state(can_bus, scene_name: str, timestamp: int, cache: dict) -> Optional[tuple[float, float, float]]:
@@ -238,21 +220,18 @@ def pose_state(poses: list, times: np.ndarray, i: int) -> tuple[tuple[float, flo
   def usable(j: int) -> bool:
     return 0 <= j < len(poses) and poses[j] is not None
 
-  if usable(i - 1):
-    speed = speed_between(i - 1, i)
-    dt = times[i] - times[i - 1]
-    yaw_rate = math.remainder(_yaw(poses[i][1]) - _yaw(poses[i - 1][1]), 2 * math.pi) / dt
-    # Each difference speed sits mid-interval, so two of them are (t[b] - t[a]) / 2 apart.
-    accel = (speed - speed_between(i - 2, i - 1)) / ((times[i] - times[i - 2]) / 2) if usable(i - 2) else (
-        (speed_between(i, i + 1) - speed) / ((times[i + 1] - times[i - 1]) / 2) if usable(i + 1) else math.nan)
-    return (speed, accel, yaw_rate), "ego_pose" if usable(i - 2) else "ego_pose_forward"
-  if usable(i + 1):
-    speed = speed_between(i, i + 1)
-    dt = times[i + 1] - times[i]
-    yaw_rate = math.remainder(_yaw(poses[i + 1][1]) - _yaw(poses[i][1]), 2 * math.pi) / dt
-    accel = (speed_between(i + 1, i + 2) - speed) / ((times[i + 2] - times[i]) / 2) if usable(i + 2) else math.nan
-    return (speed, accel, yaw_rate), "ego_pose_forward"
-  return (math.nan, math.nan, math.nan), "unavailable"
+  if not (usable(i - 1) or usable(i + 1)):
+    return (math.nan, math.nan, math.nan), "unavailable"
+  a, b = (i - 1, i) if usable(i - 1) else (i, i + 1)  # the interval the speed and yaw rate are taken over
+  speed = speed_between(a, b)
+  yaw_rate = math.remainder(_yaw(poses[b][1]) - _yaw(poses[a][1]), 2 * math.pi) / (times[b] - times[a])
+  # The acceleration from the interval before [a, b], else the one after. Each difference speed sits mid-interval,
+  # so two of them are (t[b] - t[a]) / 2 apart.
+  if usable(a - 1):
+    accel = (speed - speed_between(a - 1, a)) / ((times[b] - times[a - 1]) / 2)
+  else:
+    accel = (speed_between(b, b + 1) - speed) / ((times[b + 1] - times[a]) / 2) if usable(b + 1) else math.nan
+  return (speed, accel, yaw_rate), "ego_pose" if usable(a - 1) else "ego_pose_forward"
 
 
 def _known(value: float, digits: int) -> Optional[float]:
@@ -267,13 +246,19 @@ def extract(nusc, scene_names: list[str], options: ExtractOptions = ExtractOptio
 
   root = Path(nusc.dataroot)
   scenes_by_name = {scene["name"]: scene for scene in nusc.scene}
-  can_bus, can_cache = _can_bus_poses(root), {}
+  can_bus, can_cache = None, {}
+  if (root / "can_bus").is_dir():
+    from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+    can_bus = NuScenesCanBus(dataroot=str(root))
   records, skips, notes = [], collections.Counter(), collections.Counter()
   columns = collections.defaultdict(list)
   horizon_p, horizon_f = options.past_steps, options.future_steps
   for scene_name in tqdm(scene_names, desc="scenes", disable=not progress):
     scene = scenes_by_name[scene_name]
-    keyframes = _scene_keyframes(nusc, scene)
+    keyframes, token = [], scene["first_sample_token"]
+    while token:  # the scene's chain of keyframe samples
+      keyframes.append(nusc.get("sample", token))
+      token = keyframes[-1]["next"]
     poses = [_keyframe_pose(nusc, s) for s in keyframes]
     times = np.asarray([s["timestamp"] for s in keyframes], np.float64) * 1e-6
     if len(keyframes) < horizon_f + 1:

@@ -46,7 +46,6 @@ class Drive:
   yaw: np.ndarray  # [S + 1]
   speed: np.ndarray  # [S + 1]
   plans: list[np.ndarray]  # per keyframe, ego-frame waypoints [N, 2]
-  commands: list[int]
 
 
 @dataclasses.dataclass
@@ -61,17 +60,14 @@ class Observation:
   yaw: np.ndarray  # [b]
 
 
-def _quaternion(yaw: float):
-  from pyquaternion import Quaternion
-  return Quaternion(yaw_quaternion(yaw))
-
-
 def ego_state(poses_xy: np.ndarray, poses_yaw: np.ndarray, past_steps: int, log_xy=None, log_yaw=None) -> EgoState:
   """The EgoState at the last of the driven keyframe poses [k + 1, 2] / [k + 1] (see the module docstring)."""
+  from pyquaternion import Quaternion
+
   k = len(poses_xy) - 1
   # At the log's first pose (k = 0) the state is the log's own (forward differences over its poses).
   source = zip(log_xy, log_yaw) if k == 0 else zip(poses_xy, poses_yaw)
-  poses = [(np.array([*xy, 0.0]), _quaternion(float(y))) for xy, y in source]
+  poses = [(np.array([*xy, 0.0]), Quaternion(yaw_quaternion(float(y)))) for xy, y in source]
   state, _ = pose_state(poses, np.arange(len(poses)) * PLAN_DT, k)
   past_idx = np.arange(k - past_steps, k)
   valid = (past_idx >= 0).astype(np.int32)
@@ -142,7 +138,6 @@ def run_closed_loop(scenes: list, renderers: list, plan_fn: Callable[[Observatio
   state = EgoKinematics.make(start_xy, [s.ego.yaw[0] for s in scenes], [s.ego.speed[0] for s in scenes])
   path = [state]
   plans: list[list[np.ndarray]] = [[] for _ in range(b)]
-  commands: list[list[int]] = [[] for _ in range(b)]
   arcs = np.array([s.ego.route_s[0] for s in scenes])
   for k in range(keyframes):
     step = k * KEYFRAME_STEPS
@@ -165,24 +160,15 @@ def run_closed_loop(scenes: list, renderers: list, plan_fn: Callable[[Observatio
     tick = time.perf_counter()
     for i in range(b):
       plans[i].append(np.asarray(plan[i], np.float64))
-      commands[i].append(int(cmds[i]))
     moved = track(state, plan, KEYFRAME_STEPS * SIM_DT, tracker)
     timings["track"].append(time.perf_counter() - tick)
     path += moved
     state = moved[-1]
   return [Drive(xy=np.stack([s.xy[i] for s in path]), yaw=np.array([s.yaw[i] for s in path]),
-                speed=np.array([s.speed[i] for s in path]), plans=plans[i], commands=commands[i]) for i in range(b)]
+                speed=np.array([s.speed[i] for s in path]), plans=plans[i]) for i in range(b)]
 
 
 def expert_drive(scene, keyframes: int) -> Drive:
-  """The log replayed for ``keyframes`` planning steps; its "plans" are the log's next 6 keyframes."""
-  log = scene.ego
-  end = keyframes * KEYFRAME_STEPS
-  plans, commands = [], []
-  for k in range(keyframes):
-    step = k * KEYFRAME_STEPS
-    future = log.xy[np.minimum(step + KEYFRAME_STEPS * np.arange(1, 7), len(log.xy) - 1)]
-    plans.append(to_ego_frame(future, log.xy[step], log.yaw[step]))
-    commands.append(route_command(scene, step, log.xy[step], float(log.yaw[step]), float(log.route_s[step])))
-  return Drive(xy=log.xy[:end + 1].copy(), yaw=log.yaw[:end + 1].copy(), speed=log.speed[:end + 1].copy(),
-               plans=plans, commands=commands)
+  """The log replayed for ``keyframes`` planning steps, to be scored; it plans nothing (``plans`` is empty)."""
+  log, end = scene.ego, keyframes * KEYFRAME_STEPS
+  return Drive(xy=log.xy[:end + 1].copy(), yaw=log.yaw[:end + 1].copy(), speed=log.speed[:end + 1].copy(), plans=[])

@@ -25,7 +25,7 @@ float32; both modules return float32. Every parameter carries logical axis names
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +34,7 @@ from flax import nnx
 from mvlad_jax.config import VisionConfig
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.models.attention import attention
-from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES, dtype_of
+from mvlad_jax.models.compute import LAYERS, REMAT_POLICIES
 from mvlad_jax.sharding import constrain_batch, sharding_context
 
 
@@ -47,16 +47,6 @@ def _param(rngs: nnx.Rngs | None, init, shape: Sequence[int], axes: Sequence[str
 
 def _normal(std: float):
   return lambda key, shape, dtype: (std * jax.random.normal(key, shape, jnp.float32)).astype(dtype)
-
-
-def _zeros(key, shape, dtype):
-  del key
-  return jnp.zeros(shape, dtype)
-
-
-def _ones(key, shape, dtype):
-  del key
-  return jnp.ones(shape, dtype)
 
 
 def grid_size(config: VisionConfig) -> int:
@@ -95,8 +85,8 @@ class LayerNorm(nnx.Module):
 
   def __init__(self, dim: int, *, stack: tuple[int, ...] = (), dtype=jnp.float32, rngs: nnx.Rngs | None = None):
     axes = ("layers",) * len(stack) + (None,)
-    self.scale = _param(rngs, _ones, (*stack, dim), axes, dtype)
-    self.bias = _param(rngs, _zeros, (*stack, dim), axes, dtype)
+    self.scale = _param(rngs, nnx.initializers.ones, (*stack, dim), axes, dtype)
+    self.bias = _param(rngs, nnx.initializers.zeros, (*stack, dim), axes, dtype)
 
   def __call__(self, x: jax.Array, eps: float) -> jax.Array:
     return layer_norm(x, self.scale[...], self.bias[...], eps)
@@ -109,7 +99,7 @@ class Dense(nnx.Module):
                stack: tuple[int, ...] = (), dtype=jnp.float32, std: float = 0.02, rngs: nnx.Rngs):
     lead = ("layers",) * len(stack)
     self.kernel = _param(rngs, _normal(std), (*stack, in_features, out_features), lead + axes, dtype)
-    self.bias = _param(rngs, _zeros, (*stack, out_features), lead + axes[1:], dtype)
+    self.bias = _param(rngs, nnx.initializers.zeros, (*stack, out_features), lead + axes[1:], dtype)
 
   def __call__(self, x: jax.Array, compute_dtype=jnp.float32) -> jax.Array:
     """x @ kernel + bias with the matmul in ``compute_dtype`` and float32 accumulation; returns compute_dtype."""
@@ -127,7 +117,7 @@ class EncoderLayers(nnx.Module):
 
   def __init__(self, config: VisionConfig, *, rngs: nnx.Rngs):
     d, f, stack = config.hidden_size, config.intermediate_size, (config.num_layers,)
-    dtype = dtype_of(config.param_dtype, "vision.param_dtype")
+    dtype = jnp.dtype(config.param_dtype)
     self.norm1 = LayerNorm(d, stack=stack, dtype=dtype)
     self.query = Dense(d, d, ("vision_embed", "vision_heads"), stack=stack, dtype=dtype, rngs=rngs)
     self.key = Dense(d, d, ("vision_embed", "vision_heads"), stack=stack, dtype=dtype, rngs=rngs)
@@ -139,7 +129,7 @@ class EncoderLayers(nnx.Module):
     self.num_layers = config.num_layers
     self.num_heads = config.num_heads
     self.eps = config.layer_norm_eps
-    self.compute_dtype = dtype_of(config.compute_dtype, "vision.compute_dtype")
+    self.compute_dtype = jnp.dtype(config.compute_dtype)
     self.remat = config.remat
 
   def block(self, x: jax.Array) -> jax.Array:
@@ -178,27 +168,22 @@ class SiglipVisionTower(nnx.Module):
     validate_vision_config(config)
     self.config = config
     p, c, d = config.patch_size, config.num_channels, config.hidden_size
-    dtype = dtype_of(config.param_dtype, "vision.param_dtype")
+    dtype = jnp.dtype(config.param_dtype)
     # kernel [patch, patch, channels, hidden] = torch conv weight [hidden, channels, patch, patch] transposed.
     self.patch_kernel = _param(rngs, _normal(1.0 / math.sqrt(p * p * c)), (p, p, c, d),
                                (None, None, None, "vision_embed"), dtype)
-    self.patch_bias = _param(rngs, _zeros, (d,), ("vision_embed",), dtype)
+    self.patch_bias = _param(rngs, nnx.initializers.zeros, (d,), ("vision_embed",), dtype)
     self.position_embed = _param(rngs, _normal(0.02), (grid_size(config) ** 2, d), (None, "vision_embed"), dtype)
     self.encoder = EncoderLayers(config, rngs=rngs)
     self.post_norm = LayerNorm(d, dtype=dtype)
 
-  def check_pixels(self, pixels: Any) -> None:
-    """Raises DataError unless pixels are [b, image_size, image_size, num_channels]."""
+  def __call__(self, pixels: jax.Array) -> jax.Array:
     cfg = self.config
     want = (cfg.image_size, cfg.image_size, cfg.num_channels)
-    if len(pixels.shape) != 4 or tuple(pixels.shape[1:]) != want:
+    if len(pixels.shape) != 4 or tuple(pixels.shape[1:]) != want:  # a DataError, not a shape error deep inside
       raise DataError(f"vision tower expects pixels [batch, {want[0]}, {want[1]}, {want[2]}] (NHWC), "
                       f"got shape {tuple(pixels.shape)}")
-
-  def __call__(self, pixels: jax.Array) -> jax.Array:
-    self.check_pixels(pixels)
-    cfg = self.config
-    compute_dtype = dtype_of(cfg.compute_dtype, "vision.compute_dtype")
+    compute_dtype = jnp.dtype(cfg.compute_dtype)
     b, p, g = pixels.shape[0], cfg.patch_size, grid_size(cfg)
     patches = pixels[:, :g * p, :g * p, :].reshape(b, g, p, g, p, cfg.num_channels)  # [b, gy, py, gx, px, c]
     x = jnp.einsum("bypxqc,pqcd->byxd", patches.astype(compute_dtype), self.patch_kernel[...].astype(compute_dtype),
@@ -235,11 +220,11 @@ class Projector(nnx.Module):
   """mlp2x_gelu: Linear(hidden -> projector_hidden), exact GELU, Linear(-> d_model); LLaDA-V's mm_projector.{0,2}."""
 
   def __init__(self, config: VisionConfig, d_model: int, *, rngs: nnx.Rngs):
-    dtype = dtype_of(config.param_dtype, "vision.param_dtype")
+    dtype = jnp.dtype(config.param_dtype)
     h = config.projector_hidden_size
     self.fc1 = Dense(config.hidden_size, h, ("vision_embed", "vision_mlp"), dtype=dtype, rngs=rngs)
     self.fc2 = Dense(h, d_model, ("vision_mlp", "embed"), dtype=dtype, rngs=rngs)
-    self.compute_dtype = dtype_of(config.compute_dtype, "vision.compute_dtype")
+    self.compute_dtype = jnp.dtype(config.compute_dtype)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     """x [..., hidden] -> float32 [..., d_model]."""
@@ -261,7 +246,7 @@ class MultiCameraEncoder(nnx.Module):
     self.tower = SiglipVisionTower(config, rngs=rngs)
     self.projector = Projector(config, d_model, rngs=rngs)
     self.camera_embed = _param(rngs, _normal(0.02), (len(config.cameras), d_model), ("cameras", "embed"),
-                               dtype_of(config.param_dtype, "vision.param_dtype"))
+                               jnp.dtype(config.param_dtype))
 
   @property
   def num_tokens(self) -> int:

@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import errno
 import fcntl
 import json
 import os
+import re
 import socket
 import time
 from pathlib import Path
@@ -31,20 +33,6 @@ from mvlad_jax.fileio import atomic_write_json
 
 FILES_RECORD = "mvlad_files.json"
 DAMAGED_DIR = "damaged_checkpoints"
-
-
-def encode_iterator_state(state: Any) -> dict:
-  """A grain iterator's get_state() (a dict, or JSON bytes for DataLoader iterators) as a JSON object."""
-  if isinstance(state, (bytes, bytearray)):
-    return {"kind": "bytes", "value": base64.b64encode(bytes(state)).decode("ascii")}
-  json.dumps(state)  # fails loudly on a state that is not JSON-serialisable
-  return {"kind": "json", "value": state}
-
-
-def decode_iterator_state(record: dict) -> Any:
-  if record.get("kind") == "bytes":
-    return base64.b64decode(record["value"])
-  return record.get("value")
 
 
 class RunCheckpoints:
@@ -140,9 +128,15 @@ class RunCheckpoints:
     self.wait()  # orbax would wait for the previous save here anyway
     self._unsealed = step
     try:
+      # The data iterator's get_state() (a dict, or JSON bytes for DataLoader iterators) as a JSON object.
+      if isinstance(iterator_state, (bytes, bytearray)):
+        data = {"kind": "bytes", "value": base64.b64encode(bytes(iterator_state)).decode("ascii")}
+      else:
+        json.dumps(iterator_state)  # fails loudly on a state that is not JSON-serialisable
+        data = {"kind": "json", "value": iterator_state}
       self.manager.save(step, args=ocp.args.Composite(
           state=ocp.args.StandardSave(state),
-          data=ocp.args.JsonSave(encode_iterator_state(iterator_state)),
+          data=ocp.args.JsonSave(data),
           config=ocp.args.JsonSave(to_dict(config))))
     except Exception as e:
       self._unsealed = None
@@ -152,9 +146,13 @@ class RunCheckpoints:
     cause = error
     while cause.__cause__ is not None or cause.__context__ is not None:  # the OSError under orbax's wrappers
       cause = cause.__cause__ or cause.__context__
-    full = disk_full_error(cause, self.directory / str(step))
-    if full is not None:
-      return full
+    # Orbax/tensorstore report a full disk (or RLIMIT_FSIZE) as ValueError text: the OSError it is.
+    text = str(cause)
+    code = re.search(r"os_error_code='?(\d+)", text)
+    number = int(code.group(1)) if code else (errno.ENOSPC if "No space left" in text else
+                                              errno.EFBIG if "File too large" in text else None)
+    if number in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+      return OSError(number, os.strerror(number), str(self.directory / str(step)))
     first = (str(cause).splitlines() or [""])[0][:200]
     return CheckpointError(f"{self.directory}: saving checkpoint {step} failed ({type(cause).__name__}: {first}); "
                            "the earlier checkpoints are intact")
@@ -170,7 +168,9 @@ class RunCheckpoints:
       raise CheckpointError(f"{self.directory / str(step)}: cannot restore ({type(e).__name__}: "
                             f"{str(e).splitlines()[0] if str(e) else ''})") from e
     config = from_dict(Config, restored["config"], str(self.directory / str(step) / "config"))
-    return restored["state"], decode_iterator_state(restored["data"]), config
+    data = restored["data"]
+    iterator_state = base64.b64decode(data["value"]) if data.get("kind") == "bytes" else data.get("value")
+    return restored["state"], iterator_state, config
 
   def close(self) -> None:
     try:
@@ -228,16 +228,3 @@ class WorkdirLock:
 
   def __exit__(self, *exc) -> None:
     self.release()
-
-
-def disk_full_error(error: BaseException, where: Path) -> OSError | None:
-  """Orbax/tensorstore report a full disk (or RLIMIT_FSIZE) as ValueError text: the OSError it is (None if not)."""
-  import errno
-  import re
-
-  text = str(error)
-  code = re.search(r"os_error_code='?(\d+)", text)
-  number = int(code.group(1)) if code else (errno.ENOSPC if "No space left" in text else
-                                            errno.EFBIG if "File too large" in text else None)
-  full = number in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
-  return OSError(number, os.strerror(number), str(where)) if full else None

@@ -73,11 +73,6 @@ def to_declared(params: Any, declared: Any) -> Any:
   return jax.tree.map(lambda x, d: x.astype(d.dtype) if x.dtype != d.dtype else x, params, declared)
 
 
-def with_shardings(abstract: Any, shardings: Any) -> Any:
-  """``abstract`` with each ShapeDtypeStruct carrying its NamedSharding (a restore target for orbax)."""
-  return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shardings)
-
-
 def abstract_model(model_factory: Callable[[nnx.Rngs], nnx.Module], mesh: Mesh, rules) -> nnx.Module:
   """The model with ShapeDtypeStruct leaves: nothing is allocated."""
   with activate(mesh, rules):
@@ -104,7 +99,8 @@ def abstract_train_state(model_factory, trainable, tx: optax.GradientTransformat
                         opt_state=opt_state)
   shardings = TrainState(step=replicated, params=param_shardings, frozen=tree_shardings(frozen, mesh, rules),
                          opt_state=opt_shardings)
-  abstract = with_shardings(abstract, shardings)
+  # Each ShapeDtypeStruct carries its NamedSharding: a restore target for orbax.
+  abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shardings)
   return graphdef, abstract, shardings
 
 
@@ -179,13 +175,6 @@ def with_weights(state: TrainState, source: dict[str, Any], where: str) -> tuple
   """``state`` with every parameter (trainable or frozen) whose "/"-path is in ``source`` replaced, cast and placed in
   its sharding (a shape mismatch is an error naming ``where``); and how many were replaced. The optimiser state is
   ``state``'s: AdamW's fresh moments do not depend on the weights."""
-  params, n_params = _overlay(state.params, source, where)
-  frozen, n_frozen = _overlay(state.frozen, source, where)
-  return state.replace(params=params, frozen=frozen), n_params + n_frozen
-
-
-def _overlay(tree: Any, source: dict[str, jax.Array], where: str) -> tuple[Any, int]:
-  """``tree`` with every leaf whose path is in ``source`` replaced (cast + placed in the leaf's sharding)."""
   count = 0
 
   def one(name, leaf):
@@ -199,7 +188,8 @@ def _overlay(tree: Any, source: dict[str, jax.Array], where: str) -> tuple[Any, 
     count += 1
     return jax.device_put(value.astype(leaf.dtype), leaf.sharding)
 
-  return map_named(one, tree), count
+  params, frozen = map_named(one, state.params), map_named(one, state.frozen)
+  return state.replace(params=params, frozen=frozen), count
 
 
 def init_from(source: str, fresh: TrainState, abstract: TrainState, tx: optax.GradientTransformation, mesh

@@ -7,6 +7,7 @@ of accumulation steps), so every device keeps its own rows and the accumulated g
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, Mapping
 
 import jax
@@ -28,12 +29,6 @@ from mvlad_jax.train.state import TrainState, pure
 STEP_KEYS = ("token_ids", "attention_mask", "action_mask", "reasoning_mask")
 
 
-def step_keys(config: Config) -> tuple[str, ...]:
-  from mvlad_jax.models.ego_encoder import EGO_KEYS
-  return (STEP_KEYS + (("images",) if config.vision.enabled and config.data.use_images else ())
-          + (EGO_KEYS if config.data.ego_state == "embed" else ()))
-
-
 def action_soft_targets(config: Config):
   """The soft-target matrix of train.action_soft_tau over the codebook (None when 0: one-hot labels)."""
   tau = config.train.action_soft_tau
@@ -47,9 +42,13 @@ def action_soft_targets(config: Config):
 
 
 def batch_shardings(config: Config, mesh: Mesh) -> dict[str, NamedSharding]:
-  """Every batch entry sharded along its leading (logical "batch") axis."""
+  """Every batch entry the step reads sharded along its leading (logical "batch") axis."""
+  from mvlad_jax.models.ego_encoder import EGO_KEYS
+
+  keys = (STEP_KEYS + (("images",) if config.vision.enabled and config.data.use_images else ())
+          + (EGO_KEYS if config.data.ego_state == "embed" else ()))
   spec = logical_to_spec(("batch",), config.mesh.logical_axis_rules)
-  return {key: NamedSharding(mesh, spec) for key in step_keys(config)}
+  return {key: NamedSharding(mesh, spec) for key in keys}
 
 
 def make_grad_fn(config: Config, graphdef: nnx.GraphDef, trainable) -> Callable:
@@ -59,13 +58,8 @@ def make_grad_fn(config: Config, graphdef: nnx.GraphDef, trainable) -> Callable:
   the params: nnx's scanned layers require all of a module's variables to live at one trace level.
   """
 
-  soft = action_soft_targets(config)
-  layout = SequenceLayout.from_config(config)
-
-  def model_loss(model, batch, masked, p_mask):
-    return diffusion_loss(model, batch, masked, p_mask, layout, balance=config.train.loss_balance,
-                          action_soft_targets=soft)
-
+  model_loss = functools.partial(diffusion_loss, layout=SequenceLayout.from_config(config),
+                                 balance=config.train.loss_balance, action_soft_targets=action_soft_targets(config))
   model_grad = nnx.value_and_grad(model_loss, argnums=nnx.DiffState(0, trainable), has_aux=True)
 
   def grad_fn(params, frozen, batch, masked, p_mask):
