@@ -43,7 +43,8 @@ def get_config(arg: str = "") -> C.Config:
       # 3000 steps as a regressor of the future from CAM_FRONT and the ego state, then kept frozen ("vision" is not
       # trainable; the projector and camera embedding are). Trained end to end from random init the tower's tokens
       # stayed noise and the model was 3% better than its blind twin; warmed up 1500 steps, 10% (9-13% over seeds
-      # 0-2); 3000 steps, 16% (14-17%), and stage 2 keeps stage 1's plan on every seed (docs/benchmarks.md "Demo").
+      # 0-2); 3000 steps, 16% (13-21% over seeds 0-4), and stage 2 keeps stage 1's plan on every seed
+      # (docs/benchmarks.md "Demo", eighth and ninth rounds).
       train=dataclasses.replace(base.train, steps=300, warmup_steps=20, learning_rate=3e-3, checkpoint_every=1000,
                                 log_every=5, tensorboard=False, loss_balance="per_modality", action_soft_tau=1.0,
                                 vision_warmup_steps=3000,
