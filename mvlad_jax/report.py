@@ -37,11 +37,9 @@ def read_metrics_log(workdir: str | Path) -> list[dict[str, Any]]:
 def improvements(entries: Mapping[str, Mapping[str, Any]], key: str) -> dict[str, Optional[float]]:
   """1 - model / baseline of ``key`` for each baseline (0.15 = the model's error is 15% lower); None if unknown."""
   model = entries["model"].get(key)
-  out = {}
-  for baseline in BASELINES:
-    value = entries.get(baseline, {}).get(key)
-    out[baseline] = None if model is None or not value else float(1.0 - model / value)
-  return out
+  values = {baseline: entries.get(baseline, {}).get(key) for baseline in BASELINES}
+  return {baseline: None if model is None or not value else float(1.0 - model / value)
+          for baseline, value in values.items()}
 
 
 def _cell(value: Any) -> str:

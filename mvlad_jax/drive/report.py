@@ -61,11 +61,10 @@ def overall(scores: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 def closed_loop_record(scores: Mapping[str, Sequence[dict]], names: Sequence[str], themes, skipped: dict,
                        settings: dict) -> dict[str, Any]:
-  planners = {}
-  for planner, per_scene in scores.items():
-    planners[planner] = {"overall": overall(per_scene), "scenes": {
-        name: {"theme": theme, "variant": variant, **score}
-        for name, (theme, variant), score in zip(names, themes, per_scene)}}
+  planners = {planner: {"overall": overall(per_scene),
+                        "scenes": {name: {"theme": theme, "variant": variant, **score}
+                                   for name, (theme, variant), score in zip(names, themes, per_scene)}}
+              for planner, per_scene in scores.items()}
   return _round({"settings": settings, "penalties": dict(infractions.PENALTIES),
                  "rules": {"speeding_tolerance_mps": infractions.SPEEDING_TOLERANCE,
                            "speeding_min_s": infractions.SPEEDING_MIN_S,

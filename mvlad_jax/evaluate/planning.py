@@ -108,10 +108,8 @@ def parse_predictions(obj: Any, source: str) -> dict[str, Optional[np.ndarray]]:
   """P.json: {sample_token: [[x, y] x 6] | null} -> token -> float64 [6, 2] or None (a planning failure)."""
   if not isinstance(obj, dict):
     raise DataError(f"{source}: expected an object mapping sample_token -> [[x, y] x 6], got {type(obj).__name__}")
-  parsed: dict[str, Optional[np.ndarray]] = {}
-  for token, value in obj.items():
-    parsed[token] = None if value is None else _waypoints(value, f"{source}: sample_token {token}")
-  return parsed
+  return {token: None if value is None else _waypoints(value, f"{source}: sample_token {token}")
+          for token, value in obj.items()}
 
 
 def parse_ground_truth(obj: Any, source: str) -> dict[str, dict[str, np.ndarray]]:
