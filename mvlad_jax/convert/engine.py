@@ -162,7 +162,7 @@ def plan(tables: list[tuple[Table, int]], ours: dict[str, Any], where: str,
   steps = []
   for table, num_layers in tables:
     for entry, layer, key in table.hf_keys(num_layers):
-      path = table.our_path(entry)
+      path = f"{table.prefix}/{entry.ours}" if table.prefix else entry.ours
       if path not in ours:
         raise CheckpointError(f"mapping table {table.name!r}: {path!r} is not a parameter of the model")
       shape = tuple(ours[path].shape)[0 if layer is None else 1:]

@@ -127,9 +127,6 @@ class Table:
   entries: tuple[Entry, ...]
   prefix: str = ""
 
-  def our_path(self, entry: Entry) -> str:
-    return f"{self.prefix}/{entry.ours}" if self.prefix else entry.ours
-
   def hf_keys(self, num_layers: int) -> Iterator[tuple[Entry, int | None, str]]:
     """Every (entry, layer or None, HF key) this table expects for a model of ``num_layers`` layers."""
     for entry in self.entries:
