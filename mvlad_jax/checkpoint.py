@@ -218,10 +218,7 @@ def load_checkpoint(path: str | Path, *, mesh: jax.sharding.Mesh | None = None,
 def _leaves(tree: Any, keys: tuple = ()) -> list[tuple[tuple, Any]]:
   """(key path, leaf) of a nested dict, depth first in key order (keys keep their type, e.g. int list indices)."""
   if isinstance(tree, dict):
-    out = []
-    for key in tree:
-      out += _leaves(tree[key], keys + (key,))
-    return out
+    return [leaf for key in tree for leaf in _leaves(tree[key], keys + (key,))]
   return [(keys, tree)]
 
 
