@@ -18,6 +18,7 @@ selection the dry run counts with ``sample_mix``) and the loop. `mvlad train` (t
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -127,15 +128,11 @@ def train(config: Config, workdir: str | Path, batches: BatchIterator, *, datase
   ``dataset_size`` is the number of drive keyframes (what train.epochs counts, see total_steps)."""
   workdir = Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
-  lock = WorkdirLock(workdir).acquire() if jax.process_index() == 0 else None
-  if lock is not None:  # what a killed run's atomic writes left (metrics.jsonl, checkpoint size records)
-    remove_stray_temporaries(workdir)
-    remove_stray_temporaries(workdir / "checkpoints", recursive=True)
-  try:
+  with WorkdirLock(workdir) if jax.process_index() == 0 else contextlib.nullcontext() as lock:
+    if lock is not None:  # what a killed run's atomic writes left (metrics.jsonl, checkpoint size records)
+      remove_stray_temporaries(workdir)
+      remove_stray_temporaries(workdir / "checkpoints", recursive=True)
     return _train(config, workdir, batches, dataset_size, progress)
-  finally:
-    if lock is not None:
-      lock.release()
 
 
 def _sync(name: str) -> None:
