@@ -4,26 +4,16 @@ Public API (docs/api.md): ``load_checkpoint(path, *, mesh=None, config=None) -> 
 planner ``MVLAD``, and ``Planner`` / ``EgoState`` (mvlad_jax.planner): plan from raw camera images and the ego state.
 """
 
+import importlib
+
 __version__ = "0.1.0"
 
-
-def load_checkpoint(path, *, mesh=None, config=None):
-  """Loads a converted or trained checkpoint folder; returns (config, model). See docs/api.md.
-
-  ``mesh``: restore every array straight into its sharding on this mesh; ``config``: replaces the stored config (the
-  same parameters, e.g. ``compute_dtype="float32"`` to run a bf16 checkpoint in fp32)."""
-  from mvlad_jax.checkpoint import load_checkpoint as _load
-
-  return _load(path, mesh=mesh, config=config)
+# The public names and their modules, imported on first use so that `import mvlad_jax` stays light.
+_PUBLIC = {"load_checkpoint": "mvlad_jax.checkpoint", "MVLAD": "mvlad_jax.models.mvlad",
+           "Planner": "mvlad_jax.planner", "EgoState": "mvlad_jax.planner"}
 
 
 def __getattr__(name):
-  if name == "MVLAD":  # imported on first use, so `import mvlad_jax` stays light
-    from mvlad_jax.models.mvlad import MVLAD
-
-    return MVLAD
-  if name in ("Planner", "EgoState"):
-    from mvlad_jax import planner
-
-    return getattr(planner, name)
+  if name in _PUBLIC:
+    return getattr(importlib.import_module(_PUBLIC[name]), name)
   raise AttributeError(f"module 'mvlad_jax' has no attribute {name!r}")
