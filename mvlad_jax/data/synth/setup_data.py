@@ -41,11 +41,8 @@ def synth_folder(config: Config) -> Path:
 def _locked(folder: Path) -> Iterator[None]:
   folder.mkdir(parents=True, exist_ok=True)
   with open(folder / ".lock", "w") as handle:
-    fcntl.flock(handle, fcntl.LOCK_EX)
-    try:
-      yield
-    finally:
-      fcntl.flock(handle, fcntl.LOCK_UN)
+    fcntl.flock(handle, fcntl.LOCK_EX)  # released when the file closes, whether the block succeeds or not
+    yield
 
 
 def _say(message: str, quiet: bool) -> None:
