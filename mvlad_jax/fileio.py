@@ -69,13 +69,11 @@ def atomic_directory(path: str | Path) -> Iterator[Path]:
   tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
   try:
     yield tmp
+    old = path.with_name(f".{path.name}.old.{os.getpid()}")
     if path.exists():
-      old = path.with_name(f".{path.name}.old.{os.getpid()}")
       os.replace(path, old)
-      os.replace(tmp, path)
-      shutil.rmtree(old, ignore_errors=True)
-    else:
-      os.replace(tmp, path)
+    os.replace(tmp, path)
+    shutil.rmtree(old, ignore_errors=True)
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     raise
