@@ -12,6 +12,7 @@ Must run before anything touches a JAX backend (jax.devices(), array creation).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import signal
@@ -103,16 +104,12 @@ class PreemptionWatch:
     self._previous = None
     self._jax_sync = False
     if self.processes > 1:
-      try:
+      with contextlib.suppress(ImportError, AttributeError):  # a JAX without the service: the handler below
         from jax._src import distributed as jax_distributed
         self._jax_sync = jax_distributed.global_state.preemption_sync_manager is not None
-      except (ImportError, AttributeError):
-        self._jax_sync = False
     if not self._jax_sync:
-      try:
+      with contextlib.suppress(ValueError):  # not the main thread (an embedding application): SIGTERM keeps its meaning
         self._previous = signal.signal(signal.SIGTERM, self._on_sigterm)
-      except ValueError:  # not the main thread (an embedding application): SIGTERM keeps its meaning there
-        self._previous = None
 
   def _on_sigterm(self, signum, frame) -> None:
     self.signalled = True
