@@ -21,6 +21,7 @@ once.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import platform
@@ -46,13 +47,11 @@ def default_cache_root() -> Path:
 def host_tag() -> str:
   """The machine type and a short hash of the CPU's feature flags (Linux /proc/cpuinfo; the processor name else)."""
   flags = platform.processor()
-  try:
+  with contextlib.suppress(OSError):
     for line in Path("/proc/cpuinfo").read_text().splitlines():
       if line.startswith("flags"):
         flags = " ".join(sorted(line.split(":", 1)[1].split()))
         break
-  except OSError:
-    pass
   return f"{platform.machine() or 'unknown'}-{hashlib.sha256(flags.encode()).hexdigest()[:10]}"
 
 

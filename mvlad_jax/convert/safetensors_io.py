@@ -13,6 +13,7 @@ against its shape and the file size) before anything is allocated for it.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import functools
@@ -267,10 +268,8 @@ def copy_range(source: TensorInfo, fd: int, offset: int) -> None:
 def start_writeback(fd: int, offset: int, size: int) -> None:
   """Starts writing a finished range back to the disk now (asynchronously), so that the closing fsync does not wait
   for the whole file; the pages stay cached until written."""
-  try:
+  with contextlib.suppress(OSError):
     os.posix_fadvise(fd, offset, size, os.POSIX_FADV_DONTNEED)
-  except OSError:
-    pass
 
 
 class Writer:
