@@ -224,9 +224,7 @@ def check_output(out: str | Path, command: str, *, inputs: tuple = (), force: bo
     was = f" (it was written by `mvlad {previous}`)" if previous else ""
     raise ConfigError(f"refusing to replace {out}: it is not an earlier output of `mvlad {command}`{was}; "
                       "remove it or choose another --out")
-  if adds is not None and not any((out / name).exists() for name in adds):
-    return out
-  if not force:
+  if not force and (adds is None or any((out / name).exists() for name in adds)):
     raise ConfigError(f"{out} holds an earlier output of `mvlad {command}`: pass --force to replace it")
   return out
 
@@ -238,6 +236,4 @@ def mark_output(out: str | Path, command: str) -> None:
     atomic_write_json(out / OUTPUT_MARKER, {"command": command})
     return
   registry = out.parent / FILE_MARKERS
-  record = _marks(registry)
-  record[out.name] = command
-  atomic_write_json(registry, record)
+  atomic_write_json(registry, {**_marks(registry), out.name: command})
