@@ -133,15 +133,13 @@ def hf_config_from_llada(config: LLaDAConfig, dtype: str) -> dict[str, Any]:
   """The original-layout config.json for ``config``; extra rows are counted in embedding_size and named by
   EXTRA_VOCAB_KEY so hf_to_jax splits them off again."""
   rows = config.vocab_size + config.extra_vocab_size
-  out = dict(_LLADA_TEMPLATE)
-  out.update({
-      "d_model": config.d_model, "n_layers": config.num_layers, "n_heads": config.num_heads,
-      "n_kv_heads": config.num_kv_heads, "mlp_hidden_size": config.mlp_hidden_size, "embedding_size": rows,
-      "vocab_size": rows, "max_sequence_length": config.max_sequence_length, "rope_theta": config.rope_theta,
-      "rms_norm_eps": config.rms_norm_eps, "mask_token_id": config.mask_token_id,
-      "eos_token_id": config.eos_token_id, "pad_token_id": config.eos_token_id, "bos_token_id": config.bos_token_id,
-      "torch_dtype": dtype,
-  })
+  out = {**_LLADA_TEMPLATE,
+         "d_model": config.d_model, "n_layers": config.num_layers, "n_heads": config.num_heads,
+         "n_kv_heads": config.num_kv_heads, "mlp_hidden_size": config.mlp_hidden_size, "embedding_size": rows,
+         "vocab_size": rows, "max_sequence_length": config.max_sequence_length, "rope_theta": config.rope_theta,
+         "rms_norm_eps": config.rms_norm_eps, "mask_token_id": config.mask_token_id,
+         "eos_token_id": config.eos_token_id, "pad_token_id": config.eos_token_id, "bos_token_id": config.bos_token_id,
+         "torch_dtype": dtype}
   if config.extra_vocab_size:
     out[EXTRA_VOCAB_KEY] = config.extra_vocab_size
   return dict(sorted(out.items()))
