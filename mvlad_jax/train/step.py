@@ -116,9 +116,7 @@ def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax
       metrics = {k: (v / accum if k.endswith("loss") else v) for k, v in metrics.items()}
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = summarize(metrics)
-    metrics["grad_norm"] = optax.tree.norm(grads)
-    metrics["learning_rate"] = schedule(state.step)
+    metrics = {**summarize(metrics), "grad_norm": optax.tree.norm(grads), "learning_rate": schedule(state.step)}
     metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
     return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
@@ -130,9 +128,7 @@ def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax
 def global_batch(config: Config, mesh: Mesh, local_batch: Mapping[str, Any]) -> dict[str, jax.Array]:
   """This process's rows of the batch -> global jax Arrays sharded over the mesh (multi-host safe)."""
   shardings = batch_shardings(config, mesh)
-  out = {}
-  for key, sharding in shardings.items():
-    if key not in local_batch:
-      raise DataError(f"the data pipeline's batch has no {key!r} entry (needed by the train step)")
-    out[key] = jax.make_array_from_process_local_data(sharding, local_batch[key])
-  return out
+  missing = [key for key in shardings if key not in local_batch]
+  if missing:
+    raise DataError(f"the data pipeline's batch has no {missing[0]!r} entry (needed by the train step)")
+  return {key: jax.make_array_from_process_local_data(shardings[key], local_batch[key]) for key in shardings}
