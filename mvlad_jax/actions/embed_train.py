@@ -135,9 +135,8 @@ def train_action_embeddings(codebook: Codebook, waypoints: np.ndarray, action: A
 
   embeddings = np.asarray(model.embeddings[...], np.float32)
   projection = None if model.projection is None else np.asarray(model.projection[...], np.float32)
-  report = evaluate_embeddings(model, codebook, held_out, seed)
-  report["history"] = history
-  report["train_points"] = int(len(train))
+  report = {**evaluate_embeddings(model, codebook, held_out, seed), "history": history,
+            "train_points": int(len(train))}
   return EmbedResult(embeddings=embeddings, projection=projection, report=report)
 
 

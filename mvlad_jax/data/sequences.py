@@ -106,9 +106,7 @@ class SequenceBuilder:
 
   def __getstate__(self) -> dict:
     # Data workers get only the Rust tokenizer (``tokenizers``): they need not import transformers to start.
-    state = dict(self.__dict__)
-    state["tokenizer"] = None
-    return state
+    return {**self.__dict__, "tokenizer": None}
 
   def _encode(self, text: str) -> list[int]:
     return self.backend.encode(text, add_special_tokens=False).ids

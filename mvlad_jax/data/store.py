@@ -87,9 +87,7 @@ class Store:
     self._arrays, self._texts = arrays, texts
 
   def __getstate__(self) -> dict:  # pickled into grain workers without the memory maps
-    state = dict(self.__dict__)
-    state["_arrays"] = state["_texts"] = None
-    return state
+    return {**self.__dict__, "_arrays": None, "_texts": None}
 
   def __len__(self) -> int:
     return self.num_rows

@@ -142,9 +142,7 @@ def diffusion_loss(model, batch: Mapping[str, Array], masked: Array, p_mask: Arr
   The masks are drawn outside (``sample_mask`` over the whole global batch) so that gradient accumulation over
   micro-batches sees exactly the masks of one large batch.
   """
-  noisy = dict(batch)
-  noisy["token_ids"] = noisy_tokens(batch["token_ids"], masked, layout.mask_token_id)
-  hidden = model.hidden(noisy)
+  hidden = model.hidden({**batch, "token_ids": noisy_tokens(batch["token_ids"], masked, layout.mask_token_id)})
   return loss_from_hidden(
       hidden, model.backbone.text_logits, model.backbone.action_logits, batch, masked, p_mask, layout,
       balance=balance, action_soft_targets=action_soft_targets)
