@@ -101,8 +101,7 @@ def prepare(nuscenes_root: str | Path, version: str, split: str, out_dir: str | 
           "past_steps": options.past_steps, "future_steps": options.future_steps,
           "max_boxes": options.boxes.max_boxes, "bev_range": options.boxes.bev_range}
   texts = {key: [r.get(key, "") for r in records] for key in ("sample_token", "scene_name", "narration", "reasoning")}
-  for channel in options.cameras:
-    texts[f"camera_{channel}"] = [r["cameras"][channel] for r in records]
+  texts |= {f"camera_{channel}": [r["cameras"][channel] for r in records] for channel in options.cameras}
   write_store(out_dir / f"{split}.store", {**extraction.arrays, "has_nux": has_nux}, texts, info)
   atomic_write_text(out_dir / f"{split}.jsonl", _jsonl(records))
   if qa_dir:

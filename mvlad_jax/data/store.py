@@ -107,6 +107,5 @@ class Store:
     if not 0 <= index < self.num_rows:
       raise IndexError(f"row {index} out of range for {self.num_rows} rows in {self.path}")
     self._open()
-    row = {name: np.asarray(array[index]) for name, array in self._arrays.items()}
-    row.update({name: self.text(name, index) for name in self.text_names})
-    return row
+    return ({name: np.asarray(array[index]) for name, array in self._arrays.items()}
+            | {name: self.text(name, index) for name in self.text_names})

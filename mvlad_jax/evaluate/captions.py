@@ -93,9 +93,7 @@ class CaptionScorer:
     rouge, _ = Rouge().compute_score(gts_tokens, res_tokens)
     cider, _ = Cider().compute_score(gts_tokens, res_tokens)
     values = list(bleu) + [meteor, rouge, cider]
-    scores = {name: float(value) for name, value in zip(CAPTION_METRICS, values)}
-    scores["num_captions"] = len(keys)
-    return scores
+    return {**{name: float(value) for name, value in zip(CAPTION_METRICS, values)}, "num_captions": len(keys)}
 
   def score_nux(self, references: Mapping[str, Mapping[str, str]], explanations: Mapping[str, str]
                 ) -> dict[str, float]:
