@@ -81,12 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.print_help()
     return 2
   # Dotted config overrides (--config.model.num_layers=2) are collected here for every command.
-  overrides, rest = [], []
-  for item in unknown:
-    if item.startswith("--config.") and "=" in item:
-      overrides.append(item[len("--config."):])
-    else:
-      rest.append(item)
+  is_override = lambda item: item.startswith("--config.") and "=" in item  # noqa: E731
+  overrides = [item[len("--config."):] for item in unknown if is_override(item)]
+  rest = [item for item in unknown if not is_override(item)]
   if rest:
     parser.error(f"unrecognized arguments: {' '.join(rest)}")
   refused = override_error(args, overrides)

@@ -104,8 +104,7 @@ def detect_tower_prefix(keys: Iterable[str]) -> str | None:
 
 
 def tower_keys(hf_prefix: str, num_layers: int) -> set[str]:
-  table = tower_table(hf_prefix)
-  return {key for _, _, key in table.hf_keys(num_layers)}
+  return {key for _, _, key in tower_table(hf_prefix).hf_keys(num_layers)}
 
 
 def tower_passthrough_keys(keys: Iterable[str], hf_prefix: str, num_layers: int) -> list[str]:

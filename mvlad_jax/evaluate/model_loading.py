@@ -50,8 +50,7 @@ def load_model(checkpoint: str | Path, config: Config, mesh: jax.sharding.Mesh) 
     _, kind = read_meta(path)
     if kind != "mvlad":
       raise CheckpointError(f"{path}: holds a {kind!r} model; evaluation needs an assembled 'mvlad' checkpoint")
-    _, model = load_checkpoint(path, mesh=mesh, config=config)
-    return model
+    return load_checkpoint(path, mesh=mesh, config=config)[1]
   if (path / "checkpoints").is_dir():
     return load_training_step(path, None, config, mesh)[0]
   if path.parent.name == "checkpoints" and path.name.isdigit():
