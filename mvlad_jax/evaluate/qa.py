@@ -50,7 +50,6 @@ def qa_accuracy(questions: Sequence[Mapping[str, Any]], predictions: Mapping[int
   templates = list(TEMPLATE_TYPES) + sorted({g for g in total if "_h" not in g and g not in groups
                                              and g not in TEMPLATE_TYPES})
   groups += templates + [f"{t}_h{hop}" for t in templates for hop in HOPS]
-  out: dict[str, Any] = {f"qa_accuracy_{g}": (correct[g] / total[g] if total[g] else None) for g in groups}
-  out.update({f"qa_num_{g}": total[g] for g in ["all"] + [f"h{hop}" for hop in HOPS] + templates})
-  out["qa_num_unanswered"] = unanswered
-  return out
+  return {**{f"qa_accuracy_{g}": (correct[g] / total[g] if total[g] else None) for g in groups},
+          **{f"qa_num_{g}": total[g] for g in ["all"] + [f"h{hop}" for hop in HOPS] + templates},
+          "qa_num_unanswered": unanswered}
