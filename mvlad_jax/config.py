@@ -384,10 +384,8 @@ def from_dict(cls: type, data: dict, where: str = "config") -> Any:
     if key not in hints:
       raise ConfigError(f"{where}: unknown config key {key!r} in {cls.__name__}")
     hint = hints[key]
-    if dataclasses.is_dataclass(hint):
-      kwargs[key] = from_dict(hint, value, f"{where}.{key}")
-    else:
-      kwargs[key] = config_checks.from_json_value(value, hint, f"{where}.{key}")
+    kwargs[key] = (from_dict(hint, value, f"{where}.{key}") if dataclasses.is_dataclass(hint)
+                   else config_checks.from_json_value(value, hint, f"{where}.{key}"))
   return config_checks.with_new_axis_rules(cls(**kwargs), MeshConfig()) if cls is MeshConfig else cls(**kwargs)
 
 

@@ -63,9 +63,7 @@ def validate_points(points, num_codes: int, weights=None, where: str = "points")
   if not np.all(np.isfinite(points)):
     bad = int(np.argmax(~np.all(np.isfinite(points), axis=1)))
     raise DataError(f"{where}: waypoint {bad} is not finite ({points[bad].tolist()})")
-  if weights is None:
-    weights = np.ones(points.shape[0], np.float32)
-  weights = np.asarray(weights, np.float32)
+  weights = np.ones(points.shape[0], np.float32) if weights is None else np.asarray(weights, np.float32)
   if weights.shape != (points.shape[0],):
     raise DataError(f"{where}: weights shape {list(weights.shape)} does not match {points.shape[0]} waypoints")
   if not np.all(np.isfinite(weights)) or np.any(weights < 0):
