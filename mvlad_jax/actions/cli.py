@@ -40,14 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   build.set_defaults(_run=_build)
 
   report = commands.add_parser("report", help="quantisation error per horizon, usage histogram, pictures")
-  report.add_argument("--codebook", required=True)
-  report.add_argument("--waypoints", required=True)
+  embed = commands.add_parser("embed", help="pre-train geometry-aware action embeddings")
+  for sub in (report, embed):  # both read a codebook and the waypoints (or trajectories) it encodes
+    sub.add_argument("--codebook", required=True)
+    sub.add_argument("--waypoints", required=True)
   report.add_argument("--out", required=True, help="output folder")
   report.set_defaults(_run=_report)
 
-  embed = commands.add_parser("embed", help="pre-train geometry-aware action embeddings")
-  embed.add_argument("--codebook", required=True)
-  embed.add_argument("--waypoints", required=True)
   embed.add_argument("--dim", type=int, required=True, help="embedding width D")
   embed.add_argument("--model-dim", type=int, default=None, help="d_model; != D learns a projection [D, d_model]")
   add_config_argument(embed, missing="its action section gives the defaults; default: ActionConfig's")
