@@ -156,10 +156,8 @@ class SampleTransform:
     return image
 
   def map(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
-    if raw["task"] == TASK_QA:
-      sample = self.builder.build_qa(raw, raw["question"], raw["answer"])
-    else:
-      sample = self.builder.build_drive(raw)
+    sample = (self.builder.build_qa(raw, raw["question"], raw["answer"]) if raw["task"] == TASK_QA
+              else self.builder.build_drive(raw))
     skipped = False
     if self.use_images:
       try:
