@@ -16,7 +16,10 @@ keys of `mvlad score`), and the run folders (tokenizer, codebook, embeddings, wo
 --ego-state text: the history as decimal text in the instruction (issue 8's setting). --ego-state embed (the
 default, beyond the paper): the same 22 numbers ridge reads, standardised with the training frames' mean and spread,
 through the ego encoder (mvlad_jax/models/ego_encoder.py) into 4 instruction positions; the instruction text is
-empty. --soft-tau: geometry-aware soft targets over the codes (train.action_soft_tau, metres; 0 = one-hot).
+empty. --soft-tau: geometry-aware soft targets over the codes (train.action_soft_tau, metres; 0 = one-hot; 0.5 since
+issue 12's tenth round, 1 before). --action-steps: the action-priority decoder's steps for the six action tokens
+(decode.action_steps): 2, three tokens a step, the most confident first (the paper leaves the subset size open; one
+token a step, 0 or 6, was the default before the tenth round; docs/benchmarks.md "Real trajectories").
 --mirror (the default since issue 12's last round; --no-mirror: off; beyond the paper): the model trains on the
 training frames and their left-right mirror images (y -> -y, curvature -> -curvature; codebook and embeddings too);
 the ridge peer fits the frames as they are.
@@ -107,8 +110,8 @@ def experiment_config(args, tokenizer_dir: Path, codebook_path: Path, embedding_
                                 trainable=("backbone", "action_rows", "ego_encoder"), checkpoint_every=args.steps,
                                 log_every=25, seed=args.seed, tensorboard=False, action_soft_tau=args.soft_tau,
                                 weight_decay=args.weight_decay),
-      decode=dataclasses.replace(base.decode, policy=args.policy, steps=6, temperature=0.0,
-                                 batch_size=args.eval_batch_size),
+      decode=dataclasses.replace(base.decode, policy=args.policy, steps=6, action_steps=args.action_steps,
+                                 temperature=0.0, batch_size=args.eval_batch_size),
   )
 
 
@@ -144,13 +147,15 @@ def main() -> int:
   parser.add_argument("--embed-steps", type=int, default=800)
   parser.add_argument("--ego-state", choices=("text", "embed"), default="embed")
   parser.add_argument("--ego-hidden", type=int, default=128)
-  parser.add_argument("--soft-tau", type=float, default=1.0, help="soft targets over codes, metres; 0 = one-hot")
+  parser.add_argument("--soft-tau", type=float, default=0.5, help="soft targets over codes, metres; 0 = one-hot")
   parser.add_argument("--weight-decay", type=float, default=0.0)
   parser.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
                       help="train on the training frames and their left-right mirror images (the ridge peer: as is)")
   parser.add_argument("--codebook-mode", choices=("waypoint", "displacement"), default="waypoint")
   parser.add_argument("--action-embeddings", choices=("geometry", "random"), default="geometry")
   parser.add_argument("--policy", choices=("action_priority", "global_confidence"), default="action_priority")
+  parser.add_argument("--action-steps", type=int, default=2,
+                      help="decoding steps for the six action tokens (decode.action_steps; 0 = one per token)")
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args()
 
