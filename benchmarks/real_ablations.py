@@ -5,13 +5,15 @@
 
 Every row is one benchmarks/real_trajectories.py run at the same budget (its defaults, plus the extra flags given
 after ``--``), on the same held-out scenes (--split-seed), changing one thing against the `default` row (N = 256,
-geometry-aware action embeddings, waypoint tokens, action-priority decoding, soft targets tau = 1 m, mirrored
-training frames):
+geometry-aware action embeddings, waypoint tokens, action-priority decoding with three action tokens a step, soft
+targets tau = 0.5 m, mirrored training frames):
   codes128, codes384   N = 128 / 384 codes
   random_embeddings    the action rows start from random init instead of the geometry-aware embeddings
   displacement         displacement tokens instead of waypoint tokens
-  global_confidence    global-confidence decoding instead of action-priority (identical to the default in this
-                       stage-1 benchmark: without reasoning targets both policies rank the same action positions)
+  global_confidence    global-confidence decoding instead of action-priority. In this stage-1 benchmark there are no
+                       reasoning targets, so it differs from the default only in fixing one action token a step
+  one_action_a_step    action-priority with one action token a step (--action-steps 0), the default before issue
+                       12's tenth round
   one_hot              one-hot action targets instead of the geometry-aware soft targets (beyond the paper)
   no_mirror            the training frames only, without their left-right mirror images (--no-mirror)
 Each (row, seed) run writes DIR/<row>/seed<s>/ (metrics.json and the run folders); DIR/ablations.json (rewritten
@@ -41,6 +43,7 @@ ROWS = {
     "random_embeddings": ["--action-embeddings", "random"],
     "displacement": ["--codebook-mode", "displacement"],
     "global_confidence": ["--policy", "global_confidence"],
+    "one_action_a_step": ["--action-steps", "0"],
     "one_hot": ["--soft-tau", "0"],
     "no_mirror": ["--no-mirror"],
 }
