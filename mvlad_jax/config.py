@@ -185,6 +185,9 @@ class DataConfig:
   ego_slots: int = 4  # embed: instruction positions the encoder writes
   ego_features: int = 0  # embed: length of the ego vector; 0 = sequences.ego_vector's (6 + 2 * past_steps)
   ego_hidden: int = 128  # embed: the encoder MLP's width
+  # embed, beyond the paper: the ego vector also holds the route ahead (data/route.py: points 5-40 m along the
+  # dataset's route.json in the ego frame, with their validity), as closed-loop benchmarks give their planners.
+  route_input: bool = False
 
 
 # ----------------------------------------------------------------------------------------------------------------------

@@ -117,6 +117,9 @@ def check_values(config: Any) -> None:
   data = config.data
   if data.ego_state == "embed" and not 1 <= data.ego_slots < data.max_instruction_tokens:
     raise ConfigError(f"data.ego_slots must be in [1, data.max_instruction_tokens), got {data.ego_slots}")
+  if data.route_input and data.ego_state != "embed":
+    raise ConfigError(f"data.route_input needs data.ego_state 'embed' (the route enters as numbers), got "
+                      f"{data.ego_state!r}")
 
 
 def check_local_paths(config: Any) -> None:

@@ -27,6 +27,7 @@ class SequenceLayout:
   mask_token_id: int
   ego_state: str = "text"  # data.ego_state
   ego_slots: int = 0  # instruction positions reserved for the ego encoder ("embed" only)
+  route_input: bool = False  # data.route_input: the ego vector holds the route ahead ("embed" only)
 
   @classmethod
   def from_config(cls, config, stage: Optional[int] = None) -> "SequenceLayout":
@@ -36,7 +37,8 @@ class SequenceLayout:
                reasoning_tokens=config.data.max_reasoning_tokens if stage == 2 else 0,
                text_vocab_size=config.model.vocab_size, num_codes=config.action.num_codes,
                mask_token_id=config.model.mask_token_id, ego_state=config.data.ego_state,
-               ego_slots=config.data.ego_slots if config.data.ego_state == "embed" else 0)
+               ego_slots=config.data.ego_slots if config.data.ego_state == "embed" else 0,
+               route_input=config.data.route_input)
 
   @property
   def length(self) -> int:

@@ -35,6 +35,9 @@ class EgoState:
   past_waypoints: float [P, 2] earlier positions (0.5 s apart, oldest first, the current position excluded) in the
   CURRENT ego frame (x forward, y left, metres, origin at the rear axle); past_valid: which of them exist (default
   all); speed m/s, acceleration m/s^2 (along the heading), yaw_rate rad/s (counter-clockwise positive).
+  route_points: float [R, 2], the route 5-40 m ahead in the same frame (data/route.py ROUTE_AHEAD_M; route_ahead
+  computes them from a route polyline), read by models trained with data.route_input; route_valid: which of them
+  exist (default all). Without them a route model sees the route as unknown (masked), as for a dataset without one.
   """
 
   past_waypoints: np.ndarray
@@ -42,6 +45,8 @@ class EgoState:
   acceleration: float = 0.0
   yaw_rate: float = 0.0
   past_valid: Optional[np.ndarray] = None
+  route_points: Optional[np.ndarray] = None
+  route_valid: Optional[np.ndarray] = None
 
   @classmethod
   def from_poses(cls, past_poses: np.ndarray, pose: np.ndarray, speed: float, acceleration: float = 0.0,
@@ -135,12 +140,27 @@ class Planner:
            "future_waypoints": np.zeros((num_actions, 2), np.float32), "future_valid": np.zeros(num_actions, np.int32),
            "action_codes": np.zeros(num_actions, np.int64),
            "has_nux": bool(self.builder.layout.reasoning_tokens), "narration": "", "reasoning": ""}
+    if self.builder.layout.route_input:
+      row["route_points"], row["route_valid"] = self._route(ego)
     sample = self.builder.build_drive(row)
     if self.uses_images:
       if images is None:
         raise DataError(f"images: this model needs cameras {', '.join(self.cameras)}")
       sample["images"] = stack_cameras(images, self.cameras, self.config.data.image_size, where="images")
     return sample
+
+  @staticmethod
+  def _route(ego: EgoState) -> tuple[np.ndarray, np.ndarray]:
+    from mvlad_jax.data.route import ROUTE_AHEAD_M, no_route
+
+    if ego.route_points is None:
+      return no_route()
+    points = np.asarray(ego.route_points, np.float32)
+    valid = np.ones(len(points), np.int32) if ego.route_valid is None else np.asarray(ego.route_valid, np.int32)
+    if points.shape != (len(ROUTE_AHEAD_M), 2) or valid.shape != (len(ROUTE_AHEAD_M),):
+      raise DataError(f"ego.route_points / route_valid: expected shapes ({len(ROUTE_AHEAD_M)}, 2) and "
+                      f"({len(ROUTE_AHEAD_M)},) (data/route.py ROUTE_AHEAD_M), got {points.shape} and {valid.shape}")
+    return points, valid
 
   def plan_samples(self, samples: Sequence[Mapping[str, np.ndarray]], *, explain: bool = False, seed: int = 0,
                    rng=None) -> PlanResult:

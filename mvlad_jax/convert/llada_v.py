@@ -48,7 +48,8 @@ EGO_ENCODER = Table(name="mvlad_ego_encoder", detect="model.mvlad_ego_encoder.w1
                     entries=tuple(Entry(name, f"model.mvlad_ego_encoder.{name}", "same")
                                   for name in ("w1", "b1", "w2", "b2")))
 EGO_SETTINGS = {"slots": "ego_slots", "features": "ego_features", "hidden": "ego_hidden",
-                "instruction_tokens": "max_instruction_tokens", "past_steps": "past_steps"}  # EGO_KEY -> DataConfig
+                "instruction_tokens": "max_instruction_tokens", "past_steps": "past_steps",
+                "route_input": "route_input"}  # EGO_KEY -> DataConfig; route_input 0/1, absent in exports before it
 
 
 def tables(config: Config, cameras: bool = True) -> list[tuple[Table, int]]:
@@ -62,11 +63,14 @@ def ego_data_config(hf: dict, where: str):
   settings = hf.get(EGO_KEY)
   if settings is None:
     return DataConfig()
+  if isinstance(settings, dict):
+    settings = {"route_input": 0, **settings}
   if not isinstance(settings, dict) or set(settings) != set(EGO_SETTINGS) or not all(
-      isinstance(v, int) and v >= 0 for v in settings.values()):
+      isinstance(v, int) and v >= 0 for v in settings.values()) or settings["route_input"] not in (0, 1):
     raise CheckpointError(f"{where}: {EGO_KEY} must hold the integers {', '.join(EGO_SETTINGS)}, got {settings!r}")
   try:
-    return DataConfig(ego_state="embed", **{EGO_SETTINGS[k]: v for k, v in settings.items()})
+    values = {EGO_SETTINGS[k]: v for k, v in settings.items()}
+    return DataConfig(ego_state="embed", **{**values, "route_input": bool(values["route_input"])})
   except ConfigError as e:
     raise CheckpointError(f"{where}: {EGO_KEY}: {e}") from None
 
@@ -133,8 +137,8 @@ def hf_config_llada_v(config: Config) -> dict:
     out[EXTRA_VOCAB_KEY] = m.extra_vocab_size
   if config.data.ego_state == "embed":
     d = dataclasses.replace(config.data, ego_features=config.data.ego_features or ego_vector_size(
-        config.data.past_steps))  # models.mvlad.ego_feature_count
-    out[EGO_KEY] = {key: getattr(d, field) for key, field in EGO_SETTINGS.items()}
+        config.data.past_steps, config.data.route_input))  # models.mvlad.ego_feature_count
+    out[EGO_KEY] = {key: int(getattr(d, field)) for key, field in EGO_SETTINGS.items()}
   return dict(sorted(out.items()))
 
 

@@ -17,6 +17,8 @@ Conventions (../shared/reference/eval-conventions.md):
   ego_state column (null in the index), so the ego encoder's validity mask, the instruction text ("unknown") and the
   constant-velocity extrapolations see it as missing: acceleration with fewer than 3 usable poses, all three with
   neither CAN bus nor a neighbouring pose (source "unavailable").
+- Route (data/route.py; beyond nuScenes): where ROOT/VERSION/route.json has the scene, the points 5-40 m along its
+  route from the keyframe's pose, in the ego frame (planar yaw); otherwise all invalid, counted as ``no_route``.
 - Splits: official versions (v1.0-trainval/-test/-mini) use nuscenes.utils.splits (intersected with the scenes the
   version holds, so `--version v1.0-mini --split val` is mini_val). Any other version declares its splits in
   ROOT/VERSION/splits.json = {"train": [scene names], "val": [...], ...}.
@@ -35,6 +37,7 @@ import numpy as np
 
 from mvlad_jax.data.boxes import BoxOptions, boxes_in_ego_frame
 from mvlad_jax.data.images import NUSCENES_CAMERAS
+from mvlad_jax.data.route import no_route, read_routes, route_ahead
 from mvlad_jax.errors import DataError
 from mvlad_jax.fileio import read_json
 
@@ -250,6 +253,7 @@ def extract(nusc, scene_names: list[str], options: ExtractOptions = ExtractOptio
   if (root / "can_bus").is_dir():
     from nuscenes.can_bus.can_bus_api import NuScenesCanBus
     can_bus = NuScenesCanBus(dataroot=str(root))
+  routes = read_routes(nusc.table_root)
   records, skips, notes = [], collections.Counter(), collections.Counter()
   columns = collections.defaultdict(list)
   horizon_p, horizon_f = options.past_steps, options.future_steps
@@ -304,6 +308,10 @@ def extract(nusc, scene_names: list[str], options: ExtractOptions = ExtractOptio
       if future_valid.sum() < horizon_f:
         notes["partial_future"] += 1
       command = command_of(future, future_valid)
+      if scene["token"] in routes:
+        route, route_valid = route_ahead(routes[scene["token"]], translation[:2], _yaw(rotation))
+      else:
+        (route, route_valid), notes["no_route"] = no_route(), notes["no_route"] + 1
       box_samples = [sample] + [keyframes[j] if j >= 0 else None for j in future_indices]
       boxes, box_valid, box_class, truncated = boxes_in_ego_frame(nusc, box_samples, translation, rotation,
                                                                   options.boxes)
@@ -324,6 +332,8 @@ def extract(nusc, scene_names: list[str], options: ExtractOptions = ExtractOptio
       columns["past_valid"].append(past_valid)
       columns["ego_state"].append(np.asarray(state, np.float32))
       columns["command"].append(np.int32(command))
+      columns["route_points"].append(route)
+      columns["route_valid"].append(route_valid)
       columns["timestamp"].append(np.int64(sample["timestamp"]))
       columns["boxes"].append(boxes)
       columns["box_valid"].append(box_valid)

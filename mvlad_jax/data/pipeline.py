@@ -174,6 +174,7 @@ class SampleTransform:
         past_waypoints=np.asarray(raw["past_waypoints"], np.float32),
         past_valid=np.asarray(raw["past_valid"], np.int32), ego_speed=state[0], ego_state=state,
         command=np.int32(raw["command"]), sample_index=np.int32(raw["sample_index"]),
+        **{key: np.asarray(raw[key]) for key in ("route_points", "route_valid") if key in raw},
         qa_index=np.int32(raw["qa_index"]), is_padding=np.bool_(raw.get("is_padding", False) or skipped),
         skipped_bad_image=np.bool_(skipped))
     if self.with_boxes:

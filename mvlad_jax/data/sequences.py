@@ -24,6 +24,7 @@ from typing import Optional, Protocol
 import numpy as np
 
 from mvlad_jax.data import nux, qa
+from mvlad_jax.data.route import ROUTE_AHEAD_M
 from mvlad_jax.data.tokenizer import BOS, END_HEADER, EOT, START_HEADER, special_ids
 from mvlad_jax.errors import DataError
 from mvlad_jax.layout import SequenceLayout
@@ -64,18 +65,23 @@ def instruction_text(command: int, speed: float, acceleration: float, yaw_rate: 
 EGO_SCALES = {"speed": 10.0, "acceleration": 3.0, "yaw_rate": 0.5, "position": 10.0}
 
 
-def ego_vector_size(past_steps: int) -> int:
-  """F of ego_vector: speed, acceleration, yaw rate, the command one-hot (3), and 2 per past waypoint."""
-  return 6 + 2 * past_steps
+def ego_vector_size(past_steps: int, route: bool = False) -> int:
+  """F of ego_vector: speed, acceleration, yaw rate, the command one-hot (3), 2 per past waypoint, and with the
+  route 2 per route point (data/route.py ROUTE_AHEAD_M)."""
+  return 6 + 2 * past_steps + (2 * len(ROUTE_AHEAD_M) if route else 0)
 
 
-def ego_vector(command: int, ego_state: np.ndarray, past_waypoints: np.ndarray, past_valid: np.ndarray
+def ego_vector(command: int, ego_state: np.ndarray, past_waypoints: np.ndarray, past_valid: np.ndarray,
+               route_points: Optional[np.ndarray] = None, route_valid: Optional[np.ndarray] = None
                ) -> tuple[np.ndarray, np.ndarray]:
-  """The ego state as numbers for the ego encoder: (features, valid) float32 [6 + 2P] each, scaled by EGO_SCALES.
+  """The ego state as numbers for the ego encoder: (features, valid) float32 [6 + 2P (+ 2R)] each, scaled by
+  EGO_SCALES.
 
   Order: speed, acceleration, yaw rate, command one-hot (left, right, straight), then x, y of each past waypoint
-  (oldest first). valid is 0 where a value is unknown (a non-finite ego state, i.e. no CAN bus / pose history; a
-  past pose before the scene start): its feature is 0 and the encoder sees the 0 in valid, not a made-up value.
+  (oldest first), then (with route_points) x, y of each route point ahead (nearest first). valid is 0 where a value
+  is unknown (a non-finite ego state, i.e. no CAN bus / pose history; a past pose before the scene start; a route
+  point past the route's end or a dataset without routes): its feature is 0 and the encoder sees the 0 in valid,
+  not a made-up value.
   """
   state = np.asarray(ego_state, np.float64).reshape(3)
   state_ok = np.isfinite(state)
@@ -85,9 +91,23 @@ def ego_vector(command: int, ego_state: np.ndarray, past_waypoints: np.ndarray, 
   past = np.asarray(past_waypoints, np.float64).reshape(-1, 2)
   past_ok = np.asarray(past_valid, bool).reshape(-1) & np.all(np.isfinite(past), axis=1)
   points = np.where(past_ok[:, None], past, 0.0) / EGO_SCALES["position"]
-  features = np.concatenate([scaled, onehot, points.reshape(-1)])
-  valid = np.concatenate([state_ok, np.ones(3, bool), np.repeat(past_ok, 2)])
-  return features.astype(np.float32), valid.astype(np.float32)
+  features = [scaled, onehot, points.reshape(-1)]
+  valid = [state_ok, np.ones(3, bool), np.repeat(past_ok, 2)]
+  if route_points is not None:
+    route = np.asarray(route_points, np.float64).reshape(-1, 2)
+    route_ok = np.asarray(route_valid, bool).reshape(-1) & np.all(np.isfinite(route), axis=1)
+    features.append((np.where(route_ok[:, None], route, 0.0) / EGO_SCALES["position"]).reshape(-1))
+    valid.append(np.repeat(route_ok, 2))
+  return np.concatenate(features).astype(np.float32), np.concatenate(valid).astype(np.float32)
+
+
+def row_ego_vector(row: dict, route: bool) -> tuple[np.ndarray, np.ndarray]:
+  """ego_vector of a keyframe store row (or a pipeline batch row); ``route``: with its route points."""
+  if route and "route_points" not in row:
+    raise DataError("data.route_input: the prepared split has no route_points column (prepared before routes "
+                    "existed: re-run `mvlad data prepare`)")
+  return ego_vector(row["command"], row["ego_state"], row["past_waypoints"], row["past_valid"],
+                    *((row["route_points"], row["route_valid"]) if route else ()))
 
 
 class SequenceBuilder:
@@ -181,11 +201,14 @@ class SequenceBuilder:
     """ego_features / ego_valid of a keyframe row into ``sample`` ("embed" only); incomplete ones are counted."""
     if self.layout.ego_state != "embed":
       return sample
-    features, valid = ego_vector(row["command"], row["ego_state"], row["past_waypoints"], row["past_valid"])
+    features, valid = row_ego_vector(row, self.layout.route_input)
+    past_end = ego_vector_size(len(row["past_valid"]))
     if not valid[:3].all():
       self.ego_incomplete["no_ego_state"] += 1
-    if not valid[6:].all():
+    if not valid[6:past_end].all():
       self.ego_incomplete["short_past"] += 1
+    if self.layout.route_input and not valid[past_end:].all():
+      self.ego_incomplete["short_route"] += 1
     sample["ego_features"], sample["ego_valid"] = features, valid
     return sample
 

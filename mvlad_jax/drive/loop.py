@@ -9,6 +9,7 @@ Per keyframe k (t = 0.5 k s, simulation step 10 k) and scene:
   prepared keyframe's forward differences); with one driven pose before (k = 1) the acceleration is unknown (NaN:
   masked / "unknown", as in a prepared keyframe with fewer than 3 poses), since the forward difference would read
   the future;
+- route (models with data.route_input): data/route.py route_ahead on the world's route.json from the ego's pose;
 - past waypoints: the driven keyframe poses of the last data.past_steps keyframes in the current ego frame (invalid
   before the start, as in the log);
 - command: VAD's rule (nuscenes.command_of) on the point the expert's log reaches 3 s later, carried over to the ego:
@@ -31,6 +32,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from mvlad_jax.data.nuscenes import command_of, pose_state
+from mvlad_jax.data.route import route_ahead
 from mvlad_jax.data.synth import KEYFRAME_STEPS, SIM_DT, yaw_quaternion
 from mvlad_jax.drive.tracker import PLAN_DT, EgoKinematics, TrackerConfig, track
 from mvlad_jax.planner import EgoState, to_ego_frame
@@ -131,8 +133,10 @@ def model_plans(planner, seed: int, timings: dict) -> Callable[[Observation], np
 
 
 def run_closed_loop(scenes: list, renderers: list, plan_fn: Callable[[Observation], np.ndarray], *, keyframes: int,
-                    past_steps: int, tracker: TrackerConfig, needs_images: bool, timings: dict) -> list[Drive]:
-  """Drives every scene for ``keyframes`` planning steps with ``plan_fn``; all scenes step together."""
+                    past_steps: int, tracker: TrackerConfig, needs_images: bool, timings: dict,
+                    routes: Optional[list] = None) -> list[Drive]:
+  """Drives every scene for ``keyframes`` planning steps with ``plan_fn``; all scenes step together. ``routes``:
+  per scene its route polyline [n, 2] (local frame), given to the planners as route points ahead; None: none."""
   b = len(scenes)
   start_xy = np.stack([s.ego.xy[0] for s in scenes])
   state = EgoKinematics.make(start_xy, [s.ego.yaw[0] for s in scenes], [s.ego.speed[0] for s in scenes])
@@ -151,7 +155,11 @@ def run_closed_loop(scenes: list, renderers: list, plan_fn: Callable[[Observatio
     for i, scene in enumerate(scenes):
       xy = np.stack([s.xy[i] for s in keyframe_states])
       yaw = np.array([s.yaw[i] for s in keyframe_states])
-      egos.append(ego_state(xy, yaw, past_steps, scene.ego.xy[::KEYFRAME_STEPS], scene.ego.yaw[::KEYFRAME_STEPS]))
+      ego = ego_state(xy, yaw, past_steps, scene.ego.xy[::KEYFRAME_STEPS], scene.ego.yaw[::KEYFRAME_STEPS])
+      if routes is not None and routes[i] is not None:
+        points, valid = route_ahead(routes[i], state.xy[i], float(state.yaw[i]))
+        ego = dataclasses.replace(ego, route_points=points, route_valid=valid)
+      egos.append(ego)
       arcs[i], _ = scene.route.project(state.xy[i], arcs[i], window=8.0)
       cmds.append(route_command(scene, step, state.xy[i], float(state.yaw[i]), float(arcs[i])))
     timings["state"].append(time.perf_counter() - tick)

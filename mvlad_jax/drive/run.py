@@ -18,7 +18,7 @@ from mvlad_jax.data.synth import KEYFRAME_STEPS
 from mvlad_jax.drive import infractions, loop, report
 from mvlad_jax.drive.tracker import TrackerConfig
 from mvlad_jax.drive.world import SceneRenderer, World, held_out_scenes, load_scene, open_world
-from mvlad_jax.errors import ConfigError
+from mvlad_jax.errors import ConfigError, DataError
 
 @dataclasses.dataclass(frozen=True)
 class DriveSettings:
@@ -51,7 +51,8 @@ def check_checkpoint(path: str | Path, config, world: World, *, vision: bool) ->
         raise ConfigError(f"{path}: trained with {key}={was}, {differs} {now}")
 
   # Another token layout, or other meanings of the codes, than the model was trained on.
-  check(("train.stage", "data.max_instruction_tokens", "action.mode", "action.num_codes", "data.ego_state"))
+  check(("train.stage", "data.max_instruction_tokens", "action.mode", "action.num_codes", "data.ego_state",
+         "data.route_input"))
   # Both planners decode with the config's codebook and tokenizer: a checkpoint trained with others (a twin from
   # another world) would read its tokens through the wrong codes, silently.
   check(("action.codebook_path", "data.tokenizer_dir"), same_content, "which differs from the config's")
@@ -122,8 +123,12 @@ def drive(config, checkpoint: str | Path, blind_checkpoint: Optional[str | Path]
   uses_images = bool(config.vision.enabled and config.data.use_images)
   renderers = [SceneRenderer(world, scene, tuple(config.vision.cameras)) for scene in scenes] if uses_images \
       else [None] * len(scenes)
+  routes = [world.route(name) for name in names] if config.data.route_input else None
+  if routes is not None and any(r is None for r in routes):
+    raise DataError(f"{world.root / world.version}: no route for scene {names[routes.index(None)]} in route.json, "
+                    "but the model reads the route (data.route_input)")
   drive_all = functools.partial(loop.run_closed_loop, scenes, renderers, keyframes=keyframes,
-                                past_steps=config.data.past_steps, tracker=settings.tracker)
+                                past_steps=config.data.past_steps, tracker=settings.tracker, routes=routes)
   drives: dict[str, list[loop.Drive]] = {}
   timing: dict[str, dict[str, list[float]]] = {}
   planners = [("model", checkpoint, config)]

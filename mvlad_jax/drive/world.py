@@ -17,12 +17,14 @@ from __future__ import annotations
 import dataclasses
 import io
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
 from mvlad_jax.data.synth import tables as T
 from mvlad_jax.data.synth import (FACTS_FILE, FULL_WIDTH, KEYFRAME_STEPS, Camera, Scene, build_scene, ground_quads,
                                   image_size, prepare_cuboids, render, rig, scene_cuboids)
+from mvlad_jax.data.route import read_routes
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.fileio import read_json
 
@@ -41,6 +43,14 @@ class World:
   facts: dict[str, dict]  # scene name -> synth_facts.json entry
   splits: dict[str, list[str]]
   _poses: dict[str, list] = dataclasses.field(default_factory=dict)
+  _routes: Optional[dict[str, np.ndarray]] = None
+
+  def route(self, name: str) -> Optional[np.ndarray]:
+    """Scene ``name``'s route polyline of route.json in the local frame [n, 2], or None (a world made before it)."""
+    if self._routes is None:
+      self._routes = read_routes(self.root / self.version)
+    polyline = self._routes.get(T.make_token(self.seed, "scene", self.index[name]))
+    return None if polyline is None else polyline - self.offset
 
   def logged_pose(self, name: str, keyframe: int) -> np.ndarray:
     """(x, y) of the keyframe's logged ego pose, in the scene's local frame."""

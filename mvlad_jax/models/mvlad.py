@@ -38,7 +38,7 @@ def check_config(config: Config) -> None:
 def ego_feature_count(config: Config) -> int:
   """F, the length of the ego vector (data.ego_features, or sequences.ego_vector's when 0)."""
   from mvlad_jax.data.sequences import ego_vector_size
-  return config.data.ego_features or ego_vector_size(config.data.past_steps)
+  return config.data.ego_features or ego_vector_size(config.data.past_steps, config.data.route_input)
 
 
 def num_vision_tokens(config: Config) -> int:

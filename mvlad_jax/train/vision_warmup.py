@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from mvlad_jax.config import Config
 from mvlad_jax.data.images import to_model_range
-from mvlad_jax.data.sequences import ego_vector
+from mvlad_jax.data.sequences import row_ego_vector
 from mvlad_jax.errors import ConfigError
 from mvlad_jax.models.mvlad import ego_feature_count
 from mvlad_jax.models.vision import MultiCameraEncoder
@@ -60,10 +60,12 @@ class WarmupModel(nnx.Module):
     return self.out(x).reshape(-1, self.num_waypoints, 2)
 
 
-def ego_arrays(batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-  """(ego_features, ego_valid) float32 [b, F] of a pipeline batch, from its command, ego state and past."""
-  rows = [ego_vector(c, s, p, v) for c, s, p, v in zip(batch["command"], batch["ego_state"], batch["past_waypoints"],
-                                                       batch["past_valid"])]
+def ego_arrays(batch: dict[str, np.ndarray], route: bool = False) -> tuple[np.ndarray, np.ndarray]:
+  """(ego_features, ego_valid) float32 [b, F] of a pipeline batch, from its command, ego state and past (and with
+  ``route`` its route points)."""
+  keys = ("command", "ego_state", "past_waypoints", "past_valid") + (("route_points", "route_valid") if route else ())
+  keys = tuple(k for k in keys if k in batch)  # a batch without the route: row_ego_vector's error
+  rows = [row_ego_vector(dict(zip(keys, values)), route) for values in zip(*(batch[k] for k in keys))]
   return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
 
 
@@ -98,7 +100,7 @@ def train_vision_warmup(config: Config, steps: int, *, seed: int = 0, batch_size
   with tqdm(total=steps, desc="vision warm-up", disable=not progress, mininterval=1.0) as bar:
     for _ in range(steps):
       batch = next(batches)
-      features, valid = ego_arrays(batch)
+      features, valid = ego_arrays(batch, config.data.route_input)
       params, opt_state, loss = step(params, opt_state, batch["images"], features, valid,
                                      batch["future_waypoints"].astype(np.float32),
                                      batch["future_valid"].astype(np.float32))

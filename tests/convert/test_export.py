@@ -104,25 +104,32 @@ def test_export_carries_the_ego_encoder(tmp_path):
   np.testing.assert_array_equal(np.asarray(exported.hidden(batch)), np.asarray(reference.hidden(batch)))
 
 
-def test_ego_encoder_round_trips_through_hugging_face(tmp_path):
-  """An MVLAD with vision and the ego encoder -> LLaDA-V folder (+ model.mvlad_ego_encoder.*) -> MVLAD: the same
-  encoder arrays and settings."""
+@pytest.mark.parametrize("route", [False, True])
+def test_ego_encoder_round_trips_through_hugging_face(tmp_path, route):
+  """An MVLAD with vision and the ego encoder (with and without the route input) -> LLaDA-V folder
+  (+ model.mvlad_ego_encoder.*) -> MVLAD: the same encoder arrays and settings; an export from before the route
+  input (no route_input key) still loads, as a model without it."""
   from mvlad_jax.checkpoint import save_checkpoint
   from mvlad_jax.convert import dispatch
 
-  config = tiny_config(*EGO, "data.ego_hidden=16")
+  config = tiny_config(*EGO, "data.ego_hidden=16", f"data.route_input={str(route).lower()}")
   model = mvlad_jax.models.mvlad.MVLAD(config, rngs=nnx.Rngs(0))
   save_checkpoint(tmp_path / "ckpt", config, model, kind="mvlad")
   dispatch.jax_to_hf(tmp_path / "ckpt", tmp_path / "hf", progress=False)
   hf = json.loads((tmp_path / "hf" / "config.json").read_text())
-  assert hf["mvlad_ego_encoder"] == {"slots": 3, "features": 14, "hidden": 16, "instruction_tokens": 24,
-                                     "past_steps": 4}
+  assert hf["mvlad_ego_encoder"] == {"slots": 3, "features": 26 if route else 14, "hidden": 16,
+                                     "instruction_tokens": 24, "past_steps": 4, "route_input": int(route)}
   again = dispatch.hf_to_jax(tmp_path / "hf", tmp_path / "again", progress=False, kind="llada_v")
-  assert (again.data.ego_state, again.data.ego_slots, again.data.ego_hidden) == ("embed", 3, 16)
+  assert (again.data.ego_state, again.data.ego_slots, again.data.ego_hidden, again.data.route_input) == (
+      "embed", 3, 16, route)
   _, restored = mvlad_jax.load_checkpoint(tmp_path / "again")
   for name in ("w1", "b1", "w2", "b2"):
     np.testing.assert_array_equal(np.asarray(getattr(restored.ego_encoder, name)[...]),
                                   np.asarray(getattr(model.ego_encoder, name)[...]))
+  if not route:
+    del hf["mvlad_ego_encoder"]["route_input"]
+    (tmp_path / "hf" / "config.json").write_text(json.dumps(hf))
+    assert not dispatch.hf_to_jax(tmp_path / "hf", tmp_path / "old", progress=False, kind="llada_v").data.route_input
   hf["mvlad_ego_encoder"]["slots"] = "three"
   (tmp_path / "hf" / "config.json").write_text(json.dumps(hf))
   with pytest.raises(CheckpointError, match="mvlad_ego_encoder"):

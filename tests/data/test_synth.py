@@ -278,10 +278,11 @@ def test_cli_synth_and_bad_input(tmp_path, capsys):
 
 
 # sha256 of every file but the JPEGs (their bytes depend on the Pillow build) of synthesize(ROOT, 3, 5, **PINNED),
-# computed with the generator of main at 03e37b2. A change to the generator that changes this must bump
+# computed with the generator of main at 03e37b2, and again when route.json was added (generator 2; every other file
+# kept its bytes: the digest without route.json is still f3128174...). A change to the generator that changes this must bump
 # GENERATOR_VERSION (caches are keyed on it) and the digest together.
 PINNED = dict(num_keyframes=14, image_scale=0.05, val_fraction=0.34, themes=("curve", "lane_change", "curve"))
-PINNED_DIGEST = "f3128174ef82c78c8fa92a03458bf674c00aaf19e01d64520108648da53ae21a"
+PINNED_DIGEST = "1e161c55a3c89108eba2a06476a5787960e0d1c4778d1619a5acb44a07a216bc"
 
 
 def test_the_world_of_a_seed_is_pinned(tmp_path):
@@ -294,4 +295,4 @@ def test_the_world_of_a_seed_is_pinned(tmp_path):
     if path.is_file() and path.suffix != ".jpg":
       h.update(str(path.relative_to(root)).encode())
       h.update(path.read_bytes())
-  assert (GENERATOR_VERSION, h.hexdigest()) == (1, PINNED_DIGEST)
+  assert (GENERATOR_VERSION, h.hexdigest()) == (2, PINNED_DIGEST)

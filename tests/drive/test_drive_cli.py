@@ -1,6 +1,6 @@
 """`mvlad drive` and the planner API end to end on a 4-scene synthetic world (2 held out), with random tiny MVLAD
 checkpoints (cameras and vision-blind), the tiny tokenizer and a grid codebook:
-- the closed-loop sample at the log's own pose is the prepared sample (image bytes, ego state, past, command);
+- the closed-loop sample at the log's own pose is the prepared sample (image bytes, ego state, past, command, route);
 - planning prepared samples through Planner.plan from raw inputs equals `mvlad evaluate`'s predictions;
 - a two-scene closed-loop run writes every planner in one schema; the same seed gives an identical closed_loop.json;
 - bad input (a scene not held out, an unknown tracker setting, a camera-set mismatch): exit 2, one line, no output.
@@ -21,6 +21,7 @@ from mvlad_jax.actions.codebook import Codebook, save_codebook
 from mvlad_jax.checkpoint import save_checkpoint
 from mvlad_jax.config import load_config
 from mvlad_jax.data.prepare import prepare
+from mvlad_jax.data.route import route_ahead
 from mvlad_jax.data.store import Store
 from mvlad_jax.data.synth import synthesize
 from mvlad_jax.drive import loop
@@ -69,6 +70,10 @@ def test_closed_loop_sample_on_the_log_path_is_the_prepared_sample(setup):
       np.testing.assert_allclose(ego.past_waypoints, row["past_waypoints"], atol=1e-5)
       assert loop.route_command(scene, step, log.xy[step], float(log.yaw[step]), float(log.route_s[step])) == \
           row["command"]
+      points, valid = route_ahead(world.route(name), log.xy[step], float(log.yaw[step]))
+      np.testing.assert_array_equal(valid, row["route_valid"])
+      assert valid.all()
+      np.testing.assert_allclose(points, row["route_points"], atol=1e-3)
 
 
 @pytest.mark.parametrize("readout", ["code", "centroid"])

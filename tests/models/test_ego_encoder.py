@@ -60,6 +60,17 @@ def test_ego_vector_layout_and_validity():
   np.testing.assert_array_equal(valid[:3], 0)  # no CAN bus / pose history: marked, not "standing still"
 
 
+def test_ego_vector_with_the_route_appends_its_points_and_their_validity():
+  route = np.array([[5.0, 0.5], [10.0, 1.0], [15.0, 2.0], [20.0, 3.0], [30.0, 6.0], [np.nan, np.nan]])
+  features, valid = ego_vector(1, np.array([5.0, 0.0, 0.0]), np.zeros((4, 2)), np.ones(4), route,
+                               np.array([1, 1, 1, 1, 1, 0]))
+  assert features.shape == valid.shape == (ego_vector_size(4, route=True),) == (F + 12,)
+  np.testing.assert_allclose(features[F:], [0.5, 0.05, 1.0, 0.1, 1.5, 0.2, 2.0, 0.3, 3.0, 0.6, 0.0, 0.0])
+  np.testing.assert_array_equal(valid[F:], [1] * 10 + [0, 0])  # past the route's end: marked unknown
+  without, _ = ego_vector(1, np.array([5.0, 0.0, 0.0]), np.zeros((4, 2)), np.ones(4))
+  np.testing.assert_array_equal(features[:F], without)  # the rest of the vector is unchanged
+
+
 def test_encoder_shapes_and_mask():
   encoder = EgoEncoder(F, 16, 3, 8, rngs=nnx.Rngs(0))
   x = np.random.default_rng(0).normal(size=(2, F)).astype(np.float32)
@@ -126,3 +137,6 @@ def test_bad_config():
   with pytest.raises(ConfigError, match="data.ego_slots"):
     tiny_config("data.ego_state=embed", "data.ego_slots=0")
   assert ego_feature_count(tiny_config("data.ego_state=embed", "data.ego_features=22")) == 22
+  assert ego_feature_count(tiny_config("data.ego_state=embed", "data.route_input=true")) == F + 12
+  with pytest.raises(ConfigError, match="data.route_input needs data.ego_state 'embed'"):
+    tiny_config("data.route_input=true")

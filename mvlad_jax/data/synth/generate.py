@@ -2,8 +2,9 @@
 
 Writes, under ROOT:
 - ``v1.0-<name>/``: the 13 tables the nuscenes-devkit loads, ``splits.json`` ({"train": [...], "val": [...]}, scenes
-  split by seed, none in both) and ``synth_facts.json`` (each scene's theme, driver and causal events: what happened,
-  when it became visible, when the ego reacted);
+  split by seed, none in both), ``synth_facts.json`` (each scene's theme, driver and causal events: what happened,
+  when it became visible, when the ego reacted) and ``route.json`` (each scene's route: the centreline of the lane the
+  ego starts in, a global polyline every ROUTE_SPACING metres; data/route.py);
 - ``samples/CAM_*/*.jpg`` (six cameras per 2 Hz keyframe), ``samples/LIDAR_TOP/*.pcd.bin``, ``maps/<token>.png``;
 - ``Nu_X_{train,val}.json`` (sample_token -> {narration, reasoning}), ``NuScenes_{train,val}_questions.json``
   ({"questions": [...]}) and ``answer_dict.json`` (the closed answer vocabulary).
@@ -23,6 +24,7 @@ from tqdm import tqdm
 
 import mvlad_jax.data.synth.tables as T
 from mvlad_jax.data.nuscenes import TABLES  # the 13 tables the devkit loads
+from mvlad_jax.data.route import ROUTE_FILE
 from mvlad_jax.data.synth.cameras import global_to_ego, rig
 from mvlad_jax.data.synth.drive import KEYFRAME_STEPS
 from mvlad_jax.data.synth.render import ground_quads, prepare_cuboids, render, scene_cuboids, strip_quads
@@ -34,9 +36,10 @@ from mvlad_jax.fileio import atomic_directory
 
 FACTS_FILE = "synth_facts.json"
 # Bumped whenever a change to the generator changes the world a seed produces, so caches keyed on it go stale.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 MAP_MARGIN = 60.0  # metres of map around the roads near every ego path
 BASE_TIMESTAMP = 1_600_000_000_000_000  # microseconds
+ROUTE_SPACING = 1.0  # metres between route.json points
 
 
 def scene_events(scene: Scene) -> list[dict]:
@@ -120,6 +123,8 @@ def synthesize(out_root: str | Path, num_scenes: int, seed: int, *, name: str = 
     map_token = T.make_token(seed, "map")
     text = {"train": ({}, []), "val": ({}, [])}
     facts = {"seed": seed, "version": version, "global_offset": offset.tolist(), "scenes": []}
+    routes = {T.make_token(seed, "scene", i): np.round(_lane_route(scene) + offset, 3).tolist()
+              for i, scene in enumerate(scenes)}
     for i, scene in enumerate(tqdm(scenes, desc="synth: rendering", disable=not progress)):
       split = "val" if names[i] in val_names else "train"
       _write_scene(tmp, tables, text[split], facts, scene, i, names[i], seed, cameras, offset, map_token,
@@ -134,11 +139,19 @@ def synthesize(out_root: str | Path, num_scenes: int, seed: int, *, name: str = 
       (tmp / version / f"{table}.json").write_text(json.dumps(tables[table], indent=0) + "\n")
     (tmp / version / "splits.json").write_text(json.dumps(splits, indent=2) + "\n")
     (tmp / version / FACTS_FILE).write_text(json.dumps(facts, indent=1) + "\n")
+    (tmp / version / ROUTE_FILE).write_text(json.dumps(routes) + "\n")
     for split, (nux, qa) in text.items():
       (tmp / f"Nu_X_{split}.json").write_text(json.dumps(nux, indent=1) + "\n")
       (tmp / f"NuScenes_{split}_questions.json").write_text(json.dumps({"questions": qa}, indent=1) + "\n")
     (tmp / "answer_dict.json").write_text(json.dumps(list(ANSWERS)) + "\n")
   return root
+
+
+def _lane_route(scene: Scene) -> np.ndarray:
+  """The scene's route as the ego's navigation sees it: the centreline of the lane it starts in (a lane change
+  around a blocker is the driver's, not the route's), [n, 2] local, from the route's start to its end."""
+  _, lane = scene.route.project(scene.ego.xy[0], float(scene.ego.route_s[0]))
+  return scene.route.point(np.arange(0.0, scene.route.length, ROUTE_SPACING), lane)
 
 
 def _near_path_road(scene: Scene) -> np.ndarray:
