@@ -42,7 +42,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "data.past_steps": NON_NEGATIVE, "data.future_steps": POSITIVE, "data.max_instruction_tokens": POSITIVE,
     "data.max_reasoning_tokens": NON_NEGATIVE, "data.image_size": POSITIVE, "data.num_workers": NON_NEGATIVE,
     "data.prefetch": NON_NEGATIVE, "data.max_boxes": NON_NEGATIVE, "data.max_qa_per_keyframe": NON_NEGATIVE,
-    "data.synth_scenes": POSITIVE,
+    "data.synth_scenes": POSITIVE, "data.ego_history_dropout": (0.0, 1.0),
     "train.stage": (1, 2), "train.steps": NON_NEGATIVE, "train.epochs": NON_NEGATIVE,
     "train.global_batch_size": POSITIVE, "train.grad_accum_steps": POSITIVE, "train.learning_rate": (0.0, None),
     "train.warmup_steps": NON_NEGATIVE, "train.end_learning_rate_ratio": (0.0, None),

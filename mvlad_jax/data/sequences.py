@@ -71,6 +71,15 @@ def ego_vector_size(past_steps: int, route: bool = False) -> int:
   return 6 + 2 * past_steps + (2 * len(ROUTE_AHEAD_M) if route else 0)
 
 
+def ego_history_columns(past_steps: int, route: bool = False) -> np.ndarray:
+  """bool [F] over ego_vector's entries: those of the past motion (the acceleration and the yaw rate, differences over
+  past poses, and the past waypoints), which data.ego_history_dropout masks. Speed, command and route stay."""
+  columns = np.zeros(ego_vector_size(past_steps, route), bool)
+  columns[1:3] = True
+  columns[6:6 + 2 * past_steps] = True
+  return columns
+
+
 def ego_vector(command: int, ego_state: np.ndarray, past_waypoints: np.ndarray, past_valid: np.ndarray,
                route_points: Optional[np.ndarray] = None, route_valid: Optional[np.ndarray] = None
                ) -> tuple[np.ndarray, np.ndarray]:

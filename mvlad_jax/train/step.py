@@ -79,6 +79,26 @@ def _micro_batches(tree: Any, accum: int, mesh: Mesh, spec) -> Any:
   return jax.tree.map(split, tree)
 
 
+def ego_history_dropout(config: Config, rng: jax.Array, batch: Mapping[str, jax.Array]) -> Mapping[str, jax.Array]:
+  """data.ego_history_dropout (beyond the paper; ChauffeurNet's past-motion dropout, Bansal et al. 2018): each
+  sample's past motion (sequences.ego_history_columns: acceleration, yaw rate, past waypoints) is marked unknown
+  with that probability, as for a scene start. In closed loop the past is the car's own, and a plan that continues
+  it continues its drift; without the past the plan has to come from the route and the camera."""
+  p = config.data.ego_history_dropout
+  if p == 0 or config.data.ego_state != "embed":
+    return batch
+  from mvlad_jax.data.sequences import ego_history_columns
+
+  columns = ego_history_columns(config.data.past_steps, config.data.route_input)
+  features, valid = batch["ego_features"], batch["ego_valid"]
+  if features.shape[-1] != len(columns):
+    raise ConfigError(f"data.ego_history_dropout needs sequences.ego_vector's layout ({len(columns)} features); "
+                      f"the batch has {features.shape[-1]}")
+  drop = jax.random.bernoulli(rng, p, features.shape[:1])[:, None] & jnp.asarray(columns)[None]
+  return dict(batch, ego_features=jnp.where(drop, 0.0, features).astype(features.dtype),
+              ego_valid=jnp.where(drop, 0.0, valid).astype(valid.dtype))
+
+
 def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax.GradientTransformation,
                     mesh: Mesh, state_shardings: TrainState, total_steps: int) -> Callable:
   """The jitted step(state, batch) -> (state, metrics); state is donated. Metrics are float32 scalars."""
@@ -94,6 +114,7 @@ def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax
   def step(state: TrainState, batch: Mapping[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
     rng = jax.random.fold_in(base_rng, state.step)
     masked, p_mask = sample_mask(rng, batch["action_mask"] | batch["reasoning_mask"], config.train.mask_eps)
+    batch = ego_history_dropout(config, jax.random.fold_in(rng, 1), batch)
     if accum == 1:
       with activations(mesh, config.mesh.logical_axis_rules):  # batch-sharded activations (sharding.py)
         (_, metrics), grads = grad_fn(state.params, state.frozen, batch, masked, p_mask)

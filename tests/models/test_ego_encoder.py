@@ -1,5 +1,6 @@
 """The numeric ego-state encoder (data.ego_state="embed"): shapes, validity mask, the instruction slots it writes,
-gradients reaching it, its own trainable group, a checkpoint round trip, and the bad-input rules."""
+gradients reaching it, its own trainable group, a checkpoint round trip, the history dropout of training, and the
+bad-input rules."""
 
 
 import jax
@@ -9,11 +10,12 @@ import pytest
 from flax import nnx
 
 from mvlad_jax.checkpoint import load_checkpoint, save_checkpoint
-from mvlad_jax.data.sequences import ego_vector, ego_vector_size
+from mvlad_jax.data.sequences import ego_history_columns, ego_vector, ego_vector_size
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.models.ego_encoder import EgoEncoder
 from mvlad_jax.models.mvlad import MVLAD, ego_feature_count
 from mvlad_jax.train.optimizer import trainable_filter
+from mvlad_jax.train.step import ego_history_dropout
 
 from tests.helpers.train import make_batch, tiny_config
 
@@ -131,7 +133,51 @@ def test_checkpoint_round_trip(config, model, tmp_path):
   np.testing.assert_allclose(np.asarray(loaded.hidden(batch)), np.asarray(model.hidden(batch)), atol=1e-6)
 
 
+def test_history_dropout_masks_the_past_motion_of_whole_samples():
+  config = _config("data.ego_history_dropout=0.5")
+  b = 4000
+  batch = {"ego_features": jnp.asarray(np.random.default_rng(0).normal(size=(b, F)), jnp.float32),
+           "ego_valid": jnp.ones((b, F), jnp.float32)}
+  out = ego_history_dropout(config, jax.random.key(0), batch)
+  valid, features = np.asarray(out["ego_valid"]), np.asarray(out["ego_features"])
+  past = ego_history_columns(4)
+  assert past.tolist() == [False, True, True, False, False, False] + [True] * 8  # acceleration, yaw rate, past
+  assert ego_history_columns(4, route=True).tolist() == past.tolist() + [False] * 12  # the route stays
+  np.testing.assert_array_equal(features[:, ~past], np.asarray(batch["ego_features"])[:, ~past])
+  np.testing.assert_array_equal(valid[:, ~past], 1)  # speed and command stay
+  dropped = valid[:, past].min(axis=1) == 0
+  assert np.all(valid[dropped][:, past] == 0) and np.all(features[dropped][:, past] == 0)  # the whole past, as unknown
+  np.testing.assert_array_equal(features[~dropped], np.asarray(batch["ego_features"])[~dropped])
+  assert abs(dropped.mean() - 0.5) < 0.03
+  assert ego_history_dropout(_config(), jax.random.key(0), batch) is batch  # off by default
+  with pytest.raises(ConfigError, match="ego_vector's layout"):
+    ego_history_dropout(config, jax.random.key(0), {k: v[:, :-2] for k, v in batch.items()})
+
+
+def test_the_train_step_applies_the_history_dropout():
+  """With probability 1 the step trains on the batch with its past masked: the same loss as p = 0 on that batch."""
+  from mvlad_jax.sharding import make_mesh
+  from mvlad_jax.train.optimizer import make_optimizer
+  from mvlad_jax.train.state import init_train_state
+  from mvlad_jax.train.step import global_batch, make_train_step
+
+  batch = _batch(_config(), b=8)
+  masked = dict(batch, ego_features=np.where(ego_history_columns(4), 0.0, batch["ego_features"]).astype(np.float32),
+                ego_valid=np.where(ego_history_columns(4), 0.0, batch["ego_valid"]).astype(np.float32))
+  losses = []
+  for config, data in ((_config("data.ego_history_dropout=1.0"), batch), (_config(), masked), (_config(), batch)):
+    mesh = make_mesh(config.mesh, jax.devices()[:1])
+    tx = make_optimizer(config.train, 10)
+    graphdef, state, shardings = init_train_state(lambda rngs: MVLAD(config, rngs=rngs), trainable_filter(config), tx,
+                                                  mesh, config.mesh.logical_axis_rules, seed=0)
+    step = make_train_step(config, graphdef, trainable_filter(config), tx, mesh, shardings, 10)
+    losses.append(float(step(state, global_batch(config, mesh, data))[1]["loss"]))
+  assert losses[0] == pytest.approx(losses[1], rel=1e-6) and abs(losses[0] - losses[2]) > 1e-6
+
+
 def test_bad_config():
+  with pytest.raises(ConfigError, match="data.ego_history_dropout"):
+    tiny_config("data.ego_history_dropout=1.5")
   with pytest.raises(ConfigError, match=r"data\.ego_state.*text, digits, embed"):
     tiny_config("data.ego_state=numbers")
   with pytest.raises(ConfigError, match="data.ego_slots"):
