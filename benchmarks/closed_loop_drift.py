@@ -99,14 +99,16 @@ def main() -> None:
   past = config.data.past_steps
 
   # Open loop: every observation at the log's own pose.
+  routes = [world.route(n) for n in names] if config.data.route_input else None  # data.route_input models
   open_plans = [[] for _ in scenes]
   for k in range(keyframes):
     step = 10 * k
     logs = [s.ego for s in scenes]
     obs = loop.Observation(
         images=[r.images(step, log.xy[step], float(log.yaw[step])) if r else None for r, log in zip(renderers, logs)],
-        ego=[loop.ego_state(log.xy[:step + 1:10], log.yaw[:step + 1:10], past, log.xy[::10], log.yaw[::10])
-             for log in logs],
+        ego=[loop.with_route(loop.ego_state(log.xy[:step + 1:10], log.yaw[:step + 1:10], past, log.xy[::10],
+                                            log.yaw[::10]), routes and routes[i], log.xy[step], float(log.yaw[step]))
+             for i, log in enumerate(logs)],
         command=[loop.route_command(s, step, s.ego.xy[step], float(s.ego.yaw[step]), float(s.ego.route_s[step]))
                  for s in scenes],
         rng_index=k, xy=np.stack([log.xy[step] for log in logs]), yaw=np.array([log.yaw[step] for log in logs]))
@@ -116,7 +118,7 @@ def main() -> None:
                         for r in rows_of(s, s.ego.xy, s.ego.yaw, p, s.ego.route_s)])
   drives = loop.run_closed_loop(scenes, renderers, plan, keyframes=keyframes, past_steps=past,
                                 tracker=TrackerConfig(), needs_images=planner.uses_images,
-                                timings=collections.defaultdict(list))
+                                timings=collections.defaultdict(list), routes=routes)
   closed_rows = np.array([r for s, d in zip(scenes, drives) for r in rows_of(
       s, d.xy, d.yaw, d.plans, infractions.route_arcs(s.route, d.xy, float(s.ego.route_s[0])))])
 

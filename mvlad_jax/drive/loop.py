@@ -78,6 +78,14 @@ def ego_state(poses_xy: np.ndarray, poses_yaw: np.ndarray, past_steps: int, log_
   return dataclasses.replace(ego, past_waypoints=np.where(valid[:, None] > 0, ego.past_waypoints, 0.0))
 
 
+def with_route(ego: EgoState, route: Optional[np.ndarray], xy: np.ndarray, yaw: float) -> EgoState:
+  """``ego`` with the route points ahead of the pose (xy, yaw) on the polyline ``route`` (unchanged when None)."""
+  if route is None:
+    return ego
+  points, valid = route_ahead(route, xy, yaw)
+  return dataclasses.replace(ego, route_points=points, route_valid=valid)
+
+
 def route_command(scene, step: int, ego_xy: np.ndarray, ego_yaw: float, ego_s: float) -> int:
   """The navigation command at simulation step ``step`` for an ego at (xy, yaw, route arc s)."""
   log = scene.ego
@@ -156,10 +164,7 @@ def run_closed_loop(scenes: list, renderers: list, plan_fn: Callable[[Observatio
       xy = np.stack([s.xy[i] for s in keyframe_states])
       yaw = np.array([s.yaw[i] for s in keyframe_states])
       ego = ego_state(xy, yaw, past_steps, scene.ego.xy[::KEYFRAME_STEPS], scene.ego.yaw[::KEYFRAME_STEPS])
-      if routes is not None and routes[i] is not None:
-        points, valid = route_ahead(routes[i], state.xy[i], float(state.yaw[i]))
-        ego = dataclasses.replace(ego, route_points=points, route_valid=valid)
-      egos.append(ego)
+      egos.append(with_route(ego, routes and routes[i], state.xy[i], float(state.yaw[i])))
       arcs[i], _ = scene.route.project(state.xy[i], arcs[i], window=8.0)
       cmds.append(route_command(scene, step, state.xy[i], float(state.yaw[i]), float(arcs[i])))
     timings["state"].append(time.perf_counter() - tick)

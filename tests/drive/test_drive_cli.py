@@ -138,6 +138,35 @@ def test_two_scene_closed_loop_run_is_complete_and_deterministic(setup):
   assert (tmp / "run2" / "closed_loop.json").read_bytes() == (tmp / "run1" / "closed_loop.json").read_bytes()
 
 
+def test_the_closed_loop_gives_route_models_the_route_from_the_driven_pose(setup):
+  """With routes, every observation's ego state carries data/route.py's points ahead of the ego's actual pose; a
+  drive without them carries none (what the tiny text-ego checkpoints get)."""
+  from mvlad_jax.drive.tracker import TrackerConfig
+
+  _, root, _, _ = setup
+  world = open_world(root, "v1.0-synth")
+  names = world.splits["val"]
+  scenes = [load_scene(world, name) for name in names]
+  routes = [world.route(name) for name in names]
+  seen = []
+
+  def veer_left(obs):  # drives off the log's line, so the route points are not the log's
+    seen.append(obs)
+    return np.stack([np.stack([np.arange(1.0, 7.0) * 4.0, 0.3 * np.arange(1.0, 7.0) ** 2], -1)] * len(obs.ego))
+
+  for given in (routes, None):
+    loop.run_closed_loop(scenes, [None] * len(scenes), veer_left, keyframes=3, past_steps=4, tracker=TrackerConfig(),
+                         needs_images=False, timings={k: [] for k in ("render", "state", "track")}, routes=given)
+  with_routes, without = seen[:3], seen[3:]
+  for obs in with_routes:
+    for i, ego in enumerate(obs.ego):
+      points, valid = route_ahead(routes[i], obs.xy[i], float(obs.yaw[i]))
+      np.testing.assert_array_equal(ego.route_points, points)
+      np.testing.assert_array_equal(ego.route_valid, valid)
+  assert abs(with_routes[-1].ego[0].route_points[0, 1]) > 0.2  # the car has left its lane: the route shows it
+  assert all(ego.route_points is None for obs in without for ego in obs.ego)
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--scene", "TRAIN"], "is not a held-out scene"),
     (["--tracker", "max_sped=3"], "unknown tracker setting 'max_sped'"),
