@@ -9,8 +9,10 @@ the ego state through the ego encoder, per-modality loss balance, soft action ta
 the tower frozen after it. The demo runs this config as stage 1, then as stage 2 initialised from stage 1, and once
 more without images (vision.enabled=False) for the vision-blind baseline.
 
-Variants: `configs/demo.py` (the demo) and `configs/demo.py:quick` (the world and step counts of `mvlad demo --quick`:
-a smoke test of the plumbing).
+Variants: `configs/demo.py` (the demo), `configs/demo.py:quick` (the world and step counts of `mvlad demo --quick`:
+a smoke test of the plumbing) and `configs/demo.py:drive` (the closed-loop recipe, beyond the paper: the route
+ahead as input and past-motion dropout in training; it drives better in `mvlad drive` and plans worse open loop,
+docs/benchmarks.md "Closed loop").
 """
 
 import dataclasses
@@ -21,8 +23,8 @@ from mvlad_jax.errors import ConfigError
 
 
 def get_config(arg: str = "") -> C.Config:
-  if arg not in ("", "quick"):
-    raise ConfigError(f"configs/demo.py: unknown variant {arg!r} (quick)")
+  if arg not in ("", "quick", "drive"):
+    raise ConfigError(f"configs/demo.py: unknown variant {arg!r} (quick, drive)")
   base = C.config_from_file(Path(__file__).with_name("tiny.py"))
   config = dataclasses.replace(
       base, name="demo",
@@ -54,6 +56,9 @@ def get_config(arg: str = "") -> C.Config:
       # 3.98 m at 3 s against 3.48 m for the same weights (docs/benchmarks.md, "Demo").
       decode=dataclasses.replace(base.decode, steps=8, action_steps=6, batch_size=16),  # 6 = the default now (0)
   )
+  if arg == "drive":  # the closed-loop recipe (docs/benchmarks.md "Closed loop")
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, route_input=True,
+                                                                  ego_history_dropout=0.5))
   if arg == "quick":  # the world and step counts of `mvlad demo --quick` (mvlad_jax/demo.py)
     from mvlad_jax.demo import QUICK, QUICK_SCENES
 
