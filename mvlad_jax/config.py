@@ -185,13 +185,8 @@ class DataConfig:
   ego_slots: int = 4  # embed: instruction positions the encoder writes
   ego_features: int = 0  # embed: length of the ego vector; 0 = sequences.ego_vector's (6 + 2 * past_steps)
   ego_hidden: int = 128  # embed: the encoder MLP's width
-  # embed, beyond the paper: the ego vector also holds the route ahead (data/route.py: points 5-40 m along the
-  # dataset's route.json in the ego frame, with their validity), as closed-loop benchmarks give their planners.
-  route_input: bool = False
-  # embed, training, beyond the paper (ChauffeurNet's past-motion dropout): P(a sample's past motion, i.e. its
-  # acceleration, yaw rate and past waypoints, is marked unknown), so the plan cannot only continue the past and has
-  # to read the route and the camera (train/step.py ego_history_dropout; docs/benchmarks.md "Closed loop").
-  ego_history_dropout: float = 0.0
+  route_input: bool = False  # embed, beyond the paper: the ego vector holds the route ahead (data/route.py)
+  ego_history_dropout: float = 0.0  # embed, training, beyond the paper: P(past motion masked); train/step.py
 
 
 # ----------------------------------------------------------------------------------------------------------------------
