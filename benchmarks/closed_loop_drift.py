@@ -107,7 +107,8 @@ def main() -> None:
     obs = loop.Observation(
         images=[r.images(step, log.xy[step], float(log.yaw[step])) if r else None for r, log in zip(renderers, logs)],
         ego=[loop.with_route(loop.ego_state(log.xy[:step + 1:10], log.yaw[:step + 1:10], past, log.xy[::10],
-                                            log.yaw[::10]), routes and routes[i], log.xy[step], float(log.yaw[step]))
+                                            log.yaw[::10]), None if routes is None else routes[i], log.xy[step],
+                             float(log.yaw[step]))
              for i, log in enumerate(logs)],
         command=[loop.route_command(s, step, s.ego.xy[step], float(s.ego.yaw[step]), float(s.ego.route_s[step]))
                  for s in scenes],

@@ -311,7 +311,8 @@ def extract(nusc, scene_names: list[str], options: ExtractOptions = ExtractOptio
       if scene["token"] in routes:
         route, route_valid = route_ahead(routes[scene["token"]], translation[:2], _yaw(rotation))
       else:
-        (route, route_valid), notes["no_route"] = no_route(), notes["no_route"] + 1
+        route, route_valid = no_route()
+        notes["no_route"] += 1
       box_samples = [sample] + [keyframes[j] if j >= 0 else None for j in future_indices]
       boxes, box_valid, box_class, truncated = boxes_in_ego_frame(nusc, box_samples, translation, rotation,
                                                                   options.boxes)

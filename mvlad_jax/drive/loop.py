@@ -164,7 +164,7 @@ def run_closed_loop(scenes: list, renderers: list, plan_fn: Callable[[Observatio
       xy = np.stack([s.xy[i] for s in keyframe_states])
       yaw = np.array([s.yaw[i] for s in keyframe_states])
       ego = ego_state(xy, yaw, past_steps, scene.ego.xy[::KEYFRAME_STEPS], scene.ego.yaw[::KEYFRAME_STEPS])
-      egos.append(with_route(ego, routes and routes[i], state.xy[i], float(state.yaw[i])))
+      egos.append(with_route(ego, None if routes is None else routes[i], state.xy[i], float(state.yaw[i])))
       arcs[i], _ = scene.route.project(state.xy[i], arcs[i], window=8.0)
       cmds.append(route_command(scene, step, state.xy[i], float(state.yaw[i]), float(arcs[i])))
     timings["state"].append(time.perf_counter() - tick)

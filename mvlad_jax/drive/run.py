@@ -124,9 +124,10 @@ def drive(config, checkpoint: str | Path, blind_checkpoint: Optional[str | Path]
   renderers = [SceneRenderer(world, scene, tuple(config.vision.cameras)) for scene in scenes] if uses_images \
       else [None] * len(scenes)
   routes = [world.route(name) for name in names] if config.data.route_input else None
-  if routes is not None and any(r is None for r in routes):
-    raise DataError(f"{world.root / world.version}: no route for scene {names[routes.index(None)]} in route.json, "
-                    "but the model reads the route (data.route_input)")
+  missing = [name for name, route in zip(names, routes or ()) if route is None]
+  if missing:  # (list.index(None) would compare arrays with None)
+    raise DataError(f"{world.root / world.version}: no route for scene {missing[0]} in route.json, but the model "
+                    "reads the route (data.route_input)")
   drive_all = functools.partial(loop.run_closed_loop, scenes, renderers, keyframes=keyframes,
                                 past_steps=config.data.past_steps, tracker=settings.tracker, routes=routes)
   drives: dict[str, list[loop.Drive]] = {}

@@ -53,7 +53,7 @@ def test_route_file_bad_input(tmp_path):
 def test_prepared_synthetic_world_has_its_route_ahead_of_every_keyframe(tmp_path):
   root = synthesize(tmp_path / "world", 2, 4, num_keyframes=6, image_scale=0.05, val_fraction=0.5,
                     themes=("turn/left", "lane_change"))
-  summary = prepare(root, "v1.0-synth", "train", tmp_path / "prepared", )
+  summary = prepare(root, "v1.0-synth", "train", tmp_path / "prepared")
   assert "no_route" not in summary["notes"]
   routes = json.loads((root / "v1.0-synth" / ROUTE_FILE).read_text())
   store = Store(tmp_path / "prepared" / "train.store")
@@ -63,7 +63,8 @@ def test_prepared_synthetic_world_has_its_route_ahead_of_every_keyframe(tmp_path
   # The ego starts on its route, heading along it: the first keyframe's route ahead is nearly straight ahead.
   np.testing.assert_allclose(points[0, :, 0], AHEAD, atol=0.5)
   assert np.abs(points[0, :2, 1]).max() < 0.5
-  assert np.all(np.diff(first, axis=0).any(axis=1))
+  # route.json is the lane sampled every metre of arc (chords of a bend are a little shorter).
+  np.testing.assert_allclose(np.linalg.norm(np.diff(first, axis=0), axis=1), 1.0, atol=0.01)
   (root / "v1.0-synth" / ROUTE_FILE).unlink()  # a dataset without routes: every point unknown, counted
   summary = prepare(root, "v1.0-synth", "train", tmp_path / "without")
   assert summary["notes"]["no_route"] == summary["keyframes"]
