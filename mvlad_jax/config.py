@@ -187,6 +187,11 @@ class DataConfig:
   ego_hidden: int = 128  # embed: the encoder MLP's width
   route_input: bool = False  # embed, beyond the paper: the ego vector holds the route ahead (data/route.py)
   ego_history_dropout: float = 0.0  # embed, training, beyond the paper: P(past motion masked); train/step.py
+  # embed + route_input, training, beyond the paper: P(a sample's pose is moved off its route, the future bent
+  # back to it), the largest sideways offset (m) and heading error (degrees); train/step.py route_perturbation
+  route_perturbation: float = 0.0
+  route_perturbation_m: float = 2.0
+  route_perturbation_deg: float = 5.0
 
 
 # ----------------------------------------------------------------------------------------------------------------------

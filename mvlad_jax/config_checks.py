@@ -43,6 +43,8 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "data.max_reasoning_tokens": NON_NEGATIVE, "data.image_size": POSITIVE, "data.num_workers": NON_NEGATIVE,
     "data.prefetch": NON_NEGATIVE, "data.max_boxes": NON_NEGATIVE, "data.max_qa_per_keyframe": NON_NEGATIVE,
     "data.synth_scenes": POSITIVE, "data.ego_history_dropout": (0.0, 1.0),
+    "data.route_perturbation": (0.0, 1.0), "data.route_perturbation_m": (0.0, None),
+    "data.route_perturbation_deg": (0.0, 45.0),
     "train.stage": (1, 2), "train.steps": NON_NEGATIVE, "train.epochs": NON_NEGATIVE,
     "train.global_batch_size": POSITIVE, "train.grad_accum_steps": POSITIVE, "train.learning_rate": (0.0, None),
     "train.warmup_steps": NON_NEGATIVE, "train.end_learning_rate_ratio": (0.0, None),
@@ -120,6 +122,8 @@ def check_values(config: Any) -> None:
   if data.route_input and data.ego_state != "embed":
     raise ConfigError(f"data.route_input needs data.ego_state 'embed' (the route enters as numbers), got "
                       f"{data.ego_state!r}")
+  if data.route_perturbation and not data.route_input:
+    raise ConfigError("data.route_perturbation needs data.route_input (it moves the car off the route it reads)")
 
 
 def check_local_paths(config: Any) -> None:

@@ -46,7 +46,7 @@ def batch_shardings(config: Config, mesh: Mesh) -> dict[str, NamedSharding]:
   from mvlad_jax.models.ego_encoder import EGO_KEYS
 
   keys = (STEP_KEYS + (("images",) if config.vision.enabled and config.data.use_images else ())
-          + (EGO_KEYS if config.data.ego_state == "embed" else ()))
+          + (EGO_KEYS if config.data.ego_state == "embed" else ()) + perturbation_keys(config))
   spec = logical_to_spec(("batch",), config.mesh.logical_axis_rules)
   return {key: NamedSharding(mesh, spec) for key in keys}
 
@@ -99,6 +99,93 @@ def ego_history_dropout(config: Config, rng: jax.Array, batch: Mapping[str, jax.
               ego_valid=jnp.where(drop, 0.0, valid).astype(valid.dtype))
 
 
+def perturbation_centroids(config: Config):
+  """The codebook's centroids route_perturbation re-encodes with (None when it is off)."""
+  if not config.data.route_perturbation:
+    return None
+  from mvlad_jax.actions.codebook import load_codebook
+  if not config.action.codebook_path:
+    raise ConfigError("data.route_perturbation needs action.codebook_path (it re-encodes the bent future)")
+  codebook = load_codebook(config.action.codebook_path)
+  if codebook.mode != "waypoint":
+    raise ConfigError(f"data.route_perturbation needs a waypoint codebook; {config.action.codebook_path} is "
+                      f"{codebook.mode!r}")
+  return codebook.centroids
+
+
+def perturbation_keys(config: Config) -> tuple[str, ...]:
+  """The batch entries route_perturbation reads besides the step's own (the future it bends)."""
+  return ("future_waypoints", "future_valid") if config.data.route_perturbation else ()
+
+
+# route_perturbation: the recovery path rejoins the route over at least this many metres along it.
+REJOIN_MIN_M = 10.0
+
+
+def route_perturbation(config: Config, centroids, rng: jax.Array, batch: Mapping[str, jax.Array]
+                       ) -> Mapping[str, jax.Array]:
+  """data.route_perturbation (beyond the paper; ChauffeurNet's trajectory perturbation, Bansal et al. 2018, applied
+  to the numbers only): with that probability a training sample's car is moved sideways off its route by
+  e ~ U(-E, E) metres (data.route_perturbation_m) and turned by psi ~ U(-Psi, Psi) (data.route_perturbation_deg),
+  and its target future becomes the path back: the logged future shifted sideways by d(x), a cubic in the distance x
+  ahead with d(0) = e, d'(0) = tan psi and d = d' = 0 from L = max(distance of the last valid waypoint,
+  REJOIN_MIN_M) on, seen from the moved pose. The route points (which the car reads from the moved pose) move with
+  it and the action tokens are re-encoded with the codebook; the past (the car's own motion relative to itself),
+  speed, command and the cameras stay as logged. In training the car is always on its route, so without this the
+  route never says "steer back" (docs/benchmarks.md "Closed loop"); here it is the one input that does.
+
+  ``centroids``: the action codebook's float [N, 2] (waypoint mode). Needs batch future_waypoints / future_valid.
+  """
+  p = config.data.route_perturbation
+  if p == 0:
+    return batch
+  from mvlad_jax.actions.codebook import quantize
+  from mvlad_jax.data.route import ROUTE_AHEAD_M
+  from mvlad_jax.data.sequences import EGO_SCALES, ego_vector_size
+
+  features, valid = batch["ego_features"], batch["ego_valid"]
+  future, future_valid = batch["future_waypoints"].astype(jnp.float32), batch["future_valid"].astype(bool)
+  route_start = ego_vector_size(config.data.past_steps)
+  route_end = ego_vector_size(config.data.past_steps, True)
+  if features.shape[-1] != route_end or route_end - route_start != 2 * len(ROUTE_AHEAD_M):
+    raise ConfigError(f"data.route_perturbation needs sequences.ego_vector's layout with the route ({route_end} "
+                      f"features); the batch has {features.shape[-1]}")
+  b = features.shape[0]
+  pick, shift, turn = jax.random.split(rng, 3)
+  moved = jax.random.bernoulli(pick, p, (b,))
+  e = jnp.where(moved, jax.random.uniform(shift, (b,), minval=-1.0, maxval=1.0) * config.data.route_perturbation_m,
+                0.0)
+  psi = jnp.where(moved, jax.random.uniform(turn, (b,), minval=-1.0, maxval=1.0)
+                  * jnp.deg2rad(config.data.route_perturbation_deg), 0.0)
+  cos, sin = jnp.cos(psi)[:, None], jnp.sin(psi)[:, None]
+
+  def seen_from_moved(xy):  # [b, n, 2] in the logged ego frame -> the moved ego frame (origin (0, e), heading psi)
+    dx, dy = xy[..., 0], xy[..., 1] - e[:, None]
+    return jnp.stack([cos * dx + sin * dy, -sin * dx + cos * dy], axis=-1)
+
+  # The path back to the route, in the logged frame: the future shifted sideways by d(x).
+  ahead = jnp.where(future_valid, future[..., 0], 0.0)
+  rejoin = jnp.maximum(ahead.max(axis=-1), REJOIN_MIN_M)[:, None]
+  u = jnp.clip(ahead / rejoin, 0.0, 1.0)
+  d = e[:, None] * (2 * u**3 - 3 * u**2 + 1) + rejoin * jnp.tan(psi)[:, None] * (u**3 - 2 * u**2 + u)
+  back = seen_from_moved(future + jnp.stack([jnp.zeros_like(d), d], axis=-1))
+  codes = quantize(jnp.asarray(centroids, jnp.float32), back)  # [b, N_a]
+
+  layout = SequenceLayout.from_config(config)
+  start, stop = layout.action_start, layout.reasoning_start
+  tokens = batch["token_ids"]
+  old = tokens[:, start:stop]
+  new = jnp.where(moved[:, None] & future_valid, layout.text_vocab_size + codes, old).astype(tokens.dtype)
+
+  scale = EGO_SCALES["position"]
+  route = features[:, route_start:route_end].reshape(b, -1, 2) * scale
+  route_ok = valid[:, route_start:route_end] > 0
+  moved_route = (seen_from_moved(route) / scale).reshape(b, -1)
+  features = features.at[:, route_start:route_end].set(
+      jnp.where(route_ok, moved_route, features[:, route_start:route_end]).astype(features.dtype))
+  return dict(batch, token_ids=tokens.at[:, start:stop].set(new), ego_features=features)
+
+
 def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax.GradientTransformation,
                     mesh: Mesh, state_shardings: TrainState, total_steps: int) -> Callable:
   """The jitted step(state, batch) -> (state, metrics); state is donated. Metrics are float32 scalars."""
@@ -110,11 +197,13 @@ def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax
   schedule = learning_rate_schedule(config.train, total_steps)
   base_rng = jax.random.key(config.train.seed)
   spec = logical_to_spec(("batch",), config.mesh.logical_axis_rules)
+  centroids = perturbation_centroids(config)
 
   def step(state: TrainState, batch: Mapping[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
     rng = jax.random.fold_in(base_rng, state.step)
     masked, p_mask = sample_mask(rng, batch["action_mask"] | batch["reasoning_mask"], config.train.mask_eps)
     batch = ego_history_dropout(config, jax.random.fold_in(rng, 1), batch)
+    batch = route_perturbation(config, centroids, jax.random.fold_in(rng, 2), batch)
     if accum == 1:
       with activations(mesh, config.mesh.logical_axis_rules):  # batch-sharded activations (sharding.py)
         (_, metrics), grads = grad_fn(state.params, state.frozen, batch, masked, p_mask)
