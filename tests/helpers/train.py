@@ -64,3 +64,21 @@ class SyntheticBatches:
 
   def set_state(self, state: dict) -> None:
     self.position = int(state["position"])
+
+
+def first_step_loss(config: Config, batch: dict[str, np.ndarray]) -> float:
+  """The loss of one train step from a fresh seed-0 state of the tiny MVLAD on one device."""
+  import jax
+
+  from mvlad_jax.models.mvlad import MVLAD
+  from mvlad_jax.sharding import make_mesh
+  from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
+  from mvlad_jax.train.state import init_train_state
+  from mvlad_jax.train.step import global_batch, make_train_step
+
+  mesh = make_mesh(config.mesh, jax.devices()[:1])
+  tx = make_optimizer(config.train, 10)
+  graphdef, state, shardings = init_train_state(lambda rngs: MVLAD(config, rngs=rngs), trainable_filter(config), tx,
+                                                mesh, config.mesh.logical_axis_rules, seed=0)
+  step = make_train_step(config, graphdef, trainable_filter(config), tx, mesh, shardings, 10)
+  return float(step(state, global_batch(config, mesh, batch))[1]["loss"])

@@ -17,7 +17,7 @@ from mvlad_jax.models.mvlad import MVLAD, ego_feature_count
 from mvlad_jax.train.optimizer import trainable_filter
 from mvlad_jax.train.step import ego_history_dropout
 
-from tests.helpers.train import make_batch, tiny_config
+from tests.helpers.train import first_step_loss, make_batch, tiny_config
 
 F = ego_vector_size(4)
 
@@ -156,22 +156,11 @@ def test_history_dropout_masks_the_past_motion_of_whole_samples():
 
 def test_the_train_step_applies_the_history_dropout():
   """With probability 1 the step trains on the batch with its past masked: the same loss as p = 0 on that batch."""
-  from mvlad_jax.sharding import make_mesh
-  from mvlad_jax.train.optimizer import make_optimizer
-  from mvlad_jax.train.state import init_train_state
-  from mvlad_jax.train.step import global_batch, make_train_step
-
   batch = _batch(_config(), b=8)
   masked = dict(batch, ego_features=np.where(ego_history_columns(4), 0.0, batch["ego_features"]).astype(np.float32),
                 ego_valid=np.where(ego_history_columns(4), 0.0, batch["ego_valid"]).astype(np.float32))
-  losses = []
-  for config, data in ((_config("data.ego_history_dropout=1.0"), batch), (_config(), masked), (_config(), batch)):
-    mesh = make_mesh(config.mesh, jax.devices()[:1])
-    tx = make_optimizer(config.train, 10)
-    graphdef, state, shardings = init_train_state(lambda rngs: MVLAD(config, rngs=rngs), trainable_filter(config), tx,
-                                                  mesh, config.mesh.logical_axis_rules, seed=0)
-    step = make_train_step(config, graphdef, trainable_filter(config), tx, mesh, shardings, 10)
-    losses.append(float(step(state, global_batch(config, mesh, data))[1]["loss"]))
+  losses = [first_step_loss(config, data) for config, data in (
+      (_config("data.ego_history_dropout=1.0"), batch), (_config(), masked), (_config(), batch))]
   assert losses[0] == pytest.approx(losses[1], rel=1e-6) and abs(losses[0] - losses[2]) > 1e-6
 
 

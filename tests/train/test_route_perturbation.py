@@ -12,7 +12,7 @@ from mvlad_jax.errors import ConfigError
 from mvlad_jax.layout import SequenceLayout
 from mvlad_jax.train.step import REJOIN_MIN_M, batch_shardings, route_perturbation
 
-from tests.helpers.train import tiny_config
+from tests.helpers.train import first_step_loss, tiny_config
 
 P = 4  # tiny_config's data.past_steps
 F = ego_vector_size(P, True)
@@ -128,11 +128,6 @@ def test_the_train_step_trains_on_the_moved_samples(tmp_path):
   """With probability 1 the step's loss is that of p = 0 on the batch route_perturbation returns for the step's rng;
   a zero-size move changes nothing (the logged future's codes are its nearest codes)."""
   from mvlad_jax.actions.codebook import Codebook, save_codebook
-  from mvlad_jax.models.mvlad import MVLAD
-  from mvlad_jax.sharding import make_mesh
-  from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
-  from mvlad_jax.train.state import init_train_state
-  from mvlad_jax.train.step import global_batch, make_train_step
 
   base = _config()
   save_codebook(Codebook(_centroids(base.action.num_codes).astype(np.float32)), tmp_path / "codebook.npz")
@@ -149,15 +144,9 @@ def test_the_train_step_trains_on_the_moved_samples(tmp_path):
   step_rng = jax.random.fold_in(jax.random.fold_in(jax.random.key(moved_config.train.seed), 0), 2)
   moved = {k: np.asarray(v) for k, v in route_perturbation(
       moved_config, _centroids(base.action.num_codes), step_rng, {k: jnp.asarray(v) for k, v in batch.items()}).items()}
-  losses = []
-  for config, data in ((moved_config, batch), (_config(*common), moved), (_config(*common), batch),
-                       (_config("data.route_perturbation=1.0", "data.route_perturbation_m=0",
-                                "data.route_perturbation_deg=0", *common), batch)):
-    mesh = make_mesh(config.mesh, jax.devices()[:1])
-    tx = make_optimizer(config.train, 10)
-    graphdef, state, shardings = init_train_state(lambda rngs: MVLAD(config, rngs=rngs), trainable_filter(config), tx,
-                                                  mesh, config.mesh.logical_axis_rules, seed=0)
-    step = make_train_step(config, graphdef, trainable_filter(config), tx, mesh, shardings, 10)
-    losses.append(float(step(state, global_batch(config, mesh, data))[1]["loss"]))
+  losses = [first_step_loss(config, data) for config, data in (
+      (moved_config, batch), (_config(*common), moved), (_config(*common), batch),
+      (_config("data.route_perturbation=1.0", "data.route_perturbation_m=0", "data.route_perturbation_deg=0", *common),
+       batch))]
   assert losses[0] == pytest.approx(losses[1], rel=1e-6) and abs(losses[0] - losses[2]) > 1e-6
   assert losses[3] == pytest.approx(losses[2], rel=1e-6)
