@@ -99,18 +99,14 @@ def ego_history_dropout(config: Config, rng: jax.Array, batch: Mapping[str, jax.
               ego_valid=jnp.where(drop, 0.0, valid).astype(valid.dtype))
 
 
-def perturbation_centroids(config: Config):
-  """The codebook's centroids route_perturbation re-encodes with (None when it is off)."""
+def perturbation_codebook(config: Config):
+  """The action codebook route_perturbation re-encodes with (None when it is off)."""
   if not config.data.route_perturbation:
     return None
   from mvlad_jax.actions.codebook import load_codebook
   if not config.action.codebook_path:
     raise ConfigError("data.route_perturbation needs action.codebook_path (it re-encodes the bent future)")
-  codebook = load_codebook(config.action.codebook_path)
-  if codebook.mode != "waypoint":
-    raise ConfigError(f"data.route_perturbation needs a waypoint codebook; {config.action.codebook_path} is "
-                      f"{codebook.mode!r}")
-  return codebook.centroids
+  return load_codebook(config.action.codebook_path)
 
 
 def perturbation_keys(config: Config) -> tuple[str, ...]:
@@ -122,7 +118,7 @@ def perturbation_keys(config: Config) -> tuple[str, ...]:
 REJOIN_MIN_M = 10.0
 
 
-def route_perturbation(config: Config, centroids, rng: jax.Array, batch: Mapping[str, jax.Array]
+def route_perturbation(config: Config, codebook, rng: jax.Array, batch: Mapping[str, jax.Array]
                        ) -> Mapping[str, jax.Array]:
   """data.route_perturbation (beyond the paper; ChauffeurNet's trajectory perturbation, Bansal et al. 2018, applied
   to the numbers only): with that probability a training sample's car is moved sideways off its route by
@@ -134,12 +130,12 @@ def route_perturbation(config: Config, centroids, rng: jax.Array, batch: Mapping
   speed, command and the cameras stay as logged. In training the car is always on its route, so without this the
   route never says "steer back" (docs/benchmarks.md "Closed loop"); here it is the one input that does.
 
-  ``centroids``: the action codebook's float [N, 2] (waypoint mode). Needs batch future_waypoints / future_valid.
+  ``codebook``: the action Codebook (either mode). Needs batch future_waypoints / future_valid.
   """
   p = config.data.route_perturbation
   if p == 0:
     return batch
-  from mvlad_jax.actions.codebook import quantize
+  from mvlad_jax.actions.codebook import encode_trajectory
   from mvlad_jax.data.route import ROUTE_AHEAD_M
   from mvlad_jax.data.sequences import EGO_SCALES, ego_vector_size
 
@@ -169,7 +165,7 @@ def route_perturbation(config: Config, centroids, rng: jax.Array, batch: Mapping
   u = jnp.clip(ahead / rejoin, 0.0, 1.0)
   d = e[:, None] * (2 * u**3 - 3 * u**2 + 1) + rejoin * jnp.tan(psi)[:, None] * (u**3 - 2 * u**2 + u)
   back = seen_from_moved(future + jnp.stack([jnp.zeros_like(d), d], axis=-1))
-  codes = quantize(jnp.asarray(centroids, jnp.float32), back)  # [b, N_a]
+  codes = encode_trajectory(codebook, back)  # [b, N_a]
 
   layout = SequenceLayout.from_config(config)
   start, stop = layout.action_start, layout.reasoning_start
@@ -197,13 +193,13 @@ def make_train_step(config: Config, graphdef: nnx.GraphDef, trainable, tx: optax
   schedule = learning_rate_schedule(config.train, total_steps)
   base_rng = jax.random.key(config.train.seed)
   spec = logical_to_spec(("batch",), config.mesh.logical_axis_rules)
-  centroids = perturbation_centroids(config)
+  codebook = perturbation_codebook(config)
 
   def step(state: TrainState, batch: Mapping[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
     rng = jax.random.fold_in(base_rng, state.step)
     masked, p_mask = sample_mask(rng, batch["action_mask"] | batch["reasoning_mask"], config.train.mask_eps)
     batch = ego_history_dropout(config, jax.random.fold_in(rng, 1), batch)
-    batch = route_perturbation(config, centroids, jax.random.fold_in(rng, 2), batch)
+    batch = route_perturbation(config, codebook, jax.random.fold_in(rng, 2), batch)
     if accum == 1:
       with activations(mesh, config.mesh.logical_axis_rules):  # batch-sharded activations (sharding.py)
         (_, metrics), grads = grad_fn(state.params, state.frozen, batch, masked, p_mask)

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mvlad_jax.actions.codebook import Codebook, decode_trajectory, save_codebook
 from mvlad_jax.data.route import ROUTE_AHEAD_M
 from mvlad_jax.data.sequences import EGO_SCALES, ego_vector_size
 from mvlad_jax.errors import ConfigError
@@ -21,6 +22,10 @@ F = ego_vector_size(P, True)
 def _config(*extra):
   return tiny_config("data.ego_state=embed", "data.ego_slots=3", "vision.enabled=false", "data.use_images=false",
                      "lora.enabled=false", "data.route_input=true", *extra)
+
+
+def _codebook(n, mode="waypoint"):
+  return Codebook(_centroids(n).astype(np.float32), mode)
 
 
 def _centroids(n):
@@ -68,7 +73,7 @@ def test_the_moved_sample_reads_the_route_from_its_new_pose_and_learns_the_path_
   layout = SequenceLayout.from_config(config)
   centroids = _centroids(10_000)
   batch = _batch(config, b=64)
-  out = route_perturbation(config, centroids, jax.random.key(3), batch)
+  out = route_perturbation(config, _codebook(10_000), jax.random.key(3), batch)
   features, tokens = np.asarray(out["ego_features"]), np.asarray(out["token_ids"])
   start, scale = ego_vector_size(P), EGO_SCALES["position"]
   np.testing.assert_array_equal(features[:, :start], np.asarray(batch["ego_features"])[:, :start])  # past, speed stay
@@ -93,6 +98,25 @@ def test_the_moved_sample_reads_the_route_from_its_new_pose_and_learns_the_path_
   assert np.std(offsets) > 0.8  # uniform on [-2, 2]: sd 1.15
 
 
+def test_a_displacement_codebook_encodes_the_path_back_by_its_steps():
+  """In displacement mode the re-encoded codes are the path back's steps, closed loop (codebook.encode_trajectory):
+  their running sum stays within the grid's resolution of the path at every waypoint."""
+  config = _config("data.route_perturbation=1.0")
+  layout = SequenceLayout.from_config(config)
+  steps = Codebook(np.stack(np.meshgrid(np.arange(-1.0, 9.0, 0.25), np.arange(-3.0, 3.01, 0.25)), -1)
+                   .reshape(-1, 2).astype(np.float32), "displacement")
+  batch = _batch(config, b=16)
+  out = route_perturbation(config, steps, jax.random.key(5), batch)
+  codes = np.asarray(out["token_ids"])[:, layout.action_start:layout.reasoning_start] - layout.text_vocab_size
+  features, start = np.asarray(out["ego_features"]), ego_vector_size(P)
+  for i in range(16):
+    route = features[i, start:].reshape(-1, 2)[:-1] * EGO_SCALES["position"]
+    psi = -np.arctan2(route[1, 1] - route[0, 1], route[1, 0] - route[0, 0])
+    e = -(route[0, 1] + ROUTE_AHEAD_M[0] * np.sin(psi)) / np.cos(psi)
+    back = _numpy_path_back(np.asarray(batch["future_waypoints"])[i], e, psi)
+    np.testing.assert_allclose(decode_trajectory(steps, codes[i]), back, atol=0.13)
+
+
 def test_a_sideways_offset_rejoins_the_route_by_the_rejoin_distance():
   """psi = 0, e = 2 m at 5 m/s: the future's last waypoint (15 m ahead, past REJOIN_MIN_M) is back on the route,
   2 m to the right of the moved car; the nearer ones lie between, moving monotonically toward it."""
@@ -106,14 +130,14 @@ def test_a_sideways_offset_rejoins_the_route_by_the_rejoin_distance():
 def test_probability_and_off_by_default():
   config = _config("data.route_perturbation=0.25")
   batch = _batch(config, b=2000)
-  out = route_perturbation(config, _centroids(400), jax.random.key(0), batch)
+  out = route_perturbation(config, _codebook(400), jax.random.key(0), batch)
   moved = np.any(np.asarray(out["ego_features"]) != np.asarray(batch["ego_features"]), axis=1)
   assert abs(moved.mean() - 0.25) < 0.04
   assert route_perturbation(_config(), None, jax.random.key(0), batch) is batch
   assert "future_waypoints" in batch_shardings(config, jax.make_mesh((1, 1, 1), ("data", "fsdp", "tensor"),
                                                                       devices=jax.devices()[:1]))
   with pytest.raises(ConfigError, match="ego_vector's layout"):
-    route_perturbation(config, _centroids(400), jax.random.key(0),
+    route_perturbation(config, _codebook(400), jax.random.key(0),
                        dict(batch, ego_features=batch["ego_features"][:, :-2]))
 
 
@@ -127,10 +151,8 @@ def test_bad_config():
 def test_the_train_step_trains_on_the_moved_samples(tmp_path):
   """With probability 1 the step's loss is that of p = 0 on the batch route_perturbation returns for the step's rng;
   a zero-size move changes nothing (the logged future's codes are its nearest codes)."""
-  from mvlad_jax.actions.codebook import Codebook, save_codebook
-
   base = _config()
-  save_codebook(Codebook(_centroids(base.action.num_codes).astype(np.float32)), tmp_path / "codebook.npz")
+  save_codebook(_codebook(base.action.num_codes), tmp_path / "codebook.npz")
   common = (f"action.codebook_path={tmp_path / 'codebook.npz'}", "train.trainable=backbone,action_rows,ego_encoder")
   batch = {k: np.array(v) for k, v in _batch(base, b=8).items()}
   # The logged codes are the nearest codes of the logged future, as in a prepared split.
@@ -143,7 +165,7 @@ def test_the_train_step_trains_on_the_moved_samples(tmp_path):
   moved_config = _config("data.route_perturbation=1.0", *common)
   step_rng = jax.random.fold_in(jax.random.fold_in(jax.random.key(moved_config.train.seed), 0), 2)
   moved = {k: np.asarray(v) for k, v in route_perturbation(
-      moved_config, _centroids(base.action.num_codes), step_rng, {k: jnp.asarray(v) for k, v in batch.items()}).items()}
+      moved_config, _codebook(base.action.num_codes), step_rng, {k: jnp.asarray(v) for k, v in batch.items()}).items()}
   losses = [first_step_loss(config, data) for config, data in (
       (moved_config, batch), (_config(*common), moved), (_config(*common), batch),
       (_config("data.route_perturbation=1.0", "data.route_perturbation_m=0", "data.route_perturbation_deg=0", *common),
