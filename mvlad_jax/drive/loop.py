@@ -124,6 +124,19 @@ def log_future_plans(scenes: list, num_waypoints: int) -> Callable[[Observation]
   return plan
 
 
+def codebook_plans(plan_fn: Callable[[Observation], np.ndarray], codebook) -> Callable[[Observation], np.ndarray]:
+  """``plan_fn``'s plans snapped to an action codebook (encoded and decoded: the nearest plan the model's action
+  tokens can say). Over log_future_plans it is the codebook's oracle: the closed-loop score of the action vocabulary
+  itself, the ceiling of any planner that speaks it."""
+  from mvlad_jax.actions.codebook import decode_trajectory, encode_trajectory
+
+  def plan(obs: Observation) -> np.ndarray:
+    plans = np.asarray(plan_fn(obs), np.float32)
+    return np.asarray(decode_trajectory(codebook, encode_trajectory(codebook, plans)), np.float64)
+
+  return plan
+
+
 def model_plans(planner, seed: int, timings: dict) -> Callable[[Observation], np.ndarray]:
   """A plan function over a Planner: builds training's samples from the observation, decodes plan-only."""
   import jax

@@ -26,6 +26,7 @@ from mvlad_jax.planner import to_ego_frame
 
 PLANNER_LABELS = {"model": "MVLAD (cameras)", "vision_blind": "vision-blind twin", "constant_velocity":
                   "constant velocity", "tracker_oracle": "tracker oracle (log future tracked)",
+                  "codebook_oracle": "codebook oracle (log future in the model's codes)",
                   "expert": "expert (log replay)"}
 
 

@@ -147,6 +147,12 @@ def drive(config, checkpoint: str | Path, blind_checkpoint: Optional[str | Path]
                                           needs_images=False, timings=collections.defaultdict(list))
   drives["tracker_oracle"] = drive_all(loop.log_future_plans(scenes, num_waypoints), needs_images=False,
                                        timings=collections.defaultdict(list))
+  if config.action.codebook_path:
+    from mvlad_jax.actions.codebook import load_codebook
+
+    drives["codebook_oracle"] = drive_all(
+        loop.codebook_plans(loop.log_future_plans(scenes, num_waypoints), load_codebook(config.action.codebook_path)),
+        needs_images=False, timings=collections.defaultdict(list))
   drives["expert"] = [loop.expert_drive(scene, keyframes) for scene in scenes]
   progress("scoring")
   scores = {planner: [infractions.evaluate_drive(scene, d.xy, d.yaw, d.speed, scene.ego.route_s)

@@ -112,7 +112,8 @@ def test_two_scene_closed_loop_run_is_complete_and_deterministic(setup):
           "--gifs", "1"]
   assert cli.main([*args, "--out", str(tmp / "run1")]) == 0
   record = json.loads((tmp / "run1" / "closed_loop.json").read_text())
-  assert set(record["planners"]) == {"model", "vision_blind", "constant_velocity", "tracker_oracle", "expert"}
+  assert set(record["planners"]) == {"model", "vision_blind", "constant_velocity", "tracker_oracle",
+                                     "codebook_oracle", "expert"}
   assert len(record["scenes"]) == 2 and record["settings"]["keyframes"] == 3 and record["skipped"] == {}
   keys = None
   for planner, entry in record["planners"].items():
