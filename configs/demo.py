@@ -10,9 +10,9 @@ the tower frozen after it. The demo runs this config as stage 1, then as stage 2
 more without images (vision.enabled=False) for the vision-blind baseline.
 
 Variants: `configs/demo.py` (the demo), `configs/demo.py:quick` (the world and step counts of `mvlad demo --quick`:
-a smoke test of the plumbing) and `configs/demo.py:drive` (the closed-loop recipe, beyond the paper: displacement
-action codes, the route ahead as input, and in training past-motion dropout and route perturbation; it drives better
-in `mvlad drive` and plans worse open loop, docs/benchmarks.md "Closed loop").
+a smoke test of the plumbing) and `configs/demo.py:drive` (the closed-loop recipe, beyond the paper: the route
+ahead as input and past-motion dropout in training; it drives better in `mvlad drive` and plans worse open loop,
+docs/benchmarks.md "Closed loop").
 """
 
 import dataclasses
@@ -57,11 +57,8 @@ def get_config(arg: str = "") -> C.Config:
       decode=dataclasses.replace(base.decode, steps=8, action_steps=6, batch_size=16),  # 6 = the default now (0)
   )
   if arg == "drive":  # the closed-loop recipe (docs/benchmarks.md "Closed loop")
-    # Displacement codes: the 64 waypoint codes have none beside the car's first 7 m, so a plan snapped to them
-    # cannot start a turn or steer back (the codebook oracle of `mvlad drive`: 56.8 against 97.0).
-    config = dataclasses.replace(
-        config, action=dataclasses.replace(config.action, mode="displacement"),
-        data=dataclasses.replace(config.data, route_input=True, ego_history_dropout=0.5, route_perturbation=0.5))
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, route_input=True,
+                                                                  ego_history_dropout=0.5))
   if arg == "quick":  # the world and step counts of `mvlad demo --quick` (mvlad_jax/demo.py)
     from mvlad_jax.demo import QUICK, QUICK_SCENES
 
