@@ -168,30 +168,26 @@ class DataConfig:
   # Training uses only keyframes with all future steps valid (the rest are counted); evaluation may keep them all.
   require_full_future: bool = True
   use_qa: bool = True  # stage 2 mixes nuScenes-QA samples (task 1) in when the prepared split has them
-  # The stage-2 mix: nuScenes-QA questions per drive keyframe (the first ones of each keyframe, in file order);
-  # 0 = every matched question. Default 1, about one question per drive sample: real nuScenes-QA has ~13 a
-  # keyframe, so 0 makes stage 2 ~93% QA (~377k questions against ~28k keyframes) and starves the planning and
-  # Nu-X targets the paper's stage 2 is for. Epochs count over drive keyframes either way (train.loop.total_steps).
+  # The stage-2 mix: nuScenes-QA questions per drive keyframe (the first ones of each, in file order); 0 = every
+  # matched one. Real nuScenes-QA has ~13 a keyframe, so 0 makes stage 2 ~93% QA (~377k questions, ~28k keyframes)
+  # and starves the paper's planning and Nu-X targets. Epochs count over drive keyframes (train.loop.total_steps).
   max_qa_per_keyframe: int = 1
   synth_if_missing: bool = False  # a synthetic world when prepared_dir is missing (tiny configs, demo, tests)
   synth_scenes: int = 40
   synth_seed: int = 0
   synth_cache_dir: str = ""  # "" = $MVLAD_CACHE or ~/.cache/mvlad_jax
   # How the ego state (command, speed, acceleration, yaw rate, past waypoints) reaches the model: "text" (decimal
-  # text cut by the tokenizer: the paper's), "digits" (one token per digit, sign and point: the in-process tokenizer
-  # is trained with digit splitting) or "embed" (beyond the paper: a float vector with a validity mask through
-  # models/ego_encoder.py into the last ego_slots positions of the instruction slot).
+  # text cut by the tokenizer: the paper's), "digits" (one token per digit, sign and point; the in-process tokenizer
+  # splits digits) or "embed" (beyond the paper: a float vector with a validity mask through models/ego_encoder.py).
   ego_state: EgoState = "text"
   ego_slots: int = 4  # embed: instruction positions the encoder writes
   ego_features: int = 0  # embed: length of the ego vector; 0 = sequences.ego_vector's (6 + 2 * past_steps)
   ego_hidden: int = 128  # embed: the encoder MLP's width
   route_input: bool = False  # embed, beyond the paper: the ego vector holds the route ahead (data/route.py)
   ego_history_dropout: float = 0.0  # embed, training, beyond the paper: P(past motion masked); train/step.py
-  # embed + route_input, training, beyond the paper: P(a sample's pose is moved off its route, the future bent
-  # back to it), the largest sideways offset (m) and heading error (degrees); train/step.py route_perturbation
-  route_perturbation: float = 0.0
-  route_perturbation_m: float = 2.0
-  route_perturbation_deg: float = 5.0
+  route_perturbation: float = 0.0  # route_input, training, beyond the paper: P(moved off the route); train/step.py
+  route_perturbation_m: float = 2.0  # its largest sideways offset (m)
+  route_perturbation_deg: float = 5.0  # and heading error (degrees)
 
 
 # ----------------------------------------------------------------------------------------------------------------------
