@@ -29,15 +29,20 @@ from mvlad_jax.train.state import TrainState, pure
 STEP_KEYS = ("token_ids", "attention_mask", "action_mask", "reasoning_mask")
 
 
+def config_codebook(config: Config, needed_by: str, why: str):
+  """The action codebook at action.codebook_path, for a train-step option that needs it (ConfigError naming it)."""
+  from mvlad_jax.actions.codebook import load_codebook
+  if not config.action.codebook_path:
+    raise ConfigError(f"{needed_by} needs action.codebook_path ({why})")
+  return load_codebook(config.action.codebook_path)
+
+
 def action_soft_targets(config: Config):
   """The soft-target matrix of train.action_soft_tau over the codebook (None when 0: one-hot labels)."""
   tau = config.train.action_soft_tau
   if tau == 0:
     return None
-  from mvlad_jax.actions.codebook import load_codebook
-  if not config.action.codebook_path:
-    raise ConfigError("train.action_soft_tau > 0 needs action.codebook_path (the centroid distances)")
-  codebook = load_codebook(config.action.codebook_path)
+  codebook = config_codebook(config, "train.action_soft_tau > 0", "the centroid distances")
   return soft_target_matrix(codebook.centroids, tau, config.model.extra_vocab_size)
 
 
@@ -103,10 +108,7 @@ def perturbation_codebook(config: Config):
   """The action codebook route_perturbation re-encodes with (None when it is off)."""
   if not config.data.route_perturbation:
     return None
-  from mvlad_jax.actions.codebook import load_codebook
-  if not config.action.codebook_path:
-    raise ConfigError("data.route_perturbation needs action.codebook_path (it re-encodes the bent future)")
-  return load_codebook(config.action.codebook_path)
+  return config_codebook(config, "data.route_perturbation", "it re-encodes the bent future")
 
 
 def perturbation_keys(config: Config) -> tuple[str, ...]:
@@ -136,14 +138,13 @@ def route_perturbation(config: Config, codebook, rng: jax.Array, batch: Mapping[
   if p == 0:
     return batch
   from mvlad_jax.actions.codebook import encode_trajectory
-  from mvlad_jax.data.route import ROUTE_AHEAD_M
   from mvlad_jax.data.sequences import EGO_SCALES, ego_vector_size
 
   features, valid = batch["ego_features"], batch["ego_valid"]
   future, future_valid = batch["future_waypoints"].astype(jnp.float32), batch["future_valid"].astype(bool)
   route_start = ego_vector_size(config.data.past_steps)
   route_end = ego_vector_size(config.data.past_steps, True)
-  if features.shape[-1] != route_end or route_end - route_start != 2 * len(ROUTE_AHEAD_M):
+  if features.shape[-1] != route_end:
     raise ConfigError(f"data.route_perturbation needs sequences.ego_vector's layout with the route ({route_end} "
                       f"features); the batch has {features.shape[-1]}")
   b = features.shape[0]

@@ -118,13 +118,20 @@ def test_a_displacement_codebook_encodes_the_path_back_by_its_steps():
 
 
 def test_a_sideways_offset_rejoins_the_route_by_the_rejoin_distance():
-  """psi = 0, e = 2 m at 5 m/s: the future's last waypoint (15 m ahead, past REJOIN_MIN_M) is back on the route,
-  2 m to the right of the moved car; the nearer ones lie between, moving monotonically toward it."""
-  e = 2.0
-  future = np.stack([2.5 * np.arange(1, 7), np.zeros(6)], axis=1)
-  back = _numpy_path_back(future, e, 0.0)
-  assert back[-1] == pytest.approx([15.0, -2.0])
-  assert np.all(np.diff(back[:, 1]) < 0) and -2 < back[0, 1] < 0
+  """No heading error, up to 2 m to the side at 5 m/s: the future's last waypoint (15 m ahead, past REJOIN_MIN_M) is
+  back on the route, -e to the side of the moved car (hand-derived, not the transcription); the nearer ones lie
+  between, moving monotonically toward it."""
+  config = _config("data.route_perturbation=1.0", "data.route_perturbation_deg=0")
+  layout = SequenceLayout.from_config(config)
+  centroids = _centroids(10_000)
+  out = route_perturbation(config, _codebook(10_000), jax.random.key(7), _batch(config, b=32))
+  start = ego_vector_size(P)
+  for features, tokens in zip(np.asarray(out["ego_features"]), np.asarray(out["token_ids"])):
+    e = -features[start + 1] * EGO_SCALES["position"]  # the route's first point is (5, -e) from the moved pose
+    back = centroids[tokens[layout.action_start:layout.reasoning_start] - layout.text_vocab_size]
+    np.testing.assert_allclose(back[-1], [15.0, -e], atol=0.26)
+    if abs(e) > 1.0:  # beyond the grid's resolution: strictly toward the route, from the first waypoint on
+      assert np.all(np.diff(back[:, 1]) * np.sign(e) <= 0) and abs(back[0, 1]) < abs(e)
 
 
 def test_probability_and_off_by_default():
