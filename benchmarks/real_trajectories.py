@@ -109,7 +109,7 @@ def experiment_config(args, tokenizer_dir: Path, codebook_path: Path, embedding_
                                 learning_rate=args.lr, warmup_steps=min(100, args.steps // 10),
                                 trainable=("backbone", "action_rows", "ego_encoder"), checkpoint_every=args.steps,
                                 log_every=25, seed=args.seed, tensorboard=False, action_soft_tau=args.soft_tau,
-                                weight_decay=args.weight_decay),
+                                weight_decay=args.weight_decay, ema_decay=args.ema_decay),
       decode=dataclasses.replace(base.decode, policy=args.policy, steps=6, action_steps=args.action_steps,
                                  temperature=0.0, batch_size=args.eval_batch_size),
   )
@@ -149,6 +149,8 @@ def main() -> int:
   parser.add_argument("--ego-hidden", type=int, default=128)
   parser.add_argument("--soft-tau", type=float, default=0.5, help="soft targets over codes, metres; 0 = one-hot")
   parser.add_argument("--weight-decay", type=float, default=0.0)
+  parser.add_argument("--ema-decay", type=float, default=0.0,
+                      help="evaluate a moving average of the weights (train.ema_decay; 0 = the last weights)")
   parser.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
                       help="train on the training frames and their left-right mirror images (the ridge peer: as is)")
   parser.add_argument("--codebook-mode", choices=("waypoint", "displacement"), default="waypoint")

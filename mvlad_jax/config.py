@@ -27,8 +27,7 @@ Remat = Literal["none", "full", "dots_saveable", "dots_with_no_batch_dims_saveab
 Attention = Literal["xla", "cudnn", "splash"]  # xla (einsum) | cudnn (GPU) | splash (Pallas, TPU)
 LoRATarget = Literal["q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out"]
 ActionMode = Literal["waypoint", "displacement"]  # the paper: waypoint; its ablation: displacement
-EmbeddingScale = Literal["text_rows", "none"]
-EgoState = Literal["text", "digits", "embed"]
+EmbeddingScale, EgoState = Literal["text_rows", "none"], Literal["text", "digits", "embed"]
 TrainableGroup = Literal["action_rows", "backbone", "vision", "projector", "camera_embed", "ego_encoder"]
 LossBalance = Literal["joint", "per_modality"]
 Policy = Literal["action_priority", "global_confidence", "semi_ar"]
@@ -254,6 +253,7 @@ class TrainConfig:
   # > 0 (beyond the paper; for a random-init tower): a fresh stage-1 run first trains the vision tower this many steps
   # as a regressor of the future from the cameras and the ego state (mvlad_jax/train/vision_warmup.py).
   vision_warmup_steps: int = 0
+  ema_decay: float = 0.0  # > 0: evaluate/export a moving average of the weights (beyond the paper; optimizer.py)
 
 
 @dataclasses.dataclass(frozen=True)

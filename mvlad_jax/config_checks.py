@@ -49,7 +49,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "train.global_batch_size": POSITIVE, "train.grad_accum_steps": POSITIVE, "train.learning_rate": (0.0, None),
     "train.warmup_steps": NON_NEGATIVE, "train.end_learning_rate_ratio": (0.0, None),
     "train.vision_warmup_steps": NON_NEGATIVE, "train.weight_decay": (0.0, None),
-    "train.grad_clip_norm": (0.0, None), "train.adam_b1": (0.0, 1.0),
+    "train.ema_decay": (0.0, 0.9999), "train.grad_clip_norm": (0.0, None), "train.adam_b1": (0.0, 1.0),
     "train.adam_b2": (0.0, 1.0), "train.mask_eps": (0.0, 1.0), "train.checkpoint_every": POSITIVE,
     "train.keep_checkpoints": POSITIVE, "train.log_every": POSITIVE, "train.action_soft_tau": (0.0, None),
     "decode.steps": POSITIVE, "decode.action_steps": (-1, None), "decode.block_length": POSITIVE,

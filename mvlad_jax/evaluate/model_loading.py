@@ -72,10 +72,11 @@ def load_training_step(workdir: Path, step: int | None, config: Config, mesh: ja
   """(model, step) of checkpoint ``step`` (None: the newest) of a training workdir."""
   from mvlad_jax.models.mvlad import MVLAD
   from mvlad_jax.train.checkpoint import restore_step
-  from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
+  from mvlad_jax.train.optimizer import inference_params, make_optimizer, trainable_filter
   from mvlad_jax.train.state import abstract_model, abstract_train_state, pure, to_declared
 
-  # The optimiser only shapes the restore target; its moments are restored and dropped.
+  # The optimiser only shapes the restore target; its moments are restored and dropped (a weight average, if the run
+  # kept one, is what the model gets).
   tx = make_optimizer(config.train, max(config.train.steps, 1))
   graphdef, abstract, _ = abstract_train_state(lambda rngs: MVLAD(config, rngs=rngs), trainable_filter(config), tx,
                                                mesh, config.mesh.logical_axis_rules)
@@ -85,4 +86,4 @@ def load_training_step(workdir: Path, step: int | None, config: Config, mesh: ja
   # The state holds fp32 masters of the trainable parameters: the model gets them in its declared dtypes.
   declared = nnx.split(abstract_model(lambda rngs: MVLAD(config, rngs=rngs), mesh, config.mesh.logical_axis_rules),
                        trainable_filter(config), ...)[1]
-  return nnx.merge(graphdef, to_declared(state.params, pure(declared)), state.frozen), step
+  return nnx.merge(graphdef, to_declared(inference_params(state), pure(declared)), state.frozen), step

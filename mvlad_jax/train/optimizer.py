@@ -9,8 +9,10 @@ float32 as well, whatever the model's param_dtype.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, NamedTuple, Sequence
 
+import jax
+import jax.numpy as jnp
 import optax
 from flax import nnx
 
@@ -74,4 +76,39 @@ def make_optimizer(config: TrainConfig, total_steps: int) -> optax.GradientTrans
     parts.append(optax.clip_by_global_norm(config.grad_clip_norm))
   parts.append(optax.adamw(learning_rate_schedule(config, total_steps), b1=config.adam_b1, b2=config.adam_b2,
                            weight_decay=config.weight_decay))
+  if config.ema_decay > 0:
+    parts.append(params_ema(config.ema_decay))
   return optax.chain(*parts)
+
+
+class ParamsEmaState(NamedTuple):
+  """The moving average of the trainable parameters (the params' tree, float32) and the number of updates."""
+  count: jax.Array
+  ema: Any
+
+
+def params_ema(decay: float) -> optax.GradientTransformation:
+  """Polyak averaging as the chain's last link (beyond the paper; train.ema_decay): passes the updates through and
+  keeps ema <- d ema + (1 - d) (params + updates) with d = min(decay, (1 + n) / (10 + n)) after n updates, so the
+  average forgets the initial weights early. It lives in the optimiser state: sharded like the parameters, saved
+  and resumed with them; evaluation, export and a stage started from this run read it (inference_params)."""
+
+  def init(params):
+    return ParamsEmaState(count=jnp.zeros((), jnp.int32), ema=jax.tree.map(jnp.asarray, params))
+
+  def update(updates, state, params=None):
+    if params is None:
+      raise ValueError("params_ema needs the parameters (optax update(updates, state, params))")
+    d = jnp.minimum(decay, (1.0 + state.count) / (10.0 + state.count))
+    ema = jax.tree.map(lambda e, p, u: d * e + (1 - d) * (p + u).astype(e.dtype), state.ema, params, updates)
+    return updates, ParamsEmaState(count=state.count + 1, ema=ema)
+
+  return optax.GradientTransformation(init, update)
+
+
+def inference_params(state) -> Any:
+  """The trainable parameters to evaluate, export or start the next stage from: the moving average when the run kept
+  one (train.ema_decay > 0), else the parameters themselves."""
+  found = [s for s in jax.tree.leaves(state.opt_state, is_leaf=lambda x: isinstance(x, ParamsEmaState))
+           if isinstance(s, ParamsEmaState)]
+  return found[0].ema if found else state.params

@@ -10,7 +10,8 @@ names, map them to NamedShardings by MeshConfig's rules, then run the initialise
 so no unsharded copy of the weights ever exists on one device.
 
 Starting weights for a run (train.init_checkpoint, ``init_from``), placed into the fresh train state's shardings:
-- a training workdir (WORKDIR/checkpoints/<step>/, e.g. stage 1 for stage 2): every parameter of its latest step;
+- a training workdir (WORKDIR/checkpoints/<step>/, e.g. stage 1 for stage 2): every parameter of its latest step
+  (the trainable ones' moving average where that run kept one, train.ema_decay);
 - a model checkpoint folder (checkpoint.json; `mvlad convert hf-to-jax` output) of kind "llada" (the backbone: its
   parameters land under ``backbone/``) or "mvlad" (the whole model).
 Parameters the source lacks (LoRA factors, action rows, a vision tower) keep their fresh initialisation. The step and
@@ -32,6 +33,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mvlad_jax.errors import CheckpointError, ConfigError
 from mvlad_jax.sharding import activate, tree_shardings
+from mvlad_jax.train.optimizer import inference_params
 from mvlad_jax.tree_paths import flatten, map_named
 
 
@@ -202,7 +204,7 @@ def init_from(source: str, fresh: TrainState, abstract: TrainState, tx: optax.Gr
     _, restored = restore_step(path, None, abstract)
     if restored is None:
       raise ConfigError(f"train.init_checkpoint {str(path)!r}: its checkpoints/ folder holds no checkpoint")
-    weights = {**flatten(restored.params), **flatten(restored.frozen)}
+    weights = {**flatten(inference_params(restored)), **flatten(restored.frozen)}
   elif (path / "checkpoint.json").is_file():  # a "llada" backbone lands under backbone/, an "mvlad" model as is
     from mvlad_jax.checkpoint import load_checkpoint, read_meta
 
