@@ -68,6 +68,13 @@ def leaf_fields(obj: Any, prefix: str = ""):
       yield prefix + field.name, value, hints[field.name]
 
 
+def differences(old: Any, new: Any, limit: int = 6) -> str:
+  """'key (old -> new), ...' for the leaf fields that differ between two configs of one class ('' when none)."""
+  before = {key: value for key, value, _ in leaf_fields(old)}
+  changed = [f"{key} ({before[key]!r} -> {value!r})" for key, value, _ in leaf_fields(new) if before.get(key) != value]
+  return ", ".join(changed[:limit]) + (f" and {len(changed) - limit} more" if len(changed) > limit else "")
+
+
 def check_config(config: Any, where: str = "config", section: str = "") -> None:
   """Raises ConfigError for the first value out of its range, then for the first outside its choices (every
   ``Literal`` field: ``decode.policy``, ``train.trainable``, ...); ``where`` names the config file. ``section``: the

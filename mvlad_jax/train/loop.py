@@ -31,9 +31,10 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from mvlad_jax.config import Config, save_config
+from mvlad_jax import config_checks
+from mvlad_jax.config import Config, read_config_json, save_config
 from mvlad_jax.data.pipeline import PreparedSource, builder_from_config, iterator_state, make_dataset, restore_iterator
-from mvlad_jax.errors import ConfigError, MvladError
+from mvlad_jax.errors import CheckpointError, ConfigError, MvladError
 from mvlad_jax.fileio import atomic_write_text, remove_stray_temporaries
 from mvlad_jax.models.mvlad import MVLAD, num_vision_tokens
 from mvlad_jax.sharding import make_mesh
@@ -135,6 +136,17 @@ def train(config: Config, workdir: str | Path, batches: BatchIterator, *, datase
     return _train(config, workdir, batches, dataset_size, progress)
 
 
+def config_change(workdir: Path, config: Config) -> str:
+  """What a failed resume's error adds when this config is not the one the workdir was trained with."""
+  saved = workdir / "config.json"
+  try:
+    changed = config_checks.differences(read_config_json(saved), config)
+  except (OSError, ValueError, ConfigError):
+    return ""
+  return (f"; this config differs from the one that trained the workdir ({saved}) in {changed}: resume with that "
+          "config, or train in a new workdir") if changed else ""
+
+
 def _sync(name: str) -> None:
   if jax.process_count() > 1:
     from jax.experimental import multihost_utils
@@ -156,7 +168,10 @@ def _train(config: Config, workdir: Path, batches: BatchIterator, dataset_size: 
   if checkpoints.latest_step() is not None:
     graphdef, abstract, shardings = abstract_train_state(factory, trainable, tx, mesh, rules)
     say = (lambda line: print(line, file=sys.stderr, flush=True)) if primary else (lambda line: None)
-    restored = checkpoints.restore_latest(abstract, warn=say, sync=_sync)
+    try:
+      restored = checkpoints.restore_latest(abstract, warn=say, sync=_sync)
+    except CheckpointError as e:  # often not damage: a config that shapes the train state differently
+      raise CheckpointError(f"{e}{config_change(workdir, config)}") from e
   latest = restored[0] if restored is not None else None
   if latest is None:
     graphdef, state, shardings = init_train_state(factory, trainable, tx, mesh, rules, config.train.seed)

@@ -106,3 +106,20 @@ def test_the_next_stage_starts_from_the_average(runs):
   # The new stage's average starts at its starting weights.
   for a, b in zip(jax.tree.leaves(inference_params(started)), jax.tree.leaves(started.params)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_resuming_with_the_average_switched_on_names_the_change(runs, tmp_path):
+  """The average changes the train state's shape, so the checkpoint cannot be restored: the error says why."""
+  import shutil
+
+  from mvlad_jax.errors import CheckpointError
+  from mvlad_jax.train.loop import train
+  config, workdir = runs[0.0]
+  copy = tmp_path / "run"
+  shutil.copytree(workdir, copy, ignore=shutil.ignore_patterns(".lock"))
+  before = sorted(p.name for p in (copy / "checkpoints").iterdir())
+  changed = tiny_config("vision.enabled=false", "data.use_images=false", "train.steps=6", "train.checkpoint_every=4",
+                        "train.warmup_steps=0", "train.learning_rate=1e-2", "train.ema_decay=0.5")
+  with pytest.raises(CheckpointError, match=r"train.ema_decay \(0.0 -> 0.5\).*new workdir"):
+    train(changed, copy, SyntheticBatches(changed), progress=False)
+  assert sorted(p.name for p in (copy / "checkpoints").iterdir()) == before  # nothing moved aside or written
