@@ -167,9 +167,8 @@ class DataConfig:
   # Training uses only keyframes with all future steps valid (the rest are counted); evaluation may keep them all.
   require_full_future: bool = True
   use_qa: bool = True  # stage 2 mixes nuScenes-QA samples (task 1) in when the prepared split has them
-  # The stage-2 mix: nuScenes-QA questions per drive keyframe (the first ones of each, in file order); 0 = every
-  # matched one. Real nuScenes-QA has ~13 a keyframe, so 0 makes stage 2 ~93% QA (~377k questions, ~28k keyframes)
-  # and starves the paper's planning and Nu-X targets. Epochs count over drive keyframes (train.loop.total_steps).
+  # The stage-2 mix: nuScenes-QA questions per drive keyframe (the first ones of each, in file order); 0 = every one
+  # (real nuScenes-QA has ~13 a keyframe: stage 2 would be ~93% QA and starve the planning and Nu-X targets).
   max_qa_per_keyframe: int = 1
   synth_if_missing: bool = False  # a synthetic world when prepared_dir is missing (tiny configs, demo, tests)
   synth_scenes: int = 40
@@ -187,6 +186,7 @@ class DataConfig:
   route_perturbation: float = 0.0  # route_input, training, beyond the paper: P(moved off the route); train/step.py
   route_perturbation_m: float = 2.0  # its largest sideways offset (m)
   route_perturbation_deg: float = 5.0  # and heading error (degrees)
+  oversample_hard: int = 0  # training, beyond the paper: extra copies of the keyframes CV plans worst (pipeline.py)
 
 
 # ----------------------------------------------------------------------------------------------------------------------

@@ -44,7 +44,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "data.prefetch": NON_NEGATIVE, "data.max_boxes": NON_NEGATIVE, "data.max_qa_per_keyframe": NON_NEGATIVE,
     "data.synth_scenes": POSITIVE, "data.ego_history_dropout": (0.0, 1.0),
     "data.route_perturbation": (0.0, 1.0), "data.route_perturbation_m": (0.0, None),
-    "data.route_perturbation_deg": (0.0, 45.0),
+    "data.route_perturbation_deg": (0.0, 45.0), "data.oversample_hard": NON_NEGATIVE,
     "train.stage": (1, 2), "train.steps": NON_NEGATIVE, "train.epochs": NON_NEGATIVE,
     "train.global_batch_size": POSITIVE, "train.grad_accum_steps": POSITIVE, "train.learning_rate": (0.0, None),
     "train.warmup_steps": NON_NEGATIVE, "train.end_learning_rate_ratio": (0.0, None),

@@ -11,7 +11,9 @@ with the model checkpoint, it resumes with exactly the next batches.
 Which samples (PreparedSource, counted in ``excluded``):
 - stage 1: drive samples (task 0) of keyframes with all future steps valid (data.require_full_future);
 - stage 2: drive samples of those keyframes that have Nu-X text, plus (data.use_qa) one QA sample (task 1) per
-  matched question whose keyframe qualifies (at most data.max_qa_per_keyframe per keyframe in training, if > 0).
+  matched question whose keyframe qualifies (at most data.max_qa_per_keyframe per keyframe in training, if > 0);
+- in training, data.oversample_hard more drive samples of each of the quarter of those keyframes that constant
+  velocity plans worst (``hard_keyframes``; counted as ``hard_repeats``).
 With require_full_future=False (evaluation) every keyframe is kept; invalid future steps hold the mask token.
 Batch fields: sequences.py's token_ids and masks, task, images uint8 [cameras, S, S, 3] (data.use_images),
 future_waypoints, future_valid, past_waypoints, past_valid, ego_speed, ego_state [speed, accel, yaw rate], command,
@@ -41,9 +43,10 @@ class PreparedSource:
   """Random access over the samples of a prepared split (a grain RandomAccessDataSource)."""
 
   def __init__(self, prepared_dir: str | Path, split: str, *, stage: int, require_full_future: bool = True,
-               use_qa: bool = True, max_qa_per_keyframe: int = 0):
+               use_qa: bool = True, max_qa_per_keyframe: int = 0, oversample_hard: int = 0):
     self.prepared_dir, self.split, self.stage = Path(prepared_dir), split, stage
     self.require_full_future, self.use_qa, self.max_qa_per_keyframe = require_full_future, use_qa, max_qa_per_keyframe
+    self.oversample_hard = oversample_hard
     self.store = Store(self.prepared_dir / f"{split}.store")
     qa_path = self.prepared_dir / f"{split}.qa.store"
     self.qa_store = Store(qa_path) if stage == 2 and use_qa and qa_path.is_dir() else None
@@ -57,6 +60,11 @@ class PreparedSource:
       self.excluded["no_nux_text"] = int((keep & ~has_nux).sum())
       drive &= has_nux
     items = [np.stack([np.full(int(drive.sum()), TASK_DRIVE), np.flatnonzero(drive)], axis=1)]
+    self.hard_repeats = 0
+    if oversample_hard > 0 and drive.any():
+      hard = np.repeat(hard_keyframes(self.store, np.flatnonzero(drive)), oversample_hard)
+      items.append(np.stack([np.full(len(hard), TASK_DRIVE), hard], axis=1))
+      self.hard_repeats = len(hard)
     if self.qa_store is not None and len(self.qa_store):
       keyframe_rows = np.asarray(self.qa_store.column("keyframe_row"))
       qa_keep = keep[keyframe_rows]
@@ -97,9 +105,25 @@ class PreparedSource:
     return sample
 
   def __repr__(self) -> str:  # grain checks it on restore: stable across runs for the same data
+    hard = f"oversample_hard={self.oversample_hard}, " if self.oversample_hard else ""
     return (f"PreparedSource(dir={str(self.prepared_dir)!r}, split={self.split!r}, stage={self.stage}, "
             f"require_full_future={self.require_full_future}, use_qa={self.use_qa}, "
-            f"max_qa_per_keyframe={self.max_qa_per_keyframe}, samples={len(self.items)})")
+            f"max_qa_per_keyframe={self.max_qa_per_keyframe}, {hard}samples={len(self.items)})")
+
+
+HARD_SHARE = 0.25  # data.oversample_hard repeats this share of the drive keyframes
+
+
+def hard_keyframes(store: Store, rows: np.ndarray) -> np.ndarray:
+  """The rows (of ``rows``) whose future constant velocity misses most at the last step: the HARD_SHARE of them with
+  the largest |future[-1] - T * v|, v the last 0.5 s past step (ego frame: the current position is the origin, the
+  last past waypoint one step behind), T the future steps. Starts, stops, turns and the reactions to lights and
+  pedestrians: the frames behaviour cloning under-weights (beyond the paper; data.oversample_hard)."""
+  past = np.asarray(store.column("past_waypoints"), np.float64)[rows]  # [n, P, 2], oldest first
+  future = np.asarray(store.column("future_waypoints"), np.float64)[rows]  # [n, T, 2]
+  miss = np.linalg.norm(future[:, -1] + future.shape[1] * past[:, -1], axis=-1)
+  count = int(np.ceil(HARD_SHARE * len(rows)))
+  return np.sort(rows[np.argsort(-miss, kind="stable")[:count]])
 
 
 class _ShardPadSource:
@@ -215,7 +239,8 @@ def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, p
   data = config.data
   source = PreparedSource(data.prepared_dir, split, stage=config.train.stage,
                           require_full_future=data.require_full_future if train else False, use_qa=data.use_qa,
-                          max_qa_per_keyframe=data.max_qa_per_keyframe if train else 0)
+                          max_qa_per_keyframe=data.max_qa_per_keyframe if train else 0,
+                          oversample_hard=data.oversample_hard if train else 0)
   source.encode_actions(builder.encode_actions)
   transform = SampleTransform(builder, source.store.info["nuscenes_root"], tuple(config.vision.cameras),
                               data.image_size, data.use_images and config.vision.enabled, with_boxes,

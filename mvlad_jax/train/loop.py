@@ -272,7 +272,7 @@ def train_source(config: Config):
   data = config.data
   return PreparedSource(data.prepared_dir, data.train_split, stage=config.train.stage,
                         require_full_future=data.require_full_future, use_qa=data.use_qa,
-                        max_qa_per_keyframe=data.max_qa_per_keyframe)
+                        max_qa_per_keyframe=data.max_qa_per_keyframe, oversample_hard=data.oversample_hard)
 
 
 def sample_mix(source) -> dict[str, Any]:
@@ -281,10 +281,11 @@ def sample_mix(source) -> dict[str, Any]:
   from mvlad_jax.data.sequences import TASK_DRIVE, TASK_QA
 
   tasks = source.items[:, 0]
-  drive, qa = int((tasks == TASK_DRIVE).sum()), int((tasks == TASK_QA).sum())
+  repeats = source.hard_repeats  # data.oversample_hard's extra drive samples: not more keyframes
+  drive, qa = int((tasks == TASK_DRIVE).sum()) - repeats, int((tasks == TASK_QA).sum())
   return {"drive": drive, "nux": drive if source.stage == 2 else 0, "qa": qa,
-          "qa_fraction": round(qa / max(drive + qa, 1), 4), "max_qa_per_keyframe": source.max_qa_per_keyframe,
-          "excluded": {k: int(v) for k, v in sorted(source.excluded.items())}}
+          "qa_fraction": round(qa / max(drive + repeats + qa, 1), 4), "max_qa_per_keyframe": source.max_qa_per_keyframe,
+          "hard_repeats": repeats, "excluded": {k: int(v) for k, v in sorted(source.excluded.items())}}
 
 
 def train_from_config(config: Config, workdir: str | Path, *, progress: bool = True):

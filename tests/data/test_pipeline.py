@@ -1,5 +1,6 @@
 """The grain pipeline over a prepared split: shapes, image decode, seeded shuffling, sharding, padding, exact resume."""
 
+import collections
 import dataclasses
 import json
 
@@ -164,3 +165,36 @@ def test_config_that_does_not_match_the_prepared_split_is_an_error(prepared, tin
   config = dataclasses.replace(config, data=dataclasses.replace(config.data, past_steps=6))
   with pytest.raises(DataError, match="prepared with past_steps=4, but the config needs 6"):
     make_dataset(config, "train", _builder(tiny_tokenizer_dir, config), train=True)
+
+
+def test_oversample_hard_repeats_the_keyframes_constant_velocity_misses_most(prepared, tiny_tokenizer_dir):
+  from mvlad_jax.data.store import Store
+  from mvlad_jax.evaluate.baselines import constant_velocity
+  from mvlad_jax.train.loop import sample_mix
+  _, out = prepared
+  plain = PreparedSource(out, "train", stage=1)
+  source = PreparedSource(out, "train", stage=1, oversample_hard=2)
+  rows = plain.items[:, 1]  # the 12 full-future keyframes
+  # The reference: the evaluation's constant-velocity baseline from the store's own columns, worst quarter at 3 s.
+  store = Store(out / "train.store")
+  past = np.asarray(store.column("past_waypoints"), np.float64)[rows]
+  future = np.asarray(store.column("future_waypoints"), np.float64)[rows]
+  predicted = constant_velocity(np.concatenate([past, np.zeros_like(past[:, :1])], axis=1), future.shape[1])
+  miss = np.linalg.norm(predicted[:, -1] - future[:, -1], axis=-1)
+  worst = set(rows[np.argsort(-miss)[:3]].tolist())
+  assert len(set(np.round(miss, 6))) > 3  # the scenes' curvatures differ, so the worst quarter is well defined
+  counts = collections.Counter(source.items[:, 1].tolist())
+  assert {row for row, n in counts.items() if n == 3} == worst and sum(counts.values()) == 12 + 3 * 2
+  assert all(counts[row] == 1 for row in rows if row not in worst)
+  assert sample_mix(source)["drive"] == 12 and sample_mix(source)["hard_repeats"] == 6
+  assert "oversample_hard=2" in repr(source) and "oversample_hard" not in repr(plain)
+  # Training reads them; evaluation never does.
+  config = _config(out, batch=6)
+  config = dataclasses.replace(config, data=dataclasses.replace(config.data, oversample_hard=2))
+  builder = _builder(tiny_tokenizer_dir, config)
+  epoch = np.concatenate([b["sample_index"] for b in _take(iter(make_dataset(config, "train", builder,
+                                                                             train=True)), 3)])
+  assert collections.Counter(epoch.tolist()) == counts
+  evaluated = np.concatenate([b["sample_index"][~b["is_padding"]] for b in make_dataset(
+      config, "train", builder, train=False)])
+  assert sorted(evaluated.tolist()) == sorted(set(evaluated.tolist()))
