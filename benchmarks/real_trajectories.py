@@ -22,7 +22,8 @@ issue 12's tenth round, 1 before). --action-steps: the action-priority decoder's
 token a step, 0 or 6, was the default before the tenth round; docs/benchmarks.md "Real trajectories").
 --mirror (the default since issue 12's last round; --no-mirror: off; beyond the paper): the model trains on the
 training frames and their left-right mirror images (y -> -y, curvature -> -curvature; codebook and embeddings too);
-the ridge peer fits the frames as they are.
+the ridge peer fits the frames as they are. --ema-decay (train.ema_decay, beyond the paper; 0.999 since issue 12's
+eleventh round, 0 = off): the model evaluated is the moving average of the trained weights, not the last ones.
 """
 
 from __future__ import annotations
@@ -149,7 +150,7 @@ def main() -> int:
   parser.add_argument("--ego-hidden", type=int, default=128)
   parser.add_argument("--soft-tau", type=float, default=0.5, help="soft targets over codes, metres; 0 = one-hot")
   parser.add_argument("--weight-decay", type=float, default=0.0)
-  parser.add_argument("--ema-decay", type=float, default=0.0,
+  parser.add_argument("--ema-decay", type=float, default=0.999,
                       help="evaluate a moving average of the weights (train.ema_decay; 0 = the last weights)")
   parser.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
                       help="train on the training frames and their left-right mirror images (the ridge peer: as is)")
