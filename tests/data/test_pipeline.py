@@ -181,8 +181,9 @@ def test_oversample_hard_repeats_the_keyframes_constant_velocity_misses_most(pre
   future = np.asarray(store.column("future_waypoints"), np.float64)[rows]
   predicted = constant_velocity(np.concatenate([past, np.zeros_like(past[:, :1])], axis=1), future.shape[1])
   miss = np.linalg.norm(predicted[:, -1] - future[:, -1], axis=-1)
-  worst = set(rows[np.argsort(-miss)[:3]].tolist())
-  assert len(set(np.round(miss, 6))) > 3  # the scenes' curvatures differ, so the worst quarter is well defined
+  order = np.argsort(-miss)
+  worst = set(rows[order[:3]].tolist())
+  assert miss[order[2]] > miss[order[3]] + 1e-6  # no tie at the quarter's edge, so the worst quarter is well defined
   counts = collections.Counter(source.items[:, 1].tolist())
   assert {row for row, n in counts.items() if n == 3} == worst and sum(counts.values()) == 12 + 3 * 2
   assert all(counts[row] == 1 for row in rows if row not in worst)
