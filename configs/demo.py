@@ -10,9 +10,10 @@ the tower frozen after it. The demo runs this config as stage 1, then as stage 2
 more without images (vision.enabled=False) for the vision-blind baseline.
 
 Variants: `configs/demo.py` (the demo), `configs/demo.py:quick` (the world and step counts of `mvlad demo --quick`:
-a smoke test of the plumbing) and `configs/demo.py:drive` (the closed-loop recipe, beyond the paper: the route
-ahead as input and past-motion dropout in training; it drives better in `mvlad drive` and plans worse open loop,
-docs/benchmarks.md "Closed loop").
+a smoke test of the plumbing) and `configs/demo.py:drive` (the closed-loop recipe, beyond the paper: displacement
+codes, the route ahead as input, and in training past-motion dropout, route perturbation and more samples of the
+keyframes constant velocity misses; it drives better in `mvlad drive` and plans worse open loop, docs/benchmarks.md
+"Closed loop").
 """
 
 import dataclasses
@@ -56,9 +57,14 @@ def get_config(arg: str = "") -> C.Config:
       # 3.98 m at 3 s against 3.48 m for the same weights (docs/benchmarks.md, "Demo").
       decode=dataclasses.replace(base.decode, steps=8, action_steps=6, batch_size=16),  # 6 = the default now (0)
   )
-  if arg == "drive":  # the closed-loop recipe (docs/benchmarks.md "Closed loop")
-    config = dataclasses.replace(config, data=dataclasses.replace(config.data, route_input=True,
-                                                                  ego_history_dropout=0.5))
+  if arg == "drive":  # the closed-loop recipe (docs/benchmarks.md "Closed loop", its last subsection: five seeds)
+    # Displacement codes: a 64-code waypoint codebook has no code that steers sideways near the car (a perfect planner
+    # speaking it drives at 56.8; displacement codes 97.0). Route perturbation: training futures bent back to the
+    # route from a moved car. Oversampling: the move-off frames a stopped car must start from are among the hard ones.
+    config = dataclasses.replace(
+        config, action=dataclasses.replace(config.action, mode="displacement"),
+        data=dataclasses.replace(config.data, route_input=True, ego_history_dropout=0.5, route_perturbation=0.5,
+                                 oversample_hard=1))
   if arg == "quick":  # the world and step counts of `mvlad demo --quick` (mvlad_jax/demo.py)
     from mvlad_jax.demo import QUICK, QUICK_SCENES
 

@@ -96,9 +96,11 @@ def test_variants_and_the_old_file_names_load_the_same_configs():
   demo, quick = C.load_config("configs/demo.py"), C.load_config("configs/demo.py:quick")
   assert demo.vision.cameras == ("CAM_FRONT",) and demo.model == tiny.model
   assert quick.data.synth_scenes < demo.data.synth_scenes and quick.train.steps < demo.train.steps
-  drive = C.load_config("configs/demo.py:drive")  # the closed-loop recipe: the demo plus route and past dropout
-  assert drive == dataclasses.replace(demo, data=dataclasses.replace(demo.data, route_input=True,
-                                                                     ego_history_dropout=0.5))
+  drive = C.load_config("configs/demo.py:drive")  # the closed-loop recipe: the demo plus the overrides it was run with
+  assert drive == dataclasses.replace(
+      demo, action=dataclasses.replace(demo.action, mode="displacement"),
+      data=dataclasses.replace(demo.data, route_input=True, ego_history_dropout=0.5, route_perturbation=0.5,
+                               oversample_hard=1))
   assert C.split_variant("configs/tiny.py:stage2") == (C.Path("configs/tiny.py"), "stage2")
   assert C.split_variant("/runs/a:b/config.json") == (C.Path("/runs/a:b/config.json"), "")
 
