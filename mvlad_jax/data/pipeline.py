@@ -223,6 +223,16 @@ def builder_from_config(config) -> SequenceBuilder:
                          CodebookEncoder(codebook))
 
 
+def source_from_config(config, split: str, *, train: bool) -> PreparedSource:
+  """The samples of ``split`` that ``config`` reads in training (``train``) or in evaluation, where every keyframe is
+  kept once: the one mapping of the data keys to a PreparedSource (make_dataset; train.loop.train_source counts it)."""
+  data = config.data
+  return PreparedSource(data.prepared_dir, split, stage=config.train.stage,
+                        require_full_future=data.require_full_future if train else False, use_qa=data.use_qa,
+                        max_qa_per_keyframe=data.max_qa_per_keyframe if train else 0,
+                        oversample_hard=data.oversample_hard if train else 0)
+
+
 def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, process_index: Optional[int] = None,
                  process_count: Optional[int] = None, with_boxes: bool = False, batch_size: Optional[int] = None,
                  skip_bad_images: bool = False, image_cache_bytes: int = 0):
@@ -237,10 +247,7 @@ def make_dataset(config, split: str, builder: SequenceBuilder, *, train: bool, p
     raise ConfigError(f"batch size {global_batch} is not divisible by the {process_count} processes")
   per_process = global_batch // process_count
   data = config.data
-  source = PreparedSource(data.prepared_dir, split, stage=config.train.stage,
-                          require_full_future=data.require_full_future if train else False, use_qa=data.use_qa,
-                          max_qa_per_keyframe=data.max_qa_per_keyframe if train else 0,
-                          oversample_hard=data.oversample_hard if train else 0)
+  source = source_from_config(config, split, train=train)
   source.encode_actions(builder.encode_actions)
   transform = SampleTransform(builder, source.store.info["nuscenes_root"], tuple(config.vision.cameras),
                               data.image_size, data.use_images and config.vision.enabled, with_boxes,

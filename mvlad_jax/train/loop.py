@@ -33,7 +33,8 @@ from tqdm import tqdm
 
 from mvlad_jax import config_checks
 from mvlad_jax.config import Config, read_config_json, save_config
-from mvlad_jax.data.pipeline import PreparedSource, builder_from_config, iterator_state, make_dataset, restore_iterator
+from mvlad_jax.data.pipeline import (builder_from_config, iterator_state, make_dataset, restore_iterator,
+                                     source_from_config)
 from mvlad_jax.errors import CheckpointError, ConfigError, MvladError
 from mvlad_jax.fileio import atomic_write_text, remove_stray_temporaries
 from mvlad_jax.models.mvlad import MVLAD, num_vision_tokens
@@ -267,12 +268,9 @@ class PipelineBatches:
 
 
 def train_source(config: Config):
-  """The PreparedSource a training run of ``config`` reads: the same selection as make_dataset(train=True), so the
-  counts here are the run's (stage, full futures, the stage-2 QA mix of data.max_qa_per_keyframe)."""
-  data = config.data
-  return PreparedSource(data.prepared_dir, data.train_split, stage=config.train.stage,
-                        require_full_future=data.require_full_future, use_qa=data.use_qa,
-                        max_qa_per_keyframe=data.max_qa_per_keyframe, oversample_hard=data.oversample_hard)
+  """The PreparedSource a training run of ``config`` reads (pipeline.source_from_config, as make_dataset builds it), so
+  the counts here are the run's (stage, full futures, the stage-2 QA mix, the hard-keyframe repeats)."""
+  return source_from_config(config, config.data.train_split, train=True)
 
 
 def sample_mix(source) -> dict[str, Any]:
