@@ -73,6 +73,15 @@ def train_vision_warmup(config: Config, steps: int, *, seed: int = 0, batch_size
                         progress: bool = True) -> tuple[dict[str, np.ndarray], list[float]]:
   """Trains the warm-up model on ``config``'s train split; returns its ``vision/...`` weights (the names of the
   MVLAD's parameters) and the loss (metres) of every step."""
+  model, losses = fit_warmup_model(config, steps, seed=seed, batch_size=batch_size, progress=progress)
+  weights = flatten(nnx.to_pure_dict(nnx.state(model, nnx.Param))["vision"], "vision/")
+  return {name: np.asarray(value) for name, value in weights.items()}, losses
+
+
+def fit_warmup_model(config: Config, steps: int, *, seed: int = 0, batch_size: int = BATCH_SIZE,
+                     progress: bool = True) -> tuple[WarmupModel, list[float]]:
+  """The warm-up model (tower and head) trained for ``steps`` on ``config``'s train split, and the loss (metres) of
+  every step. benchmarks/warmup_heldout.py scores its head on held-out keyframes."""
   from mvlad_jax.data.pipeline import builder_from_config, make_dataset
 
   data_config = dataclasses.replace(config, train=dataclasses.replace(config.train, stage=1),
@@ -107,8 +116,7 @@ def train_vision_warmup(config: Config, steps: int, *, seed: int = 0, batch_size
       losses.append(float(loss))
       bar.set_postfix(loss=f"{losses[-1]:.3f} m", refresh=False)
       bar.update()
-  weights = flatten(nnx.to_pure_dict(params)["vision"], "vision/")
-  return {name: np.asarray(value) for name, value in weights.items()}, losses
+  return nnx.merge(graphdef, params, rest), losses
 
 
 def warm_up_vision(config: Config, state, *, progress: bool = True):
