@@ -60,11 +60,12 @@ def get_config(arg: str = "") -> C.Config:
   if arg == "drive":  # the closed-loop recipe (docs/benchmarks.md "Closed loop", its last subsection: five seeds)
     # Displacement codes: a 64-code waypoint codebook has no code that steers sideways near the car (a perfect planner
     # speaking it drives at 56.8; displacement codes 97.0). Route perturbation: training futures bent back to the
-    # route from a moved car. Oversampling: the move-off frames a stopped car must start from are among the hard ones.
+    # route from a moved car. Oversampling: the move-off frames a stopped car must start from are among the hard ones;
+    # two extra samples each (one: 49.8 +- 6.7 over seeds 0-4; two: 50.1 +- 3.8, above constant velocity on all five).
     config = dataclasses.replace(
         config, action=dataclasses.replace(config.action, mode="displacement"),
         data=dataclasses.replace(config.data, route_input=True, ego_history_dropout=0.5, route_perturbation=0.5,
-                                 oversample_hard=1))
+                                 oversample_hard=2))
   if arg == "quick":  # the world and step counts of `mvlad demo --quick` (mvlad_jax/demo.py)
     from mvlad_jax.demo import QUICK, QUICK_SCENES
 
