@@ -158,6 +158,17 @@ def soft_target_matrix(centroids, tau: float, width: int) -> Array:
   return jnp.pad(q, ((0, 0), (0, width - c.shape[0])))
 
 
+def soft_target_sharpness(centroids, tau: float) -> tuple[float, float]:
+  """(the median over codes of the share its own soft target puts on it, the median distance from a code to its
+  nearest other code): whether tau suits the codebook's spacing (a tau several times the spacing spreads each target
+  over tens of codes; docs/benchmarks.md "Closed loop")."""
+  c = jnp.asarray(centroids, jnp.float32)
+  q = soft_target_matrix(c, tau, c.shape[0])
+  distance = jnp.sqrt(jnp.maximum(jnp.sum((c[:, None] - c[None]) ** 2, axis=-1), 0.0))
+  nearest = jnp.min(jnp.where(jnp.eye(c.shape[0], dtype=bool), jnp.inf, distance), axis=-1)
+  return float(jnp.median(jnp.diagonal(q))), float(jnp.median(nearest))
+
+
 def summarize(metrics: Mapping[str, Array]) -> dict[str, Array]:
   """Derived metrics from summed ones: masked action accuracy (and reasoning accuracy in stage 2)."""
   out = {k: v for k, v in metrics.items() if not k.endswith(("_correct", "_masked"))}

@@ -45,7 +45,7 @@ from mvlad_jax.train.distributed import PreemptionWatch
 from mvlad_jax.train.optimizer import make_optimizer, trainable_filter
 from mvlad_jax.train.state import (abstract_train_state, action_row_arrays, count_parameters, init_from,
                                    init_train_state, overlay_action_embeddings)
-from mvlad_jax.train.step import global_batch, make_train_step
+from mvlad_jax.train.step import global_batch, make_train_step, soft_target_note
 
 
 class TrainingDiverged(MvladError):
@@ -206,6 +206,8 @@ def _train(config: Config, workdir: Path, batches: BatchIterator, dataset_size: 
   if progress and primary:
     bar.write(f"mvlad train: {n_trainable:,} trainable / {n_frozen:,} frozen parameters, {steps} steps, "
               f"mesh {dict(mesh.shape)}")
+    if (note := soft_target_note(config)) is not None:
+      bar.write(note)
   last_saved = latest
   preemption = PreemptionWatch()
   tick, token_region_length = time.perf_counter(), None

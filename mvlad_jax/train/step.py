@@ -17,7 +17,7 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding
 
 from mvlad_jax.config import Config
-from mvlad_jax.diffusion.loss import diffusion_loss, sample_mask, soft_target_matrix, summarize
+from mvlad_jax.diffusion.loss import diffusion_loss, sample_mask, soft_target_matrix, soft_target_sharpness, summarize
 from mvlad_jax.errors import ConfigError, DataError
 from mvlad_jax.layout import SequenceLayout
 from mvlad_jax.sharding import activations, logical_to_spec
@@ -44,6 +44,18 @@ def action_soft_targets(config: Config):
     return None
   codebook = config_codebook(config, "train.action_soft_tau > 0", "the centroid distances")
   return soft_target_matrix(codebook.centroids, tau, config.model.extra_vocab_size)
+
+
+def soft_target_note(config: Config) -> str | None:
+  """One line on train.action_soft_tau against the codebook's spacing (None without soft targets): a tau several
+  times the spacing leaves the true code a small share of its own target."""
+  tau = config.train.action_soft_tau
+  if tau == 0:
+    return None
+  codebook = config_codebook(config, "train.action_soft_tau > 0", "the centroid distances")
+  share, spacing = soft_target_sharpness(codebook.centroids, tau)
+  return (f"mvlad train: soft action targets, tau {tau:g} m against a nearest-code spacing of {spacing:.2f} m "
+          f"(median): the true code keeps {share:.0%} of its target")
 
 
 def batch_shardings(config: Config, mesh: Mesh) -> dict[str, NamedSharding]:

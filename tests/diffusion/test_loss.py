@@ -7,7 +7,8 @@ import pytest
 from flax import nnx
 
 from mvlad_jax.config import load_config
-from mvlad_jax.diffusion.loss import (diffusion_loss, noisy_tokens, sample_mask, soft_target_matrix, summarize,
+from mvlad_jax.diffusion.loss import (diffusion_loss, noisy_tokens, sample_mask, soft_target_matrix,
+                                     soft_target_sharpness, summarize,
                                      target_indices)
 from mvlad_jax.layout import SequenceLayout
 from mvlad_jax.models.mvlad import MVLAD
@@ -161,3 +162,25 @@ def test_soft_targets_and_per_modality_balance_equal_numpy():
   np.testing.assert_allclose(float(metrics["action_loss"]), action_part, rtol=5e-5)
   np.testing.assert_allclose(float(metrics["reasoning_loss"]), reasoning_part, rtol=5e-5)
   np.testing.assert_allclose(float(loss), action_part + reasoning_part, rtol=5e-5)
+
+
+def test_soft_target_sharpness_by_hand():
+  """Three codes on a line at 0, 1 and 3 m, tau 1 m: row i's own share is 1 / sum_j exp(-|c_i - c_j|)."""
+  centroids = np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0]])
+  own = [1 / (1 + np.exp(-1) + np.exp(-3)), 1 / (np.exp(-1) + 1 + np.exp(-2)), 1 / (np.exp(-3) + np.exp(-2) + 1)]
+  share, spacing = soft_target_sharpness(centroids, 1.0)
+  np.testing.assert_allclose(share, np.median(own), rtol=1e-6)
+  assert spacing == pytest.approx(1.0)
+  assert soft_target_sharpness(centroids, 0.25)[0] > 0.95 > share
+
+
+def test_soft_target_note_says_the_true_codes_share(tmp_path):
+  from mvlad_jax.actions.codebook import Codebook, save_codebook
+  from mvlad_jax.train.step import soft_target_note
+  from tests.helpers.train import tiny_config
+
+  save_codebook(Codebook(np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0]], np.float32), "waypoint"), tmp_path / "c.npz")
+  note = soft_target_note(tiny_config(f"action.codebook_path={tmp_path / 'c.npz'}", "train.action_soft_tau=1.0"))
+  assert note == ("mvlad train: soft action targets, tau 1 m against a nearest-code spacing of 1.00 m (median): the "
+                  "true code keeps 71% of its target")
+  assert soft_target_note(tiny_config("train.action_soft_tau=0")) is None
