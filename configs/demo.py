@@ -62,10 +62,13 @@ def get_config(arg: str = "") -> C.Config:
     # speaking it drives at 56.8; displacement codes 97.0). Route perturbation: training futures bent back to the
     # route from a moved car. Oversampling: the move-off frames a stopped car must start from are among the hard ones;
     # two extra samples each (one: 49.8 +- 6.7 over seeds 0-4; two: 50.1 +- 3.8, above constant velocity on all five).
+    # Soft targets at 0.25 m: the displacement codes lie 0.27 m apart, and at the demo's 1 m the true code kept 7% of
+    # its own target (55.3 +- 2.2 over seeds 0-3, fewer red lights than the twin on each).
     config = dataclasses.replace(
         config, action=dataclasses.replace(config.action, mode="displacement"),
         data=dataclasses.replace(config.data, route_input=True, ego_history_dropout=0.5, route_perturbation=0.5,
-                                 oversample_hard=2))
+                                 oversample_hard=2),
+        train=dataclasses.replace(config.train, action_soft_tau=0.25))
   if arg == "quick":  # the world and step counts of `mvlad demo --quick` (mvlad_jax/demo.py)
     from mvlad_jax.demo import QUICK, QUICK_SCENES
 

@@ -100,7 +100,8 @@ def test_variants_and_the_old_file_names_load_the_same_configs():
   assert drive == dataclasses.replace(
       demo, action=dataclasses.replace(demo.action, mode="displacement"),
       data=dataclasses.replace(demo.data, route_input=True, ego_history_dropout=0.5, route_perturbation=0.5,
-                               oversample_hard=2))
+                               oversample_hard=2),
+      train=dataclasses.replace(demo.train, action_soft_tau=0.25))
   assert C.split_variant("configs/tiny.py:stage2") == (C.Path("configs/tiny.py"), "stage2")
   assert C.split_variant("/runs/a:b/config.json") == (C.Path("/runs/a:b/config.json"), "")
 
