@@ -153,9 +153,13 @@ def soft_target_matrix(centroids, tau: float, width: int) -> Array:
   centroids' unit, metres), zero-padded to ``width`` >= N columns (the action head's rows past N). float32 [N, width].
   """
   c = jnp.asarray(centroids, jnp.float32)
-  distance = jnp.sqrt(jnp.maximum(jnp.sum((c[:, None] - c[None]) ** 2, axis=-1), 0.0))  # [N, N]
-  q = jax.nn.softmax(-distance / tau, axis=-1)
+  q = jax.nn.softmax(-_distances(c) / tau, axis=-1)
   return jnp.pad(q, ((0, 0), (0, width - c.shape[0])))
+
+
+def _distances(c: Array) -> Array:
+  """Pairwise Euclidean distances [N, N] of centroids c [N, 2]."""
+  return jnp.sqrt(jnp.maximum(jnp.sum((c[:, None] - c[None]) ** 2, axis=-1), 0.0))
 
 
 def soft_target_sharpness(centroids, tau: float) -> tuple[float, float]:
@@ -164,8 +168,7 @@ def soft_target_sharpness(centroids, tau: float) -> tuple[float, float]:
   over tens of codes; docs/benchmarks.md "Closed loop")."""
   c = jnp.asarray(centroids, jnp.float32)
   q = soft_target_matrix(c, tau, c.shape[0])
-  distance = jnp.sqrt(jnp.maximum(jnp.sum((c[:, None] - c[None]) ** 2, axis=-1), 0.0))
-  nearest = jnp.min(jnp.where(jnp.eye(c.shape[0], dtype=bool), jnp.inf, distance), axis=-1)
+  nearest = jnp.min(jnp.where(jnp.eye(c.shape[0], dtype=bool), jnp.inf, _distances(c)), axis=-1)
   return float(jnp.median(jnp.diagonal(q))), float(jnp.median(nearest))
 
 
